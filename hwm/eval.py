@@ -1,0 +1,205 @@
+"""Closed-loop goal-reaching evaluation, batched across trials.
+
+Every trial has its own environment; all trials still running are planned together in one
+batched tensor computation (the released code loops over environments one at a time):
+
+    z_goal = encode(render_at(goal))                 # once per trial, zero velocity
+    loop t = 0, k, 2k, ... while a trial runs and t < planner.max_steps:
+        z = encode(observation of each running trial)
+        plan = planner.plan(z, z_goal, t, rows)       # timed: planning only
+        each running trial executes the first k actions, stopping at its first success
+        planner.advance(k, rows)                      # warm starts shift
+
+Each trial's randomness comes from its own seed, so a trial gives the same result alone or in
+a batch (tests/test_planners.py checks this). Planning time per trial is its share of each
+batched replan (replan wall time / trials planned in it); the batch times are kept too.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Protocol, Sequence
+
+import numpy as np
+import torch
+
+from hwm.planners.hierarchical import PlanOutput
+
+# encode_fn(obs uint8 (b, H, W, 3) or None, qpos (b, 2), qvel (b, 2)) -> z (b, *S)
+EncodeFn = Callable[[np.ndarray | None, np.ndarray, np.ndarray], torch.Tensor]
+# action_fn(planned normalised actions (b, k, A)) -> env actions (b, k, 2) in [-1, 1]
+ActionFn = Callable[[torch.Tensor], np.ndarray]
+# prober(z (b, *S)) -> world xy (b, 2)
+ProberFn = Callable[[torch.Tensor], torch.Tensor]
+
+
+class Env(Protocol):
+    def reset_to(self, qpos, qvel=(0.0, 0.0)) -> np.ndarray | None: ...
+
+    def set_goal(self, goal_xy) -> None: ...
+
+    def render_at(self, qpos, qvel=(0.0, 0.0)) -> np.ndarray: ...
+
+    def step(self, action, render: bool = True) -> tuple[np.ndarray | None, dict]: ...
+
+
+class Planner(Protocol):
+    max_steps: int
+
+    def reset(self, seeds: Sequence[int]) -> None: ...
+
+    def plan(self, z: torch.Tensor, z_goal: torch.Tensor, t: int, rows: torch.Tensor) -> PlanOutput: ...
+
+    def advance(self, steps: int, rows: torch.Tensor) -> None: ...
+
+
+@dataclass
+class EvalTrial:
+    start_qpos: np.ndarray  # (2,) world xy
+    start_qvel: np.ndarray  # (2,)
+    goal_xy: np.ndarray  # (2,) world xy (goal observation: rendered there at zero velocity)
+    seed: int  # planner randomness of this trial
+    env_key: object = None  # what make_env needs (e.g. the layout rows)
+
+
+@dataclass
+class EvalResult:
+    records: list[dict]  # one JSON-able dict per trial
+    xy: np.ndarray  # (B, max_steps + 1, 2) executed positions, NaN after the trial ended
+    subgoal_xy: np.ndarray  # (B, R, 2) decoded first high-level prediction per replan (NaN: none)
+    hl_plan_xy: np.ndarray  # (B, R, H, 2) decoded high-level plan per replan (NaN: none)
+    batch_replan_s: list[float] = field(default_factory=list)  # wall time of each batched replan
+    batch_sizes: list[int] = field(default_factory=list)  # trials planned in each replan
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def evaluate(
+    trials: Sequence[EvalTrial],
+    make_env: Callable[[EvalTrial], Env],
+    encode_fn: EncodeFn,
+    action_fn: ActionFn,
+    planner: Planner,
+    k: int = 4,
+    prober: ProberFn | None = None,
+    render: bool = True,
+    device: str | torch.device = "cpu",
+    progress: Callable[[float, str], None] | None = None,
+) -> EvalResult:
+    """Run all trials to success or ``planner.max_steps`` env steps, replanning every k steps."""
+    device = torch.device(device)
+    B, max_steps = len(trials), planner.max_steps
+    envs = [make_env(tr) for tr in trials]
+    goal_qpos = np.stack([np.asarray(tr.goal_xy, dtype=np.float64) for tr in trials])  # (B, 2)
+    goal_obs, obs = [], []
+    for env, tr in zip(envs, trials):
+        env.set_goal(tr.goal_xy)
+        goal_obs.append(env.render_at(tr.goal_xy) if render else None)
+        obs.append(env.reset_to(tr.start_qpos, tr.start_qvel))
+    qpos = np.stack([np.asarray(tr.start_qpos, dtype=np.float64) for tr in trials])  # (B, 2)
+    qvel = np.stack([np.asarray(tr.start_qvel, dtype=np.float64) for tr in trials])
+    stack = (lambda imgs: np.stack(imgs)) if render else (lambda imgs: None)
+    z_goal = encode_fn(stack(goal_obs), goal_qpos, np.zeros_like(goal_qpos))  # (B, *S)
+
+    planner.reset([tr.seed for tr in trials])
+    n_replans = -(-max_steps // k)
+    xy = np.full((B, max_steps + 1, 2), np.nan)
+    xy[:, 0] = qpos
+    subgoal_xy = np.full((B, n_replans, 2), np.nan)
+    hl_plan_xy: np.ndarray | None = None
+    success = np.zeros(B, dtype=bool)
+    steps_to_success = np.full(B, -1)
+    steps_done = np.zeros(B, dtype=int)
+    plan_time = np.zeros(B)
+    replans = np.zeros(B, dtype=int)
+    batch_replan_s, batch_sizes = [], []
+
+    t, r = 0, 0
+    while t < max_steps and not success.all():
+        active = np.flatnonzero(~success)
+        rows = torch.as_tensor(active, device=device)
+        z = encode_fn(stack([obs[i] for i in active]), qpos[active], qvel[active])
+        _sync(device)
+        t0 = time.perf_counter()
+        out = planner.plan(z, z_goal[rows], t, rows)
+        _sync(device)
+        dt = time.perf_counter() - t0
+        batch_replan_s.append(dt)
+        batch_sizes.append(len(active))
+        plan_time[active] += dt / len(active)
+        replans[active] += 1
+
+        if prober is not None and out.subgoal is not None:
+            subgoal_xy[active, r] = prober(out.subgoal).detach().cpu().numpy()
+            H = out.hl_latents.shape[1]
+            if hl_plan_xy is None:
+                hl_plan_xy = np.full((B, n_replans, H, 2), np.nan)
+            hl = prober(out.hl_latents.flatten(0, 1)).detach().cpu().numpy().reshape(len(active), H, 2)
+            hl_plan_xy[active, r, : min(H, hl_plan_xy.shape[2])] = hl[:, : hl_plan_xy.shape[2]]
+
+        n_exec = min(k, max_steps - t)
+        env_actions = action_fn(out.actions[:, :n_exec])  # (b, n_exec, 2)
+        for b, i in enumerate(active):
+            for j in range(n_exec):
+                o, info = envs[i].step(env_actions[b, j], render=render and j == n_exec - 1)
+                steps_done[i] += 1
+                xy[i, steps_done[i]] = info["xy"]
+                qpos[i], qvel[i] = info["xy"], info["vel"]
+                if info["success"]:
+                    success[i] = True
+                    steps_to_success[i] = steps_done[i]
+                    break
+            obs[i] = o if render else None
+        planner.advance(k, rows)
+        t += k
+        r += 1
+        if progress is not None:
+            progress(t / max_steps, f"step {t}/{max_steps}, {int(success.sum())}/{B} reached")
+
+    final_xy = np.array([xy[i, steps_done[i]] for i in range(B)])
+    final_distance = np.linalg.norm(final_xy - goal_qpos, axis=1)
+    records = [
+        {
+            "success": bool(success[i]),
+            "steps_to_success": int(steps_to_success[i]) if success[i] else None,
+            "steps": int(steps_done[i]),
+            "final_distance": float(final_distance[i]),
+            "plan_time_s": float(plan_time[i]),
+            "replans": int(replans[i]),
+            "plan_time_per_replan_s": float(plan_time[i] / max(1, replans[i])),
+            "seed": int(trials[i].seed),
+        }
+        for i in range(B)
+    ]
+    if hl_plan_xy is None:
+        hl_plan_xy = np.full((B, n_replans, 0, 2), np.nan)
+    for env in envs:
+        close = getattr(env, "close", None)
+        if close is not None:
+            close()
+    return EvalResult(records, xy, subgoal_xy, hl_plan_xy, batch_replan_s, batch_sizes)
+
+
+def pldm_encode_fn(model, device: str | torch.device = "cpu") -> EncodeFn:
+    """encode_fn for a PLDM-style model: uint8 frames + world velocity -> normalised -> z."""
+    device = torch.device(device)
+
+    @torch.no_grad()
+    def encode(obs: np.ndarray, qpos: np.ndarray, qvel: np.ndarray) -> torch.Tensor:
+        frames = model.normalize_obs(torch.as_tensor(obs, device=device))  # (b, 3, H, W)
+        vel = model.normalize_vel(torch.as_tensor(qvel, dtype=torch.float32, device=device))
+        return model.encode(frames, vel)
+
+    return encode
+
+
+def pldm_action_fn(model) -> ActionFn:
+    """Planned normalised actions -> raw env actions, clipped to the control range [-1, 1]."""
+
+    def to_env(actions: torch.Tensor) -> np.ndarray:
+        return model.denormalize_action(actions).clamp(-1.0, 1.0).detach().cpu().numpy()
+
+    return to_env

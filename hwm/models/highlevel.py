@@ -1,0 +1,178 @@
+"""HWM high-level world model: macro-action encoder A_psi and high-level predictor F^(2).
+
+Both live in the frozen low-level model's state space z = [obs latent (C), velocity planes (P)].
+A_psi: a chunk of `chunk_len` normalised primitive actions (flattened) -> MLP (ReLU) -> first
+`macro_dim` outputs -> LayerNorm; deterministic. F^(2): macro-action -> MLP -> broadcast planes,
+concatenated with the state, five 5x5 convs (GN+ReLU between), residual; autoregressive over
+the waypoints.
+
+`paper` config: 115,770 live parameters = 112,402 (convs + GN) + 1,096 (macro-action MLP in
+F^(2)) + 2,272 (A_psi). The paper's "182k" adds a LayerNorm over (18, 43, 43) = 66,564 that the
+released model declares but never calls; it is not built here.
+
+Ablations (params of the config): `action_mode = "concat"` feeds the flattened primitive chunk
+straight to F^(2) (no A_psi); `variable_spacing` zero-pads shorter chunks to `chunk_len` and
+appends a validity mask to A_psi's input (waypoint spacing random, as for Push-T / Franka).
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+import torch.nn as nn
+
+from hwm.models.pldm import PLDMConfig, load_state_arrays, state_arrays
+
+
+@dataclass
+class HWMConfig:
+    state_channels: int = 18  # C + P of the low-level state (16 + 2 in the paper config)
+    obs_channels: int = 16  # C: channels the loss / planning cost compare
+    action_dim: int = 2  # primitive action dimension
+    chunk_len: int = 10  # primitive actions per macro-action (the waypoint stride; the max if variable)
+    macro_dim: int = 8  # macro-action dimension
+    action_mode: str = "macro"  # "macro" (learned A_psi) or "concat" (flattened primitive actions)
+    variable_spacing: bool = False  # A_psi also sees a (chunk_len,) validity mask of padded chunks
+    encoder_hidden: tuple = (32, 32)  # A_psi hidden widths
+    encoder_out: int = 16  # A_psi MLP output; the first macro_dim are kept (released code)
+    macro_mlp_hidden: int = 64  # F^(2)'s macro-action MLP hidden width
+    macro_planes: int = 8  # macro-action planes broadcast into F^(2)
+    conv_channels: tuple = (32, 32, 32, 32)  # hidden convs of F^(2); the last conv maps to state
+    kernel: int = 5
+    channels_per_group: int = 4  # GroupNorm(C / 4)
+
+    @property
+    def chunk_input_dim(self) -> int:
+        return self.chunk_len * self.action_dim + (self.chunk_len if self.variable_spacing else 0)
+
+    @property
+    def code_dim(self) -> int:  # what F^(2) is conditioned on (and the planner samples)
+        return self.macro_dim if self.action_mode == "macro" else self.chunk_len * self.action_dim
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self), sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "HWMConfig":
+        d = dict(d)
+        d["encoder_hidden"] = tuple(d["encoder_hidden"])
+        d["conv_channels"] = tuple(d["conv_channels"])
+        return cls(**d)
+
+
+def config_for(low: PLDMConfig, **overrides) -> HWMConfig:
+    """High-level config over a given low-level state space (paper: 18 = 16 + 2 channels)."""
+    return HWMConfig(state_channels=low.state_channels, obs_channels=low.latent_channels,
+                     action_dim=low.action_dim, **overrides)
+
+
+def paper_config(**overrides) -> HWMConfig:
+    return HWMConfig(**overrides)
+
+
+def cpu_config(low: PLDMConfig, **overrides) -> HWMConfig:
+    """Over the CPU low-level state (8 + 2 channels at 16x16): 3x3 convs of width 32 (a 5x5 conv
+    at 16x16 sees a third of the maze per layer already; 3x3 keeps it ~3x cheaper)."""
+    overrides.setdefault("kernel", 3)
+    return config_for(low, **overrides)
+
+
+class MacroActionEncoder(nn.Module):
+    """A_psi: (N, chunk_input_dim) -> (N, macro_dim), LayerNorm'ed."""
+
+    def __init__(self, cfg: HWMConfig):
+        super().__init__()
+        layers: list[nn.Module] = []
+        d = cfg.chunk_input_dim
+        for h in cfg.encoder_hidden:
+            layers += [nn.Linear(d, h), nn.ReLU()]
+            d = h
+        layers.append(nn.Linear(d, cfg.encoder_out))
+        self.mlp = nn.Sequential(*layers)
+        self.macro_dim = cfg.macro_dim
+        self.norm = nn.LayerNorm(cfg.macro_dim)
+
+    def forward(self, chunk: torch.Tensor) -> torch.Tensor:
+        return self.norm(self.mlp(chunk)[:, : self.macro_dim])
+
+
+class HighLevelPredictor(nn.Module):
+    """F^(2): z (B, C+P, h, w), code (B, code_dim) -> z_next (B, C+P, h, w)."""
+
+    def __init__(self, cfg: HWMConfig):
+        super().__init__()
+        self.macro_mlp = nn.Sequential(
+            nn.Linear(cfg.code_dim, cfg.macro_mlp_hidden), nn.ReLU(), nn.Linear(cfg.macro_mlp_hidden, cfg.macro_planes)
+        )
+        layers: list[nn.Module] = []
+        c_in = cfg.state_channels + cfg.macro_planes
+        for c_out in cfg.conv_channels:
+            layers += [nn.Conv2d(c_in, c_out, cfg.kernel, 1, cfg.kernel // 2),
+                       nn.GroupNorm(max(1, c_out // cfg.channels_per_group), c_out), nn.ReLU()]
+            c_in = c_out
+        layers.append(nn.Conv2d(c_in, cfg.state_channels, cfg.kernel, 1, cfg.kernel // 2))
+        self.net = nn.Sequential(*layers)
+
+    def forward(self, z: torch.Tensor, code: torch.Tensor) -> torch.Tensor:
+        B, _, h, w = z.shape
+        planes = self.macro_mlp(code)[:, :, None, None].expand(B, -1, h, w)  # (B, macro_planes, h, w)
+        return z + self.net(torch.cat([z, planes], dim=1))
+
+
+class HWM(nn.Module):
+    def __init__(self, cfg: HWMConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.action_encoder = MacroActionEncoder(cfg) if cfg.action_mode == "macro" else None
+        self.predictor = HighLevelPredictor(cfg)
+        # per-dimension 2nd-98th percentile of training codes (set after training)
+        self.register_buffer("code_low", torch.full((cfg.code_dim,), -float("inf")))
+        self.register_buffer("code_high", torch.full((cfg.code_dim,), float("inf")))
+
+    def macro_actions(self, chunks: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        """chunks (B, N, chunk_len, A) normalised (zero-padded), mask (B, N, chunk_len) -> (B, N, code_dim)."""
+        B, N = chunks.shape[:2]
+        flat = chunks.reshape(B * N, -1)  # (B*N, chunk_len*A)
+        if self.action_encoder is None:
+            return flat.reshape(B, N, -1)
+        if self.cfg.variable_spacing:
+            if mask is None:
+                mask = torch.ones(B, N, self.cfg.chunk_len, device=chunks.device)
+            flat = torch.cat([flat, mask.reshape(B * N, -1).to(flat.dtype)], dim=1)
+        return self.action_encoder(flat).reshape(B, N, -1)
+
+    def predict(self, z: torch.Tensor, code: torch.Tensor) -> torch.Tensor:
+        """z (B, C+P, h, w), code (B, code_dim) -> next waypoint state."""
+        return self.predictor(z, code)
+
+    def rollout(self, z0: torch.Tensor, codes: torch.Tensor) -> torch.Tensor:
+        """z0 (B, C+P, h, w), codes (B, N, code_dim) -> (B, N, C+P, h, w)."""
+        z, out = z0, []
+        for n in range(codes.shape[1]):
+            z = self.predict(z, codes[:, n])
+            out.append(z)
+        return torch.stack(out, dim=1)
+
+
+def count_params(module: nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters())
+
+
+def save_hwm(path, model: HWM, meta: dict | None = None) -> None:
+    arrays = state_arrays(model, "w/")
+    arrays["config_json"] = np.array(model.cfg.to_json())
+    arrays["meta_json"] = np.array(json.dumps(meta or {}, sort_keys=True))
+    arrays["macro_low"] = model.code_low.cpu().numpy()  # duplicated at top level for planners
+    arrays["macro_high"] = model.code_high.cpu().numpy()
+    with open(path, "wb") as f:
+        np.savez(f, **arrays)
+
+
+def load_hwm(path, map_location: str = "cpu") -> tuple[HWM, dict]:
+    with np.load(path, allow_pickle=False) as data:
+        arrays = {k: data[k] for k in data.files}
+    model = HWM(HWMConfig.from_dict(json.loads(str(arrays["config_json"]))))
+    load_state_arrays(model, arrays, "w/")
+    return model.to(map_location).eval(), json.loads(str(arrays["meta_json"]))

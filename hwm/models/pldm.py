@@ -1,0 +1,230 @@
+"""PLDM low-level latent world model (Sobal et al. 2025), as used by HWM for Diverse Maze.
+
+Encoder: a small conv stack maps a normalised RGB frame to a spatial latent (C, h, w); the
+normalised velocity is broadcast to P constant planes and concatenated, so the *state* is
+(C + P, h, w). Predictor: the normalised action is broadcast to A planes, concatenated with the
+state, three 3x3 convs, residual. Planning cost uses only the first C (observation) channels.
+
+`paper` config = the released Diverse Maze model (98x98 input, latent 16x43x43):
+encoder 33,296 and predictor 20,370 parameters. `cpu` config = 64x64 input, latent 8x16x16
+(see `cpu_config` for the parameter count and why).
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+
+@dataclass
+class PLDMConfig:
+    image_size: int = 98  # square input frames (H = W)
+    in_channels: int = 3  # RGB
+    # encoder conv stack, one (out_channels, kernel, stride, padding) per layer; GroupNorm+ReLU
+    # after every layer but the last, whose out_channels is the latent channel count C
+    encoder_layers: tuple = ((16, 5, 1, 0), (32, 5, 2, 0), (32, 3, 1, 0), (32, 3, 1, 1), (16, 1, 1, 0))
+    proprio_dim: int = 2  # velocity (vx, vy), broadcast to this many planes
+    action_dim: int = 2  # primitive action, broadcast to this many planes
+    predictor_hidden: int = 32  # channels of the predictor's hidden convs
+    predictor_depth: int = 3  # number of 3x3 convs in the predictor
+    predictor_kernel: int = 3
+    channels_per_group: int = 4  # GroupNorm(C / 4) as in the released code
+
+    @property
+    def latent_channels(self) -> int:  # C: observation channels of the state
+        return self.encoder_layers[-1][0]
+
+    @property
+    def state_channels(self) -> int:  # C + P: observation + velocity planes
+        return self.latent_channels + self.proprio_dim
+
+    @property
+    def latent_size(self) -> int:  # h = w
+        s = self.image_size
+        for _, k, stride, pad in self.encoder_layers:
+            s = (s + 2 * pad - k) // stride + 1
+        return s
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self), sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "PLDMConfig":
+        d = dict(d)
+        d["encoder_layers"] = tuple(tuple(int(v) for v in layer) for layer in d["encoder_layers"])
+        return cls(**d)
+
+
+def paper_config() -> PLDMConfig:
+    """98x98 -> 16x43x43 (+2 velocity planes): encoder 33,296 + predictor 20,370 parameters."""
+    return PLDMConfig()
+
+
+def cpu_config() -> PLDMConfig:
+    """64x64 -> 8x16x16 (+2 velocity planes), for the 2-core CPU profiles.
+
+    Two stride-2 layers bring 64 px to 16 latent pixels (1.6 per maze cell, so the 10x10 maze
+    fits the latent like the paper's 4.3 per cell does, only coarser); 8 channels keep the
+    predictor at ~60x fewer FLOPs per step than the paper's. Encoder 15,352, predictor 15,754
+    parameters (counts checked in tests/test_pldm.py).
+    """
+    return PLDMConfig(
+        image_size=64,
+        encoder_layers=((16, 5, 2, 2), (32, 3, 2, 1), (32, 3, 1, 1), (8, 1, 1, 0)),
+    )
+
+
+CONFIGS = {"paper": paper_config, "cpu": cpu_config}
+
+
+def _group_norm(channels: int, per_group: int) -> nn.GroupNorm:
+    return nn.GroupNorm(max(1, channels // per_group), channels)
+
+
+class Encoder(nn.Module):
+    def __init__(self, cfg: PLDMConfig):
+        super().__init__()
+        layers: list[nn.Module] = []
+        c_in = cfg.in_channels
+        for i, (c_out, k, stride, pad) in enumerate(cfg.encoder_layers):
+            layers.append(nn.Conv2d(c_in, c_out, k, stride, pad))
+            if i < len(cfg.encoder_layers) - 1:
+                layers += [_group_norm(c_out, cfg.channels_per_group), nn.ReLU()]
+            c_in = c_out
+        self.net = nn.Sequential(*layers)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.net(obs)  # (B, 3, H, W) -> (B, C, h, w)
+
+
+class Predictor(nn.Module):
+    def __init__(self, cfg: PLDMConfig):
+        super().__init__()
+        k, hid = cfg.predictor_kernel, cfg.predictor_hidden
+        layers: list[nn.Module] = []
+        c_in = cfg.state_channels + cfg.action_dim
+        for i in range(cfg.predictor_depth):
+            last = i == cfg.predictor_depth - 1
+            c_out = cfg.state_channels if last else hid
+            layers.append(nn.Conv2d(c_in, c_out, k, 1, k // 2))
+            if not last:
+                layers += [_group_norm(c_out, cfg.channels_per_group), nn.ReLU()]
+            c_in = c_out
+        self.net = nn.Sequential(*layers)
+
+    def forward(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        B, _, h, w = state.shape  # (B, C+P, h, w)
+        action_planes = action[:, :, None, None].expand(B, action.shape[1], h, w)  # (B, A, h, w)
+        return state + self.net(torch.cat([state, action_planes], dim=1))  # residual
+
+
+class PLDM(nn.Module):
+    """encode / predict / rollout over the state z = [encoder(obs), velocity planes]."""
+
+    def __init__(self, cfg: PLDMConfig, stats: dict | None = None):
+        super().__init__()
+        self.cfg = cfg
+        self.encoder = Encoder(cfg)
+        self.predictor = Predictor(cfg)
+        # normalisation stats (0-255 scale for obs), travel with the checkpoint
+        self.stats = {k: [float(v) for v in vals] for k, vals in (stats or default_stats()).items()}
+
+    @property
+    def obs_channels(self) -> int:  # the planning cost uses z[:, :obs_channels]
+        return self.cfg.latent_channels
+
+    def encode(self, obs: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
+        """obs (B, 3, H, W) normalised, proprio (B, P) normalised -> z (B, C+P, h, w)."""
+        latent = self.encoder(obs)  # (B, C, h, w)
+        B, _, h, w = latent.shape
+        planes = proprio[:, :, None, None].expand(B, proprio.shape[1], h, w)  # (B, P, h, w)
+        return torch.cat([latent, planes.to(latent.dtype)], dim=1)
+
+    def predict(self, z: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """z (B, C+P, h, w), action (B, A) normalised -> z_next (B, C+P, h, w)."""
+        return self.predictor(z, action)
+
+    def rollout(self, z0: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """z0 (B, C+P, h, w), actions (B, T, A) -> predicted z_1..z_T (B, T, C+P, h, w)."""
+        z, out = z0, []
+        for t in range(actions.shape[1]):
+            z = self.predict(z, actions[:, t])
+            out.append(z)
+        return torch.stack(out, dim=1)
+
+    # --- normalisation helpers (datasets store uint8 frames and raw velocities / actions) ---
+    def normalize_obs(self, obs_uint8: torch.Tensor) -> torch.Tensor:
+        """(..., H, W, 3) uint8 -> (..., 3, H, W) float normalised per channel."""
+        x = obs_uint8.float()
+        mean = torch.tensor(self.stats["obs_mean"], device=x.device)
+        std = torch.tensor(self.stats["obs_std"], device=x.device)
+        x = (x - mean) / std
+        return x.movedim(-1, -3)
+
+    def normalize_vel(self, vel: torch.Tensor) -> torch.Tensor:
+        return (vel - torch.tensor(self.stats["vel_mean"], device=vel.device)) / torch.tensor(
+            self.stats["vel_std"], device=vel.device
+        )
+
+    def normalize_action(self, action: torch.Tensor) -> torch.Tensor:
+        return (action - torch.tensor(self.stats["action_mean"], device=action.device)) / torch.tensor(
+            self.stats["action_std"], device=action.device
+        )
+
+    def denormalize_action(self, action: torch.Tensor) -> torch.Tensor:
+        return action * torch.tensor(self.stats["action_std"], device=action.device) + torch.tensor(
+            self.stats["action_mean"], device=action.device
+        )
+
+
+def default_stats() -> dict:
+    """The original renders' statistics (notes); a trained model stores its data's own."""
+    return {
+        "obs_mean": [146.57, 120.05, 93.40],
+        "obs_std": [84.98, 45.37, 10.40],
+        "action_mean": [0.0004, -0.0022],
+        "action_std": [0.4095, 0.4082],
+        "vel_mean": [-0.029, -0.046],
+        "vel_std": [1.408, 1.410],
+    }
+
+
+def count_params(module: nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters())
+
+
+# --- checkpoint: npz of float32 arrays + JSON strings; no pickle ---------------------------
+
+def state_arrays(module: nn.Module, prefix: str = "") -> dict[str, np.ndarray]:
+    return {prefix + k: v.detach().cpu().numpy() for k, v in module.state_dict().items()}
+
+
+def load_state_arrays(module: nn.Module, arrays: dict[str, np.ndarray], prefix: str = "") -> None:
+    sd = {k[len(prefix):]: torch.from_numpy(np.array(v)) for k, v in arrays.items() if k.startswith(prefix)}
+    module.load_state_dict(sd, strict=True)
+
+
+def save_pldm(path, model: PLDM, meta: dict | None = None, extra: dict[str, np.ndarray] | None = None) -> None:
+    """Weights under 'w/...', config/stats/meta as JSON strings. np.savez (not compressed) keeps
+    float32 bits exactly."""
+    arrays = state_arrays(model, "w/")
+    arrays["config_json"] = np.array(model.cfg.to_json())
+    arrays["stats_json"] = np.array(json.dumps(model.stats, sort_keys=True))
+    arrays["meta_json"] = np.array(json.dumps(meta or {}, sort_keys=True))
+    arrays.update(extra or {})
+    with open(path, "wb") as f:
+        np.savez(f, **arrays)
+
+
+def load_pldm(path, map_location: str = "cpu") -> tuple[PLDM, dict]:
+    """-> (model in eval mode, meta dict)."""
+    with np.load(path, allow_pickle=False) as data:
+        arrays = {k: data[k] for k in data.files}
+    cfg = PLDMConfig.from_dict(json.loads(str(arrays["config_json"])))
+    model = PLDM(cfg, stats=json.loads(str(arrays["stats_json"])))
+    load_state_arrays(model, arrays, "w/")
+    return model.to(map_location).eval(), json.loads(str(arrays["meta_json"]))

@@ -1,0 +1,96 @@
+"""Stage `datagen` (and `probegen`): random-action Diverse Maze episodes, one job per shard.
+
+The split's layouts × `episodes_per_layout` episodes are numbered layout-major and cut into
+`n_shards` contiguous shards; this job generates shard `shard`. Each episode (notes/diverse-maze.md):
+agent at a random free cell centre ± 0.1, initial speed U[0, 5] at a uniform angle, `steps`
+environment steps (action repeat 4) of actions with magnitude U[0, 1] and uniform angle.
+
+Outputs (ARCHITECTURE.md):
+  episodes.mcap  Foxglove-viewable frames (/camera), /state, /action, /episode, layout metadata
+  episodes.npz   obs uint8 (E, T+1, H, W, 3); qpos, qvel float32 (E, T+1, 2); action float32
+                 (E, T, 2); layout int32 (E,) into layout_names (L,) (all layouts of the split,
+                 sorted); layout_rows (L, size) the layouts themselves
+"""
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass
+from typing import Literal
+
+from stages.api import JobContext
+
+
+@dataclass
+class Params:
+    split: Literal["train", "probe"] = "train"  # train: the training layouts; probe: the test layouts
+    shard: int = 0  # which shard this job generates (0 <= shard < n_shards)
+    n_shards: int = 100  # shards the split's episodes are cut into (paper: 50k episodes -> 500 per shard)
+    episodes_per_layout: int = 2000  # paper: 2000 per training layout (probe set: 50 per test layout)
+    steps: int = 100  # environment steps per episode (T); T+1 frames
+    resolution: int = 98  # rendered image side in pixels (paper: 98)
+    agent_radius: float = 0.2  # drawn agent disc radius in cells (physics radius stays 0.1)
+    compress_npz: bool = False  # zip-deflate episodes.npz (smaller on disk, slower to load)
+
+
+def shard_range(n_total: int, shard: int, n_shards: int) -> range:
+    """Global episode indices of one shard: contiguous, sizes differ by at most one."""
+    return range(shard * n_total // n_shards, (shard + 1) * n_total // n_shards)
+
+
+def run(p: Params, ctx: JobContext) -> dict:
+    import numpy as np
+
+    from hwm.envs.layouts import load_layouts
+    from hwm.envs.maze import MazeEnv, random_episode
+    from storage.mcap_codec import EpisodeWriter
+
+    if not 0 <= p.shard < p.n_shards:
+        raise ValueError(f"shard {p.shard} not in [0, {p.n_shards})")
+    train, test = load_layouts(ctx.one("layouts").file("layouts.json"))
+    layouts = train if p.split == "train" else test
+    names = sorted(layouts)
+    episodes = shard_range(len(names) * p.episodes_per_layout, p.shard, p.n_shards)
+    E, T, S = len(episodes), p.steps, p.resolution
+    rng = np.random.default_rng(ctx.seed)
+
+    data = {
+        "obs": np.empty((E, T + 1, S, S, 3), dtype=np.uint8),
+        "qpos": np.empty((E, T + 1, 2), dtype=np.float32),
+        "qvel": np.empty((E, T + 1, 2), dtype=np.float32),
+        "action": np.empty((E, T, 2), dtype=np.float32),
+        "layout": np.empty((E,), dtype=np.int32),
+    }
+    meta = {"params": asdict(p), "job_key": ctx.key, "seed": str(ctx.seed), "first_episode": str(episodes.start)}
+    writer = EpisodeWriter(ctx.out / "episodes.mcap", E, T, S, {n: layouts[n] for n in names}, meta)
+    env, env_layout = None, None
+    t_start = time.perf_counter()
+    for e, g in enumerate(episodes):
+        li = g // p.episodes_per_layout
+        if li != env_layout:  # episodes are layout-major: one env per layout in this shard
+            if env is not None:
+                env.close()
+            env, env_layout = MazeEnv(layouts[names[li]], resolution=S, agent_radius=p.agent_radius), li
+        ep = random_episode(env, rng, T)
+        for k, v in ep.items():
+            data[k][e] = v
+        data["layout"][e] = li
+        writer.add_episode(li, ep["obs"], ep["qpos"], ep["qvel"], ep["action"])
+        if e % 10 == 9 or e == E - 1:
+            ctx.progress((e + 1) / E, f"{e + 1}/{E} episodes")
+    if env is not None:
+        env.close()
+    seconds = time.perf_counter() - t_start
+    writer.close()
+
+    data["layout_names"] = np.array(names, dtype=np.str_)
+    data["layout_rows"] = np.array([layouts[n] for n in names], dtype=np.str_)  # (L, size)
+    data["meta"] = np.array(json.dumps(meta, sort_keys=True))
+    save = np.savez_compressed if p.compress_npz else np.savez
+    with open(ctx.out / "episodes.npz", "wb") as f:  # a handle: np.savez would append ".npz" to a name
+        save(f, **data)
+    frames = E * (T + 1)
+    return {"episodes": E, "frames": frames, "seconds": round(seconds, 2),
+            "frames_per_s": round(frames / max(seconds, 1e-9), 1),
+            "mcap_bytes": (ctx.out / "episodes.mcap").stat().st_size,
+            "npz_bytes": (ctx.out / "episodes.npz").stat().st_size}

@@ -1,0 +1,85 @@
+"""Report stage: gather the sweep, training and layouts artifacts and build the report.
+
+Writes report.md, report.html (self-contained), summary.json, trials.csv and PNGs into
+``ctx.out`` (the artifact) and copies them to ``out_dir`` (``reports/`` by default) for reading.
+It only reads stored results, so ``make report`` rebuilds it offline without recomputing.
+"""
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from stages.api import JobContext
+
+
+@dataclass
+class Params:
+    out_dir: str = "reports"  # where a copy of the report goes (relative to the working directory)
+    profile: str = "?"  # the pipeline profile the results come from (shown on every number)
+    expected_points: list[dict] = field(default_factory=list)  # [{method, band, budget}]: the planned sweep
+    max_plan_panels: int = 3  # trials drawn per band in the plan pictures
+
+
+def _git_commit() -> str:
+    """HEAD, with "+dirty" when the tree has changes; "unknown" outside a git checkout."""
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10)
+        if head.returncode != 0:
+            return "unknown"
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
+                               text=True, timeout=10)
+        return head.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def _copy_out(src: Path, dst: Path) -> None:
+    """Replace the previous report in ``dst`` (only the files it listed; reports/bench is kept)."""
+    dst.mkdir(parents=True, exist_ok=True)
+    old = dst / "summary.json"
+    try:
+        for name in json.loads(old.read_text()).get("files", []):
+            if "/" not in name:
+                (dst / name).unlink(missing_ok=True)
+    except (FileNotFoundError, json.JSONDecodeError, AttributeError):
+        pass
+    for f in src.iterdir():
+        if f.is_file():
+            shutil.copyfile(f, dst / f.name)
+
+
+def run(p: Params, ctx: JobContext) -> dict | None:
+    import platform
+    import socket
+
+    from hwm.analysis import report
+
+    sweeps = [report.load_sweep_dir(a.path, a.key, a.params) for a in ctx.inputs.get("sweep", [])]
+    trainings = {}
+    for level, stage in (("low", "train_pldm"), ("high", "train_hwm")):
+        arts = ctx.inputs.get(stage) or []
+        trainings[level] = report.load_training_dir(arts[0].path, arts[0].key) if arts else None
+    layout_arts = ctx.inputs.get("layouts") or []
+    layouts = report.load_layouts_file(layout_arts[0].path / "layouts.json") if layout_arts else None
+    if layout_arts and layouts is None:
+        ctx.log.warning("layouts artifact %s has no readable layouts.json; plans drawn without walls",
+                        layout_arts[0].key[:12])
+
+    provenance = {
+        "commit": _git_commit(),
+        "report_key": ctx.key,
+        "built_utc": time.strftime("%Y-%m-%d %H:%M:%SZ", time.gmtime()),
+        "report_host": f"{platform.processor() or platform.machine()} on {socket.gethostname()}",
+        "inputs": {stage: [a.key for a in arts] for stage, arts in sorted(ctx.inputs.items())},
+    }
+    ctx.progress(0.1, f"building report from {len(sweeps)} sweep artifacts")
+    summary = report.build_report(ctx.out, sweeps, trainings, layouts, expected_points=p.expected_points or None,
+                                  provenance=provenance, profile=p.profile, max_plan_panels=p.max_plan_panels)
+    if p.out_dir:
+        _copy_out(ctx.out, Path(p.out_dir))
+    ctx.progress(1.0, f"report: {summary['points']} points, {summary['missing']} missing")
+    return {"points": summary["points"], "missing": summary["missing"], "build_s": summary["build_s"]}

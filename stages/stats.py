@@ -1,0 +1,53 @@
+"""Stage `stats`: normalisation statistics over every datagen shard -> stats.json.
+
+`{"obs_mean": [3], "obs_std": [3]}` per RGB channel on the 0-255 scale, over all frames;
+`action_mean`, `action_std` over all actions; `vel_mean`, `vel_std` over all recorded velocities
+(each [2]); plus counts. Population std (ddof 0), accumulated in float64 shard by shard.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+
+from stages.api import JobContext
+
+
+@dataclass
+class Params:
+    source: str = "datagen"  # upstream stage whose shards are summarised
+    chunk_episodes: int = 64  # episodes per accumulation chunk (bounds memory)
+
+
+def run(p: Params, ctx: JobContext) -> dict:
+    import numpy as np
+
+    shards = ctx.inputs.get(p.source)
+    if not shards:
+        raise KeyError(f"stage {ctx.stage!r} has no input from {p.source!r}; add it to deps in pipeline.yaml")
+    obs_sum, obs_sq, n_pix = np.zeros(3), np.zeros(3), 0
+    act, vel = [], []
+    resolution = None
+    for i, art in enumerate(sorted(shards, key=lambda a: a.params.get("shard", 0))):
+        with np.load(art.file("episodes.npz"), allow_pickle=False) as z:
+            obs = z["obs"]  # (E, T+1, H, W, 3) uint8
+            resolution = obs.shape[2]
+            for s in range(0, len(obs), p.chunk_episodes):
+                x = obs[s : s + p.chunk_episodes].reshape(-1, 3).astype(np.float64)
+                obs_sum += x.sum(0)
+                obs_sq += (x * x).sum(0)
+                n_pix += len(x)
+            act.append(z["action"].reshape(-1, 2).astype(np.float64))
+            vel.append(z["qvel"].reshape(-1, 2).astype(np.float64))
+        ctx.progress((i + 1) / len(shards), f"{i + 1}/{len(shards)} shards")
+    obs_mean = obs_sum / n_pix
+    obs_std = np.sqrt(np.maximum(obs_sq / n_pix - obs_mean**2, 0.0))
+    act, vel = np.concatenate(act), np.concatenate(vel)
+    stats = {
+        "obs_mean": obs_mean.tolist(), "obs_std": obs_std.tolist(),
+        "action_mean": act.mean(0).tolist(), "action_std": act.std(0).tolist(),
+        "vel_mean": vel.mean(0).tolist(), "vel_std": vel.std(0).tolist(),
+        "n_frames": int(n_pix // (resolution * resolution)), "n_actions": len(act), "n_shards": len(shards),
+        "resolution": int(resolution),
+    }
+    (ctx.out / "stats.json").write_text(json.dumps(stats, indent=1) + "\n")
+    return {k: stats[k] for k in ("obs_mean", "obs_std", "n_frames")}

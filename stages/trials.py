@@ -1,0 +1,47 @@
+"""Stage `trials`: evaluation trials on the test layouts from recorded probe states -> trials.json.
+
+Format `hwm-maze-trials/1` (see hwm/envs/trials.py). Starts are random recorded states of the
+probe episodes on each test layout (velocity set to 0); test layouts are used cyclically.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from stages.api import JobContext
+
+
+@dataclass
+class Params:
+    trials_per_band: int = 40  # trials per distance band (paper: 40, i.e. each of 20 test layouts twice)
+    bands: list[list[int]] = field(default_factory=lambda: [[5, 8], [9, 12], [13, 16]])  # BFS distance bands [lo, hi]
+    source: str = "probegen"  # upstream stage with probe episodes on the test layouts
+
+
+def run(p: Params, ctx: JobContext) -> dict:
+    import numpy as np
+
+    from hwm.envs.layouts import load_layouts
+    from hwm.envs.maze import world_to_cell
+    from hwm.envs.trials import load_trials, sample_trials
+
+    _, test = load_layouts(ctx.one("layouts").file("layouts.json"))
+    shards = ctx.inputs.get(p.source)
+    if not shards:
+        raise KeyError(f"stage {ctx.stage!r} has no input from {p.source!r}; add it to deps in pipeline.yaml")
+    states: dict[str, list] = {name: [] for name in test}
+    for art in sorted(shards, key=lambda a: a.params.get("shard", 0)):
+        with np.load(art.file("episodes.npz"), allow_pickle=False) as z:
+            names, layout, qpos = z["layout_names"], z["layout"], z["qpos"]  # qpos (E, T+1, 2) world xy
+            for e in range(len(layout)):
+                states[str(names[layout[e]])].append(world_to_cell(qpos[e].astype(np.float64)))
+    missing = sorted(n for n, s in states.items() if not s)
+    if missing:
+        raise ValueError(f"no probe episodes for test layouts {missing}; raise {p.source}.episodes_per_layout")
+    start_states = {n: np.concatenate(s) for n, s in states.items()}  # (N, 2) (row, col) cell units
+    bands = tuple((int(lo), int(hi)) for lo, hi in p.bands)
+    trials = sample_trials(np.random.default_rng(ctx.seed), test, start_states, p.trials_per_band, bands)
+    trials.meta = {"seed": ctx.seed, "job_key": ctx.key, "source": p.source}
+    trials.save(ctx.out / "trials.json")
+    load_trials(ctx.out / "trials.json")  # validate exactly what evaluation will read
+    in_band = sum(t.band[0] <= t.distance <= t.band[1] for t in trials.trials)
+    return {"trials": len(trials.trials), "in_band": int(in_band), "layouts": len(test)}

@@ -1,0 +1,220 @@
+"""Content-addressed artifact store.
+
+Layout under the store root (default ``.hwm/``, env ``HWM_STORE``, flag ``--store``):
+
+    artifacts/<key>/            one finished artifact: its files + manifest.json (written last)
+    tmp/                        work-in-progress directories (same filesystem: rename is atomic)
+    scratch/<key>/              per-job scratch that survives a crash (checkpoints)
+    quarantine/<key>.<time>/    artifacts that failed verification, kept for inspection
+    locks/<stage>/<id>.json     what the last run of each job used (for ``hwm explain``)
+    files/<sha256>              file-valued params (e.g. a hand-written trials file), by content
+    state/                      the scheduler's SQLite database
+
+An artifact is complete iff ``artifacts/<key>/manifest.json`` exists: it is written after every
+file was fsynced, inside a temporary directory that is then renamed into place, so a writer
+killed at any point leaves either nothing or a whole artifact.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import socket
+import tempfile
+import time
+from pathlib import Path
+from typing import Any, Iterator
+
+from storage.errors import CorruptArtifactError
+
+MANIFEST = "manifest.json"
+MANIFEST_FORMAT = "hwm-artifact/1"
+_CHUNK = 1 << 20
+
+
+def sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while chunk := f.read(_CHUNK):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def write_json_atomic(path: Path, obj: Any) -> None:
+    """Write JSON next to ``path`` then rename over it: readers see the old or the new file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(obj, f, indent=1, sort_keys=True)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def default_root() -> Path:
+    return Path(os.environ.get("HWM_STORE", ".hwm"))
+
+
+class Store:
+    def __init__(self, root: Path | str | None = None):
+        self.root = Path(root) if root is not None else default_root()
+
+    # -- paths -------------------------------------------------------------------------------
+    def artifact_dir(self, key: str) -> Path:
+        return self.root / "artifacts" / key
+
+    def scratch_dir(self, key: str) -> Path:
+        p = self.root / "scratch" / key
+        p.mkdir(parents=True, exist_ok=True)
+        return p
+
+    def state_dir(self) -> Path:
+        p = self.root / "state"
+        p.mkdir(parents=True, exist_ok=True)
+        return p
+
+    def lock_path(self, stage: str, job_id: str) -> Path:
+        safe = hashlib.sha256(job_id.encode()).hexdigest()[:16]
+        return self.root / "locks" / stage / f"{safe}.json"
+
+    def new_tmp(self) -> Path:
+        base = self.root / "tmp"
+        base.mkdir(parents=True, exist_ok=True)
+        return Path(tempfile.mkdtemp(dir=base, prefix=f"{os.getpid()}."))
+
+    # -- queries -----------------------------------------------------------------------------
+    def manifest(self, key: str) -> dict[str, Any]:
+        path = self.artifact_dir(key) / MANIFEST
+        try:
+            return json.loads(path.read_text())
+        except FileNotFoundError:
+            raise KeyError(key) from None
+        except json.JSONDecodeError as e:
+            raise CorruptArtifactError(f"artifact {key[:12]}: unreadable manifest ({e})") from None
+
+    def has(self, key: str) -> bool:
+        """Cheap completeness check: manifest present and every file of the right size.
+
+        Catches truncation without reading data; full hashes are checked by ``verify`` on read.
+        """
+        try:
+            man = self.manifest(key)
+        except (KeyError, CorruptArtifactError):
+            return False
+        d = self.artifact_dir(key)
+        for name, meta in man["files"].items():
+            try:
+                if (d / name).stat().st_size != meta["size"]:
+                    return False
+            except FileNotFoundError:
+                return False
+        return True
+
+    def keys(self) -> Iterator[str]:
+        base = self.root / "artifacts"
+        if base.is_dir():
+            for p in sorted(base.iterdir()):
+                if (p / MANIFEST).exists():
+                    yield p.name
+
+    def verify(self, key: str) -> dict[str, Any]:
+        """Check every file's sha256 (and codec-level integrity); quarantine and raise on mismatch."""
+        man = self.manifest(key)
+        d = self.artifact_dir(key)
+        for name, meta in man["files"].items():
+            p = d / name
+            problem = None
+            if not p.exists():
+                problem = f"file {name} is missing"
+            elif p.stat().st_size != meta["size"]:
+                problem = f"file {name} has {p.stat().st_size} bytes, manifest says {meta['size']}"
+            elif sha256_file(p) != meta["sha256"]:
+                problem = f"file {name} does not match its sha256"
+            if problem:
+                where = self.quarantine(key)
+                raise CorruptArtifactError(
+                    f"artifact {man.get('stage', '?')}/{key[:12]} is corrupt ({problem}); "
+                    f"moved to {where} and will be recomputed"
+                )
+        return man
+
+    # -- writes ------------------------------------------------------------------------------
+    def commit(self, key: str, tmp_dir: Path, manifest: dict[str, Any]) -> bool:
+        """Seal ``tmp_dir`` as artifact ``key``. Returns False if it already existed (kept as is).
+
+        ``manifest`` gets ``files`` (sha256 + size of every file), host and time filled in.
+        If it already lists ``files`` (an artifact received from a peer), they are checked.
+        """
+        tmp_dir = Path(tmp_dir)
+        final = self.artifact_dir(key)
+        if self.has(key):
+            shutil.rmtree(tmp_dir, ignore_errors=True)
+            return False
+        files: dict[str, dict[str, Any]] = {}
+        for p in sorted(tmp_dir.rglob("*")):
+            if p.is_file() and p.name != MANIFEST:
+                with open(p, "rb+") as f:
+                    os.fsync(f.fileno())
+                files[p.relative_to(tmp_dir).as_posix()] = {"sha256": sha256_file(p), "size": p.stat().st_size}
+        expected = manifest.get("files")
+        if expected is not None and expected != files:
+            shutil.rmtree(tmp_dir, ignore_errors=True)
+            raise CorruptArtifactError(f"artifact {key[:12]}: received files do not match the sender's manifest")
+        man = dict(manifest)
+        man.update(format=MANIFEST_FORMAT, key=key, files=files)
+        man.setdefault("created_by", socket.gethostname())
+        man.setdefault("created_at", time.time())
+        with open(tmp_dir / MANIFEST, "w") as f:
+            json.dump(man, f, indent=1, sort_keys=True)
+            f.flush()
+            os.fsync(f.fileno())
+        fsync_dir(tmp_dir)
+        final.parent.mkdir(parents=True, exist_ok=True)
+        if final.exists():  # an incomplete leftover (no manifest or bad size): set it aside
+            self.quarantine(key)
+        try:
+            os.rename(tmp_dir, final)
+        except OSError:  # another writer won the race with a complete artifact
+            shutil.rmtree(tmp_dir, ignore_errors=True)
+            return False
+        fsync_dir(final.parent)
+        return True
+
+    def quarantine(self, key: str) -> Path | None:
+        src = self.artifact_dir(key)
+        if not src.exists():
+            return None
+        dst = self.root / "quarantine" / f"{key}.{int(time.time() * 1000)}"
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        os.rename(src, dst)
+        return dst
+
+    def put_file(self, path: Path) -> str:
+        """Import a user file (e.g. a trials JSON) by content; returns its sha256."""
+        digest = sha256_file(path)
+        dst = self.root / "files" / digest
+        if not dst.exists():
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            tmp = self.new_tmp() / "f"
+            shutil.copyfile(path, tmp)
+            os.replace(tmp, dst)
+        return digest
+
+    def file_path(self, digest: str) -> Path:
+        return self.root / "files" / digest
+
+    def remove_scratch(self, key: str) -> None:
+        shutil.rmtree(self.root / "scratch" / key, ignore_errors=True)

@@ -1,0 +1,197 @@
+"""The pipeline engine: content-addressed jobs, explain, atomic artifacts (a 3-stage toy)."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+
+from storage.store import Store
+from workers.cli import main as hwm
+from workers.engine import plan
+from workers.pipeline import load_pipeline
+
+TOY_A = '''
+from dataclasses import dataclass
+from stages.api import JobContext
+
+@dataclass
+class Params:
+    x: int = 1  # matrix value
+    y: int = 10  # matrix value
+    seed: int = 0
+
+def run(p: Params, ctx: JobContext):
+    (ctx.out / "a.json").write_text(str(p.x * p.y))
+    return {"value": p.x * p.y}
+'''
+TOY_B = '''
+from dataclasses import dataclass
+from stages.api import JobContext
+
+@dataclass
+class Params:
+    scale: float = 1.0  # multiplies every upstream value
+
+def run(p: Params, ctx: JobContext):
+    vals = [int(a.file("a.json").read_text()) for a in ctx.inputs["a"]]
+    (ctx.out / "b.json").write_text(str(sum(vals) * p.scale))
+'''
+TOY_C = '''
+from dataclasses import dataclass
+from stages.api import JobContext
+
+@dataclass
+class Params:
+    note: str = ""  # free text
+
+def run(p: Params, ctx: JobContext):
+    (ctx.out / "c.txt").write_text(ctx.one("b").file("b.json").read_text() + p.note)
+'''
+PIPELINE = '''
+version: 1
+stages:
+  a:
+    entry: toystages.a:run
+    matrix: {x: [1, 2], y: [10, 20]}
+    outs: [a.json]
+  b:
+    entry: toystages.b:run
+    deps: [a]
+    outs: [b.json]
+  c:
+    entry: toystages.c:run
+    deps: [b]
+    outs: [c.txt]
+profiles:
+  quick: {b: {params: {scale: 2}}}
+  small: {}
+'''
+
+
+@pytest.fixture
+def toy(tmp_path, monkeypatch):
+    pkg = tmp_path / "toystages"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    for name, src in {"a": TOY_A, "b": TOY_B, "c": TOY_C}.items():
+        (pkg / f"{name}.py").write_text(textwrap.dedent(src))
+    (tmp_path / "pipeline.yaml").write_text(PIPELINE)
+    monkeypatch.chdir(tmp_path)
+    for m in [m for m in sys.modules if m.startswith("toystages")]:
+        del sys.modules[m]
+    return tmp_path
+
+
+def ran(capsys) -> int:
+    err = capsys.readouterr().err
+    line = [ln for ln in err.splitlines() if " jobs ran, " in ln][-1]
+    return int(line.split()[0])
+
+
+def test_toy_pipeline_caches_and_reruns_only_what_changed(toy, capsys):
+    args = ["run", "--store", str(toy / "store"), "--workers", "2"]
+    assert hwm(args) == 0
+    assert ran(capsys) == 6
+    assert (Store(toy / "store").artifact_dir(load_pipeline("pipeline.yaml").jobs()[-1].key) / "c.txt").read_text() == "90.0"
+
+    t0 = time.perf_counter()
+    assert hwm(args) == 0
+    assert time.perf_counter() - t0 < 1.0
+    assert ran(capsys) == 0
+
+    # one matrix value changes: that job + b + c re-run (3)
+    text = (toy / "pipeline.yaml").read_text().replace("y: [10, 20]", "y: [10, 30]")
+    (toy / "pipeline.yaml").write_text(text)
+    # rewrite the whole matrix value set: x=1,y=30 and x=2,y=30 are new -> 2 a-jobs + b + c
+    assert hwm(args) == 0
+    assert ran(capsys) == 4
+
+    # editing the code of stage b re-runs b and c only
+    (toy / "toystages" / "b.py").write_text((toy / "toystages" / "b.py").read_text() + "\n# tweak\n")
+    capsys.readouterr()
+    assert hwm(["explain", "--store", str(toy / "store")]) == 0
+    out = capsys.readouterr().out
+    assert "code changed" in out and out.count("RUN ") == 2
+    assert hwm(args) == 0
+    assert ran(capsys) == 2
+
+
+def test_one_sweep_point_param_change_reruns_one_job_plus_dependants(toy, capsys):
+    args = ["run", "--store", str(toy / "store")]
+    assert hwm(args) == 0
+    capsys.readouterr()
+    assert hwm(args + ["--set", "b.scale=3"]) == 0
+    assert ran(capsys) == 2  # b and c
+    store = Store(toy / "store")
+    p = load_pipeline("pipeline.yaml", sets=["b.scale=5"])
+    reasons = {pj.job.id: pj.reason for pj in plan(p, store)}
+    assert reasons["b"] == "params changed" and reasons["c"] == "input changed"
+    assert all(reasons[k] == "cached" for k in reasons if k.startswith("a["))
+
+
+def test_explain_on_fully_cached_run(toy, capsys):
+    assert hwm(["run", "--store", str(toy / "store")]) == 0
+    capsys.readouterr()
+    assert hwm(["explain", "--store", str(toy / "store")]) == 0
+    out = capsys.readouterr().out
+    assert "all 6 jobs are cached" in out
+
+
+def test_truncated_artifact_is_detected_and_recomputed(toy, capsys):
+    store = Store(toy / "store")
+    assert hwm(["run", "--store", str(store.root)]) == 0
+    jobs = load_pipeline("pipeline.yaml").jobs()
+    a0 = jobs[0]
+    path = store.artifact_dir(a0.key) / "a.json"
+    path.write_text(path.read_text()[:-1])  # truncate
+    capsys.readouterr()
+    assert hwm(["run", "--store", str(store.root)]) == 0
+    assert ran(capsys) == 1
+    assert store.verify(a0.key)
+
+    # same size but flipped content: caught by the hash when b reads it
+    b = jobs[4]
+    data = bytearray(path.read_bytes())
+    data[0] = ord("9") if data[0] != ord("9") else ord("8")
+    path.write_bytes(bytes(data))
+    import shutil
+    shutil.rmtree(store.artifact_dir(b.key))  # force b to read its inputs again
+    assert hwm(["run", "--store", str(store.root)]) == 0
+    err = capsys.readouterr().err
+    assert "corrupt" in err
+    assert store.verify(a0.key) and list((store.root / "quarantine").iterdir())
+
+
+def test_writer_killed_mid_write_leaves_no_artifact(tmp_path):
+    store = Store(tmp_path / "store")
+    code = textwrap.dedent(f'''
+        import os, sys, time
+        from storage.store import Store
+        s = Store({str(store.root)!r})
+        tmp = s.new_tmp()
+        with open(tmp / "big.bin", "wb") as f:
+            f.write(b"x" * 1000)
+            f.flush()
+            print("written", flush=True)
+            time.sleep(30)
+        s.commit("k" * 64, tmp, {{"stage": "t"}})
+    ''')
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, cwd=Path(__file__).parent.parent)
+    assert proc.stdout.readline().strip() == b"written"
+    proc.kill()
+    proc.wait()
+    assert not store.has("k" * 64)
+    assert list(store.keys()) == []
+
+
+def test_stage_failure_is_reported_and_dependants_skipped(toy, capsys):
+    (toy / "toystages" / "b.py").write_text(TOY_B.replace("vals = ", "raise ValueError('boom')\n    vals = "))
+    assert hwm(["run", "--store", str(toy / "store")]) == 1
+    err = capsys.readouterr().err
+    assert "boom" in err and "skipped: c" in err

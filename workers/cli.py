@@ -1,0 +1,197 @@
+"""``hwm``: the command line. Every command takes --help, --pipeline and --store.
+
+Kept import-light (no torch, no science code): deciding that everything is cached must take
+well under a second.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import sys
+import time
+from pathlib import Path
+
+from storage.errors import StoreError
+from storage.store import Store, default_root
+from workers.pipeline import PipelineError, load_pipeline
+
+EXIT_USAGE = 2
+
+
+def _common(p: argparse.ArgumentParser, profile: bool = True) -> None:
+    p.add_argument("--pipeline", type=Path, default=Path("pipeline.yaml"), metavar="FILE",
+                   help="pipeline file (default: ./pipeline.yaml)")
+    p.add_argument("--store", type=Path, default=None, metavar="DIR",
+                   help=f"artifact store root (default: $HWM_STORE or {default_root()})")
+    if profile:
+        p.add_argument("--profile", default="small", help="quick | small | paper (default: small)")
+        p.add_argument("--set", dest="sets", action="append", default=[], metavar="STAGE.PARAM=VALUE",
+                       help="override one param, e.g. --set sweep.trials=my_trials.json (repeatable)")
+        p.add_argument("--seed", type=int, default=None, help="pipeline seed (default: the file's 'seed', else 0)")
+
+
+def _load(args):
+    pipeline = load_pipeline(args.pipeline, args.profile, args.sets, args.seed)
+    return pipeline, Store(args.store)
+
+
+def cmd_explain(args) -> int:
+    from workers.engine import plan
+    pipeline, store = _load(args)
+    planned = plan(pipeline, store)
+    width = max((len(p.job.id) for p in planned), default=10)
+    for p in planned:
+        print(f"{p.job.id:<{width}}  {p.job.key[:12]}  {'RUN ' if p.will_run else 'skip'}  {p.reason}"
+              + (f" ({p.detail})" if p.detail else ""))
+    n_run = sum(p.will_run for p in planned)
+    print(f"{n_run} of {len(planned)} jobs will run" if n_run else f"all {len(planned)} jobs are cached")
+    return 0
+
+
+def cmd_run(args) -> int:
+    if args.dry_run:
+        return cmd_explain(args)
+    from workers.engine import ingest_files, plan, run_local
+    t0 = time.perf_counter()
+    pipeline, store = _load(args)
+    ingest_files(pipeline, store)
+    if args.executor == "zenoh":
+        from workers.coordinator import run_distributed  # noqa: PLC0415 (zenoh only when asked)
+        outcomes = run_distributed(pipeline, store, workers=args.workers, port=args.port, device=args.device)
+    else:
+        outcomes = run_local(pipeline, store, workers=args.workers, device=args.device)
+    failed = [o for o in outcomes if o.status != "done"]
+    ran = sum(o.status == "done" for o in outcomes)
+    total = len(pipeline.jobs())
+    print(f"{ran} jobs ran, {total - len(outcomes)} cached, {len(failed)} failed or skipped "
+          f"({time.perf_counter() - t0:.2f}s)", file=sys.stderr)
+    for o in failed:
+        print(f"  {o.status}: {o.job.id}: {o.error}", file=sys.stderr)
+    return 1 if failed else 0
+
+
+def cmd_status(args) -> int:
+    pipeline, store = _load(args)
+    from workers.engine import plan
+    rows = []
+    for p in plan(pipeline, store):
+        if p.will_run:
+            rows.append((p.job.id, "not run", "", p.reason))
+        else:
+            man = store.manifest(p.job.key)
+            rows.append((p.job.id, "cached", f"{man.get('duration_s', 0):.1f}s",
+                         f"{p.job.key[:12]} on {man.get('created_by', '?')}"))
+    width = max((len(r[0]) for r in rows), default=10)
+    for r in rows:
+        print(f"{r[0]:<{width}}  {r[1]:<8} {r[2]:>8}  {r[3]}")
+    state = store.root / "state"
+    if (state / "scheduler.sqlite").exists():
+        try:
+            from workers.scheduler import Scheduler
+            print(json.dumps(Scheduler.open_readonly(store).status(), indent=1, default=str))
+        except Exception as e:  # status must still show the store when the scheduler DB is busy
+            print(f"(scheduler state unavailable: {e})")
+    return 0
+
+
+def cmd_report(args) -> int:
+    from workers.engine import ingest_files
+    from workers.reporting import build_report_from_store
+    pipeline, store = _load(args)
+    ingest_files(pipeline, store)
+    return build_report_from_store(pipeline, store, stage=args.stage)
+
+
+def cmd_worker(args) -> int:
+    from workers.worker import main as worker_main
+    return worker_main(args)
+
+
+def cmd_gc(args) -> int:
+    """Remove artifacts no profile of the pipeline references (asks first unless --yes)."""
+    import yaml
+    store = Store(args.store)
+    profiles = list((yaml.safe_load(args.pipeline.read_text()) or {}).get("profiles") or {}) or ["default"]
+    live: set[str] = set()
+    for prof in profiles:
+        pipeline = load_pipeline(args.pipeline, prof)
+        live |= {j.key for j in pipeline.jobs()} | set(pipeline.file_inputs())
+    dead = [k for k in store.keys() if k not in live]
+    junk = [p for sub in ("tmp", "quarantine") if (store.root / sub).is_dir() for p in (store.root / sub).iterdir()]
+    print(f"{len(dead)} unreferenced artifacts, {len(junk)} temporary/quarantined entries under {store.root}")
+    if not (dead or junk):
+        return 0
+    if not args.yes:
+        if not sys.stdin.isatty() or input("delete them? [y/N] ").strip().lower() != "y":
+            print("nothing deleted (pass --yes to delete without asking)")
+            return 0
+    for k in dead:
+        shutil.rmtree(store.artifact_dir(k), ignore_errors=True)
+    for p in junk:
+        shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
+    print("deleted")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="hwm", description="Reproduce 'Hierarchical Planning with Latent World Models': "
+                                 "a content-addressed pipeline of stages run by workers over zenoh.")
+    sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("run", help="run the pipeline (skips cached jobs)", description="Run every job whose key is not in the store.")
+    _common(p)
+    p.add_argument("--workers", type=int, default=None, help="local worker processes (default: CPU cores)")
+    p.add_argument("--device", default="auto", help="auto | cpu | cuda (default: auto = CUDA when present)")
+    p.add_argument("--dry-run", action="store_true", help="print what would run and why, run nothing")
+    p.add_argument("--executor", choices=["zenoh", "local"], default=os.environ.get("HWM_EXECUTOR", "local"),
+                   help="zenoh: coordinator + zenoh workers; local: plain subprocesses (default: $HWM_EXECUTOR or local)")
+    p.add_argument("--port", type=int, default=7447, help="coordinator port on 127.0.0.1 (default: 7447)")
+    p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("explain", help="for every job: will it run, and why", description="Dry run: new / code changed / params changed / input changed / cached.")
+    _common(p)
+    p.set_defaults(func=cmd_explain)
+
+    p = sub.add_parser("status", help="what ran, what is cached, what failed", description="Jobs of a profile with their store state and durations; the scheduler's live state when a run is going.")
+    _common(p)
+    p.set_defaults(func=cmd_status)
+
+    p = sub.add_parser("report", help="rebuild reports from stored results (no recompute)", description="Run only the report stage on whatever results are stored; missing sweep points are listed, not computed.")
+    _common(p)
+    p.add_argument("--stage", default="report", help="name of the report stage (default: report)")
+    p.set_defaults(func=cmd_report)
+
+    p = sub.add_parser("worker", help="join a run as a worker over zenoh", description="Pull jobs from a coordinator and run them.")
+    p.add_argument("--connect", default="tcp/127.0.0.1:7447", help="coordinator endpoint (default: tcp/127.0.0.1:7447)")
+    p.add_argument("--slots", type=int, default=1, help="jobs to run at once (default: 1)")
+    p.add_argument("--store", type=Path, default=None, metavar="DIR", help="local artifact cache")
+    p.add_argument("--device", default="auto", help="auto | cpu | cuda")
+    p.add_argument("--shared-store", action="store_true", help="the store is a filesystem shared with the coordinator")
+    p.set_defaults(func=cmd_worker)
+
+    p = sub.add_parser("gc", help="delete artifacts no profile references (asks first)", description="Garbage-collect the store.")
+    _common(p, profile=False)
+    p.add_argument("--yes", action="store_true", help="delete without asking")
+    p.set_defaults(func=cmd_gc)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except PipelineError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    except StoreError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("interrupted: finished jobs are kept; run the same command again to resume", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

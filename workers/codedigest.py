@@ -1,0 +1,93 @@
+"""Code digest of a stage: its module plus every project module it imports, transitively.
+
+Imports are found by parsing source (``ast``), never by importing: answering "is this job
+cached?" must not pay for ``import torch``. Imports inside functions count too (stage modules
+import heavy science code inside ``run``).
+"""
+from __future__ import annotations
+
+import ast
+import hashlib
+from functools import lru_cache
+from pathlib import Path
+
+PROJECT_PACKAGES = ("hwm", "stages", "workers", "storage")
+
+
+def module_file(roots: tuple[Path, ...], module: str) -> Path | None:
+    """The source file of ``module`` if it belongs to the project (under one of ``roots``)."""
+    parts = module.split(".")
+    for root in roots:
+        if parts[0] not in PROJECT_PACKAGES and not (root / parts[0]).exists() and not (root / f"{parts[0]}.py").exists():
+            continue
+        base = root.joinpath(*parts)
+        for cand in (base.with_suffix(".py"), base / "__init__.py"):
+            if cand.is_file():
+                return cand
+    return None
+
+
+@lru_cache(maxsize=None)
+def _imports_of(path: Path, mtime_ns: int) -> tuple[str, ...]:
+    tree = ast.parse(path.read_text(), filename=str(path))
+    package = path.parent
+    names: set[str] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            names.update(a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:  # relative import: resolve against this file's package
+                pkg = package
+                for _ in range(node.level - 1):
+                    pkg = pkg.parent
+                names.add(f"\0{pkg}\0{node.module or ''}")
+                for a in node.names:
+                    names.add(f"\0{pkg}\0{(node.module + '.' if node.module else '')}{a.name}")
+            elif node.module:
+                names.add(node.module)
+                names.update(f"{node.module}.{a.name}" for a in node.names)  # submodule imports
+    # importing a.b.c runs a/__init__ and a/b/__init__ too
+    parents = {n.rsplit(".", i)[0] for n in names if not n.startswith("\0") for i in range(1, n.count(".") + 1)}
+    return tuple(sorted(names | parents))
+
+
+def _resolve(roots: tuple[Path, ...], name: str) -> Path | None:
+    if name.startswith("\0"):
+        _, pkg, rel = name.split("\0")
+        for root in roots:
+            if Path(pkg).is_relative_to(root):
+                mod = ".".join(Path(pkg).relative_to(root).parts + tuple(p for p in rel.split(".") if p))
+                return module_file((root,), mod)
+        return None
+    return module_file(roots, name)
+
+
+def module_closure(roots: tuple[Path, ...], module: str) -> list[Path]:
+    """All project source files reachable from ``module`` by imports."""
+    roots = tuple(r.resolve() for r in roots)
+    start = module_file(roots, module)
+    if start is None:
+        raise ModuleNotFoundError(module)
+    seen: set[Path] = set()
+    todo = [start]
+    while todo:
+        path = todo.pop()
+        if path in seen:
+            continue
+        seen.add(path)
+        for name in _imports_of(path, path.stat().st_mtime_ns):
+            dep = _resolve(roots, name)
+            if dep is not None and dep not in seen:
+                todo.append(dep)
+    return sorted(seen)
+
+
+def code_digest(roots: tuple[Path, ...], module: str) -> str:
+    """sha256 over (relative path, content hash) of every file in the module's import closure."""
+    roots = tuple(r.resolve() for r in roots)
+    h = hashlib.sha256()
+    for path in module_closure(roots, module):
+        rel = next(path.relative_to(r) for r in roots if path.is_relative_to(r))
+        h.update(rel.as_posix().encode() + b"\0")
+        h.update(hashlib.sha256(path.read_bytes()).digest())
+    return h.hexdigest()

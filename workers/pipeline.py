@@ -1,0 +1,497 @@
+"""pipeline.yaml: schema, validation with file:line errors, profiles, matrices, job keys.
+
+A stage is (DVC's words) cmd + deps + params + outs. Here:
+
+    stages:
+      datagen:
+        entry: stages.datagen:run      # module:function; the module's ``Params`` types the params
+        deps: [layouts]                # upstream stages; their artifacts arrive in ctx.inputs
+        params: {episodes_per_layout: 4}
+        matrix: {shard: [0, 1, 2]}     # one job per combination (params override)
+        outs: [episodes.mcap, episodes.npz]
+        resources: {cpu: 1, gpu: 0}
+    profiles:
+      quick: {datagen: {params: {...}, matrix: {...}}}
+
+Everything is checked before anything runs; a problem is a ``PipelineError`` whose message is
+one line: ``pipeline.yaml:12: stages.datagen.params.n_epsiodes: unknown param ...; fix: ...``.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import importlib
+import itertools
+import json
+import sys
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import jsonschema
+import yaml
+
+from workers.codedigest import code_digest
+
+PROJECT_ROOT = Path(__file__).resolve().parent.parent
+PROFILES_DEFAULT = "small"
+
+SCHEMA: dict[str, Any] = {
+    "type": "object",
+    "additionalProperties": False,
+    "required": ["version", "stages"],
+    "properties": {
+        "version": {"const": 1},
+        "description": {"type": "string"},
+        "seed": {"type": "integer", "minimum": 0},
+        "stages": {
+            "type": "object",
+            "minProperties": 1,
+            "propertyNames": {"pattern": "^[a-z][a-z0-9_]*$"},
+            "additionalProperties": {
+                "type": "object",
+                "additionalProperties": False,
+                "required": ["entry"],
+                "properties": {
+                    "description": {"type": "string"},
+                    "entry": {"type": "string", "pattern": r"^[A-Za-z_][\w.]*:[A-Za-z_]\w*$"},
+                    "deps": {"type": "array", "items": {"type": "string"}, "uniqueItems": True},
+                    "params": {"type": "object"},
+                    "matrix": {"type": "object", "additionalProperties": {"type": "array", "minItems": 1}},
+                    "outs": {"type": "array", "items": {"type": "string"}},
+                    "resources": {
+                        "type": "object",
+                        "additionalProperties": False,
+                        "properties": {"cpu": {"type": "integer", "minimum": 1}, "gpu": {"type": "integer", "minimum": 0}},
+                    },
+                },
+            },
+        },
+        "profiles": {
+            "type": "object",
+            "additionalProperties": {
+                "type": ["object", "null"],
+                "properties": {"description": {"type": "string"}},
+                "additionalProperties": {
+                    "type": "object",
+                    "additionalProperties": False,
+                    "properties": {
+                        "params": {"type": "object"},
+                        "matrix": {"type": "object", "additionalProperties": {"type": "array", "minItems": 1}},
+                        "resources": {"type": "object"},
+                    },
+                },
+            },
+        },
+    },
+}
+
+
+class PipelineError(Exception):
+    """A problem with pipeline.yaml or the command line; the message is one line."""
+
+
+# --- YAML with line numbers ------------------------------------------------------------------
+
+def _load_yaml_with_lines(text: str, filename: str) -> tuple[Any, dict[tuple, int]]:
+    """Parse YAML; also return {path tuple: 1-based line} for every mapping key and item."""
+    try:
+        node = yaml.compose(text, Loader=yaml.SafeLoader)
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        line = mark.line + 1 if mark else 1
+        problem = getattr(e, "problem", None) or str(e).splitlines()[0]
+        raise PipelineError(f"{filename}:{line}: YAML syntax error: {problem}; fix the YAML at that line") from None
+    lines: dict[tuple, int] = {}
+
+    def walk(n: yaml.Node, path: tuple) -> None:
+        lines.setdefault(path, n.start_mark.line + 1)
+        if isinstance(n, yaml.MappingNode):
+            for k, v in n.value:
+                key = k.value
+                lines[path + (key,)] = k.start_mark.line + 1
+                walk(v, path + (key,))
+        elif isinstance(n, yaml.SequenceNode):
+            for i, v in enumerate(n.value):
+                walk(v, path + (i,))
+
+    if node is None:
+        return None, lines
+    walk(node, ())
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as e:  # e.g. a duplicate anchor; compose passed
+        raise PipelineError(f"{filename}:1: YAML error: {e}; fix the YAML") from None
+    return data, lines
+
+
+# --- param types ---------------------------------------------------------------------------
+
+def check_value(value: Any, hint: Any) -> Any:
+    """Return ``value`` converted to ``hint`` (int → float, list → tuple) or raise TypeError."""
+    origin = typing.get_origin(hint)
+    args = typing.get_args(hint)
+    if hint is Any:
+        return value
+    if origin is typing.Union or (origin is not None and str(origin) == "<class 'types.UnionType'>"):
+        for a in args:
+            try:
+                return check_value(value, a)
+            except TypeError:
+                continue
+        raise TypeError(f"expected {_type_name(hint)}, got {value!r}")
+    if hint is type(None):
+        if value is None:
+            return None
+        raise TypeError(f"expected null, got {value!r}")
+    if origin is typing.Literal:
+        if value in args:
+            return value
+        raise TypeError(f"expected one of {list(args)}, got {value!r}")
+    if hint is bool:
+        if isinstance(value, bool):
+            return value
+        raise TypeError(f"expected true/false, got {value!r}")
+    if hint is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+        raise TypeError(f"expected an integer, got {value!r}")
+    if hint is float:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+        raise TypeError(f"expected a number, got {value!r}")
+    if hint is str:
+        if isinstance(value, str):
+            return value
+        raise TypeError(f"expected a string, got {value!r}")
+    if origin in (list, tuple) or hint in (list, tuple):
+        if not isinstance(value, (list, tuple)):
+            raise TypeError(f"expected a list, got {value!r}")
+        if origin is tuple and args and args[-1] is not Ellipsis:
+            if len(value) != len(args):
+                raise TypeError(f"expected a list of {len(args)} items, got {value!r}")
+            return [check_value(v, a) for v, a in zip(value, args)]
+        item = args[0] if args else Any
+        return [check_value(v, item) for v in value]
+    if origin is dict or hint is dict:
+        if not isinstance(value, dict):
+            raise TypeError(f"expected a mapping, got {value!r}")
+        vt = args[1] if len(args) == 2 else Any
+        return {str(k): check_value(v, vt) for k, v in value.items()}
+    raise TypeError(f"unsupported param type {hint!r}")
+
+
+def _type_name(hint: Any) -> str:
+    return getattr(hint, "__name__", None) or str(hint).replace("typing.", "")
+
+
+def params_fields(params_cls: type) -> dict[str, tuple[Any, dataclasses.Field]]:
+    hints = typing.get_type_hints(params_cls)
+    return {f.name: (hints[f.name], f) for f in dataclasses.fields(params_cls)}
+
+
+def params_defaults(params_cls: type) -> dict[str, Any]:
+    return json.loads(json.dumps(dataclasses.asdict(params_cls()), default=list))
+
+
+def canonical_json(obj: Any) -> str:
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=True, allow_nan=False)
+
+
+# --- model -------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Job:
+    key: str  # sha256 of stage, code, params, input keys, seed
+    id: str  # human id, unique within a run: "stage" or "stage[k=v,...]"
+    stage: str
+    entry: str  # "module:function"
+    params: dict[str, Any]  # resolved: defaults < pipeline < profile < --set < matrix point
+    matrix: dict[str, Any]  # this job's matrix point (subset of params)
+    seed: int  # derived from key: the job's only randomness
+    deps: tuple[str, ...]  # keys of upstream jobs that must finish first
+    inputs: dict[str, list[str]]  # upstream stage -> its job keys (file params as "@param")
+    resources: dict[str, int]
+    code_digest: str
+    outs: tuple[str, ...] = ()  # files the stage declares it writes (checked after run)
+    code_roots: tuple[str, ...] = ()  # where the stage module lives (for worker sys.path)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["deps"] = list(self.deps)
+        d["outs"] = list(self.outs)
+        d["code_roots"] = list(self.code_roots)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "Job":
+        d = dict(d)
+        d["deps"] = tuple(d["deps"])
+        d["outs"] = tuple(d.get("outs", ()))
+        d["code_roots"] = tuple(d.get("code_roots", ()))
+        return cls(**d)
+
+
+@dataclass
+class StageSpec:
+    name: str
+    entry: str
+    params_cls: type
+    params: dict[str, Any]  # merged, validated (matrix keys still at their base value)
+    matrix: dict[str, list[Any]]
+    deps: list[str]
+    outs: list[str]
+    resources: dict[str, int]
+    file_params: list[str] = field(default_factory=list)
+
+
+@dataclass
+class Pipeline:
+    path: Path
+    profile: str
+    seed: int
+    stages: dict[str, StageSpec]  # in topological order
+    code_roots: tuple[Path, ...]
+    _jobs: list[Job] | None = None
+
+    def file_inputs(self) -> dict[str, Path]:
+        """File-valued params in use: {file-artifact key: local path} (to ingest into the store)."""
+        out = {}
+        for spec in self.stages.values():
+            for fp in spec.file_params:
+                if spec.params.get(fp):
+                    path = Path(spec.params[fp])
+                    out[file_artifact_key(sha256_of(path))] = path
+        return out
+
+    def jobs(self) -> list[Job]:
+        """Expand stages × matrix into jobs, in topological order, keys computed bottom-up.
+
+        A file-valued param enters the key by content (``sha256:...``), never by its path, and
+        reaches the job as the input ``@param`` (a one-file artifact, so it travels to workers).
+        """
+        if self._jobs is not None:
+            return self._jobs
+        jobs: list[Job] = []
+        by_stage: dict[str, list[Job]] = {}
+        digests: dict[str, str] = {}
+        for name, spec in self.stages.items():
+            module = spec.entry.split(":")[0]
+            if module not in digests:
+                digests[module] = code_digest(self.code_roots, module)
+            digest = digests[module]
+            inputs = {d: [j.key for j in by_stage[d]] for d in spec.deps}
+            base_params = dict(spec.params)
+            for fp in spec.file_params:
+                if spec.params.get(fp):
+                    digest = sha256_of(Path(spec.params[fp]))
+                    base_params[fp] = f"sha256:{digest}"
+                    inputs[f"@{fp}"] = [file_artifact_key(digest)]
+            deps = tuple(k for d in spec.deps for k in inputs[d])
+            by_stage[name] = []
+            keys = list(spec.matrix)
+            for values in itertools.product(*(spec.matrix[k] for k in keys)) if keys else [()]:
+                point = dict(zip(keys, values))
+                params = {**base_params, **point}
+                key = hashlib.sha256(canonical_json({
+                    "stage": name, "entry": spec.entry, "code": digest, "params": params,
+                    "inputs": inputs, "seed": self.seed,
+                }).encode()).hexdigest()
+                job_id = name if not point else f"{name}[{','.join(f'{k}={_short(v)}' for k, v in point.items())}]"
+                job = Job(key=key, id=job_id, stage=name, entry=spec.entry, params=params, matrix=point,
+                          seed=int(key[:16], 16) >> 1, deps=deps, inputs=inputs, resources=spec.resources,
+                          code_digest=digest, outs=tuple(spec.outs), code_roots=tuple(str(r) for r in self.code_roots))
+                by_stage[name].append(job)
+                jobs.append(job)
+        self._jobs = jobs
+        return jobs
+
+
+def sha256_of(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def file_artifact_key(digest: str) -> str:
+    return hashlib.sha256(f"file:{digest}".encode()).hexdigest()
+
+
+def _short(v: Any) -> str:
+    if isinstance(v, (list, tuple)):
+        return "-".join(_short(x) for x in v)
+    return str(v)
+
+
+# --- loading -----------------------------------------------------------------------------------
+
+def _import_entry(entry: str, code_roots: tuple[Path, ...]) -> tuple[type, Any]:
+    module_name, func_name = entry.split(":")
+    for r in reversed(code_roots):
+        if str(r) not in sys.path:
+            sys.path.insert(0, str(r))
+    module = importlib.import_module(module_name)
+    return getattr(module, "Params"), getattr(module, func_name)
+
+
+def parse_set(expr: str) -> tuple[str, str, Any]:
+    """``stage.param=value`` → (stage, param, YAML-parsed value)."""
+    if "=" not in expr or "." not in expr.split("=", 1)[0]:
+        raise PipelineError(f"--set {expr!r}: expected STAGE.PARAM=VALUE, e.g. --set eval.trials=trials.json")
+    lhs, raw = expr.split("=", 1)
+    stage, param = lhs.split(".", 1)
+    try:
+        value = yaml.safe_load(raw) if raw != "" else ""
+    except yaml.YAMLError:
+        value = raw
+    return stage, param, value
+
+
+def load_pipeline(path: Path | str = "pipeline.yaml", profile: str | None = None,
+                  sets: list[str] | tuple[str, ...] = (), seed: int | None = None) -> Pipeline:
+    path = Path(path)
+    fname = str(path)
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise PipelineError(f"{fname}: no such file; pass --pipeline FILE or run from the repository root") from None
+    except UnicodeDecodeError:
+        raise PipelineError(f"{fname}:1: not a text file; pipeline.yaml must be UTF-8 YAML") from None
+    data, lines = _load_yaml_with_lines(text, fname)
+    if data is None:
+        raise PipelineError(f"{fname}:1: empty file; it needs at least 'version: 1' and 'stages:'")
+
+    def at(path_: tuple) -> int:
+        while path_ and path_ not in lines:
+            path_ = path_[:-1]
+        return lines.get(path_, 1)
+
+    def err(path_: tuple, msg: str) -> PipelineError:
+        dotted = ".".join(str(p) for p in path_) or "(top level)"
+        return PipelineError(f"{fname}:{at(path_)}: {dotted}: {msg}")
+
+    if not isinstance(data, dict):
+        raise err((), "the file must be a mapping with 'version' and 'stages'")
+    validator = jsonschema.Draft202012Validator(SCHEMA)
+    errors = sorted(validator.iter_errors(data), key=lambda e: (len(e.absolute_path), at(tuple(e.absolute_path))))
+    if errors:
+        e = errors[0]
+        p = tuple(e.absolute_path)
+        if e.validator == "additionalProperties":
+            extra = sorted(set(e.instance) - set(e.schema.get("properties", {})))
+            allowed = ", ".join(sorted(e.schema.get("properties", {}))) or "none"
+            raise err(p + (extra[0],), f"unknown key {extra[0]!r}; allowed here: {allowed}")
+        if e.validator == "required":
+            raise err(p, f"{e.message}; add it")
+        if e.validator == "const" and p == ("version",):
+            raise err(p, f"unsupported version {e.instance!r}; this hwm reads version: 1")
+        raise err(p, f"{e.message}")
+
+    code_roots = tuple(dict.fromkeys([path.resolve().parent, PROJECT_ROOT]))
+    raw_stages: dict[str, dict] = data["stages"]
+    profiles: dict[str, dict] = {k: (v or {}) for k, v in (data.get("profiles") or {}).items()}
+    profile = profile or PROFILES_DEFAULT
+    if profile not in profiles and profile != "default":
+        known = ", ".join(sorted(profiles)) or "none defined"
+        raise PipelineError(f"{fname}: unknown profile {profile!r}; known profiles: {known}")
+    prof = {k: v for k, v in profiles.get(profile, {}).items() if k != "description"}
+
+    # deps exist; profile stages exist
+    for name, st in raw_stages.items():
+        for i, d in enumerate(st.get("deps", [])):
+            if d not in raw_stages:
+                raise err(("stages", name, "deps", i), f"unknown stage {d!r}; define it under stages or remove the dep")
+    for pname, pbody in profiles.items():
+        for sname in pbody:
+            if sname != "description" and sname not in raw_stages:
+                raise err(("profiles", pname, sname), f"profile {pname!r} overrides unknown stage {sname!r}")
+    order = _topological_order(raw_stages, err)
+
+    overrides: dict[str, dict[str, Any]] = {}
+    for expr in sets:
+        sname, pname, value = parse_set(expr)
+        if sname not in raw_stages:
+            raise PipelineError(f"--set {expr}: unknown stage {sname!r}; stages: {', '.join(raw_stages)}")
+        overrides.setdefault(sname, {})[pname] = value
+
+    stages: dict[str, StageSpec] = {}
+    for name in order:
+        st = raw_stages[name]
+        entry = st["entry"]
+        try:
+            params_cls, _ = _import_entry(entry, code_roots)
+        except ModuleNotFoundError as e:
+            raise err(("stages", name, "entry"), f"cannot import {entry.split(':')[0]!r} ({e}); fix the module path") from None
+        except AttributeError:
+            raise err(("stages", name, "entry"), f"{entry!r}: module has no 'Params' dataclass or no function {entry.split(':')[1]!r}") from None
+        except Exception as e:  # a stage module that fails at import is a code bug; name it
+            raise err(("stages", name, "entry"), f"importing {entry!r} failed: {type(e).__name__}: {e}") from None
+        fields = params_fields(params_cls)
+        params = params_defaults(params_cls)
+        pprof = prof.get(name, {})
+        layers = [
+            (("stages", name, "params"), st.get("params") or {}),
+            (("profiles", profile, name, "params"), pprof.get("params") or {}),
+        ]
+        for base, layer in layers:
+            for k, v in layer.items():
+                if k not in fields:
+                    raise err(base + (k,), f"unknown param {k!r} of {entry.split(':')[0]}.Params; known: {', '.join(fields)}")
+                try:
+                    params[k] = check_value(v, fields[k][0])
+                except TypeError as e:
+                    raise err(base + (k,), f"{e} for param {k!r}") from None
+        for k, v in overrides.get(name, {}).items():
+            if k not in fields:
+                raise PipelineError(f"--set {name}.{k}: unknown param {k!r} of stage {name!r}; known: {', '.join(fields)}")
+            try:
+                params[k] = check_value(v, fields[k][0])
+            except TypeError as e:
+                raise PipelineError(f"--set {name}.{k}={v!r}: {e}") from None
+        matrix = dict(st.get("matrix") or {})
+        if "matrix" in pprof:
+            matrix = dict(pprof["matrix"])
+            mbase = ("profiles", profile, name, "matrix")
+        else:
+            mbase = ("stages", name, "matrix")
+        for k, values in matrix.items():
+            if k not in fields:
+                raise err(mbase + (k,), f"matrix over unknown param {k!r}; known: {', '.join(fields)}")
+            try:
+                matrix[k] = [check_value(v, fields[k][0]) for v in values]
+            except TypeError as e:
+                raise err(mbase + (k,), f"{e} in matrix values of {k!r}") from None
+        resources = {"cpu": 1, "gpu": 0, **(st.get("resources") or {}), **(pprof.get("resources") or {})}
+        file_params = [k for k, (_, f) in fields.items() if f.metadata.get("file")]
+        for fp in file_params:
+            if params.get(fp):
+                p = Path(params[fp]).expanduser()
+                if not p.is_file():
+                    raise PipelineError(f"{name}.{fp}={params[fp]!r}: no such file; give the path to an existing file")
+                params[fp] = str(p.resolve())
+        stages[name] = StageSpec(name=name, entry=entry, params_cls=params_cls, params=params, matrix=matrix,
+                                 deps=list(st.get("deps", [])), outs=list(st.get("outs", [])),
+                                 resources=resources, file_params=file_params)
+    return Pipeline(path=path, profile=profile, seed=int(seed if seed is not None else data.get("seed", 0)),
+                    stages=stages, code_roots=code_roots)
+
+
+def _topological_order(raw_stages: dict[str, dict], err) -> list[str]:
+    """Stages in dependency order (DVC's plan_repro: one small pure function); a cycle is an error."""
+    order: list[str] = []
+    state: dict[str, int] = {}  # 1 = visiting, 2 = done
+
+    def visit(name: str, trail: list[str]) -> None:
+        if state.get(name) == 2:
+            return
+        if state.get(name) == 1:
+            cycle = trail[trail.index(name):] + [name]
+            raise err(("stages", name, "deps"), f"dependency cycle {' -> '.join(cycle)}; remove one of these deps")
+        state[name] = 1
+        for d in raw_stages[name].get("deps", []):
+            visit(d, trail + [name])
+        state[name] = 2
+        order.append(name)
+
+    for name in raw_stages:
+        visit(name, [])
+    return order

@@ -1,0 +1,147 @@
+"""Run one job in this process: verified inputs in, atomically committed artifact out.
+
+The same function runs under the local executor and inside a zenoh worker (which first
+fetches the inputs into its own store). As a program it speaks a line protocol on stdout, so a
+parent process can follow it without sharing memory or unpickling anything:
+
+    PROGRESS {"fraction": 0.4, "message": "epoch 2/5"}
+    RESULT {"key": ..., "duration_s": ..., ...manifest...}
+
+Exit codes: 0 done, 1 the stage raised, 3 an input artifact was corrupt (quarantined; the
+scheduler must recompute it), 2 bad invocation.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import logging
+import os
+import platform
+import socket
+import sys
+import time
+import traceback
+from pathlib import Path
+from typing import Any, Callable
+
+from stages.api import InputArtifact, JobContext
+from storage.errors import CorruptArtifactError
+from storage.store import Store
+
+EXIT_STAGE_FAILED = 1
+EXIT_CORRUPT_INPUT = 3
+
+
+class MissingOutputError(RuntimeError):
+    pass
+
+
+def load_inputs(job: dict[str, Any], store: Store) -> tuple[dict[str, list[InputArtifact]], dict[str, Path]]:
+    """Hash-verify every input (raises CorruptArtifactError) and describe it for the stage."""
+    inputs: dict[str, list[InputArtifact]] = {}
+    files: dict[str, Path] = {}
+    for stage, keys in job["inputs"].items():
+        arts = []
+        for key in keys:
+            if not store.has(key):
+                raise CorruptArtifactError(f"input {stage}/{key[:12]} is missing or truncated in {store.root}; it will be recomputed")
+            man = store.verify(key)
+            arts.append(InputArtifact(stage=stage, key=key, path=store.artifact_dir(key),
+                                      params=man.get("params", {}), summary=man.get("summary") or {}))
+        if stage.startswith("@"):  # a file-valued param: one artifact holding one file
+            (only,) = [n for n in store.manifest(keys[0])["files"]]
+            files[stage[1:]] = store.artifact_dir(keys[0]) / only
+        else:
+            inputs[stage] = arts
+    return inputs, files
+
+
+def build_params(entry: str, params: dict[str, Any], files: dict[str, Path]):
+    module_name, func_name = entry.split(":")
+    module = importlib.import_module(module_name)
+    values = dict(params)
+    for name, path in files.items():
+        values[name] = str(path)  # the stage opens the local copy
+    return module.Params(**values), getattr(module, func_name)
+
+
+def execute_job(job: dict[str, Any], store: Store, progress: Callable[..., None] | None = None,
+                threads: int = 1, device: str = "auto") -> dict[str, Any]:
+    """Run ``job`` (a ``Job.to_dict()``) and commit its artifact; return the manifest."""
+    for root in job.get("code_roots", []):
+        if Path(root).is_dir() and root not in sys.path:
+            sys.path.insert(0, root)
+    key = job["key"]
+    if store.has(key):  # someone finished it meanwhile: exactly one artifact per key
+        return store.manifest(key)
+    inputs, files = load_inputs(job, store)
+    params, run = build_params(job["entry"], job["params"], files)
+    out = store.new_tmp()
+    ctx = JobContext(key=key, stage=job["stage"], seed=job["seed"], out=out, scratch=store.scratch_dir(key),
+                     inputs=inputs, threads=threads, device=device, files=files,
+                     progress=progress or (lambda *a, **k: None),
+                     log=logging.getLogger(f"hwm.stage.{job['stage']}"))
+    start = time.time()
+    summary = run(params, ctx)
+    duration = time.time() - start
+    missing = [name for name in job.get("outs", []) if not (out / name).exists()]
+    if missing:
+        raise MissingOutputError(f"stage {job['stage']!r} did not write its declared outs {missing}; "
+                                 f"fix {job['entry']} or the outs list in pipeline.yaml")
+    manifest = {
+        "id": job["id"], "stage": job["stage"], "entry": job["entry"], "params": job["params"],
+        "matrix": job.get("matrix", {}), "seed": job["seed"], "code_digest": job["code_digest"],
+        "inputs": job["inputs"], "summary": summary or {}, "duration_s": round(duration, 3),
+        "created_by": socket.gethostname(), "cpu": cpu_description(), "threads": threads, "device": device,
+        "python": platform.python_version(),
+    }
+    store.commit(key, out, manifest)
+    store.remove_scratch(key)
+    return store.manifest(key)
+
+
+def cpu_description() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return f"{line.split(':', 1)[1].strip()} ({os.cpu_count()} cores)"
+    except OSError:
+        pass
+    return f"{platform.processor() or platform.machine()} ({os.cpu_count()} cores)"
+
+
+def _emit(kind: str, obj: dict[str, Any]) -> None:
+    sys.stdout.write(f"{kind} {json.dumps(obj)}\n")
+    sys.stdout.flush()
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m workers.runner", description="Run one pipeline job (JSON) in this process.")
+    ap.add_argument("job", type=Path, help="job description (Job.to_dict() as JSON)")
+    ap.add_argument("--store", type=Path, required=True, help="artifact store root")
+    ap.add_argument("--threads", type=int, default=1, help="CPU threads for the job")
+    ap.add_argument("--device", default="auto", help="auto | cpu | cuda")
+    args = ap.parse_args(argv)
+    job = json.loads(args.job.read_text())
+    logging.basicConfig(level=logging.INFO, stream=sys.stderr, format=f"[{job['id']}] %(message)s")
+
+    def progress(fraction: float, message: str = "") -> None:
+        _emit("PROGRESS", {"fraction": float(fraction), "message": str(message)})
+
+    try:
+        manifest = execute_job(job, Store(args.store), progress, threads=args.threads, device=args.device)
+    except CorruptArtifactError as e:
+        sys.stderr.write(f"ERROR {e}\n")
+        return EXIT_CORRUPT_INPUT
+    except Exception as e:
+        traceback.print_exc()
+        sys.stderr.write(f"ERROR {type(e).__name__}: {e}\n")
+        return EXIT_STAGE_FAILED
+    _emit("RESULT", {k: manifest.get(k) for k in ("key", "id", "duration_s", "summary")})
+    return 0
+
+
+if __name__ == "__main__":
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    sys.exit(main())

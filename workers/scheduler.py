@@ -1,0 +1,419 @@
+"""The scheduler: durable state of one run (jobs, attempts, leases, workers) in SQLite (WAL).
+
+It only keeps state and answers questions; workers ask it for work (Luigi's scheduler/worker
+split). The same class serves in-process (tests, ``hwm status``) and behind the zenoh
+coordinator, which calls these methods from its queryable callbacks.
+
+Job states:
+
+    pending --claim--> running --complete--> done
+       ^                  |
+       +-- fail / lease expired / worker lost (attempts < max_attempts)
+                          |
+                          +--> failed (attempts exhausted; its dependants fail too)
+
+Exactly-once: ``complete`` flips ``running -> done`` only for the current attempt, inside one
+transaction. A late, duplicate or stale-attempt result is acknowledged (no error) and ignored.
+
+Restart: a new ``Scheduler`` on the same database keeps ``done`` jobs done and gives ``running``
+jobs a fresh lease, so their workers can reconcile by heartbeating; if nobody heartbeats, the
+lease expires and the job is re-queued.
+"""
+from __future__ import annotations
+
+import json
+import sqlite3
+import threading
+import time
+from pathlib import Path
+from typing import Any, Iterable
+
+DB_NAME = "scheduler.sqlite"
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS jobs (
+    key TEXT PRIMARY KEY,
+    seq INTEGER NOT NULL,              -- topological order of add_jobs
+    id TEXT NOT NULL,
+    stage TEXT NOT NULL,
+    spec TEXT NOT NULL,                -- the job dict (JSON) handed to workers
+    deps TEXT NOT NULL,                -- JSON list of upstream keys
+    cpu INTEGER NOT NULL,
+    gpu INTEGER NOT NULL,
+    state TEXT NOT NULL,               -- pending | running | done | failed
+    attempt INTEGER NOT NULL DEFAULT 0,-- number of the current/last attempt (1-based)
+    worker TEXT,
+    lease_until REAL,
+    progress REAL,
+    message TEXT,
+    last_error TEXT,
+    added_at REAL NOT NULL,
+    started_at REAL,
+    finished_at REAL
+);
+CREATE INDEX IF NOT EXISTS jobs_state ON jobs(state, seq);
+CREATE TABLE IF NOT EXISTS attempts (
+    key TEXT NOT NULL,
+    attempt INTEGER NOT NULL,
+    worker TEXT NOT NULL,
+    started_at REAL NOT NULL,
+    ended_at REAL,
+    outcome TEXT,                      -- done | failed | lost | expired | requeued | stale
+    error TEXT,
+    PRIMARY KEY (key, attempt)
+);
+CREATE TABLE IF NOT EXISTS workers (
+    worker TEXT PRIMARY KEY,
+    info TEXT NOT NULL,                -- JSON: host, slots, resources, code digest, pid
+    joined_at REAL NOT NULL,
+    last_seen REAL NOT NULL,
+    alive INTEGER NOT NULL
+);
+CREATE TABLE IF NOT EXISTS meta (name TEXT PRIMARY KEY, value TEXT NOT NULL);
+"""
+
+
+def _resources(job: dict[str, Any]) -> tuple[int, int]:
+    r = job.get("resources") or {}
+    return int(r.get("cpu", 1)), int(r.get("gpu", 0))
+
+
+class Scheduler:
+    """Durable job table. Thread-safe (one connection behind a lock)."""
+
+    def __init__(
+        self,
+        db_path: Path | str,
+        *,
+        lease_s: float = 30.0,
+        max_attempts: int = 3,
+        clock=time.time,
+    ):
+        self.db_path = Path(db_path)
+        self.db_path.parent.mkdir(parents=True, exist_ok=True)
+        self.lease_s = lease_s
+        self.max_attempts = max_attempts
+        self.clock = clock
+        self._lock = threading.RLock()
+        self._db = sqlite3.connect(self.db_path, check_same_thread=False, isolation_level=None, timeout=30)
+        self._db.execute("PRAGMA journal_mode=WAL")
+        # NORMAL in WAL mode: a commit survives a crash of this process (what kill -9 tests);
+        # only a power cut can lose the last transactions, and those jobs are simply redone.
+        self._db.execute("PRAGMA synchronous=NORMAL")
+        self._db.executescript(_SCHEMA)
+        self._started = self.clock()
+        self._recover()
+
+    @classmethod
+    def for_store(cls, store, **kw) -> "Scheduler":
+        return cls(Path(store.state_dir()) / DB_NAME, **kw)
+
+    def close(self) -> None:
+        with self._lock:
+            self._db.close()
+
+    # -- transactions ------------------------------------------------------------------------
+    def _tx(self):
+        return _Tx(self._db, self._lock)
+
+    def _recover(self) -> None:
+        """On (re)start: running jobs get a fresh lease so live workers can reconcile."""
+        now = self.clock()
+        with self._tx() as db:
+            db.execute("UPDATE jobs SET lease_until=? WHERE state='running'", (now + self.lease_s,))
+            db.execute("UPDATE workers SET alive=0")
+
+    # -- jobs --------------------------------------------------------------------------------
+    def add_jobs(self, jobs: Iterable[dict[str, Any]]) -> int:
+        """Add jobs (dicts, topological order). Known keys keep their state. Returns # new.
+
+        A dep that is not a job here counts as satisfied: the caller adds only jobs that must
+        run, and their cached inputs are already in the store.
+        """
+        now = self.clock()
+        added = 0
+        with self._tx() as db:
+            (seq,) = db.execute("SELECT COALESCE(MAX(seq), 0) FROM jobs").fetchone()
+            for job in jobs:
+                job = job.to_dict() if hasattr(job, "to_dict") else dict(job)
+                cpu, gpu = _resources(job)
+                seq += 1
+                cur = db.execute(
+                    "INSERT OR IGNORE INTO jobs (key, seq, id, stage, spec, deps, cpu, gpu, state, added_at)"
+                    " VALUES (?, ?, ?, ?, ?, ?, ?, ?, 'pending', ?)",
+                    (job["key"], seq, job.get("id", job["key"][:12]), job.get("stage", "?"),
+                     json.dumps(job, sort_keys=True), json.dumps(list(job.get("deps", []))), cpu, gpu, now),
+                )
+                added += cur.rowcount
+        return added
+
+    def claim(self, worker_id: str, resources: dict[str, int] | None = None) -> dict[str, Any] | None:
+        """Hand ``worker_id`` the first ready job that fits ``resources`` (its free cpu/gpu).
+
+        Returns the job dict plus ``attempt`` and ``lease_s``, or None if nothing is ready.
+        """
+        resources = resources or {}
+        free_cpu, free_gpu = int(resources.get("cpu", 1)), int(resources.get("gpu", 0))
+        now = self.clock()
+        with self._tx() as db:
+            done = None
+            for key, spec, deps, attempt in db.execute(
+                "SELECT key, spec, deps, attempt FROM jobs WHERE state='pending' AND cpu<=? AND gpu<=? ORDER BY seq",
+                (free_cpu, free_gpu),
+            ).fetchall():
+                deps = json.loads(deps)
+                if deps:
+                    if done is None:
+                        done = self._blocking_keys(db)
+                    if any(d in done for d in deps):
+                        continue
+                attempt += 1
+                db.execute(
+                    "UPDATE jobs SET state='running', attempt=?, worker=?, lease_until=?, progress=0, message='',"
+                    " started_at=? WHERE key=?",
+                    (attempt, worker_id, now + self.lease_s, now, key),
+                )
+                db.execute(
+                    "INSERT OR REPLACE INTO attempts (key, attempt, worker, started_at) VALUES (?, ?, ?, ?)",
+                    (key, attempt, worker_id, now),
+                )
+                self._touch(db, worker_id, now)
+                job = json.loads(spec)
+                job["attempt"] = attempt
+                job["lease_s"] = self.lease_s
+                return job
+        return None
+
+    @staticmethod
+    def _blocking_keys(db) -> set[str]:
+        """Keys of jobs that are not done yet (a dep among them blocks its dependant)."""
+        return {k for (k,) in db.execute("SELECT key FROM jobs WHERE state!='done'")}
+
+    def _current(self, db, key: str, worker_id: str, attempt: int) -> bool:
+        row = db.execute("SELECT state, attempt, worker FROM jobs WHERE key=?", (key,)).fetchone()
+        return row is not None and row[0] == "running" and row[1] == attempt and row[2] == worker_id
+
+    def heartbeat(self, worker_id: str, key: str, attempt: int, progress: float = 0.0, message: str = "") -> bool:
+        """Renew the lease of a running attempt. False: the attempt is stale (stop working on it)."""
+        now = self.clock()
+        with self._tx() as db:
+            self._touch(db, worker_id, now)
+            if not self._current(db, key, worker_id, attempt):
+                return False
+            db.execute(
+                "UPDATE jobs SET lease_until=?, progress=?, message=? WHERE key=?",
+                (now + self.lease_s, float(progress), str(message)[:200], key),
+            )
+            return True
+
+    def complete(self, worker_id: str, key: str, attempt: int) -> bool:
+        """Record the result of an attempt. True exactly once per key; stale/duplicate -> False."""
+        now = self.clock()
+        with self._tx() as db:
+            self._touch(db, worker_id, now)
+            if not self._current(db, key, worker_id, attempt):
+                db.execute(
+                    "UPDATE attempts SET outcome=COALESCE(outcome, 'stale'), ended_at=COALESCE(ended_at, ?)"
+                    " WHERE key=? AND attempt=?",
+                    (now, key, attempt),
+                )
+                return False
+            db.execute(
+                "UPDATE jobs SET state='done', progress=1, lease_until=NULL, finished_at=? WHERE key=?", (now, key)
+            )
+            db.execute(
+                "UPDATE attempts SET outcome='done', ended_at=? WHERE key=? AND attempt=?", (now, key, attempt)
+            )
+            return True
+
+    def fail(self, worker_id: str, key: str, attempt: int, error: str) -> bool:
+        """An attempt failed: re-queue it, or mark it failed after ``max_attempts``. False if stale."""
+        now = self.clock()
+        with self._tx() as db:
+            self._touch(db, worker_id, now)
+            if not self._current(db, key, worker_id, attempt):
+                return False
+            self._requeue(db, key, attempt, "failed", error, now)
+            return True
+
+    def _requeue(self, db, key: str, attempt: int, outcome: str, error: str, now: float) -> None:
+        db.execute(
+            "UPDATE attempts SET outcome=?, error=?, ended_at=? WHERE key=? AND attempt=?",
+            (outcome, error, now, key, attempt),
+        )
+        if attempt >= self.max_attempts:
+            db.execute(
+                "UPDATE jobs SET state='failed', last_error=?, lease_until=NULL, finished_at=? WHERE key=?",
+                (error, now, key),
+            )
+            self._fail_dependants(db, key, now)
+        else:
+            db.execute(
+                "UPDATE jobs SET state='pending', last_error=?, worker=NULL, lease_until=NULL WHERE key=?",
+                (error, key),
+            )
+
+    def _fail_dependants(self, db, key: str, now: float) -> None:
+        todo = [key]
+        rows = db.execute("SELECT key, id, deps FROM jobs WHERE state='pending'").fetchall()
+        while todo:
+            bad = todo.pop()
+            (bad_id,) = db.execute("SELECT id FROM jobs WHERE key=?", (bad,)).fetchone()
+            for k, _id, deps in rows:
+                if bad in json.loads(deps):
+                    cur = db.execute(
+                        "UPDATE jobs SET state='failed', last_error=?, finished_at=? WHERE key=? AND state='pending'",
+                        (f"upstream job {bad_id} failed", now, k),
+                    )
+                    if cur.rowcount:
+                        todo.append(k)
+
+    def worker_lost(self, worker_id: str, reason: str = "worker lost") -> list[str]:
+        """The worker is gone (liveliness token deleted): re-queue its running jobs."""
+        now = self.clock()
+        with self._tx() as db:
+            db.execute("UPDATE workers SET alive=0 WHERE worker=?", (worker_id,))
+            rows = db.execute("SELECT key, attempt FROM jobs WHERE state='running' AND worker=?", (worker_id,)).fetchall()
+            for key, attempt in rows:
+                self._requeue(db, key, attempt, "lost", f"{reason}: {worker_id}", now)
+        return [k for k, _ in rows]
+
+    def expire_leases(self, now: float | None = None) -> list[str]:
+        """Re-queue running jobs whose lease ran out (no heartbeat: a hung or stopped worker)."""
+        now = self.clock() if now is None else now
+        with self._tx() as db:
+            rows = db.execute(
+                "SELECT key, attempt, worker FROM jobs WHERE state='running' AND lease_until<?", (now,)
+            ).fetchall()
+            for key, attempt, worker in rows:
+                self._requeue(db, key, attempt, "expired", f"lease expired (no heartbeat from {worker})", now)
+        return [k for k, _, _ in rows]
+
+    def mark_done(self, key: str) -> None:
+        """Record a job found complete in the store (e.g. committed before a coordinator crash)."""
+        now = self.clock()
+        with self._tx() as db:
+            db.execute(
+                "UPDATE jobs SET state='done', progress=1, lease_until=NULL, finished_at=COALESCE(finished_at, ?)"
+                " WHERE key=? AND state!='done'",
+                (now, key),
+            )
+
+    # -- workers -----------------------------------------------------------------------------
+    def register_worker(self, worker_id: str, info: dict[str, Any]) -> None:
+        now = self.clock()
+        with self._tx() as db:
+            db.execute(
+                "INSERT INTO workers (worker, info, joined_at, last_seen, alive) VALUES (?, ?, ?, ?, 1)"
+                " ON CONFLICT(worker) DO UPDATE SET info=excluded.info, last_seen=excluded.last_seen, alive=1",
+                (worker_id, json.dumps(info, sort_keys=True), now, now),
+            )
+
+    def _touch(self, db, worker_id: str, now: float) -> None:
+        db.execute("UPDATE workers SET last_seen=?, alive=1 WHERE worker=?", (now, worker_id))
+
+    # -- queries -----------------------------------------------------------------------------
+    def job(self, key: str) -> dict[str, Any] | None:
+        with self._lock:
+            row = self._db.execute(
+                "SELECT key, id, stage, state, attempt, worker, progress, message, last_error, started_at, finished_at"
+                " FROM jobs WHERE key=?",
+                (key,),
+            ).fetchone()
+        if row is None:
+            return None
+        names = ("key", "id", "stage", "state", "attempt", "worker", "progress", "message", "error",
+                 "started_at", "finished_at")
+        return dict(zip(names, row))
+
+    def jobs(self) -> list[dict[str, Any]]:
+        with self._lock:
+            keys = [k for (k,) in self._db.execute("SELECT key FROM jobs ORDER BY seq")]
+        return [self.job(k) for k in keys]
+
+    def attempts(self, key: str | None = None) -> list[dict[str, Any]]:
+        q = "SELECT key, attempt, worker, started_at, ended_at, outcome, error FROM attempts"
+        args: tuple = ()
+        if key is not None:
+            q += " WHERE key=?"
+            args = (key,)
+        with self._lock:
+            rows = self._db.execute(q + " ORDER BY started_at", args).fetchall()
+        names = ("key", "attempt", "worker", "started_at", "ended_at", "outcome", "error")
+        return [dict(zip(names, r)) for r in rows]
+
+    def finished(self) -> bool:
+        """No job is pending or running."""
+        with self._lock:
+            (n,) = self._db.execute("SELECT COUNT(*) FROM jobs WHERE state IN ('pending', 'running')").fetchone()
+        return n == 0
+
+    def status(self, window_s: float = 60.0) -> dict[str, Any]:
+        """Workers, queue depth, counts by state, throughput: what ``hwm status`` prints."""
+        now = self.clock()
+        with self._lock:
+            db = self._db
+            counts = {s: n for s, n in db.execute("SELECT state, COUNT(*) FROM jobs GROUP BY state")}
+            blocking = self._blocking_keys(db)
+            ready = 0
+            for (deps,) in db.execute("SELECT deps FROM jobs WHERE state='pending'"):
+                ready += not any(d in blocking for d in json.loads(deps))
+            running = db.execute(
+                "SELECT worker, id, progress, message, lease_until FROM jobs WHERE state='running'"
+            ).fetchall()
+            workers = []
+            for wid, info, joined, seen, alive in db.execute(
+                "SELECT worker, info, joined_at, last_seen, alive FROM workers ORDER BY joined_at"
+            ):
+                info = json.loads(info)
+                workers.append({
+                    "worker": wid, "host": info.get("host"), "slots": info.get("slots"),
+                    "resources": info.get("resources"), "alive": bool(alive),
+                    "last_seen_s": round(now - seen, 3),
+                    "jobs": [{"id": j, "progress": p, "message": m} for w, j, p, m, _ in running if w == wid],
+                })
+            (recent,) = db.execute("SELECT COUNT(*) FROM jobs WHERE state='done' AND finished_at>?",
+                                   (now - window_s,)).fetchone()
+            first, last, n_done = db.execute(
+                "SELECT MIN(started_at), MAX(finished_at), COUNT(*) FROM jobs WHERE state='done' AND started_at IS NOT NULL"
+            ).fetchone()
+            failed = [
+                {"id": i, "stage": s, "error": e}
+                for i, s, e in db.execute("SELECT id, stage, last_error FROM jobs WHERE state='failed' ORDER BY seq")
+            ]
+        span = (last - first) if first is not None and last is not None else 0.0
+        return {
+            "jobs": sum(counts.values()),
+            "pending": counts.get("pending", 0),
+            "ready": ready,
+            "running": counts.get("running", 0),
+            "done": counts.get("done", 0),
+            "failed": counts.get("failed", 0),
+            "failed_jobs": failed,
+            "workers": workers,
+            "throughput_jobs_per_min": round(60.0 * n_done / span, 3) if span > 0 else None,
+            "done_last_window": recent,
+            "window_s": window_s,
+        }
+
+
+class _Tx:
+    """``BEGIN IMMEDIATE ... COMMIT`` under the scheduler's lock (rollback on error)."""
+
+    def __init__(self, db: sqlite3.Connection, lock: threading.RLock):
+        self.db, self.lock = db, lock
+
+    def __enter__(self) -> sqlite3.Connection:
+        self.lock.acquire()
+        try:
+            self.db.execute("BEGIN IMMEDIATE")
+        except BaseException:
+            self.lock.release()
+            raise
+        return self.db
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        try:
+            self.db.execute("ROLLBACK" if exc_type else "COMMIT")
+        finally:
+            self.lock.release()

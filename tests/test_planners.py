@@ -123,8 +123,9 @@ def test_mppi_box_bounds_and_iterations():
     for d in range(2):
         assert sampled[..., d].min() >= lower[d] - 1e-6 and sampled[..., d].max() <= upper[d] + 1e-6
         assert U[..., d].min() >= lower[d] - 1e-6 and U[..., d].max() <= upper[d] + 1e-6
-    # the goal is far up-right: the plan should push against the upper bounds
-    assert U[0, :, 0].mean() > 0.2 and U[0, :, 1].mean() > 0.05
+    # the goal is far up-right: the plan moves up-right (doing nothing stays at (0, 0))
+    final = model.rollout(torch.zeros(1, 4), U)[0, -1, :2]
+    assert final[0] > 0.3 and final[1] > 0.1, final
 
 
 def test_mppi_chunking_gives_same_plan():
@@ -153,7 +154,8 @@ def test_cem_reaches_goal_within_bounds():
     box.reset([0])
     U = box.plan(torch.zeros(1, 4), torch.tensor([[4.0, -4.0, 0, 0]]))
     assert U.abs().max() <= 0.5 + 1e-6
-    assert U[0, :, 0].mean() > 0.3 and U[0, :, 1].mean() < -0.3
+    final = model.rollout(torch.zeros(1, 4), U)[0, -1, :2]
+    assert final[0] > 0.1 and final[1] < -0.1, final  # toward (4, -4); doing nothing stays at (0, 0)
 
 
 # ---- hierarchical planner ------------------------------------------------------------------

@@ -1,0 +1,199 @@
+"""Checks that a learned latent is usable for planning, before any sweep is spent on it.
+
+All costs are the planner's: per-step MSE on the observation channels z[:, :C].
+- `position_prober`: linear map latent -> (x, y), trained on probe frames with the encoder
+  frozen; test error in cells (world units = cells with maze_size_scaling 1).
+- `cost_vs_distance`: mean latent cost between frames whose cells are d BFS steps apart,
+  d = 1..d_max, next to the cost between random frames of the same layout.
+- `one_step_ratio`: one-step latent change / random-position change (a latent that hashes
+  sub-pixel positions has a ratio near 1).
+- `prediction_error_vs_horizon`: rollout error by horizon against "the latent stays the same".
+- `is_plannable`: the cost curve rises with d (the check the training stage reports).
+- `highlevel_vs_lowlevel`: m high-level steps vs m*stride low-level steps to the same frame.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+
+@torch.no_grad()
+def encode_frames(model, obs_uint8: np.ndarray, vel: np.ndarray, batch: int = 256, device: str = "cpu") -> torch.Tensor:
+    """obs (N, H, W, 3) uint8, vel (N, 2) raw -> z (N, C+P, h, w) float32 on cpu."""
+    out = []
+    for i in range(0, len(obs_uint8), batch):
+        o = model.normalize_obs(torch.from_numpy(obs_uint8[i:i + batch]).to(device))
+        v = model.normalize_vel(torch.from_numpy(np.asarray(vel[i:i + batch], np.float32)).to(device))
+        out.append(model.encode(o, v).float().cpu())
+    return torch.cat(out)
+
+
+def position_prober(z_train: torch.Tensor, xy_train: np.ndarray, z_test: torch.Tensor, xy_test: np.ndarray,
+                    steps: int = 300, lr: float = 0.01, seed: int = 0) -> dict:
+    """Linear prober on flattened latents (standardised), full-batch Adam, MSE on xy."""
+    gen = torch.Generator().manual_seed(seed)
+    xtr, xte = z_train.flatten(1), z_test.flatten(1)
+    mu, sd = xtr.mean(0), xtr.std(0) + 1e-3
+    xtr, xte = (xtr - mu) / sd, (xte - mu) / sd
+    ytr, yte = torch.as_tensor(xy_train, dtype=torch.float32), torch.as_tensor(xy_test, dtype=torch.float32)
+    head = torch.nn.Linear(xtr.shape[1], 2)
+    with torch.no_grad():
+        head.weight.normal_(0, 0.01, generator=gen)
+        head.bias.copy_(ytr.mean(0))
+    opt = torch.optim.Adam(head.parameters(), lr=lr, weight_decay=1e-4)
+    with torch.enable_grad():
+        for _ in range(steps):
+            loss = ((head(xtr) - ytr) ** 2).mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+    with torch.no_grad():
+        err_tr = (head(xtr) - ytr).norm(dim=1).mean().item()
+        err_te = (head(xte) - yte).norm(dim=1).mean().item()
+        err_mean = (ytr.mean(0) - yte).norm(dim=1).mean().item()  # predict-the-mean baseline
+    return {"train_err_cells": err_tr, "test_err_cells": err_te, "mean_baseline_err_cells": err_mean}
+
+
+def _cost(za: torch.Tensor, zb: torch.Tensor, C: int) -> torch.Tensor:
+    return ((za[:, :C] - zb[:, :C]) ** 2).flatten(1).mean(1)  # (N,)
+
+
+def infer_walls(cells: np.ndarray, shape=(10, 10)) -> np.ndarray:
+    """Walls = cells never visited by any frame of a layout (random-action probe episodes cover
+    the free space; used when the layout strings are not an input)."""
+    walls = np.ones(shape, dtype=bool)
+    walls[cells[:, 0], cells[:, 1]] = False
+    return walls
+
+
+def cost_vs_distance(z: torch.Tensor, cells: np.ndarray, layout: np.ndarray, C: int, d_max: int = 8,
+                     pairs_per_d: int = 400, walls_by_layout: dict | None = None, seed: int = 0) -> dict:
+    """z (N, C+P, h, w) of frames with integer cells (N, 2) and layout ids (N,).
+
+    Returns mean cost for d = 1..d_max (grid BFS distance between the frames' cells), the
+    random-pair cost, and the number of pairs per d.
+    """
+    from hwm.envs.layouts import bfs_distances
+
+    rng = np.random.default_rng(seed)
+    by_d: dict[int, list[tuple[int, int]]] = {d: [] for d in range(d_max + 1)}
+    random_pairs: list[tuple[int, int]] = []
+    for lay in np.unique(layout):
+        idx = np.flatnonzero(layout == lay)
+        c = cells[idx]
+        walls = walls_by_layout[int(lay)] if walls_by_layout else infer_walls(c)
+        W = walls.shape[1]
+        flat = c[:, 0] * W + c[:, 1]
+        dist = np.full((walls.size, walls.size), -1, dtype=np.int64)  # cell -> cell BFS distance
+        for cell in np.unique(flat):
+            dist[cell] = bfs_distances(walls, (int(cell // W), int(cell % W))).ravel()
+        # sample candidate pairs and bucket them by distance
+        n_cand = min(200_000, len(idx) ** 2)
+        a = rng.integers(0, len(idx), n_cand)
+        b = rng.integers(0, len(idx), n_cand)
+        d_ab = dist[flat[a], flat[b]]
+        for d in range(d_max + 1):
+            sel = np.flatnonzero(d_ab == d)[: pairs_per_d]
+            by_d[d] += list(zip(idx[a[sel]], idx[b[sel]]))
+        random_pairs += list(zip(idx[a[:pairs_per_d]], idx[b[:pairs_per_d]]))
+
+    def mean_cost(pairs):
+        if not pairs:
+            return float("nan")
+        pa, pb = np.array(pairs).T
+        return _cost(z[pa], z[pb], C).mean().item()
+
+    curve = [mean_cost(by_d[d]) for d in range(1, d_max + 1)]
+    return {
+        "d": list(range(1, d_max + 1)),
+        "cost": curve,
+        "cost_same_cell": mean_cost(by_d[0]),
+        "cost_random": mean_cost(random_pairs),
+        "pairs": [len(by_d[d]) for d in range(1, d_max + 1)],
+    }
+
+
+def is_plannable(curve: list[float], d_max: int | None = None, tol: float = 0.02, min_rise: float = 1.5) -> bool:
+    """True when the cost rises with distance: non-decreasing (within `tol` relative) over
+    d = 1..d_max and cost(d_max) >= min_rise * cost(1)."""
+    c = np.asarray(curve[:d_max] if d_max else curve, dtype=np.float64)
+    if len(c) < 2 or not np.all(np.isfinite(c)):
+        return False
+    steps_ok = np.all(c[1:] >= c[:-1] * (1 - tol))
+    return bool(steps_ok and c[-1] >= min_rise * c[0])
+
+
+def one_step_ratio(z_episodes: torch.Tensor, C: int, seed: int = 0) -> dict:
+    """z_episodes (E, T+1, C+P, h, w): mean one-step cost / mean cost between random frames of
+    the same episodes' pool (same-layout random positions when episodes share a layout)."""
+    E, T1 = z_episodes.shape[:2]
+    step = _cost(z_episodes[:, 1:].flatten(0, 1), z_episodes[:, :-1].flatten(0, 1), C).mean().item()
+    rng = np.random.default_rng(seed)
+    flat = z_episodes.flatten(0, 1)
+    a, b = rng.integers(0, len(flat), 2000), rng.integers(0, len(flat), 2000)
+    rand = _cost(flat[a], flat[b], C).mean().item()
+    return {"one_step_cost": step, "random_cost": rand, "ratio": step / max(rand, 1e-12)}
+
+
+@torch.no_grad()
+def prediction_error_vs_horizon(model, z_episodes: torch.Tensor, actions_norm: torch.Tensor, horizon: int,
+                                n_starts: int = 256, seed: int = 0) -> dict:
+    """z_episodes (E, T+1, C+P, h, w) encoded, actions_norm (E, T, A). Rollouts of `horizon`
+    steps from random starts: error by horizon vs the copy-the-start baseline."""
+    E, T1 = z_episodes.shape[:2]
+    C = model.obs_channels
+    rng = np.random.default_rng(seed)
+    ep = rng.integers(0, E, n_starts)
+    t0 = rng.integers(0, T1 - horizon, n_starts)
+    z0 = z_episodes[ep, t0]
+    acts = torch.stack([actions_norm[e, t:t + horizon] for e, t in zip(ep, t0)])  # (N, H, A)
+    z_hat = model.rollout(z0, acts)  # (N, H, C+P, h, w)
+    err, base = [], []
+    for h in range(horizon):
+        target = z_episodes[ep, t0 + h + 1]
+        err.append(_cost(z_hat[:, h], target, C).mean().item())
+        base.append(_cost(z0, target, C).mean().item())
+    beats = [h + 1 for h in range(horizon) if err[h] < base[h]]
+    better_until = 0
+    for h in range(horizon):
+        if err[h] < base[h]:
+            better_until = h + 1
+        else:
+            break
+    return {"horizon": list(range(1, horizon + 1)), "model_err": err, "copy_err": base,
+            "beats_copy_until": better_until, "beats_copy_at": beats}
+
+
+@torch.no_grad()
+def highlevel_vs_lowlevel(low, high, z_episodes: torch.Tensor, actions_norm: torch.Tensor, stride: int,
+                          n_waypoints: int, n_starts: int = 128, seed: int = 0) -> dict:
+    """Error to the frame m*stride ahead: m high-level steps (macro-actions from the true
+    chunks) vs m*stride low-level autoregressive steps. Crossover = the first horizon where the
+    high level is more accurate (None when never)."""
+    E, T1 = z_episodes.shape[:2]
+    C = low.obs_channels
+    span = stride * n_waypoints
+    rng = np.random.default_rng(seed)
+    ep = rng.integers(0, E, n_starts)
+    t0 = rng.integers(0, T1 - span, n_starts)
+    z0 = z_episodes[ep, t0]
+    acts = torch.stack([actions_norm[e, t:t + span] for e, t in zip(ep, t0)])  # (N, span, A)
+    chunks = acts.reshape(n_starts, n_waypoints, stride, -1)  # (N, M, stride, A)
+    if high.cfg.chunk_len != stride:  # zero-pad to the encoder's chunk length
+        pad = torch.zeros(n_starts, n_waypoints, high.cfg.chunk_len - stride, acts.shape[-1])
+        mask = torch.cat([torch.ones(n_starts, n_waypoints, stride), pad[..., 0]], dim=2)
+        chunks = torch.cat([chunks, pad], dim=2)
+    else:
+        mask = None
+    z_high = high.rollout(z0, high.macro_actions(chunks, mask))  # (N, M, C+P, h, w)
+    z_low = low.rollout(z0, acts)  # (N, span, C+P, h, w)
+    hl, ll, copy = [], [], []
+    for m in range(n_waypoints):
+        target = z_episodes[ep, t0 + (m + 1) * stride]
+        hl.append(_cost(z_high[:, m], target, C).mean().item())
+        ll.append(_cost(z_low[:, (m + 1) * stride - 1], target, C).mean().item())
+        copy.append(_cost(z0, target, C).mean().item())
+    horizons = [(m + 1) * stride for m in range(n_waypoints)]
+    crossover = next((h for h, a, b in zip(horizons, hl, ll) if a < b), None)
+    return {"horizon": horizons, "highlevel_err": hl, "lowlevel_err": ll, "copy_err": copy,
+            "crossover_horizon": crossover}

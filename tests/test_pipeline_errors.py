@@ -1,0 +1,84 @@
+"""Malformed pipeline.yaml and bad command lines: one line naming file:line and key, exit 2, store untouched."""
+from __future__ import annotations
+
+import textwrap
+
+import pytest
+
+from tests.test_engine import PIPELINE, toy  # noqa: F401  (fixture)
+from workers.cli import main as hwm
+
+GOOD = PIPELINE
+
+
+def variant(old: str, new: str) -> str:
+    assert old in GOOD, old
+    return GOOD.replace(old, new, 1)
+
+
+CASES = {
+    # name: (pipeline text, expected substrings in the error)
+    "empty file": ("", ["empty file"]),
+    "only a comment": ("# nothing\n", ["empty file"]),
+    "yaml syntax": (variant("deps: [a]", "deps: [a"), ["YAML syntax error"]),
+    "tab indentation": (variant("    entry: toystages.b:run", "\tentry: toystages.b:run"), ["YAML syntax error"]),
+    "not a mapping": ("- a\n- b\n", ["must be a mapping"]),
+    "missing version": (GOOD.replace("version: 1\n", ""), ["version"]),
+    "wrong version": (variant("version: 1", "version: 2"), ["pipeline.yaml:2", "version"]),
+    "unknown top key": (GOOD + "stagez: {}\n", ["unknown key 'stagez'"]),
+    "unknown stage key": (variant("    outs: [b.json]", "    outz: [b.json]"), [":11:", "stages.b.outz", "unknown key 'outz'"]),
+    "missing entry": (variant("    entry: toystages.c:run\n", ""), ["stages.c", "'entry' is a required property"]),
+    "bad entry syntax": (variant("toystages.c:run", "toystages.c"), ["stages.c.entry", "does not match"]),
+    "entry module missing": (variant("toystages.c:run", "toystages.nope:run"), ["stages.c.entry", "cannot import"]),
+    "entry function missing": (variant("toystages.c:run", "toystages.c:go"), ["stages.c.entry", "no function 'go'"]),
+    "missing dep": (variant("deps: [b]", "deps: [bee]"), [":14:", "stages.c.deps.0", "unknown stage 'bee'"]),
+    "cycle": (variant("    entry: toystages.a:run", "    entry: toystages.a:run\n    deps: [c]"), ["dependency cycle"]),
+    "deps wrong type": (variant("deps: [b]", "deps: b"), ["stages.c.deps", "not of type 'array'"]),
+    "unknown param": (variant("    outs: [a.json]", "    outs: [a.json]\n    params: {z: 1}"), ["stages.a.params.z", "unknown param 'z'"]),
+    "param wrong type": (variant("    outs: [b.json]", "    outs: [b.json]\n    params: {scale: fast}"), ["stages.b.params.scale", "expected a number"]),
+    "matrix unknown param": (variant("matrix: {x: [1, 2]", "matrix: {w: [1, 2]"), ["stages.a.matrix.w", "unknown param 'w'"]),
+    "matrix wrong type": (variant("x: [1, 2]", "x: [1, two]"), ["stages.a.matrix.x", "expected an integer"]),
+    "matrix empty list": (variant("x: [1, 2]", "x: []"), ["stages.a.matrix.x"]),
+    "profile unknown stage": (variant("small: {}", "small: {zz: {params: {}}}"), ["profiles.small.zz", "unknown stage 'zz'"]),
+    "profile unknown param": (variant("small: {}", "small: {b: {params: {scal: 1}}}"), ["profiles.small.b.params.scal", "unknown param"]),
+    "profile bad key": (variant("small: {}", "small: {b: {parms: {}}}"), ["profiles.small.b.parms", "unknown key"]),
+    "bad stage name": (variant("  c:\n", "  C-stage:\n"), ["stages"]),
+    "resources bad": (variant("    outs: [c.txt]", "    outs: [c.txt]\n    resources: {cpu: 0}"), ["stages.c.resources.cpu"]),
+}
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_malformed_pipeline_is_one_line_error(toy, capsys, name):  # noqa: F811
+    text, expected = CASES[name]
+    (toy / "pipeline.yaml").write_text(textwrap.dedent(text))
+    store = toy / "store"
+    rc = hwm(["run", "--store", str(store)])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2, err
+    assert len(err.splitlines()) == 1, err
+    assert err.startswith("error: pipeline.yaml"), err
+    for s in expected:
+        assert s in err, (s, err)
+    assert not store.exists(), "a rejected pipeline must not touch the store"
+
+
+CLI_CASES = {
+    "unknown profile": (["--profile", "huge"], ["unknown profile 'huge'", "known profiles: quick, small"]),
+    "bad --set syntax": (["--set", "scale=3"], ["expected STAGE.PARAM=VALUE"]),
+    "--set unknown stage": (["--set", "zz.scale=3"], ["unknown stage 'zz'"]),
+    "--set unknown param": (["--set", "b.scal=3"], ["unknown param 'scal'"]),
+    "--set wrong type": (["--set", "b.scale=fast"], ["expected a number"]),
+    "missing pipeline file": (["--pipeline", "nope.yaml"], ["nope.yaml: no such file"]),
+}
+
+
+@pytest.mark.parametrize("name", list(CLI_CASES))
+def test_bad_command_line_is_one_line_error(toy, capsys, name):  # noqa: F811
+    extra, expected = CLI_CASES[name]
+    store = toy / "store"
+    rc = hwm(["run", "--store", str(store), *extra])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1, err
+    for s in expected:
+        assert s in err, (s, err)
+    assert not store.exists()

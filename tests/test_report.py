@@ -1,0 +1,281 @@
+"""Report stage: intervals, Pareto frontier, and a full build from a fake store."""
+from __future__ import annotations
+
+import csv
+import hashlib
+import json
+import math
+import time
+from collections import deque
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.stats import beta
+
+from hwm.analysis import report
+from hwm.analysis.stats import clopper_pearson, pareto_frontier, success_stats
+
+# -- intervals -------------------------------------------------------------------------------
+
+
+def _beta_interval(k: int, n: int, level: float = 0.95) -> tuple[float, float]:
+    """Clopper–Pearson from its definition: quantiles of Beta(k, n-k+1) and Beta(k+1, n-k)."""
+    a = (1 - level) / 2
+    lo = 0.0 if k == 0 else beta.ppf(a, k, n - k + 1)
+    hi = 1.0 if k == n else beta.ppf(1 - a, k + 1, n - k)
+    return lo, hi
+
+
+@pytest.mark.parametrize("k,expected", [
+    (0, (0.0, 0.088097)),  # upper end = 1 − 0.025^(1/40)
+    (20, (0.338018, 0.661982)),
+    (40, (0.911903, 1.0)),  # lower end = 0.025^(1/40)
+    (33, (0.672210, 0.926617)),
+])
+def test_clopper_pearson_matches_beta_quantiles_and_known_values(k, expected):
+    lo, hi = clopper_pearson(k, 40)
+    ref = _beta_interval(k, 40)
+    assert lo == pytest.approx(ref[0], abs=1e-9) and hi == pytest.approx(ref[1], abs=1e-9)
+    assert lo == pytest.approx(expected[0], abs=1e-6) and hi == pytest.approx(expected[1], abs=1e-6)
+
+
+def test_clopper_pearson_closed_forms_at_the_ends():
+    assert clopper_pearson(0, 40)[1] == pytest.approx(1 - 0.025 ** (1 / 40), abs=1e-12)
+    assert clopper_pearson(40, 40)[0] == pytest.approx(0.025 ** (1 / 40), abs=1e-12)
+    assert clopper_pearson(0, 0) == (0.0, 1.0)
+    with pytest.raises(ValueError):
+        clopper_pearson(5, 4)
+    s = success_stats([True] * 33 + [False] * 7)
+    assert (s.n, s.successes, s.success_rate) == (40, 33, 0.825)
+
+
+# -- Pareto ----------------------------------------------------------------------------------
+
+
+def test_pareto_frontier_hand_made_set():
+    #         0    1    2    3    4    5     6
+    times = [1.0, 2.0, 0.5, 4.0, 3.0, 2.0, float("nan")]
+    succ = [0.40, 0.60, 0.40, 0.90, 0.55, 0.70, 1.0]
+    # 2 (0.5 s, 40%) beats 0 (same success, slower); 5 beats 1 at equal time; 4 is dominated by 5;
+    # 6 has no time and is left out.
+    assert pareto_frontier(times, succ) == [2, 5, 3]
+    assert pareto_frontier([], []) == []
+    assert pareto_frontier([3.0, 1.0], [0.5, 0.5]) == [1]
+    with pytest.raises(ValueError):
+        pareto_frontier([1.0], [0.1, 0.2])
+
+
+# -- a fake store ----------------------------------------------------------------------------
+LAYOUTS = {
+    "E00": ["##########", "#OOOO#OOO#", "#O##O#O#O#", "#O#OOOO#O#", "#O#O####O#",
+            "#OOO#OOOO#", "###O#O##O#", "#OOO#OO#O#", "#O#OOO#OO#", "##########"],
+    "E01": ["##########", "#OOOOOOOO#", "#######OO#", "#OOOOOOOO#", "#OO#######",
+            "#OOOOOOOO#", "#######OO#", "#OOOOOOOO#", "#OOOOOOOO#", "##########"],
+}
+HOST = {"cpu": "Fake CPU 9000 @ 2.0GHz", "hostname": "fakehost", "threads": 2, "device": "cpu"}
+BANDS = [(3, 6), (7, 10)]
+BUDGETS = {
+    "flat": [{"samples": 70, "horizon": 40}, {"samples": 250, "horizon": 40}, {"samples": 1000, "horizon": 40}],
+    "hierarchical": [{"samples": 70, "hl_samples": 250, "hl_horizon": 5},
+                     {"samples": 250, "hl_samples": 1000, "hl_horizon": 5}],
+}
+
+
+def _bfs_path(layout: list[str], start: tuple, goal: tuple) -> list[tuple]:
+    prev, queue = {start: None}, deque([start])
+    while queue:
+        cell = queue.popleft()
+        if cell == goal:
+            break
+        r, c = cell
+        for nxt in ((r + 1, c), (r - 1, c), (r, c + 1), (r, c - 1)):
+            if layout[nxt[0]][nxt[1]] == "O" and nxt not in prev:
+                prev[nxt] = cell
+                queue.append(nxt)
+    path, cell = [], goal
+    while cell is not None:
+        path.append(cell)
+        cell = prev[cell]
+    return path[::-1]
+
+
+def _fake_trials(method: str, band: tuple, budget: dict, n: int, rng: np.random.Generator) -> list[dict]:
+    """Trials with BFS paths in the band; success odds grow with budget, fall with band."""
+    p_success = min(0.98, 0.35 + 0.12 * math.log10(budget["samples"]) + (0.25 if method == "hierarchical" else 0)
+                    - 0.04 * band[0])
+    trials, names = [], sorted(LAYOUTS)
+    free = {k: [(r, c) for r in range(10) for c in range(10) if LAYOUTS[k][r][c] == "O"] for k in names}
+    for i in range(n):
+        name = names[i % len(names)]
+        trial_rng = np.random.default_rng(1000 * band[0] + i)  # same start/goal for every method and budget
+        for _ in range(200):
+            start, goal = (tuple(free[name][j]) for j in trial_rng.choice(len(free[name]), 2, replace=False))
+            path = _bfs_path(LAYOUTS[name], start, goal)
+            if band[0] <= len(path) - 1 <= band[1]:
+                break
+        ok = bool(rng.random() < p_success)
+        cells = np.array(path if ok else path[: max(2, len(path) // 2)], float) + 0.5
+        xy = np.repeat(cells, 3, axis=0) + rng.normal(0, 0.08, (3 * len(cells), 2))
+        subgoals = (cells[2::3] + rng.normal(0, 0.1, cells[2::3].shape)).round(3).tolist() if method == "hierarchical" else None
+        t = 0.01 * budget["samples"] ** 0.8 * (0.5 if method == "hierarchical" else 1.0) * (1 + 0.2 * rng.random())
+        trials.append({
+            "trial": i, "layout": name, "band": list(band), "start": [start[0] + 0.5, start[1] + 0.5],
+            "goal": [goal[0] + 0.5, goal[1] + 0.5], "success": ok, "steps": int(4 * len(xy)),
+            "final_distance": 0.3 if ok else float(np.abs(cells[-1] - (np.array(goal) + 0.5)).sum()),
+            "planning_time_s": round(t * len(xy), 4), "replan_times_s": [round(t, 5)] * len(xy),
+            "xy": xy.round(3).tolist(), "subgoals_xy": subgoals,
+        })
+    return trials
+
+
+def write_fake_store(root: Path, n_trials: int = 12, skip: tuple | None = None) -> dict:
+    """A store with sweep, train_pldm, train_hwm and layouts artifacts, written through the real
+    storage API when it exists (plain directories otherwise). Returns {stage: [(key, path, params)]}."""
+    try:
+        from storage.store import Store
+        store = Store(root / "store")
+    except ImportError:
+        store = None
+    rng = np.random.default_rng(0)
+    out: dict[str, list] = {}
+
+    def put(stage: str, params: dict, files: dict[str, bytes]) -> None:
+        key = hashlib.sha256(json.dumps([stage, params], sort_keys=True).encode()).hexdigest()
+        if store is not None:
+            tmp = store.new_tmp()
+            path = store.artifact_dir(key)
+        else:
+            tmp = path = root / "plain" / key
+            tmp.mkdir(parents=True)
+        for name, data in files.items():
+            (tmp / name).write_bytes(data)
+        if store is not None:
+            assert store.commit(key, tmp, {"stage": stage, "params": params})
+        out.setdefault(stage, []).append((key, path, params))
+
+    for method, budgets in BUDGETS.items():
+        for band in BANDS:
+            for budget in budgets:
+                if skip and (method, band, budget["samples"]) == skip:
+                    continue
+                params = {"method": method, "band": list(band), "budget": budget}
+                results = {"method": method, "band": list(band), "budget": {**budget, "iterations": 1},
+                           "host": HOST, "trials_sha256": "ab" * 32, "profile": "quick",
+                           "trials": _fake_trials(method, band, budget, n_trials, rng)}
+                put("sweep", params, {"results.json": json.dumps(results).encode()})
+
+    steps = np.arange(0, 600, 5)
+    for stage, scale in (("train_pldm", 1.0), ("train_hwm", 0.5)):
+        loss_pred = scale * (0.05 + np.exp(-steps / 150)) * (1 + 0.1 * rng.random(len(steps)))
+        loss_var = 0.2 * np.exp(-steps / 80) + 0.01
+        arrays = {"step": steps, "loss": loss_pred + loss_var, "loss_pred": loss_pred, "loss_vicreg_std": loss_var}
+        import io
+        buf = io.BytesIO()
+        np.savez(buf, **arrays)
+        h = np.arange(1, 9)
+        diag = {"prober_test_error_cells": 0.12 if stage == "train_pldm" else 0.21}
+        if stage == "train_pldm":
+            diag["cost_vs_distance"] = {str(d): 0.1 * d ** 0.8 for d in range(1, 9)}
+            diag["pred_error_vs_horizon"] = {"model": {str(4 * k): 0.02 * k ** 1.3 for k in h},
+                                             "identity": {str(4 * k): 0.08 + 0.01 * k for k in h}}
+            diag["one_step_vs_random"] = 0.07
+        else:
+            diag["hl_vs_ll_error_vs_horizon"] = {"horizon": [10, 20, 30, 40], "low_level": [0.05, 0.15, 0.3, 0.5],
+                                                 "high_level": [0.09, 0.12, 0.16, 0.2]}
+            diag["crossover_horizon"] = 15
+        put(stage, {"stage": stage}, {"metrics.npz": buf.getvalue(), "diagnostics.json": json.dumps(diag).encode()})
+    put("layouts", {}, {"layouts.json": json.dumps({"format": "hwm-maze-layouts/1", "train": {},
+                                                    "test": LAYOUTS}).encode()})
+    return out
+
+
+def _context(root: Path, store_out: dict):
+    from stages.api import InputArtifact, JobContext
+    inputs = {stage: [InputArtifact(stage=stage, key=k, path=Path(p), params=prm) for k, p, prm in arts]
+              for stage, arts in store_out.items()}
+    out = root / "job_out"
+    out.mkdir()
+    return JobContext(key="f" * 64, stage="report", seed=0, out=out, scratch=root / "scratch", inputs=inputs)
+
+
+EXPECTED_FILES = ["report.md", "report.html", "summary.json", "trials.csv", "training_curves.png",
+                  "prober_error.png", "cost_vs_distance.png", "pred_error_vs_horizon.png"] + \
+    [f"pareto_band{b[0]}-{b[1]}.png" for b in BANDS] + [f"plans_band{b[0]}-{b[1]}.png" for b in BANDS]
+
+
+def test_report_stage_builds_from_fake_store_and_lists_missing_point(tmp_path):
+    from stages import report as stage
+    store_out = write_fake_store(tmp_path, skip=("flat", (7, 10), 1000))
+    ctx = _context(tmp_path, store_out)
+    expected = [{"method": m, "band": list(b), "budget": bud} for m, buds in BUDGETS.items() for b in BANDS for bud in buds]
+    expected.append({"method": "flat", "band": [7, 10], "budget": {"samples": 4000, "horizon": 40}})
+    t0 = time.perf_counter()
+    summary = stage.run(stage.Params(out_dir=str(tmp_path / "reports"), profile="quick", expected_points=expected), ctx)
+    assert time.perf_counter() - t0 < 30
+    assert summary["points"] == 9 and summary["missing"] == 2
+
+    for d in (ctx.out, tmp_path / "reports"):
+        for name in EXPECTED_FILES:
+            assert (d / name).stat().st_size > 0, f"{d / name} missing or empty"
+    for png in ctx.out.glob("*.png"):
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+    s = json.loads((ctx.out / "summary.json").read_text())
+    assert len(s["points"]) == 9
+    want_keys = {"method", "band", "budget", "n", "successes", "success_rate", "ci95", "planning_time_s_mean",
+                 "host", "trials", "profile", "artifact"}
+    sweep_keys = {k for k, _, _ in store_out["sweep"]}
+    for pt in s["points"]:
+        assert set(pt) == want_keys
+        assert pt["n"] == 12 and pt["success_rate"] == pytest.approx(pt["successes"] / 12)
+        assert pt["ci95"] == pytest.approx(list(clopper_pearson(pt["successes"], 12)), abs=1e-6)
+        assert pt["artifact"] in sweep_keys and "Fake CPU 9000" in pt["host"] and pt["profile"] == "quick"
+    missing = {(m["method"], tuple(m["band"]), m["budget"]["samples"]) for m in s["missing_points"]}
+    assert missing == {("flat", (7, 10), 1000), ("flat", (7, 10), 4000)}
+    assert s["provenance"]["inputs"]["sweep"] == [k for k, _, _ in store_out["sweep"]]
+
+    md = (ctx.out / "report.md").read_text()
+    missing_section = md.split("## Missing sweep points")[1]
+    assert "samples=4000" in missing_section and "samples=1000" in missing_section
+    assert "paper's" in md and "Fake CPU 9000" in md
+    html = (ctx.out / "report.html").read_text()
+    assert html.count("data:image/png;base64,") == len(list(ctx.out.glob("*.png")))
+    assert 'src="' not in html.replace('src="data:image/png;base64,', "")  # self-contained
+
+    with open(ctx.out / "trials.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 9 * 12
+    assert sum(int(r["success"]) for r in rows) == sum(pt["successes"] for pt in s["points"])
+
+
+def test_report_tolerates_missing_inputs(tmp_path):
+    """No training artifacts, no layouts, one sweep artifact without results.json: it still builds."""
+    store_out = write_fake_store(tmp_path, n_trials=4)
+    broken = tmp_path / "broken"
+    broken.mkdir()
+    sweeps = [report.load_sweep_dir(p, k, prm) for k, p, prm in store_out["sweep"][:2]]
+    sweeps.append(report.load_sweep_dir(broken, "0" * 64, {"method": "flat", "band": [3, 6]}))
+    # results without times, subgoals or xy must not break the tables or plots
+    sweeps[1].results["trials"] = [{"trial": 0, "success": True}, {"trial": 1, "success": False}]
+    out = tmp_path / "rep"
+    summary = report.build_report(out, sweeps, trainings={"low": None, "high": None}, layouts=None, profile="quick")
+    assert summary["points"] == 2
+    md = (out / "report.md").read_text()
+    assert "no results.json" in md and "diagnostics are missing" in md and "No `metrics.npz`" in md
+    for name in ("report.md", "report.html", "summary.json", "trials.csv"):
+        assert (out / name).stat().st_size > 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["unusable_artifacts"][0]["artifact"] == "0" * 64
+    assert any(pt["planning_time_s_mean"] is None for pt in s["points"])
+
+
+def test_as_series_reads_the_diagnostics_shapes():
+    s = report.as_series({"2": 0.5, "1": 0.25, "10": 2.0}, "low")
+    assert list(s) == ["low"] and s["low"][0].tolist() == [1, 2, 10] and s["low"][1].tolist() == [0.25, 0.5, 2.0]
+    s = report.as_series({"horizon": [10, 20], "low_level": [0.1, 0.3], "high_level": [0.2, 0.2], "note": "x"})
+    assert sorted(s) == ["high_level", "low_level"] and s["low_level"][0].tolist() == [10, 20]
+    s = report.as_series({"model": {"1": 0.1}, "identity": [0.3, 0.4]}, "low")
+    assert sorted(s) == ["low identity", "low model"] and s["low identity"][0].tolist() == [1, 2]
+    assert report.as_series([[1, 2.0], [3, 4.0]])["value"][1].tolist() == [2.0, 4.0]
+    assert report.as_series(None) == {} and report.as_series("text") == {} and report.as_series({"a": "b"}) == {}

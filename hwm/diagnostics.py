@@ -123,15 +123,17 @@ def is_plannable(curve: list[float], d_max: int | None = None, tol: float = 0.02
     return bool(steps_ok and c[-1] >= min_rise * c[0])
 
 
-def one_step_ratio(z_episodes: torch.Tensor, C: int, seed: int = 0) -> dict:
-    """z_episodes (E, T+1, C+P, h, w): mean one-step cost / mean cost between random frames of
-    the same episodes' pool (same-layout random positions when episodes share a layout)."""
+def one_step_ratio(z_episodes: torch.Tensor, episode_layout: np.ndarray, C: int, seed: int = 0) -> dict:
+    """z_episodes (E, T+1, C+P, h, w), episode_layout (E,): mean one-step cost / mean cost
+    between random frames of the same layout."""
     E, T1 = z_episodes.shape[:2]
     step = _cost(z_episodes[:, 1:].flatten(0, 1), z_episodes[:, :-1].flatten(0, 1), C).mean().item()
     rng = np.random.default_rng(seed)
-    flat = z_episodes.flatten(0, 1)
-    a, b = rng.integers(0, len(flat), 2000), rng.integers(0, len(flat), 2000)
-    rand = _cost(flat[a], flat[b], C).mean().item()
+    ea = rng.integers(0, E, 2000)
+    same = [np.flatnonzero(episode_layout == episode_layout[e]) for e in ea]
+    eb = np.array([rng.choice(s) for s in same])
+    ta, tb = rng.integers(0, T1, 2000), rng.integers(0, T1, 2000)
+    rand = _cost(z_episodes[ea, ta], z_episodes[eb, tb], C).mean().item()
     return {"one_step_cost": step, "random_cost": rand, "ratio": step / max(rand, 1e-12)}
 
 

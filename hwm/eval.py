@@ -113,8 +113,7 @@ def evaluate(
     success = np.zeros(B, dtype=bool)
     steps_to_success = np.full(B, -1)
     steps_done = np.zeros(B, dtype=int)
-    plan_time = np.zeros(B)
-    replans = np.zeros(B, dtype=int)
+    replan_times: list[list[float]] = [[] for _ in range(B)]  # this trial's share of each replan
     batch_replan_s, batch_sizes = [], []
 
     t, r = 0, 0
@@ -129,8 +128,8 @@ def evaluate(
         dt = time.perf_counter() - t0
         batch_replan_s.append(dt)
         batch_sizes.append(len(active))
-        plan_time[active] += dt / len(active)
-        replans[active] += 1
+        for i in active:
+            replan_times[i].append(dt / len(active))
 
         if prober is not None and out.subgoal is not None:
             subgoal_xy[active, r] = prober(out.subgoal).detach().cpu().numpy()
@@ -167,9 +166,8 @@ def evaluate(
             "steps_to_success": int(steps_to_success[i]) if success[i] else None,
             "steps": int(steps_done[i]),
             "final_distance": float(final_distance[i]),
-            "plan_time_s": float(plan_time[i]),
-            "replans": int(replans[i]),
-            "plan_time_per_replan_s": float(plan_time[i] / max(1, replans[i])),
+            "planning_time_s": float(sum(replan_times[i])),
+            "replan_times_s": [float(x) for x in replan_times[i]],
             "seed": int(trials[i].seed),
         }
         for i in range(B)

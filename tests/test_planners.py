@@ -262,7 +262,7 @@ def _state_eval(model, trials, planner):
 
 def _flat(model, max_steps=120):
     cfg = MPPIConfig(samples=64, horizon=40, noise_var=5.0, lam=0.0025, max_norm=1.0)
-    return FlatPlanner(MPPI(model.rollout, StepMSECost(obs_channels=2, last_steps=3), cfg), max_steps=max_steps)
+    return FlatPlanner(MPPI(model.rollout, StepMSECost(obs_channels=2), cfg), max_steps=max_steps)
 
 
 def test_batched_eval_equals_single_trial_runs(fitted_point_mass):
@@ -279,7 +279,9 @@ def test_batched_eval_equals_single_trial_runs(fitted_point_mass):
         np.testing.assert_allclose(batched.xy[i, :n], single.xy[0, :n], atol=1e-5)
         assert np.isnan(batched.xy[i, n:]).all()
     assert batched.batch_sizes[0] == 4 and len(batched.batch_replan_s) == len(batched.batch_sizes)
-    assert all(r["plan_time_s"] > 0 for r in batched.records)
+    for b, single in zip(batched.records, singles):
+        assert len(b["replan_times_s"]) == len(single.records[0]["replan_times_s"]) == -(-b["steps"] // 4)
+        assert b["planning_time_s"] == pytest.approx(sum(b["replan_times_s"])) and b["planning_time_s"] > 0
 
 
 def test_hierarchical_eval_records_subgoals(fitted_point_mass):

@@ -232,7 +232,8 @@ class Coordinator:
             return r, b""
         key = h["key"]
         if not self.store.has(key):
-            return {"ok": False, "error": f"artifact {key[:12]} is not in the coordinator's store; upload it first"}, b""
+            return {"ok": False, "error": f"artifact {key[:12]} is not in the coordinator's store; upload it first",
+                    "missing": True}, b""
         recorded = self.scheduler.complete(h["worker"], key, int(h["attempt"]))
         if not recorded:
             self.log(f"ignored stale result for {self._job_id(key)} attempt {h['attempt']} from {h['worker']}")
@@ -353,3 +354,121 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
+
+
+# -- hwm run --executor zenoh -------------------------------------------------------------------
+def spawn_worker(port: int, *, store_root: Path | None = None, shared: bool = True, slots: int = 1,
+                 device: str = "auto", extra: list[str] | None = None, env: dict[str, str] | None = None,
+                 log_file=None) -> "subprocess.Popen":
+    """A local worker in a fresh interpreter (never fork: zenoh sessions are not fork-safe)."""
+    import subprocess
+
+    cmd = [sys.executable, "-m", "workers.worker", "--connect", f"tcp/127.0.0.1:{port}", "--slots", str(slots),
+           "--device", device, "--parent-pid", str(os.getpid())]
+    if shared:
+        cmd.append("--shared-store")
+    if store_root is not None:
+        cmd += ["--store", str(store_root)]
+    cmd += extra or []
+    return subprocess.Popen(cmd, cwd=P.REPO_ROOT, stdin=subprocess.DEVNULL, stdout=log_file, stderr=log_file,
+                            env={**os.environ, "PYTHONPATH": str(P.REPO_ROOT), **(env or {})})
+
+
+def stop_workers(procs, timeout: float = 5.0) -> None:
+    for p in procs:
+        if p.poll() is None:
+            p.terminate()
+    deadline = time.time() + timeout
+    for p in procs:
+        try:
+            p.wait(timeout=max(0.1, deadline - time.time()))
+        except Exception:  # noqa: BLE001 - subprocess.TimeoutExpired
+            p.kill()
+            p.wait()
+
+
+def run_distributed(pipeline_or_jobs, store: Store, workers: int | None = None, port: int = P.DEFAULT_PORT,
+                    device: str = "auto", *, lease_s: float = 30.0, max_attempts: int = 3,
+                    progress_every_s: float = 5.0, timeout_s: float | None = None, log=None) -> list:
+    """``hwm run --executor zenoh``: coordinator here + ``workers`` local zenoh workers.
+
+    Accepts a ``Pipeline`` (runs what ``engine.plan`` says must run, writes lock entries like
+    ``run_local``) or a list of job dicts (runs those not in the store). Returns one
+    ``engine.JobOutcome`` per job that had to run.
+    """
+    from workers.engine import JobOutcome, Progress, plan, write_lock
+    from workers.pipeline import Job
+
+    if hasattr(pipeline_or_jobs, "jobs"):
+        pipeline = pipeline_or_jobs
+        todo = [p.job for p in plan(pipeline, store) if p.will_run]
+        for job in pipeline.jobs():
+            if store.has(job.key):
+                write_lock(store, job, pipeline.profile)
+    else:
+        pipeline = None
+        todo = [j if isinstance(j, Job) else Job.from_dict(j) for j in pipeline_or_jobs]
+        todo = [j for j in todo if not store.has(j.key)]
+    progress = Progress(len(todo))
+    say = log or progress.log
+    if not todo:
+        progress.close()
+        return []
+    workers = max(1, workers or os.cpu_count() or 1)
+    sched = Scheduler.for_store(store, lease_s=lease_s, max_attempts=max_attempts)
+    sched.add_jobs(j.to_dict() for j in todo)
+    for j in todo:  # recorded done earlier but the artifact is gone (gc, quarantined): redo
+        rec = sched.job(j.key)
+        if rec and rec["state"] in ("done", "failed"):
+            sched.reset(j.key)
+    coord = Coordinator(store, sched, f"tcp/127.0.0.1:{port}", log=say)
+    procs = []
+    stop = threading.Event()
+    old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGTERM,)}
+    t0 = time.time()
+    try:
+        coord.start()
+        procs = [spawn_worker(port, device=device) for _ in range(workers)]
+        say(f"coordinator on tcp/127.0.0.1:{port}: {len(todo)} jobs, {workers} local workers")
+        seen_done: set[str] = set()
+        last_print = 0.0
+        keys = {j.key for j in todo}
+        while not stop.wait(0.2):
+            for j in sched.jobs():
+                if j["key"] in keys and j["state"] in ("done", "failed") and j["key"] not in seen_done:
+                    seen_done.add(j["key"])
+                    dur = (j["finished_at"] or 0) - (j["started_at"] or j["finished_at"] or 0)
+                    progress.finished(JobOutcome(next(t for t in todo if t.key == j["key"]),
+                                                 j["state"], dur, j["error"] or "", j["attempt"]))
+            if all(sched.job(k)["state"] in ("done", "failed") for k in keys):
+                break
+            if time.time() - last_print > progress_every_s and not progress.tty:
+                st = sched.status()
+                say(f"{st['done']} done, {st['running']} running, {st['ready']} ready, {st['failed']} failed, "
+                    f"{sum(w['alive'] for w in st['workers'])} workers")
+                last_print = time.time()
+            for i, p in enumerate(procs):  # a local worker that died is replaced
+                if p.poll() is not None:
+                    say(f"local worker {p.pid} exited with {p.returncode}; starting another")
+                    procs[i] = spawn_worker(port, device=device)
+            if timeout_s is not None and time.time() - t0 > timeout_s:
+                say(f"run_distributed: timed out after {timeout_s:.0f} s")
+                break
+    finally:
+        stop_workers(procs)
+        coord.close()
+        for s, h in old.items():
+            signal.signal(s, h)
+        progress.close()
+    outcomes = []
+    for job in todo:
+        rec = sched.job(job.key) or {}
+        state = rec.get("state")
+        status = "done" if state == "done" else ("skipped" if (rec.get("error") or "").startswith("upstream") else "failed")
+        if pipeline is not None and state == "done":
+            write_lock(store, job, pipeline.profile)
+        dur = (rec.get("finished_at") or 0) - (rec.get("started_at") or rec.get("finished_at") or 0)
+        outcomes.append(JobOutcome(job, status, dur, "" if state == "done" else (rec.get("error") or state or ""),
+                                   rec.get("attempt") or 0))
+    sched.close()
+    return outcomes

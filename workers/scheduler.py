@@ -88,6 +88,7 @@ class Scheduler:
         lease_s: float = 30.0,
         max_attempts: int = 3,
         clock=time.time,
+        readonly: bool = False,
     ):
         self.db_path = Path(db_path)
         self.db_path.parent.mkdir(parents=True, exist_ok=True)
@@ -95,18 +96,26 @@ class Scheduler:
         self.max_attempts = max_attempts
         self.clock = clock
         self._lock = threading.RLock()
+        self._started = self.clock()
+        if readonly:  # another process (``hwm status``) looking at a live run: never write
+            self._db = sqlite3.connect(f"file:{self.db_path}?mode=ro", uri=True, check_same_thread=False,
+                                       isolation_level=None, timeout=30)
+            return
         self._db = sqlite3.connect(self.db_path, check_same_thread=False, isolation_level=None, timeout=30)
         self._db.execute("PRAGMA journal_mode=WAL")
         # NORMAL in WAL mode: a commit survives a crash of this process (what kill -9 tests);
         # only a power cut can lose the last transactions, and those jobs are simply redone.
         self._db.execute("PRAGMA synchronous=NORMAL")
         self._db.executescript(_SCHEMA)
-        self._started = self.clock()
         self._recover()
 
     @classmethod
     def for_store(cls, store, **kw) -> "Scheduler":
         return cls(Path(store.state_dir()) / DB_NAME, **kw)
+
+    @classmethod
+    def open_readonly(cls, store) -> "Scheduler":
+        return cls(Path(store.state_dir()) / DB_NAME, readonly=True)
 
     def close(self) -> None:
         with self._lock:
@@ -297,6 +306,15 @@ class Scheduler:
                 "UPDATE jobs SET state='done', progress=1, lease_until=NULL, finished_at=COALESCE(finished_at, ?)"
                 " WHERE key=? AND state!='done'",
                 (now, key),
+            )
+
+    def reset(self, key: str) -> None:
+        """Run a job again (its artifact vanished from the store, e.g. quarantined as corrupt)."""
+        with self._tx() as db:
+            db.execute(
+                "UPDATE jobs SET state='pending', attempt=0, worker=NULL, lease_until=NULL, finished_at=NULL,"
+                " last_error=NULL WHERE key=? AND state IN ('done', 'failed')",
+                (key,),
             )
 
     # -- workers -----------------------------------------------------------------------------

@@ -15,6 +15,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.colors import ListedColormap  # noqa: E402
+from matplotlib.ticker import FuncFormatter  # noqa: E402
 
 from hwm.analysis.stats import pareto_frontier  # noqa: E402
 
@@ -27,19 +28,26 @@ DPI = 110
 plt.rcParams.update({"font.size": 10, "axes.titlesize": 11, "axes.labelsize": 10, "legend.fontsize": 8.5})
 
 
+def _leading_digit(v: float) -> int:
+    return int(f"{v:e}"[0]) if v > 0 else 0
+
+
 def _color(name: str, i: int) -> str:
     return METHOD_COLORS.get(name) or LEVEL_COLORS.get(name) or f"C{i}"
 
 
-def _save(fig, path: Path, caption: str | None = None) -> Path:
-    """Save with the caption (wrapped) under the axes; the caption names the data's provenance."""
+def _save(fig, path: Path, caption: str | None = None, top: float = 1.0) -> Path:
+    """Save with the caption (wrapped) under the axes; the caption names the data's provenance.
+
+    ``top`` (figure fraction) keeps the band above it free for a figure-level title and legend.
+    """
+    bottom = 0.0
     if caption:
         wrapped = "\n".join(textwrap.wrap(caption, width=int(fig.get_figwidth() * 14)))
         fig.text(0.01, 0.01, wrapped, ha="left", va="bottom", fontsize=8, color="#333333")
         n_lines = wrapped.count("\n") + 1
-        fig.tight_layout(rect=(0, 0.035 + 0.028 * n_lines * 4.5 / fig.get_figheight(), 1, 1))
-    else:
-        fig.tight_layout()
+        bottom = (0.16 + 0.14 * n_lines) / fig.get_figheight()  # inches of caption → figure fraction
+    fig.tight_layout(rect=(0, bottom, 1, top))
     path = Path(path)
     fig.savefig(path, dpi=DPI)
     plt.close(fig)
@@ -61,7 +69,7 @@ def pareto_plot(
     planning times from different CPUs are not comparable. ``paper_success[method]`` (0..1), if
     given, is drawn as a dashed line: the paper's best-budget number, measured on other hardware.
     """
-    fig, ax = plt.subplots(figsize=(7.5, 5.0))
+    fig, ax = plt.subplots(figsize=(10.5, 5.0))
     any_time = False
     for i, (method, points) in enumerate(series.items()):
         color = _color(method, i)
@@ -77,22 +85,27 @@ def pareto_plot(
         on = np.zeros(len(pts), bool)
         on[front] = True
         yerr = np.vstack([r - lo, hi - r])
-        ax.errorbar(t[~on], r[~on], yerr=yerr[:, ~on], fmt="o", mfc="white", mec=color, ecolor=color,
-                    alpha=0.6, capsize=3, ms=6, label=f"{METHOD_LABELS.get(method, method)}: other budgets")
+        name = METHOD_LABELS.get(method, method)
         ax.errorbar(t[on], r[on], yerr=yerr[:, on], fmt="o", color=color, capsize=3, ms=7, zorder=3)
         # The frontier: the best success reachable with at most this much planning time.
         ft, fr = t[front], r[front]
-        ax.step(np.append(ft, ft[-1] * 1.5), np.append(fr, fr[-1]), where="post", color=color, lw=2,
-                label=f"{METHOD_LABELS.get(method, method)}: Pareto frontier")
-        for j in front:
+        ax.step(np.append(ft, ft[-1] * 1.4), np.append(fr, fr[-1]), where="post", color=color, lw=2,
+                label=f"{name}: Pareto frontier")
+        if (~on).any():
+            ax.errorbar(t[~on], r[~on], yerr=yerr[:, ~on], fmt="o", mfc="white", mec=color, ecolor=color,
+                        alpha=0.6, capsize=3, ms=6, label=f"{name}: other budgets")
+        for j in range(len(pts)):
             if pts[j].get("label"):
                 ax.annotate(pts[j]["label"], (t[j], r[j]), textcoords="offset points", xytext=(6, -12),
                             fontsize=7.5, color=color)
-        if paper_success and method in paper_success and paper_success[method] is not None:
+        if paper_success and paper_success.get(method) is not None:
             ax.axhline(100 * paper_success[method], color=color, ls="--", lw=1, alpha=0.8,
-                       label=f"paper's {method} ({100 * paper_success[method]:.0f}%, GPU, best budget)")
+                       label=f"paper's {method}: {100 * paper_success[method]:.0f}% (GPU, its best budget)")
     if any_time:
         ax.set_xscale("log")
+        # plain seconds on the log axis (0.5, 1, 2, 5 ...) rather than 3×10^0
+        ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+        ax.xaxis.set_minor_formatter(FuncFormatter(lambda v, _: f"{v:g}" if _leading_digit(v) in (2, 5) else ""))
     else:
         ax.text(0.5, 0.5, "no planning times recorded", transform=ax.transAxes, ha="center")
     ax.set_ylim(-4, 104)
@@ -101,7 +114,8 @@ def pareto_plot(
     ax.set_title(title)
     ax.grid(True, which="major", alpha=0.35)
     ax.grid(True, which="minor", alpha=0.12)
-    ax.legend(loc="lower right", framealpha=0.9)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), framealpha=0.9, borderaxespad=0)
     return _save(fig, path, caption)
 
 
@@ -135,7 +149,7 @@ def plan_figure(panels: list[dict], path: Path, caption: str, title: str | None 
     n = max(1, len(panels))
     cols = min(n, 3)
     rows = (n + cols - 1) // cols
-    fig, axes = plt.subplots(rows, cols, figsize=(4.3 * cols, 4.6 * rows + 0.6), squeeze=False)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.3 * cols, 4.6 * rows + 1.2), squeeze=False)
     handles = {}
     for ax in axes.flat[len(panels):]:
         ax.axis("off")
@@ -145,12 +159,11 @@ def plan_figure(panels: list[dict], path: Path, caption: str, title: str | None 
             color = _color(p["method"], i)
             xy = np.asarray(p.get("xy") or [], float).reshape(-1, 2)
             if len(xy):
-                outcome = "success" if p.get("success") else "failure"
                 (h,) = ax.plot(xy[:, 1], xy[:, 0], color=color, lw=2, alpha=0.9)
-                handles[f"{p['method']} path"] = h
-                ax.plot(xy[-1, 1], xy[-1, 0], marker="o" if p.get("success") else "X", color=color, ms=7)
-                p_label = f"{p['method']}: {outcome}"
-                ax.plot([], [], color=color, label=p_label)
+                handles[f"{p['method']} executed path"] = h
+                # where the episode ended: a dot for success, a cross for failure
+                ax.plot(xy[-1, 1], xy[-1, 0], marker="o" if p.get("success") else "X", color=color, ms=8,
+                        mec="black", mew=0.6, zorder=6)
             sg = np.asarray(p.get("subgoals") or [], float).reshape(-1, 2)
             if len(sg):
                 h = ax.scatter(sg[:, 1], sg[:, 0], s=40, facecolor="white", edgecolor=color, lw=1.6, zorder=4)
@@ -161,17 +174,17 @@ def plan_figure(panels: list[dict], path: Path, caption: str, title: str | None 
         if panel.get("goal") is not None:
             g = panel["goal"]
             handles["goal"] = ax.scatter([g[1]], [g[0]], s=260, marker="*", color="#ffd21f", edgecolor="black", zorder=5)
-        ax.set_title(panel.get("title", ""), fontsize=9.5)
-        if ax.get_legend_handles_labels()[0]:
-            ax.legend(loc="upper right", fontsize=7.5, framealpha=0.85, handlelength=1.2)
-    if handles:
-        fig.legend(list(handles.values()), list(handles.keys()), loc="upper center", ncol=min(len(handles), 4),
-                   fontsize=8.5, frameon=False, bbox_to_anchor=(0.5, 1.0))
+        outcomes = ", ".join(f"{p['method']}: {'success' if p.get('success') else 'failure'}"
+                             for p in panel.get("paths", []))
+        ax.set_title(panel.get("title", "") + (f"\n{outcomes}" if outcomes else ""), fontsize=9.5)
+    height = fig.get_figheight()
+    top = 1 - 0.75 / height  # room for the title line and the legend line
     if title:
-        fig.suptitle(title, y=0.955, fontsize=11)
-    fig.subplots_adjust(top=0.82)
-    path = _save(fig, path, caption)
-    return path
+        fig.suptitle(title, y=1 - 0.08 / height, va="top", fontsize=11.5)
+    if handles:
+        fig.legend(list(handles.values()), list(handles.keys()), loc="upper center", ncol=min(len(handles), 5),
+                   fontsize=8.5, frameon=False, bbox_to_anchor=(0.5, 1 - 0.36 / height))
+    return _save(fig, path, caption, top=top)
 
 
 # -- training curves and diagnostics ---------------------------------------------------------
@@ -207,7 +220,7 @@ def training_curves(levels: dict[str, dict[str, np.ndarray]], path: Path, captio
             if not ok.any():
                 continue
             all_positive &= bool((y[ok] > 0).all())
-            window = max(1, m // 50)
+            window = m // 50 if m >= 250 else 1  # smooth only long, noisy curves
             lw, color = (2.2, "black") if k == "loss" else (1.3, f"C{i}")
             if window > 1:
                 ax.plot(step[ok], y[ok], color=color, alpha=0.15, lw=0.8)
@@ -244,13 +257,19 @@ def bar_plot(values: dict[str, float], path: Path, title: str, ylabel: str, capt
 
 
 def line_plot(series: dict[str, tuple[np.ndarray, np.ndarray]], path: Path, title: str, xlabel: str,
-              ylabel: str, caption: str, vline: tuple[float, str] | None = None, logy: bool = False) -> Path:
-    """Curves sharing an x axis (cost vs distance, prediction error vs horizon)."""
-    fig, ax = plt.subplots(figsize=(7.0, 4.6))
+              ylabel: str, caption: str, vline: tuple[float, str] | None = None, logy: bool = False,
+              dashed: Sequence[str] = ()) -> Path:
+    """Curves sharing an x axis (cost vs distance, prediction error vs horizon).
+
+    Each series gets its own colour and marker; names in ``dashed`` are drawn dashed (used for
+    the series that come from the high-level artifact).
+    """
+    fig, ax = plt.subplots(figsize=(7.5, 4.6))
+    markers = "osD^vP*X"
     for i, (name, (x, y)) in enumerate(series.items()):
         x, y = np.asarray(x, float), np.asarray(y, float)
-        style = "o-" if len(x) > 1 else "s"
-        ax.plot(x, y, style, color=_color(name.split()[0], i), lw=1.8, ms=5, label=name)
+        ax.plot(x, y, marker=markers[i % len(markers)], ls="--" if name in dashed else "-",
+                color=f"C{i}", lw=1.8, ms=5, label=name)
     if vline:
         ax.axvline(vline[0], color="grey", ls=":", lw=1.5, label=vline[1])
     if logy:

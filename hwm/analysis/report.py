@@ -659,11 +659,12 @@ def _diagnostics_section(doc: Doc, out_dir: Path, trainings: dict[str, TrainingR
     doc.h(3, "Latent cost vs distance")
     cost = {}
     for lvl, r in present.items():
-        for k, v in as_series(r.diagnostics.get("cost_vs_distance"), lvl).items():
-            cost[k] = v
+        for k, v in as_series(r.diagnostics.get("cost_vs_distance")).items():
+            cost[_series_name(lvl, k)] = v
     if cost:
         plots.line_plot(cost, out_dir / "cost_vs_distance.png", "Mean latent cost between states d cells apart",
-                        "grid distance d [cells]", "mean latent cost", foot)
+                        "grid distance d [cells]", "mean latent cost", foot,
+                        dashed=[k for k in cost if k.startswith("[train_hwm]")])
         doc.img("cost_vs_distance.png", "The planner's cost must grow with distance over the distances it needs "
                                         f"(artifacts {keys}).")
     else:
@@ -673,16 +674,18 @@ def _diagnostics_section(doc: Doc, out_dir: Path, trainings: dict[str, TrainingR
     err = {}
     for lvl, key in (("low", "pred_error_vs_horizon"), ("high", "hl_vs_ll_error_vs_horizon")):
         if lvl in present:
-            for k, v in as_series(present[lvl].diagnostics.get(key), lvl).items():
-                err[k] = v
+            for k, v in as_series(present[lvl].diagnostics.get(key)).items():
+                err[_series_name(lvl, k)] = v
     crossover = next((float(r.diagnostics["crossover_horizon"]) for r in present.values()
                       if _is_number(r.diagnostics.get("crossover_horizon"))), None)
     if err:
         plots.line_plot(err, out_dir / "pred_error_vs_horizon.png", "Latent prediction error vs horizon",
                         "prediction horizon [environment steps]", "latent prediction error", foot,
-                        vline=(crossover, f"crossover horizon = {crossover:g}") if crossover is not None else None)
+                        vline=(crossover, f"crossover horizon = {crossover:g}") if crossover is not None else None,
+                        dashed=[k for k in err if k.startswith("[train_hwm]")])
         doc.img("pred_error_vs_horizon.png", "Error of low-level autoregressive rollouts and of the high-level "
-                                             f"model's single step, against horizon (artifacts {keys}).")
+                                             "model's single step, against horizon; solid: from train_pldm's "
+                                             f"diagnostics, dashed: from train_hwm's (artifacts {keys}).")
     else:
         doc.p("No `pred_error_vs_horizon` / `hl_vs_ll_error_vs_horizon` in any diagnostics.json.")
 
@@ -691,6 +694,20 @@ def _diagnostics_section(doc: Doc, out_dir: Path, trainings: dict[str, TrainingR
     if scalars:
         doc.h(3, "Scalar diagnostics")
         doc.table(["level", "name", "value"], scalars)
+
+
+_SERIES_WORDS = {  # readable names for the keys the training stages are likely to use
+    "model": "low-level rollout", "ll": "low-level rollout", "low": "low-level rollout",
+    "low_level": "low-level rollout", "hl": "one high-level step", "high": "one high-level step",
+    "high_level": "one high-level step", "identity": "no-change baseline", "copy": "no-change baseline",
+    "value": "mean",
+}
+
+
+def _series_name(level: str, key: str) -> str:
+    stage = {"low": "train_pldm", "high": "train_hwm"}.get(level, level)
+    words = " ".join(_SERIES_WORDS.get(w, w) for w in key.split(" "))
+    return f"[{stage}] {words}"
 
 
 def _fmt_scalar(v: Any) -> str:

@@ -1,0 +1,56 @@
+# Two commands reproduce the paper: `make all` (pipeline, PROFILE=quick|small|paper) and `make test`.
+PROFILE ?= small
+WORKERS ?=
+CONNECT ?= tcp/127.0.0.1:7447
+STORE ?= .hwm
+VENV := .venv
+HWM := $(VENV)/bin/hwm
+export MUJOCO_GL ?= egl
+export HWM_STORE ?= $(STORE)
+STAMP := $(VENV)/.installed
+
+.PHONY: all setup test report bench worker clean status explain help
+help:
+	@echo "make all [PROFILE=quick|small|paper] [WORKERS=N]  run the pipeline, then the report"
+	@echo "make test                                         run the test suite"
+	@echo "make report                                       rebuild reports/ from stored results"
+	@echo "make bench                                        benchmarks -> reports/bench/*.json"
+	@echo "make worker CONNECT=tcp/HOST:7447                 join a run as a worker"
+	@echo "make explain / make status                        what would run and why / what ran"
+	@echo "make clean                                        remove caches (the store only if you confirm)"
+
+$(STAMP): pyproject.toml scripts/setup.sh
+	./scripts/setup.sh
+	@touch $@
+
+setup: $(STAMP)
+
+all: $(STAMP)
+	$(HWM) run --profile $(PROFILE) $(if $(WORKERS),--workers $(WORKERS))
+
+test: $(STAMP)
+	$(VENV)/bin/python -m pytest -q -p no:cacheprovider
+
+report: $(STAMP)
+	$(HWM) report --profile $(PROFILE)
+
+explain: $(STAMP)
+	$(HWM) explain --profile $(PROFILE)
+
+status: $(STAMP)
+	$(HWM) status --profile $(PROFILE)
+
+bench: $(STAMP)
+	@mkdir -p reports/bench
+	@for b in bench/bench_*.py; do echo "== $$b"; $(VENV)/bin/python $$b || exit 1; done
+
+worker: $(STAMP)
+	$(HWM) worker --connect $(CONNECT)
+
+clean:
+	rm -rf .pytest_cache build *.egg-info
+	find . -name __pycache__ -type d -not -path "./$(VENV)/*" -prune -exec rm -rf {} +
+	@if [ -d "$(STORE)" ]; then \
+	  printf "delete the artifact store $(STORE) (all computed results)? [y/N] "; read ans; \
+	  if [ "$$ans" = y ]; then rm -rf "$(STORE)"; echo "deleted $(STORE)"; else echo "kept $(STORE)"; fi; \
+	fi

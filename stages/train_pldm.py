@@ -1,0 +1,192 @@
+"""Train the PLDM low-level world model (encoder + predictor) and check its latent is plannable.
+
+deps: `datagen` (training shards), `stats` (normalisation), `probegen` (held-out layouts: prober,
+cost curve, prediction error); optional `layouts` (exact walls for the grid distances; without
+it the walls are inferred from the cells the probe episodes visit).
+outs: `model.npz` (weights + config + stats, see hwm.models.pldm.load_pldm), `metrics.npz`
+(per-step losses), `diagnostics.json`.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+from stages.api import JobContext
+
+
+@dataclass
+class Params:
+    arch: str = "cpu"  # "paper" (98x98 -> 16x43x43) or "cpu" (64x64 -> 8x16x16), hwm.models.pldm.CONFIGS
+    latent_channels: int = 0  # override the latent channel count C (0 = the arch's)
+    steps: int = 2000  # optimiser steps
+    batch_size: int = 32  # windows per step (paper: 128)
+    window: int = 15  # frames per window (14 actions; rollout from frame 1)
+    lr: float = 0.0088  # peak learning rate (the released code's batch-scaled value)
+    weight_decay: float = 1e-6
+    warmup_frac: float = 0.1  # linear warm-up fraction, then cosine
+    final_lr_frac: float = 0.001  # cosine floor as a fraction of the peak
+    gamma_roll: float = 1.0  # rollout prediction weight
+    gamma_tf: float = 0.0  # teacher-forcing weight
+    std_coeff: float = 29.41  # VICReg std (alpha)
+    cov_coeff: float = 17.87  # VICReg covariance (beta)
+    std_time_coeff: float = 2.92  # temporal std (lambda)
+    idm_coeff: float = 4.81  # fixed-head inverse dynamics (omega)
+    proprio_coeff: float = 2.42  # velocity-plane prediction
+    distance: str = "mse"  # "mse" (code) or "l1" (paper text)
+    shards_in_memory: int = 4  # training shards held in RAM at once
+    ckpt_every: int = 100  # checkpoint into ctx.scratch every N steps
+    device: str = "auto"  # "auto" = cuda if available else cpu
+    channels_last: bool = True  # NHWC conv layout (faster on CPU for these convs)
+    probe_episodes: int = 100  # probe episodes used by the diagnostics (memory bound)
+    prober_steps: int = 300  # full-batch Adam steps of the linear position prober
+    d_max: int = 8  # cost-vs-distance curve for d = 1..d_max grid cells
+    min_rise: float = 1.5  # plannable iff the curve is non-decreasing and cost(d_max) >= min_rise * cost(1)
+    pred_horizon: int = 30  # horizon of the prediction-error-vs-horizon diagnostic
+    require_plannable: bool = False  # fail the job when the latent is not plannable
+
+
+def run(p: Params, ctx: JobContext) -> dict:
+    import json
+    import time
+
+    import numpy as np
+    import torch
+
+    from hwm import diagnostics as diag
+    from hwm.models.pldm import CONFIGS, PLDM, count_params, save_pldm
+    from hwm.models.pldm_objective import FixedInverseDynamicsHead, PLDMLossConfig, pldm_loss
+    from hwm.training import OptimConfig, WindowStream, resolve_device, seed_everything, train_loop
+
+    torch.set_num_threads(max(1, ctx.threads))
+    device = resolve_device(p.device)
+    seed_everything(ctx.seed)
+
+    stats = json.loads(ctx.one("stats").file("stats.json").read_text())
+    cfg = CONFIGS[p.arch]()
+    if p.latent_channels:
+        layers = list(cfg.encoder_layers)
+        layers[-1] = (p.latent_channels,) + tuple(layers[-1][1:])
+        cfg.encoder_layers = tuple(layers)
+    model = PLDM(cfg, stats={k: stats[k] for k in ("obs_mean", "obs_std", "action_mean", "action_std", "vel_mean", "vel_std")})
+    model.to(device)
+    if p.channels_last:
+        model.to(memory_format=torch.channels_last)
+    idm_head = FixedInverseDynamicsHead(cfg.latent_channels, cfg.action_dim, seed=ctx.seed % (2**31)).to(device)
+    loss_cfg = PLDMLossConfig(gamma_roll=p.gamma_roll, gamma_tf=p.gamma_tf, std_coeff=p.std_coeff,
+                              cov_coeff=p.cov_coeff, std_time_coeff=p.std_time_coeff, idm_coeff=p.idm_coeff,
+                              proprio_coeff=p.proprio_coeff, distance=p.distance)
+
+    shards = [a.file("episodes.npz") for a in ctx.inputs["datagen"]]
+    stream = WindowStream(shards, p.window, p.batch_size, ctx.seed, p.shards_in_memory,
+                          keys=("obs", "qvel", "action"))
+    res = stream.batch(0)["obs"].shape[2]
+    if res != cfg.image_size:
+        raise ValueError(f"arch {p.arch!r} expects {cfg.image_size}x{cfg.image_size} frames, data has {res}")
+
+    def step_loss(step: int):
+        b = stream.batch(step)
+        obs = model.normalize_obs(torch.from_numpy(b["obs"]).to(device))  # (B, L, 3, H, W)
+        vel = model.normalize_vel(torch.from_numpy(b["qvel"]).to(device))  # (B, L, 2)
+        act = model.normalize_action(torch.from_numpy(b["action"]).to(device))  # (B, L-1, 2)
+        return pldm_loss(model, obs, vel, act, loss_cfg, idm_head)
+
+    opt_cfg = OptimConfig(lr=p.lr, weight_decay=p.weight_decay, warmup_frac=p.warmup_frac,
+                          final_lr_frac=p.final_lr_frac, steps=p.steps)
+    ctx.log.info("PLDM %s: encoder %d + predictor %d params, %d shards, %d steps/epoch", p.arch,
+                 count_params(model.encoder), count_params(model.predictor), len(shards), stream.steps_per_epoch())
+    t0 = time.perf_counter()
+    model.train()
+    metrics = train_loop(step_loss, {"model": model}, list(model.parameters()), opt_cfg,
+                         ckpt_path=ctx.scratch / "checkpoint.npz", ckpt_every=p.ckpt_every,
+                         progress=lambda f, m="": ctx.progress(0.9 * f, m), log=ctx.log.info, device=device)
+    train_s = time.perf_counter() - t0
+    model.eval()
+    frames_per_s = p.batch_size * p.window / float(np.median(metrics["step_s"]))
+    with open(ctx.out / "metrics.npz", "wb") as f:
+        np.savez(f, **metrics)
+
+    # --- diagnostics on held-out layouts ---
+    ctx.progress(0.9, "diagnostics")
+    model_cpu = model.to("cpu").to(memory_format=torch.contiguous_format)
+    probe = [np.load(a.file("episodes.npz"), allow_pickle=False) for a in ctx.inputs["probegen"]]
+    walls_by_name = None
+    if ctx.inputs.get("layouts"):
+        from hwm.envs.layouts import to_walls
+
+        lay = json.loads(ctx.one("layouts").file("layouts.json").read_text())
+        walls_by_name = {n: to_walls(r) for split in ("train", "test") for n, r in lay[split].items()}
+    report = lowlevel_diagnostics(model_cpu, probe, p, walls_by_name, ctx.seed)
+    report.update({
+        "params": {"encoder": count_params(model.encoder), "predictor": count_params(model.predictor)},
+        "config": json.loads(cfg.to_json()),
+        "train_seconds": train_s,
+        "frames_per_s": frames_per_s,
+        "final": {k: float(np.mean(v[-max(1, p.steps // 20):])) for k, v in metrics.items() if k not in ("step", "lr", "step_s")},
+    })
+    (ctx.out / "diagnostics.json").write_text(json.dumps(report, indent=1))
+    save_pldm(ctx.out / "model.npz", model_cpu, meta={"stage": ctx.stage, "key": ctx.key, "params": asdict(p),
+                                                     "plannable": report["plannable"]})
+    if not report["plannable"]:
+        ctx.log.warning("latent NOT plannable: cost vs distance %s", [round(c, 4) for c in report["cost_vs_distance"]["cost"]])
+        if p.require_plannable:
+            raise RuntimeError("latent is not plannable (cost does not rise with grid distance); see diagnostics.json")
+    ctx.progress(1.0, "done")
+    return {
+        "plannable": report["plannable"],
+        "prober_test_err_cells": report["prober"]["test_err_cells"],
+        "cost_vs_distance": report["cost_vs_distance"]["cost"],
+        "one_step_ratio": report["one_step"]["ratio"],
+        "beats_copy_until": report["prediction"]["beats_copy_until"],
+        "final_loss": report["final"]["loss"],
+        "train_seconds": round(train_s, 1),
+        "frames_per_s": round(frames_per_s, 1),
+    }
+
+
+def lowlevel_diagnostics(model, probe_shards, p: Params, walls_by_name, seed: int) -> dict:
+    """Prober, cost curve, one-step ratio, prediction error on (a subset of) the probe episodes."""
+    import numpy as np
+    import torch
+
+    from hwm import diagnostics as diag
+    from hwm.envs.maze import world_to_cell_index
+
+    keys = ("obs", "qpos", "qvel", "action", "layout")
+    data, names = {k: [] for k in keys}, []
+    for s in probe_shards:
+        offset = len(names)
+        names += [str(n) for n in s["layout_names"]]
+        for k in keys:
+            data[k].append(s[k] + offset if k == "layout" else s[k])
+    data = {k: np.concatenate(v) for k, v in data.items()}
+    rng = np.random.default_rng([seed % (2**63), 7])
+    sel = np.sort(rng.permutation(len(data["action"]))[: p.probe_episodes])
+    data = {k: v[sel] for k, v in data.items()}
+    E, T1 = data["qpos"].shape[:2]
+    C = model.obs_channels
+
+    z = diag.encode_frames(model, data["obs"].reshape(E * T1, *data["obs"].shape[2:]), data["qvel"].reshape(E * T1, 2))
+    z_ep = z.unflatten(0, (E, T1))  # (E, T+1, C+P, h, w)
+    xy = data["qpos"].reshape(E * T1, 2)
+    cells = world_to_cell_index(xy)
+    layout = np.repeat(data["layout"], T1)
+
+    n_train = max(1, int(0.8 * E))  # prober: train on 80% of the episodes, test on the rest
+    split = n_train * T1
+    prober = diag.position_prober(z[:split, :C], xy[:split], z[split:, :C], xy[split:], steps=p.prober_steps, seed=seed % (2**31))
+    walls = None
+    if walls_by_name is not None:
+        walls = {i: walls_by_name[n] for i, n in enumerate(names) if n in walls_by_name}
+        if len(walls) != len(names):
+            walls = None
+    curve = diag.cost_vs_distance(z, cells, layout, C, d_max=p.d_max, walls_by_layout=walls, seed=seed % (2**31))
+    actions = model.normalize_action(torch.from_numpy(data["action"]))
+    horizon = min(p.pred_horizon, T1 - 1)
+    pred = diag.prediction_error_vs_horizon(model, z_ep, actions, horizon, seed=seed % (2**31))
+    return {
+        "probe_episodes": int(E),
+        "prober": prober,
+        "cost_vs_distance": curve,
+        "plannable": diag.is_plannable(curve["cost"], min_rise=p.min_rise),
+        "one_step": diag.one_step_ratio(z_ep, data["layout"], C, seed=seed % (2**31)),
+        "prediction": pred,
+    }

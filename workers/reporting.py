@@ -1,0 +1,41 @@
+"""``hwm report``: rebuild the report from whatever results are stored, computing nothing else.
+
+The report job normally depends on every sweep point. Here its inputs are cut down to the
+artifacts present in the store; the stage lists the missing points instead of failing. A
+complete, cached report is just copied out again.
+"""
+from __future__ import annotations
+
+import hashlib
+import shutil
+import sys
+from pathlib import Path
+
+from storage.store import Store
+from workers.pipeline import Pipeline, canonical_json
+from workers.runner import execute_job
+
+
+def build_report_from_store(pipeline: Pipeline, store: Store, stage: str = "report") -> int:
+    jobs = [j for j in pipeline.jobs() if j.stage == stage]
+    if not jobs:
+        print(f"error: {pipeline.path}: no stage {stage!r}; pass --stage NAME", file=sys.stderr)
+        return 2
+    job = jobs[0].to_dict()
+    present = {s: [k for k in keys if store.has(k)] for s, keys in job["inputs"].items()}
+    missing = sum(len(keys) - len(present[s]) for s, keys in job["inputs"].items())
+    if missing:
+        job["inputs"] = {s: ks for s, ks in present.items() if ks}
+        job["deps"] = [k for ks in job["inputs"].values() for k in ks]
+        job["key"] = hashlib.sha256(canonical_json({"partial_of": job["key"], "inputs": job["inputs"]}).encode()).hexdigest()
+        job["id"] += "[partial]"
+        print(f"{missing} upstream artifacts are not in the store yet; building a partial report", file=sys.stderr)
+    manifest = execute_job(job, store, threads=1, device="cpu")
+    out_dir = Path(job["params"].get("out_dir", "reports"))
+    out_dir.mkdir(parents=True, exist_ok=True)
+    src = store.artifact_dir(job["key"])
+    for name in manifest["files"]:
+        if "/" not in name:
+            shutil.copyfile(src / name, out_dir / name)
+    print(f"report {job['key'][:12]} -> {out_dir}/", file=sys.stderr)
+    return 0

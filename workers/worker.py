@@ -1,0 +1,414 @@
+"""A pull worker: ``hwm worker --connect tcp/HOST:7447 --slots N``.
+
+Loop: connect (zenoh client; retry with backoff while no coordinator), register (code digest
+checked), then for each free slot claim a job, fetch its inputs by hash into the local store,
+run it in a child process (``python -m workers.runner``: a crash loses only that job, torch
+threads stay isolated), heartbeat its progress, upload the artifact, report the result. A
+report that gets no answer (coordinator gone) is kept and re-sent until acknowledged; a
+heartbeat answered "not current" (the job was given to someone else) kills the child.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import uuid
+from collections import deque
+from pathlib import Path
+from typing import Any, Callable
+
+from storage.store import Store
+from workers import protocol as P
+
+EXIT_REFUSED = 3
+
+
+def _log(msg: str) -> None:
+    print(f"[worker {os.getpid()}] {msg}", file=sys.stderr, flush=True)
+
+
+class RunningJob:
+    """One claimed job and the thread that fetches, runs and uploads it."""
+
+    def __init__(self, job: dict[str, Any]):
+        self.job = job
+        self.key, self.attempt = job["key"], int(job["attempt"])
+        self.progress, self.message = 0.0, "starting"
+        self.proc: subprocess.Popen | None = None
+        self.outcome: tuple[str, str] | None = None  # ("done", "") | ("failed", error)
+        self.cancelled = False
+        self.thread: threading.Thread | None = None
+        self.t_claimed = time.perf_counter()
+        self.exec_s = 0.0
+
+    def cancel(self) -> None:
+        self.cancelled = True
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.kill()
+
+
+class Worker:
+    def __init__(
+        self,
+        connect: str,
+        *,
+        slots: int = 1,
+        gpus: int = 0,
+        store: Store | None = None,
+        shared_store: bool | str = False,
+        ns: str = "hwm",
+        code_digest: str | None = None,
+        worker_id: str | None = None,
+        auth: tuple[str, str] | None = None,
+        tls: dict[str, str] | None = None,
+        poll_s: float = 0.05,
+        isolation: str = "subprocess",
+        parent_pid: int | None = None,
+        device: str = "auto",
+        transport_factory: Callable[[Any], P.Transport] | None = None,
+        log: Callable[[str], None] = _log,
+    ):
+        self.connect, self.slots, self.gpus, self.ns = connect, slots, gpus, ns
+        self.local_store = store or Store(Path(tempfile.gettempdir()) / f"hwm-worker-{os.getuid()}")
+        self.store = self.local_store
+        self.shared_store = shared_store
+        self.code_digest = code_digest or P.project_digest()
+        self.host = socket.gethostname()
+        self.worker_id = worker_id or f"{self.host}-{os.getpid()}-{uuid.uuid4().hex[:6]}"
+        self.auth, self.tls, self.poll_s, self.isolation = auth, tls, poll_s, isolation
+        self.parent_pid = parent_pid
+        self.device = device
+        self.transport_factory = transport_factory or (lambda s: P.ZenohTransport(s, ns))
+        self.log = log
+        self.stop = threading.Event()
+        self.session = None
+        self.token = None
+        self.transport: P.Transport | None = None
+        self.registered = False
+        self.heartbeat_s = 1.0
+        self.running: dict[str, RunningJob] = {}
+        self.reports: deque[tuple[str, dict[str, Any]]] = deque()  # unacknowledged complete/fail
+        self.stats = {"claimed": 0, "done": 0, "failed": 0, "stale": 0, "fetch": {}}
+        self.dispatch_s: list[float] = []  # per job: claim..recorded minus execution time
+
+    # -- connection --------------------------------------------------------------------------
+    def _open(self) -> None:
+        import zenoh
+
+        cfg = P.zenoh_config("client", connect=[self.connect], auth=self.auth, tls=self.tls)
+        self.session = zenoh.open(cfg)
+        self.token = self.session.liveliness().declare_token(P.worker_token_key(self.ns, self.worker_id))
+        self.transport = self.transport_factory(self.session)
+
+    def close(self) -> None:
+        for rj in list(self.running.values()):
+            rj.cancel()
+        for rj in list(self.running.values()):
+            if rj.thread is not None:
+                rj.thread.join(timeout=5)
+        try:
+            if self.token is not None:
+                self.token.undeclare()
+        except Exception:  # noqa: BLE001
+            pass
+        if self.session is not None:
+            try:
+                self.session.close()
+            finally:
+                self.session, self.token = None, None
+
+    def _register(self) -> None:
+        h, _ = self.transport.request("register", {
+            "worker": self.worker_id, "host": self.host, "pid": os.getpid(), "slots": self.slots,
+            "resources": {"cpu": self.slots, "gpu": self.gpus}, "code_digest": self.code_digest,
+        })
+        if not h.get("ok"):
+            if h.get("fatal"):
+                raise SystemExit(h["error"])
+            raise P.ProtocolError(h.get("error", "register refused"))
+        self.heartbeat_s = float(h["heartbeat_s"])
+        if self.shared_store:
+            root = self.shared_store if isinstance(self.shared_store, str) else h.get("shared_store")
+            if not root:
+                raise SystemExit("--shared-store: the coordinator does not offer a shared store; give its path")
+            self.store = Store(root)
+        self.registered = True
+        self.log(f"registered as {self.worker_id} ({self.slots} slots, store {self.store.root})")
+
+    def _rpc(self, name: str, header: dict[str, Any], body: bytes = b"", timeout: float = 5.0):
+        """One request; an 'unknown worker' answer (coordinator restarted) re-registers once."""
+        h, b = self.transport.request(name, {"worker": self.worker_id, **header}, body, timeout)
+        if not h.get("ok") and h.get("register"):
+            self.registered = False
+            self._register()
+            h, b = self.transport.request(name, {"worker": self.worker_id, **header}, body, timeout)
+        return h, b
+
+    # -- main loop ---------------------------------------------------------------------------
+    def run(self, *, max_idle_s: float | None = None) -> int:
+        """Work until stopped (SIGTERM/SIGINT in ``main``); returns an exit code."""
+        tries = 0
+        while not self.stop.is_set() and self.session is None:
+            try:
+                self._open()
+            except Exception as e:  # noqa: BLE001 - no router yet
+                self.close()
+                delay = P.backoff(tries)
+                if tries == 0:
+                    self.log(f"no coordinator at {self.connect} ({str(e).splitlines()[0][:80]}); retrying")
+                tries += 1
+                self.stop.wait(delay)
+        last_hb = 0.0
+        idle_since = time.time()
+        down_since: float | None = None
+        tries = 0
+        try:
+            while not self.stop.is_set():
+                if self.parent_pid is not None and os.getppid() != self.parent_pid:
+                    self.log("parent process gone; exiting")
+                    break
+                try:
+                    if not self.registered:
+                        self._register()
+                    self._send_reports()
+                    if time.time() - last_hb >= self.heartbeat_s:
+                        self._heartbeats()
+                        last_hb = time.time()
+                    got = self._claim_if_free()
+                    if down_since is not None:
+                        self.log(f"coordinator back after {time.time() - down_since:.1f} s")
+                    down_since, tries = None, 0
+                except P.NoReply:
+                    if down_since is None:
+                        down_since = time.time()
+                        self.log("coordinator not answering; keeping jobs and retrying")
+                    self.registered = False
+                    tries += 1
+                    self.stop.wait(P.backoff(tries, base=0.1, cap=2.0))
+                    continue
+                except P.ProtocolError as e:
+                    self.log(f"protocol error: {e}")
+                    tries += 1
+                    self.stop.wait(P.backoff(tries, base=0.1, cap=2.0))
+                    continue
+                if got:
+                    idle_since = time.time()
+                    continue
+                if self.running or self.reports:
+                    idle_since = time.time()
+                elif max_idle_s is not None and time.time() - idle_since > max_idle_s:
+                    break
+                self.stop.wait(self.poll_s)
+        finally:
+            self.close()
+        return 0
+
+    def _free(self) -> dict[str, int]:
+        used_cpu = sum(int((rj.job.get("resources") or {}).get("cpu", 1)) for rj in self.running.values())
+        used_gpu = sum(int((rj.job.get("resources") or {}).get("gpu", 0)) for rj in self.running.values())
+        return {"cpu": self.slots - used_cpu, "gpu": self.gpus - used_gpu}
+
+    def _claim_if_free(self) -> bool:
+        free = self._free()
+        if free["cpu"] <= 0 or len(self.running) >= self.slots:
+            return False
+        h, _ = self._rpc("claim", {"resources": free})
+        if not h.get("ok") or not h.get("job"):
+            return False
+        rj = RunningJob(h["job"])
+        self.running[rj.key] = rj
+        self.stats["claimed"] += 1
+        rj.thread = threading.Thread(target=self._work, args=(rj,), name=f"job-{rj.key[:8]}", daemon=True)
+        rj.thread.start()
+        return True
+
+    def _heartbeats(self) -> None:
+        for rj in list(self.running.values()):
+            if rj.outcome is not None:
+                continue
+            h, _ = self._rpc("heartbeat", {"key": rj.key, "attempt": rj.attempt, "progress": rj.progress,
+                                           "message": rj.message})
+            if h.get("ok") and not h.get("current"):
+                self.log(f"job {rj.job['id']} attempt {rj.attempt} is no longer ours; stopping it")
+                self.stats["stale"] += 1
+                rj.cancel()
+
+    def _send_reports(self) -> None:
+        for key, rj in list(self.running.items()):
+            if rj.thread is not None and not rj.thread.is_alive():
+                del self.running[key]
+                if rj.cancelled or rj.outcome is None:
+                    continue
+                state, error = rj.outcome
+                if state == "done":
+                    self.reports.append(("complete", {"key": rj.key, "attempt": rj.attempt, "_rj": rj}))
+                else:
+                    self.reports.append(("fail", {"key": rj.key, "attempt": rj.attempt, "error": error}))
+        while self.reports:
+            name, hdr = self.reports[0]
+            rj = hdr.get("_rj")
+            h, _ = self._rpc(name, {k: v for k, v in hdr.items() if k != "_rj"})  # NoReply: keep, retry
+            if not h.get("ok") and h.get("missing") and not self.shared_store:
+                # the coordinator lost the upload (restarted mid-transfer): send it again
+                P.upload_artifact(self.transport, self.store, hdr["key"])
+                h, _ = self._rpc(name, {k: v for k, v in hdr.items() if k != "_rj"})
+            self.reports.popleft()
+            if not h.get("ok"):
+                self.log(f"{name} {hdr['key'][:12]} refused: {h.get('error')}")
+                continue
+            if name == "complete":
+                self.stats["done" if h.get("recorded") else "stale"] += 1
+                if rj is not None:
+                    self.dispatch_s.append(time.perf_counter() - rj.t_claimed - rj.exec_s)
+            else:
+                self.stats["failed"] += 1
+
+    # -- one job -----------------------------------------------------------------------------
+    def _work(self, rj: RunningJob) -> None:
+        job = rj.job
+        try:
+            if not self.shared_store:
+                for stage, keys in job.get("inputs", {}).items():
+                    for key in keys:
+                        rj.message = f"fetching {stage}/{key[:12]}"
+                        P.fetch_artifact(self.transport, self.store, key, stats=self.stats["fetch"])
+            t0 = time.perf_counter()
+            if self.isolation == "inprocess":
+                from workers.runner import execute_job
+
+                def progress(fraction: float, message: str = "") -> None:
+                    rj.progress, rj.message = float(fraction), str(message)
+
+                execute_job(job, self.store, progress, threads=int((job.get("resources") or {}).get("cpu", 1)),
+                            device="cpu" if self.device == "auto" else self.device)
+                rc, err = 0, ""
+            else:
+                rc, err = self._run_child(rj)
+            rj.exec_s = time.perf_counter() - t0
+            if rj.cancelled:
+                return
+            if rc != 0:
+                rj.outcome = ("failed", err or f"exit code {rc}")
+                return
+            if not self.shared_store:
+                rj.message = "uploading"
+                P.upload_artifact(self.transport, self.store, rj.key)
+            rj.outcome = ("done", "")
+        except P.NoReply as e:
+            rj.outcome = ("failed", f"transfer failed: {e}")
+        except Exception as e:  # noqa: BLE001 - report, never crash the worker
+            rj.outcome = ("failed", f"{type(e).__name__}: {e}".splitlines()[0])
+
+    def _run_child(self, rj: RunningJob) -> tuple[int, str]:
+        threads = int((rj.job.get("resources") or {}).get("cpu", 1))
+        tmp = Path(self.store.new_tmp())
+        job_file = tmp / "job.json"
+        job_file.write_text(json.dumps(rj.job))
+        err_file = tmp / "stderr.log"
+        # the coordinator's code roots where they exist here (same checkout path), else ours
+        roots = [r for r in rj.job.get("code_roots", []) if Path(r).is_dir()] or [str(P.REPO_ROOT)]
+        env = dict(os.environ, OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads), PYTHONUNBUFFERED="1",
+                   PYTHONPATH=os.pathsep.join([*roots, str(P.REPO_ROOT), os.environ.get("PYTHONPATH", "")]))
+        device = self.device
+        if device == "auto":
+            device = "cuda" if int((rj.job.get("resources") or {}).get("gpu", 0)) else "cpu"
+        cmd = [sys.executable, "-m", "workers.worker", "--exec", str(job_file), "--store", str(self.store.root),
+               "--threads", str(threads), "--device", device]
+        try:
+            with open(err_file, "wb") as ef:
+                rj.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=ef, stdin=subprocess.DEVNULL,
+                                           cwd=P.REPO_ROOT, env=env)
+                if rj.cancelled:
+                    rj.proc.kill()
+                for line in rj.proc.stdout:
+                    kind, _, rest = line.decode(errors="replace").partition(" ")
+                    if kind == "PROGRESS":
+                        try:
+                            msg = json.loads(rest)
+                            rj.progress, rj.message = float(msg["fraction"]), str(msg.get("message", ""))
+                        except (ValueError, KeyError):
+                            pass
+                rc = rj.proc.wait()
+            err = ""
+            if rc != 0:
+                lines = [l for l in err_file.read_text(errors="replace").splitlines() if l.strip()]
+                errs = [l for l in lines if l.startswith("ERROR ")]
+                err = (errs[-1][6:] if errs else (lines[-1] if lines else f"exit code {rc}"))[:500]
+                if rc < 0:
+                    err = f"job process killed by signal {-rc}"
+            return rc, err
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _exec_child(argv: list[str]) -> int:
+    """Child side: die with the worker (PDEATHSIG), then run the job via ``workers.runner``."""
+    parent = os.getppid()
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except OSError:
+        pass
+    if os.getppid() != parent:  # the worker died before prctl took effect
+        return 1
+    from workers import runner
+
+    return runner.main(argv)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="hwm worker", description="Pull jobs from a coordinator and run them.")
+    ap.add_argument("--connect", default=f"tcp/127.0.0.1:{P.DEFAULT_PORT}", help="coordinator endpoint")
+    ap.add_argument("--slots", type=int, default=1, help="jobs (CPU slots) to run at once")
+    ap.add_argument("--gpus", type=int, default=0, help="GPUs this worker offers")
+    ap.add_argument("--device", default="auto", help="auto | cpu | cuda")
+    ap.add_argument("--store", type=Path, help="local artifact cache (default: $TMPDIR/hwm-worker-UID)")
+    ap.add_argument("--shared-store", action="store_true",
+                    help="use the coordinator's store on a shared filesystem (--store names its local path)")
+    ap.add_argument("--user", help="zenoh user (coordinator with --auth-dictionary)")
+    ap.add_argument("--password-env", default="HWM_ZENOH_PASSWORD", help="environment variable holding the password")
+    ap.add_argument("--tls-ca", help="root CA certificate for a TLS coordinator")
+    ap.add_argument("--parent-pid", type=int, help=argparse.SUPPRESS)
+    ap.add_argument("--max-idle-s", type=float, help="exit after this long with nothing to do")
+    return ap
+
+
+def main(argv: list[str] | argparse.Namespace | None = None) -> int:
+    """``hwm worker``. Takes argv, or the CLI's parsed Namespace (missing options get defaults)."""
+    if isinstance(argv, argparse.Namespace):
+        args = build_parser().parse_args([])
+        vars(args).update({k: v for k, v in vars(argv).items() if k in vars(args)})
+    else:
+        argv = list(sys.argv[1:] if argv is None else argv)
+        if argv and argv[0] == "--exec":
+            return _exec_child(argv[1:])
+        args = build_parser().parse_args(argv)
+    auth = (args.user, os.environ.get(args.password_env, "")) if args.user else None
+    tls = {"root_ca_certificate": args.tls_ca} if args.tls_ca else None
+    shared: bool | str = args.shared_store
+    if shared and args.store:
+        shared = str(args.store)
+    w = Worker(args.connect, slots=args.slots, gpus=args.gpus, store=Store(args.store) if args.store else None,
+               shared_store=shared, auth=auth, tls=tls, parent_pid=args.parent_pid, device=args.device)
+    for s in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(s, lambda *_: w.stop.set())
+    try:
+        return w.run(max_idle_s=args.max_idle_s)
+    except SystemExit as e:
+        if isinstance(e.code, str):
+            print(f"error: {e.code}", file=sys.stderr)
+            return EXIT_REFUSED
+        raise
+
+
+if __name__ == "__main__":
+    sys.exit(main())

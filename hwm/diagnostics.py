@@ -1,7 +1,7 @@
 """Checks that a learned latent is usable for planning, before any sweep is spent on it.
 
 All costs are the planner's: per-step MSE on the observation channels z[:, :C].
-- `position_prober`: linear map latent -> (x, y), trained on probe frames with the encoder
+- `position_prober`: small conv net latent -> (x, y), trained on probe frames with the encoder
   frozen; test error in cells (world units = cells with maze_size_scaling 1).
 - `cost_vs_distance`: mean latent cost between frames whose cells are d BFS steps apart,
   d = 1..d_max, next to the cost between random frames of the same layout.
@@ -29,29 +29,37 @@ def encode_frames(model, obs_uint8: np.ndarray, vel: np.ndarray, batch: int = 25
 
 
 def position_prober(z_train: torch.Tensor, xy_train: np.ndarray, z_test: torch.Tensor, xy_test: np.ndarray,
-                    steps: int = 300, lr: float = 0.01, seed: int = 0) -> dict:
-    """Linear prober on flattened latents (standardised), full-batch Adam, MSE on xy."""
+                    steps: int = 600, lr: float = 3e-3, batch: int = 256, seed: int = 0) -> dict:
+    """The paper's prober (visualisation appendix): two conv + max-pool stages and a linear
+    layer, latent (C, h, w) -> (x, y); Adam on MSE, encoder frozen (latents are inputs)."""
     gen = torch.Generator().manual_seed(seed)
-    xtr, xte = z_train.flatten(1), z_test.flatten(1)
-    mu, sd = xtr.mean(0), xtr.std(0) + 1e-3
-    xtr, xte = (xtr - mu) / sd, (xte - mu) / sd
+    torch.manual_seed(seed)  # layer init
+    mu = z_train.mean(dim=(0, 2, 3), keepdim=True)
+    sd = z_train.std(dim=(0, 2, 3), keepdim=True) + 1e-3
+    xtr, xte = (z_train - mu) / sd, (z_test - mu) / sd  # per-channel standardised
     ytr, yte = torch.as_tensor(xy_train, dtype=torch.float32), torch.as_tensor(xy_test, dtype=torch.float32)
-    head = torch.nn.Linear(xtr.shape[1], 2)
-    with torch.no_grad():
-        head.weight.normal_(0, 0.01, generator=gen)
-        head.bias.copy_(ytr.mean(0))
-    opt = torch.optim.Adam(head.parameters(), lr=lr, weight_decay=1e-4)
+    C, h, w = xtr.shape[1:]
+    flat = 16 * (h // 4) * (w // 4)
+    prober = torch.nn.Sequential(
+        torch.nn.Conv2d(C, 16, 3, 1, 1), torch.nn.ReLU(), torch.nn.MaxPool2d(2),
+        torch.nn.Conv2d(16, 16, 3, 1, 1), torch.nn.ReLU(), torch.nn.MaxPool2d(2),
+        torch.nn.Flatten(), torch.nn.Linear(flat, 2),
+    )
+    opt = torch.optim.Adam(prober.parameters(), lr=lr)
     with torch.enable_grad():
-        for _ in range(steps):
-            loss = ((head(xtr) - ytr) ** 2).mean()
+        for i in range(steps):
+            idx = torch.randint(0, len(xtr), (min(batch, len(xtr)),), generator=gen)
+            loss = ((prober(xtr[idx]) - ytr[idx]) ** 2).mean()
             opt.zero_grad()
             loss.backward()
             opt.step()
-    with torch.no_grad():
-        err_tr = (head(xtr) - ytr).norm(dim=1).mean().item()
-        err_te = (head(xte) - yte).norm(dim=1).mean().item()
-        err_mean = (ytr.mean(0) - yte).norm(dim=1).mean().item()  # predict-the-mean baseline
-    return {"train_err_cells": err_tr, "test_err_cells": err_te, "mean_baseline_err_cells": err_mean}
+
+    @torch.no_grad()
+    def err(x, y):
+        return torch.cat([(prober(x[i:i + 1024]) - y[i:i + 1024]).norm(dim=1) for i in range(0, len(x), 1024)]).mean().item()
+
+    return {"train_err_cells": err(xtr, ytr), "test_err_cells": err(xte, yte),
+            "mean_baseline_err_cells": (ytr.mean(0) - yte).norm(dim=1).mean().item()}
 
 
 def _cost(za: torch.Tensor, zb: torch.Tensor, C: int) -> torch.Tensor:
@@ -113,14 +121,13 @@ def cost_vs_distance(z: torch.Tensor, cells: np.ndarray, layout: np.ndarray, C: 
     }
 
 
-def is_plannable(curve: list[float], d_max: int | None = None, tol: float = 0.02, min_rise: float = 1.5) -> bool:
-    """True when the cost rises with distance: non-decreasing (within `tol` relative) over
-    d = 1..d_max and cost(d_max) >= min_rise * cost(1)."""
+def is_plannable(curve: list[float], d_max: int | None = None, min_rise: float = 1.5) -> bool:
+    """True when the cost rises with distance: strictly increasing over d = 1..d_max and
+    cost(d_max) >= min_rise * cost(1) (a plateau means the planner is blind beyond it)."""
     c = np.asarray(curve[:d_max] if d_max else curve, dtype=np.float64)
     if len(c) < 2 or not np.all(np.isfinite(c)):
         return False
-    steps_ok = np.all(c[1:] >= c[:-1] * (1 - tol))
-    return bool(steps_ok and c[-1] >= min_rise * c[0])
+    return bool(np.all(c[1:] > c[:-1]) and c[-1] >= min_rise * c[0])
 
 
 def one_step_ratio(z_episodes: torch.Tensor, episode_layout: np.ndarray, C: int, seed: int = 0) -> dict:

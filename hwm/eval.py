@@ -201,3 +201,51 @@ def pldm_action_fn(model) -> ActionFn:
         return model.denormalize_action(actions).clamp(-1.0, 1.0).detach().cpu().numpy()
 
     return to_env
+
+
+def fit_render_prober(
+    model,
+    layouts: dict[str, list[str]],
+    resolution: int,
+    agent_radius: float,
+    n_frames: int = 400,
+    seed: int = 0,
+    device: str | torch.device = "cpu",
+    ridge: float = 1e-2,
+) -> ProberFn:
+    """A linear position prober for decoding subgoal latents: ridge regression from the
+    observation channels to world xy, fitted on renders of random free positions (zero velocity)
+    of the given layouts. Used only for pictures, never by the planner."""
+    from hwm.envs.layouts import free_cells
+    from hwm.envs.maze import MazeEnv, cell_to_world
+
+    rng = np.random.default_rng(seed % (2**63))
+    names = sorted(layouts)
+    frames, xys = [], []
+    for n, name in enumerate(names):
+        cells = free_cells(layouts[name])
+        count = n_frames // len(names) + (n < n_frames % len(names))
+        with MazeEnv(layouts[name], resolution=resolution, agent_radius=agent_radius) as env:
+            for _ in range(count):
+                rc = cells[rng.integers(len(cells))] + rng.uniform(0.15, 0.85, size=2)
+                xy = cell_to_world(rc)
+                frames.append(env.render_at(xy))
+                xys.append(xy)
+    encode = pldm_encode_fn(model, device)
+    C = model.obs_channels
+    with torch.no_grad():
+        feats = torch.cat([encode(np.stack(frames[i:i + 256]), np.stack(xys[i:i + 256]), np.zeros((len(xys[i:i + 256]), 2)))
+                           for i in range(0, len(frames), 256)])[:, :C].flatten(1).double()  # (n, C*h*w)
+    target = torch.as_tensor(np.stack(xys), dtype=torch.float64, device=feats.device)  # (n, 2)
+    mean = feats.mean(0)
+    X = torch.cat([feats - mean, torch.ones(len(feats), 1, dtype=feats.dtype, device=feats.device)], dim=1)
+    # dual form: (X X^T + ridge I)^-1 y, cheap when frames << features
+    alpha = torch.linalg.solve(X @ X.T + ridge * torch.eye(len(X), dtype=X.dtype, device=X.device), target)
+    weight = (X.T @ alpha).float()  # (D + 1, 2)
+    mean = mean.float()
+
+    def prober(z: torch.Tensor) -> torch.Tensor:
+        f = z[:, :C].flatten(1).float() - mean
+        return f @ weight[:-1] + weight[-1]
+
+    return prober

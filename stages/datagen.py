@@ -30,7 +30,17 @@ class Params:
     steps: int = 100  # environment steps per episode (T); T+1 frames
     resolution: int = 98  # rendered image side in pixels (paper: 98)
     agent_radius: float = 0.2  # drawn agent disc radius in cells (physics radius stays 0.1)
-    compress_npz: bool = False  # zip-deflate episodes.npz (smaller on disk, slower to load)
+    render_samples: int = 4  # MSAA samples per pixel (MuJoCo default 4; 0 renders ~1.8x faster on CPU)
+    compress_npz: bool = True  # deflate episodes.npz: ~60x smaller, loads about as fast at 64 px
+
+
+def validate(params: dict, matrix: dict) -> str | None:
+    """Called by the pipeline loader: the shard matrix must cover 0..n_shards-1 exactly."""
+    shards = matrix.get("shard", [params["shard"]])
+    if sorted(shards) != list(range(params["n_shards"])) and len(shards) > 1:
+        return (f"the shard matrix has {len(shards)} values but n_shards is {params['n_shards']}; "
+                f"list shard: [0, ..., {params['n_shards'] - 1}] or set n_shards: {len(shards)}")
+    return None
 
 
 def shard_range(n_total: int, shard: int, n_shards: int) -> range:
@@ -65,21 +75,24 @@ def run(p: Params, ctx: JobContext) -> dict:
     writer = EpisodeWriter(ctx.out / "episodes.mcap", E, T, S, {n: layouts[n] for n in names}, meta)
     env, env_layout = None, None
     t_start = time.perf_counter()
-    for e, g in enumerate(episodes):
-        li = g // p.episodes_per_layout
-        if li != env_layout:  # episodes are layout-major: one env per layout in this shard
-            if env is not None:
-                env.close()
-            env, env_layout = MazeEnv(layouts[names[li]], resolution=S, agent_radius=p.agent_radius), li
-        ep = random_episode(env, rng, T)
-        for k, v in ep.items():
-            data[k][e] = v
-        data["layout"][e] = li
-        writer.add_episode(li, ep["obs"], ep["qpos"], ep["qvel"], ep["action"])
-        if e % 10 == 9 or e == E - 1:
-            ctx.progress((e + 1) / E, f"{e + 1}/{E} episodes")
-    if env is not None:
-        env.close()
+    try:
+        for e, g in enumerate(episodes):
+            li = g // p.episodes_per_layout
+            if li != env_layout:  # episodes are layout-major: one env per layout in this shard
+                if env is not None:
+                    env.close()
+                env, env_layout = MazeEnv(layouts[names[li]], resolution=S, agent_radius=p.agent_radius,
+                                          render_samples=p.render_samples), li
+            ep = random_episode(env, rng, T)
+            for k, v in ep.items():
+                data[k][e] = v
+            data["layout"][e] = li
+            writer.add_episode(li, ep["obs"], ep["qpos"], ep["qvel"], ep["action"])
+            if e % 10 == 9 or e == E - 1:
+                ctx.progress((e + 1) / E, f"{e + 1}/{E} episodes")
+    finally:
+        if env is not None:
+            env.close()  # release the GL context now, not at interpreter exit
     seconds = time.perf_counter() - t_start
     writer.close()
 

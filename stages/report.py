@@ -37,6 +37,18 @@ def _git_commit() -> str:
         return "unknown"
 
 
+def _cpu_name() -> str:
+    import platform
+
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
 def _copy_out(src: Path, dst: Path) -> None:
     """Replace the previous report in ``dst`` (only the files it listed; reports/bench is kept)."""
     dst.mkdir(parents=True, exist_ok=True)
@@ -53,7 +65,6 @@ def _copy_out(src: Path, dst: Path) -> None:
 
 
 def run(p: Params, ctx: JobContext) -> dict | None:
-    import platform
     import socket
 
     from hwm.analysis import report
@@ -73,7 +84,7 @@ def run(p: Params, ctx: JobContext) -> dict | None:
         "commit": _git_commit(),
         "report_key": ctx.key,
         "built_utc": time.strftime("%Y-%m-%d %H:%M:%SZ", time.gmtime()),
-        "report_host": f"{platform.processor() or platform.machine()} on {socket.gethostname()}",
+        "report_host": f"{_cpu_name()} on {socket.gethostname()}",
         "inputs": {stage: [a.key for a in arts] for stage, arts in sorted(ctx.inputs.items())},
     }
     ctx.progress(0.1, f"building report from {len(sweeps)} sweep artifacts")

@@ -2,7 +2,9 @@
 
 `{"obs_mean": [3], "obs_std": [3]}` per RGB channel on the 0-255 scale, over all frames;
 `action_mean`, `action_std` over all actions; `vel_mean`, `vel_std` over all recorded velocities
-(each [2]); plus counts. Population std (ddof 0), accumulated in float64 shard by shard.
+(each [2]); plus counts, `resolution` and the shards' `agent_radius`, `render_samples`, `steps`.
+Population std (ddof 0). Pixel statistics come from exact per-channel histograms of the uint8
+values (no float copy of the frames), accumulated shard by shard.
 """
 from __future__ import annotations
 
@@ -15,7 +17,7 @@ from stages.api import JobContext
 @dataclass
 class Params:
     source: str = "datagen"  # upstream stage whose shards are summarised
-    chunk_episodes: int = 64  # episodes per accumulation chunk (bounds memory)
+    chunk_episodes: int = 64  # episodes per histogram chunk (bounds memory)
 
 
 def run(p: Params, ctx: JobContext) -> dict:
@@ -24,7 +26,7 @@ def run(p: Params, ctx: JobContext) -> dict:
     shards = ctx.inputs.get(p.source)
     if not shards:
         raise KeyError(f"stage {ctx.stage!r} has no input from {p.source!r}; add it to deps in pipeline.yaml")
-    obs_sum, obs_sq, n_pix = np.zeros(3), np.zeros(3), 0
+    hist = np.zeros((3, 256), dtype=np.int64)  # per-channel counts of each pixel value
     act, vel = [], []
     resolution = None
     for i, art in enumerate(sorted(shards, key=lambda a: a.params.get("shard", 0))):
@@ -32,15 +34,16 @@ def run(p: Params, ctx: JobContext) -> dict:
             obs = z["obs"]  # (E, T+1, H, W, 3) uint8
             resolution = obs.shape[2]
             for s in range(0, len(obs), p.chunk_episodes):
-                x = obs[s : s + p.chunk_episodes].reshape(-1, 3).astype(np.float64)
-                obs_sum += x.sum(0)
-                obs_sq += (x * x).sum(0)
-                n_pix += len(x)
+                chunk = obs[s : s + p.chunk_episodes]
+                for c in range(3):
+                    hist[c] += np.bincount(chunk[..., c].ravel(), minlength=256)
             act.append(z["action"].reshape(-1, 2).astype(np.float64))
             vel.append(z["qvel"].reshape(-1, 2).astype(np.float64))
         ctx.progress((i + 1) / len(shards), f"{i + 1}/{len(shards)} shards")
-    obs_mean = obs_sum / n_pix
-    obs_std = np.sqrt(np.maximum(obs_sq / n_pix - obs_mean**2, 0.0))
+    values = np.arange(256, dtype=np.float64)
+    n_pix = int(hist[0].sum())
+    obs_mean = hist @ values / n_pix
+    obs_std = np.sqrt(np.maximum(hist @ values**2 / n_pix - obs_mean**2, 0.0))
     act, vel = np.concatenate(act), np.concatenate(vel)
     stats = {
         "obs_mean": obs_mean.tolist(), "obs_std": obs_std.tolist(),
@@ -48,6 +51,14 @@ def run(p: Params, ctx: JobContext) -> dict:
         "vel_mean": vel.mean(0).tolist(), "vel_std": vel.std(0).tolist(),
         "n_frames": int(n_pix // (resolution * resolution)), "n_actions": len(act), "n_shards": len(shards),
         "resolution": int(resolution),
+        "shard_keys": [a.key for a in sorted(shards, key=lambda a: a.params.get("shard", 0))],
     }
+    # the renderer settings of the data, so evaluation renders goals/starts the same way
+    for name in ("agent_radius", "render_samples", "steps"):
+        values = {a.params[name] for a in shards if name in a.params}
+        if len(values) > 1:
+            raise ValueError(f"{p.source} shards disagree on {name}: {sorted(values)}")
+        if values:
+            stats[name] = values.pop()
     (ctx.out / "stats.json").write_text(json.dumps(stats, indent=1) + "\n")
     return {k: stats[k] for k in ("obs_mean", "obs_std", "n_frames")}

@@ -17,6 +17,7 @@ from stages.api import JobContext
 class Params:
     arch: str = "cpu"  # "paper" (98x98 -> 16x43x43) or "cpu" (64x64 -> 8x16x16), hwm.models.pldm.CONFIGS
     latent_channels: int = 0  # override the latent channel count C (0 = the arch's)
+    latent_blur: float = -1.0  # fixed Gaussian blur of the latent, std in latent px (-1 = the arch's)
     steps: int = 2000  # optimiser steps
     batch_size: int = 32  # windows per step (paper: 128)
     window: int = 15  # frames per window (14 actions; rollout from frame 1)
@@ -37,9 +38,9 @@ class Params:
     device: str = "auto"  # "auto" = cuda if available else cpu
     channels_last: bool = True  # NHWC conv layout (faster on CPU for these convs)
     probe_episodes: int = 100  # probe episodes used by the diagnostics (memory bound)
-    prober_steps: int = 300  # full-batch Adam steps of the linear position prober
+    prober_steps: int = 600  # Adam steps (batch 256) of the conv position prober
     d_max: int = 8  # cost-vs-distance curve for d = 1..d_max grid cells
-    min_rise: float = 1.5  # plannable iff the curve is non-decreasing and cost(d_max) >= min_rise * cost(1)
+    min_rise: float = 1.5  # plannable iff the curve strictly rises and cost(d_max) >= min_rise * cost(1)
     pred_horizon: int = 30  # horizon of the prediction-error-vs-horizon diagnostic
     require_plannable: bool = False  # fail the job when the latent is not plannable
 
@@ -66,6 +67,8 @@ def run(p: Params, ctx: JobContext) -> dict:
         layers = list(cfg.encoder_layers)
         layers[-1] = (p.latent_channels,) + tuple(layers[-1][1:])
         cfg.encoder_layers = tuple(layers)
+    if p.latent_blur >= 0:
+        cfg.latent_blur = p.latent_blur
     model = PLDM(cfg, stats={k: stats[k] for k in ("obs_mean", "obs_std", "action_mean", "action_std", "vel_mean", "vel_std")})
     model.to(device)
     if p.channels_last:

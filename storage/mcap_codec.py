@@ -135,11 +135,15 @@ def write_episodes(path: str | Path, data: dict[str, np.ndarray], layouts: dict[
     return w.close()
 
 
-def read_metadata(path: str | Path) -> dict[str, str]:
-    """The shard's metadata record; raises CorruptArtifactError if the file is incomplete."""
+def verify_shard(path: str | Path) -> dict[str, str]:
+    """Cheap completeness check (footer, summary, message counts; no message data read).
+
+    Returns the shard's metadata record; raises CorruptArtifactError for an incomplete shard.
+    """
     with open(path, "rb") as f:
         reader = make_reader(f)
-        _, meta = _checked_summary(reader, path)
+        summary, meta = _checked_summary(reader, path)
+        _check_counts(summary, meta, path)
         return meta
 
 
@@ -160,6 +164,14 @@ def _checked_summary(reader, path) -> tuple[Any, dict[str, str]]:
     return summary, meta
 
 
+def _check_counts(summary, meta: dict[str, str], path) -> None:
+    E, T = int(meta["n_episodes"]), int(meta["steps"])
+    counts = {summary.channels[cid].topic: n for cid, n in summary.statistics.channel_message_counts.items()}
+    expected = {"/camera": E * (T + 1), "/state": E * (T + 1), "/action": E * T, "/episode": E}
+    if any(counts.get(k, 0) != n for k, n in expected.items()):
+        raise CorruptArtifactError(f"{path}: message counts {counts} do not match {expected}; regenerate it")
+
+
 def read_episodes(path: str | Path) -> tuple[dict[str, np.ndarray], dict[str, str]]:
     """Read a shard back into the episodes.npz arrays (+ its metadata record).
 
@@ -169,13 +181,11 @@ def read_episodes(path: str | Path) -> tuple[dict[str, np.ndarray], dict[str, st
     from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 
     with open(path, "rb") as f:
-        reader = make_reader(f)
+        reader = make_reader(f, validate_crcs=True)  # a flipped bit is an error, not bad pixels
         summary, meta = _checked_summary(reader, path)
+        _check_counts(summary, meta, path)
         E, T, H, W = (int(meta[k]) for k in ("n_episodes", "steps", "height", "width"))
-        counts = {summary.channels[cid].topic: n for cid, n in summary.statistics.channel_message_counts.items()}
         expected = {"/camera": E * (T + 1), "/state": E * (T + 1), "/action": E * T, "/episode": E}
-        if any(counts.get(k, 0) != n for k, n in expected.items()):
-            raise CorruptArtifactError(f"{path}: message counts {counts} do not match {expected}; regenerate it")
         names = json.loads(meta["layout_names"])
         out = {
             "obs": np.empty((E, T + 1, H, W, 3), dtype=np.uint8),

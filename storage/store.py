@@ -26,6 +26,7 @@ import time
 from pathlib import Path
 from typing import Any, Iterator
 
+from storage.codecs import check_file
 from storage.errors import CorruptArtifactError
 
 MANIFEST = "manifest.json"
@@ -143,6 +144,11 @@ class Store:
                 problem = f"file {name} has {p.stat().st_size} bytes, manifest says {meta['size']}"
             elif sha256_file(p) != meta["sha256"]:
                 problem = f"file {name} does not match its sha256"
+            else:
+                try:
+                    check_file(p)
+                except CorruptArtifactError as e:
+                    problem = str(e)
             if problem:
                 where = self.quarantine(key)
                 raise CorruptArtifactError(
@@ -166,6 +172,7 @@ class Store:
         files: dict[str, dict[str, Any]] = {}
         for p in sorted(tmp_dir.rglob("*")):
             if p.is_file() and p.name != MANIFEST:
+                check_file(p)  # a half-written npz/MCAP is never sealed
                 with open(p, "rb+") as f:
                     os.fsync(f.fileno())
                 files[p.relative_to(tmp_dir).as_posix()] = {"sha256": sha256_file(p), "size": p.stat().st_size}

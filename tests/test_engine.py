@@ -195,3 +195,92 @@ def test_stage_failure_is_reported_and_dependants_skipped(toy, capsys):
     assert hwm(["run", "--store", str(toy / "store")]) == 1
     err = capsys.readouterr().err
     assert "boom" in err and "skipped: c" in err
+
+
+TOY_ARRAYS = '''
+from dataclasses import dataclass
+from stages.api import JobContext
+
+@dataclass
+class Params:
+    n: int = 2000  # array length
+    finish_mcap: bool = True  # False: a writer that dies before finish()
+
+def run(p: Params, ctx: JobContext):
+    import numpy as np
+    from mcap.writer import Writer
+    rng = np.random.default_rng(ctx.seed)
+    with open(ctx.out / "x.npz", "wb") as f:
+        np.savez(f, x=rng.normal(size=p.n))
+    with open(ctx.out / "log.mcap", "wb") as f:
+        w = Writer(f)
+        w.start()
+        sid = w.register_schema(name="raw", encoding="", data=b"")
+        cid = w.register_channel(topic="/x", message_encoding="raw", schema_id=sid)
+        for i in range(50):
+            w.add_message(channel_id=cid, log_time=i, publish_time=i, data=bytes(100))
+        if p.finish_mcap:
+            w.finish()
+'''
+ARRAYS_PIPELINE = '''
+version: 1
+stages:
+  arrays:
+    entry: toystages.arrays:run
+    outs: [x.npz, log.mcap]
+  use:
+    entry: toystages.c:run
+    deps: [arrays]
+profiles: {small: {}}
+'''
+TOY_USE = '''
+from dataclasses import dataclass
+from stages.api import JobContext
+
+@dataclass
+class Params:
+    note: str = ""
+
+def run(p: Params, ctx: JobContext):
+    import numpy as np
+    x = np.load(ctx.one("arrays").file("x.npz"), allow_pickle=False)["x"]
+    (ctx.out / "sum.txt").write_text(str(float(x.sum())))
+'''
+
+
+@pytest.fixture
+def arrays_toy(toy):
+    (toy / "toystages" / "arrays.py").write_text(TOY_ARRAYS)
+    (toy / "toystages" / "c.py").write_text(TOY_USE)
+    (toy / "pipeline.yaml").write_text(ARRAYS_PIPELINE)
+    return toy
+
+
+@pytest.mark.parametrize("victim", ["x.npz", "log.mcap"])
+def test_truncated_npz_and_mcap_are_detected_and_recomputed(arrays_toy, capsys, victim):
+    store = Store(arrays_toy / "store")
+    assert hwm(["run", "--store", str(store.root)]) == 0
+    arrays, use = load_pipeline("pipeline.yaml").jobs()
+    original = store.manifest(arrays.key)["files"][victim]["sha256"]
+    path = store.artifact_dir(arrays.key) / victim
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    assert not store.has(arrays.key)
+    capsys.readouterr()
+    assert hwm(["run", "--store", str(store.root)]) == 0
+    assert ran(capsys) == 1  # only the damaged artifact; its consumer is still valid
+    assert store.verify(arrays.key)["files"][victim]["sha256"] == original  # deterministic from the key
+
+
+def test_half_written_mcap_is_never_committed(arrays_toy, capsys):
+    assert hwm(["run", "--store", str(arrays_toy / "store"), "--set", "arrays.finish_mcap=false"]) == 1
+    err = capsys.readouterr().err
+    assert "log.mcap: MCAP without a valid footer" in err
+    assert list(Store(arrays_toy / "store").keys()) == []
+
+
+def test_same_key_gives_same_artifact_hash_in_two_stores(arrays_toy, capsys):
+    for s in ("s1", "s2"):
+        assert hwm(["run", "--store", str(arrays_toy / s)]) == 0
+    arrays = load_pipeline("pipeline.yaml").jobs()[0]
+    m1, m2 = (Store(arrays_toy / s).manifest(arrays.key)["files"] for s in ("s1", "s2"))
+    assert m1 == m2

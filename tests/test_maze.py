@@ -90,8 +90,8 @@ def test_automaton_turns_crowded_free_cells_into_walls():
 def test_same_seed_same_layouts_and_train_test_disjoint(generated):
     again = L.generate_layouts(seed=7, n_train=6, n_test=4)
     assert again == generated
-    other = L.generate_layouts(seed=8, n_train=6, n_test=4)
-    assert other != generated
+    other, _ = L.generate_layouts(seed=8, n_train=2, n_test=0)
+    assert list(other.values()) != list(generated[0].values())[:2]
     train, test = generated
     all_rows = [tuple(r) for r in (*train.values(), *test.values())]
     assert len(set(all_rows)) == len(all_rows)
@@ -226,6 +226,7 @@ def test_hand_written_trials_file_loads(tmp_path):
     t = load_trials(write(tmp_path, GOOD))
     (trial,) = t.trials
     assert trial.band == (5, 8) and trial.start == (1.5, 1.5)
+    assert np.allclose(trial.start_xy(), [-3.5, 3.5]) and np.allclose(trial.goal_xy(), [1.5, -3.5])
     assert trial.distance == int(L.bfs_distances(L.to_walls(WALLED), (1, 1))[8, 6])
     no_band = json.loads(json.dumps(GOOD))
     del no_band["trials"][0]["band"]
@@ -330,6 +331,7 @@ def test_datagen_shard_is_deterministic_and_mcap_matches_npz(tmp_path, layouts_a
     assert list(a["layout"]) == [1, 1] and list(a["layout_names"]) == ["T00", "T01"]  # shard 1 of 2
     for k in ("obs", "qpos", "qvel", "action", "layout"):
         assert a[k].tobytes() == b[k].tobytes(), k
+    assert (out_a / "episodes.mcap").read_bytes() == (out_b / "episodes.mcap").read_bytes()
     assert a["qpos"].tobytes() != c["qpos"].tobytes()
     assert np.abs(a["action"]).max() <= 1.0 and np.linalg.norm(a["action"], axis=-1).max() <= 1.0
     data, meta = read_episodes(out_a / "episodes.mcap")
@@ -343,7 +345,8 @@ def test_probe_stats_and_trials_stages(tmp_path, layouts_artifact):
     import stages.trials as trials_stage
 
     out, _ = run_datagen(tmp_path / "p", layouts_artifact, seed=3, split="probe", shard=0, n_shards=1)
-    probe = InputArtifact(stage="probegen", key="2" * 64, path=out, params={"shard": 0})
+    probe = InputArtifact(stage="probegen", key="2" * 64, path=out,
+                          params={"shard": 0, "agent_radius": 0.2, "resolution": 24})
     z = np.load(out / "episodes.npz", allow_pickle=False)
     assert list(z["layout_names"]) == ["E00", "E01"]
 
@@ -354,6 +357,7 @@ def test_probe_stats_and_trials_stages(tmp_path, layouts_artifact):
     assert np.allclose(stats["obs_mean"], pixels.mean(0)) and np.allclose(stats["obs_std"], pixels.std(0))
     assert np.allclose(stats["vel_std"], z["qvel"].reshape(-1, 2).std(0), rtol=1e-5)
     assert np.allclose(stats["action_mean"], z["action"].reshape(-1, 2).mean(0), rtol=1e-5)
+    assert stats["resolution"] == 24 and stats["agent_radius"] == 0.2
 
     ctx = make_ctx(tmp_path, "trials", 1, {"layouts": [layouts_artifact], "probegen": [probe]})
     summary = trials_stage.run(trials_stage.Params(trials_per_band=4, bands=[[1, 3], [4, 6]]), ctx)

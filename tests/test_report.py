@@ -165,25 +165,29 @@ def write_fake_store(root: Path, n_trials: int = 12, skip: tuple | None = None) 
                            "trials": _fake_trials(method, band, budget, n_trials, rng)}
                 put("sweep", params, {"results.json": json.dumps(results).encode()})
 
-    steps = np.arange(0, 600, 5)
+    # metrics.npz and diagnostics.json as hwm.training.train_loop and the training stages write them
+    steps = np.arange(600)
     for stage, scale in (("train_pldm", 1.0), ("train_hwm", 0.5)):
-        loss_pred = scale * (0.05 + np.exp(-steps / 150)) * (1 + 0.1 * rng.random(len(steps)))
-        loss_var = 0.2 * np.exp(-steps / 80) + 0.01
-        arrays = {"step": steps, "loss": loss_pred + loss_var, "loss_pred": loss_pred, "loss_vicreg_std": loss_var}
+        obs = scale * (0.05 + np.exp(-steps / 150)) * (1 + 0.3 * rng.random(len(steps)))
+        std = np.maximum(0.2 * np.exp(-steps / 80) - 0.01, 0.0)  # reaches exactly 0, as a hinge does
+        arrays = {"step": steps, "loss": obs + std, "lr": np.full(len(steps), 3e-4), "step_s": np.full(len(steps), 0.2),
+                  "obs": obs, "std": std}
         import io
         buf = io.BytesIO()
         np.savez(buf, **arrays)
-        h = np.arange(1, 9)
-        diag = {"prober_test_error_cells": 0.12 if stage == "train_pldm" else 0.21}
         if stage == "train_pldm":
-            diag["cost_vs_distance"] = {str(d): 0.1 * d ** 0.8 for d in range(1, 9)}
-            diag["pred_error_vs_horizon"] = {"model": {str(4 * k): 0.02 * k ** 1.3 for k in h},
-                                             "identity": {str(4 * k): 0.08 + 0.01 * k for k in h}}
-            diag["one_step_vs_random"] = 0.07
+            diag = {"prober": {"train_err_cells": 0.08, "test_err_cells": 0.12},
+                    "cost_vs_distance": {"d": list(range(1, 9)), "cost": [0.1 * d ** 0.8 for d in range(1, 9)],
+                                         "cost_same_cell": 0.02, "cost_random": 0.45, "pairs": [500] * 8},
+                    "prediction": {"horizon": list(range(1, 17)), "model_err": [0.01 * h ** 1.3 for h in range(1, 17)],
+                                   "copy_err": [0.08 + 0.01 * h for h in range(1, 17)], "beats_copy_until": 9,
+                                   "beats_copy_at": list(range(1, 10))},
+                    "one_step": {"ratio": 0.07}, "plannable": True, "config": {"channels": 16}}
         else:
-            diag["hl_vs_ll_error_vs_horizon"] = {"horizon": [10, 20, 30, 40], "low_level": [0.05, 0.15, 0.3, 0.5],
-                                                 "high_level": [0.09, 0.12, 0.16, 0.2]}
-            diag["crossover_horizon"] = 15
+            diag = {"highlevel_vs_lowlevel": {"horizon": [10, 20, 30, 40], "lowlevel_err": [0.05, 0.15, 0.3, 0.5],
+                                              "highlevel_err": [0.09, 0.12, 0.16, 0.2],
+                                              "copy_err": [0.2, 0.3, 0.35, 0.4], "crossover_horizon": 20},
+                    "lowlevel_unchanged": True}
         put(stage, {"stage": stage}, {"metrics.npz": buf.getvalue(), "diagnostics.json": json.dumps(diag).encode()})
     put("layouts", {}, {"layouts.json": json.dumps({"format": "hwm-maze-layouts/1", "train": {},
                                                     "test": LAYOUTS}).encode()})
@@ -239,6 +243,8 @@ def test_report_stage_builds_from_fake_store_and_lists_missing_point(tmp_path):
     missing_section = md.split("## Missing sweep points")[1]
     assert "samples=4000" in missing_section and "samples=1000" in missing_section
     assert "paper's" in md and "Fake CPU 9000" in md
+    assert "`prober.test_err_cells` | 0.12" in md and "Crossover horizon: none" not in md
+    assert "`config" not in md  # the model config is left out of the scalar table
     html = (ctx.out / "report.html").read_text()
     assert html.count("data:image/png;base64,") == len(list(ctx.out.glob("*.png")))
     assert 'src="' not in html.replace('src="data:image/png;base64,', "")  # self-contained
@@ -254,13 +260,17 @@ def test_report_tolerates_missing_inputs(tmp_path):
     store_out = write_fake_store(tmp_path, n_trials=4)
     broken = tmp_path / "broken"
     broken.mkdir()
-    sweeps = [report.load_sweep_dir(p, k, prm) for k, p, prm in store_out["sweep"][:2]]
+    sweeps = [report.load_sweep_dir(p, k, prm) for k, p, prm in store_out["sweep"][:3]]  # flat, band (3, 6)
     sweeps.append(report.load_sweep_dir(broken, "0" * 64, {"method": "flat", "band": [3, 6]}))
     # results without times, subgoals or xy must not break the tables or plots
     sweeps[1].results["trials"] = [{"trial": 0, "success": True}, {"trial": 1, "success": False}]
+    # a point timed on another CPU gets its own Pareto plot
+    sweeps[2].results["host"] = {**HOST, "cpu": "Other CPU 1"}
     out = tmp_path / "rep"
     summary = report.build_report(out, sweeps, trainings={"low": None, "high": None}, layouts=None, profile="quick")
-    assert summary["points"] == 2
+    assert summary["points"] == 3
+    assert {"pareto_band3-6.png", "pareto_band3-6_host2.png"} <= set(summary["files"])
+    assert "2 host classes" in (out / "report.md").read_text()
     md = (out / "report.md").read_text()
     assert "no results.json" in md and "diagnostics are missing" in md and "No `metrics.npz`" in md
     for name in ("report.md", "report.html", "summary.json", "trials.csv"):
@@ -268,6 +278,19 @@ def test_report_tolerates_missing_inputs(tmp_path):
     s = json.loads((out / "summary.json").read_text())
     assert s["unusable_artifacts"][0]["artifact"] == "0" * 64
     assert any(pt["planning_time_s_mean"] is None for pt in s["points"])
+
+
+def test_diagnostics_lookup_accepts_nested_and_flat_names():
+    nested = {"prober": {"test_err_cells": 0.12}, "highlevel_vs_lowlevel": {"crossover_horizon": 20}}
+    flat = {"prober_test_error_cells": 0.3, "crossover_horizon": 15}
+    for d, err, cross in ((nested, 0.12, 20), (flat, 0.3, 15)):
+        assert report._lookup(d, "prober.test_err_cells", "prober_test_error_cells") == err
+        assert report._lookup(d, "highlevel_vs_lowlevel.crossover_horizon", "crossover_horizon") == cross
+    assert report._lookup({}, "a.b", "c") is None
+    # the prediction block's scalar and its ragged list are not curves
+    s = report.as_series({"horizon": [1, 2, 3], "model_err": [0.1, 0.2, 0.3], "beats_copy_until": 2,
+                          "beats_copy_at": [1, 2], "pairs": [9, 9, 9]})
+    assert list(s) == ["model_err"]
 
 
 def test_as_series_reads_the_diagnostics_shapes():

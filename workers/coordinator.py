@@ -49,6 +49,8 @@ def check_listen(listen: str, *, allow_remote: bool, auth: tuple[str, str] | Non
 def port_free(host: str, port: int) -> bool:
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
     with socket.socket(family, socket.SOCK_STREAM) as s:
+        # SO_REUSEADDR: connections of a killed coordinator in TIME_WAIT do not count, a listener does
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
             s.bind((host if host != "localhost" else "127.0.0.1", port))
         except OSError as e:

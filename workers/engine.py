@@ -235,7 +235,7 @@ def run_local(pipeline: Pipeline, store: Store, workers: int | None = None, devi
             outcomes.append(o)
             progress.finished(o)
             return
-        if rc == EXIT_CORRUPT_INPUT:
+        if rc == EXIT_CORRUPT_INPUT and attempts[r.job.key] <= max_attempts:
             # an input failed verification and was quarantined: recompute it, then retry this job
             progress.log(f"corrupt input for {r.job.id}: {err}")
             for d in r.job.deps:

@@ -325,12 +325,14 @@ def _short(v: Any) -> str:
 # --- loading -----------------------------------------------------------------------------------
 
 def _import_entry(entry: str, code_roots: tuple[Path, ...]) -> tuple[type, Any]:
+    """(Params class, optional ``validate(params, matrix) -> str | None`` of the stage module)."""
     module_name, func_name = entry.split(":")
     for r in reversed(code_roots):
         if str(r) not in sys.path:
             sys.path.insert(0, str(r))
     module = importlib.import_module(module_name)
-    return getattr(module, "Params"), getattr(module, func_name)
+    getattr(module, func_name)
+    return getattr(module, "Params"), getattr(module, "validate", None)
 
 
 def parse_set(expr: str) -> tuple[str, str, Any]:
@@ -418,7 +420,7 @@ def load_pipeline(path: Path | str = "pipeline.yaml", profile: str | None = None
         st = raw_stages[name]
         entry = st["entry"]
         try:
-            params_cls, _ = _import_entry(entry, code_roots)
+            params_cls, validate = _import_entry(entry, code_roots)
         except ModuleNotFoundError as e:
             raise err(("stages", name, "entry"), f"cannot import {entry.split(':')[0]!r} ({e}); fix the module path") from None
         except AttributeError:
@@ -460,6 +462,9 @@ def load_pipeline(path: Path | str = "pipeline.yaml", profile: str | None = None
                 matrix[k] = [check_value(v, fields[k][0]) for v in values]
             except TypeError as e:
                 raise err(mbase + (k,), f"{e} in matrix values of {k!r}") from None
+        if validate is not None and (problem := validate(params, matrix)):
+            where = mbase if matrix else ("stages", name, "params")
+            raise err(where, problem)
         resources = {"cpu": 1, "gpu": 0, **(st.get("resources") or {}), **(pprof.get("resources") or {})}
         file_params = [k for k, (_, f) in fields.items() if f.metadata.get("file")]
         for fp in file_params:

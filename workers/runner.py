@@ -96,7 +96,10 @@ def execute_job(job: dict[str, Any], store: Store, progress: Callable[..., None]
         "created_by": socket.gethostname(), "cpu": cpu_description(), "threads": threads, "device": device,
         "python": platform.python_version(),
     }
-    store.commit(key, out, manifest)
+    try:
+        store.commit(key, out, manifest)
+    except CorruptArtifactError as e:  # the stage's own output is broken: a stage bug, not an input problem
+        raise MissingOutputError(f"stage {job['stage']!r} wrote an invalid output: {e}") from None
     store.remove_scratch(key)
     return store.manifest(key)
 

@@ -302,11 +302,17 @@ class Scheduler:
         """Record a job found complete in the store (e.g. committed before a coordinator crash)."""
         now = self.clock()
         with self._tx() as db:
+            row = db.execute("SELECT attempt FROM jobs WHERE key=? AND state!='done'", (key,)).fetchone()
+            if row is None:
+                return
             db.execute(
                 "UPDATE jobs SET state='done', progress=1, lease_until=NULL, finished_at=COALESCE(finished_at, ?)"
-                " WHERE key=? AND state!='done'",
+                " WHERE key=?",
                 (now, key),
             )
+            # the attempt that committed it is the result (its own report will then be a duplicate)
+            db.execute("UPDATE attempts SET outcome='done', error='reconciled from the store', ended_at=?"
+                       " WHERE key=? AND attempt=? AND outcome IS NULL", (now, key, row[0]))
 
     def reset(self, key: str) -> None:
         """Run a job again (its artifact vanished from the store, e.g. quarantined as corrupt)."""

@@ -89,6 +89,7 @@ class Worker:
         self.transport_factory = transport_factory or (lambda s: P.ZenohTransport(s, ns))
         self.log = log
         self.stop = threading.Event()
+        self._wake = threading.Event()  # a job finished or we are stopping: look now, not at poll_s
         self.session = None
         self.token = None
         self.transport: P.Transport | None = None
@@ -98,6 +99,14 @@ class Worker:
         self.reports: deque[tuple[str, dict[str, Any]]] = deque()  # unacknowledged complete/fail
         self.stats = {"claimed": 0, "done": 0, "failed": 0, "stale": 0, "fetch": {}}
         self.dispatch_s: list[float] = []  # per job: claim..recorded minus execution time
+
+    def shutdown(self) -> None:
+        self.stop.set()
+        self._wake.set()
+
+    def _idle(self, seconds: float) -> None:
+        self._wake.wait(seconds)
+        self._wake.clear()
 
     # -- connection --------------------------------------------------------------------------
     def _open(self) -> None:
@@ -206,7 +215,7 @@ class Worker:
                     idle_since = time.time()
                 elif max_idle_s is not None and time.time() - idle_since > max_idle_s:
                     break
-                self.stop.wait(self.poll_s)
+                self._idle(self.poll_s)
         finally:
             self.close()
         return 0
@@ -237,6 +246,8 @@ class Worker:
             h, _ = self._rpc("heartbeat", {"key": rj.key, "attempt": rj.attempt, "progress": rj.progress,
                                            "message": rj.message})
             if h.get("ok") and not h.get("current"):
+                if rj.proc is not None and rj.proc.poll() is not None:
+                    continue  # already finished: its result goes out (and is ignored if stale)
                 self.log(f"job {rj.job['id']} attempt {rj.attempt} is no longer ours; stopping it")
                 self.stats["stale"] += 1
                 rj.cancel()
@@ -273,6 +284,12 @@ class Worker:
 
     # -- one job -----------------------------------------------------------------------------
     def _work(self, rj: RunningJob) -> None:
+        try:
+            self._work_inner(rj)
+        finally:
+            self._wake.set()
+
+    def _work_inner(self, rj: RunningJob) -> None:
         job = rj.job
         try:
             if not self.shared_store:
@@ -379,6 +396,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--tls-ca", help="root CA certificate for a TLS coordinator")
     ap.add_argument("--parent-pid", type=int, help=argparse.SUPPRESS)
     ap.add_argument("--max-idle-s", type=float, help="exit after this long with nothing to do")
+    ap.add_argument("--isolation", choices=["subprocess", "inprocess"], default="subprocess",
+                    help="inprocess: run jobs in the worker itself (benchmarks only: no crash isolation)")
+    ap.add_argument("--stats-file", type=Path, help="write counters and per-job dispatch times here on exit")
     return ap
 
 
@@ -398,9 +418,10 @@ def main(argv: list[str] | argparse.Namespace | None = None) -> int:
     if shared and args.store:
         shared = str(args.store)
     w = Worker(args.connect, slots=args.slots, gpus=args.gpus, store=Store(args.store) if args.store else None,
-               shared_store=shared, auth=auth, tls=tls, parent_pid=args.parent_pid, device=args.device)
+               shared_store=shared, auth=auth, tls=tls, parent_pid=args.parent_pid, device=args.device,
+               isolation=args.isolation)
     for s in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(s, lambda *_: w.stop.set())
+        signal.signal(s, lambda *_: w.shutdown())
     try:
         return w.run(max_idle_s=args.max_idle_s)
     except SystemExit as e:
@@ -408,6 +429,9 @@ def main(argv: list[str] | argparse.Namespace | None = None) -> int:
             print(f"error: {e.code}", file=sys.stderr)
             return EXIT_REFUSED
         raise
+    finally:
+        if args.stats_file:
+            args.stats_file.write_text(json.dumps({**w.stats, "dispatch_s": w.dispatch_s}))
 
 
 if __name__ == "__main__":

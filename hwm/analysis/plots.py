@@ -21,7 +21,7 @@ from hwm.analysis.stats import pareto_frontier  # noqa: E402
 
 # The paper's maze-plans figure: hierarchical in pink, single-level in teal.
 METHOD_COLORS = {"flat": "#1b9e9e", "hierarchical": "#d6337f"}
-METHOD_LABELS = {"flat": "flat PLDM (single-level MPPI)", "hierarchical": "HWM (hierarchical MPPI)"}
+METHOD_LABELS = {"flat": "flat (PLDM, one-level MPPI)", "hierarchical": "hierarchical (HWM)"}
 LEVEL_COLORS = {"low": "#1b9e9e", "high": "#d6337f"}
 DPI = 110
 
@@ -46,7 +46,7 @@ def _save(fig, path: Path, caption: str | None = None, top: float = 1.0) -> Path
         wrapped = "\n".join(textwrap.wrap(caption, width=int(fig.get_figwidth() * 14)))
         fig.text(0.01, 0.01, wrapped, ha="left", va="bottom", fontsize=8, color="#333333")
         n_lines = wrapped.count("\n") + 1
-        bottom = (0.16 + 0.14 * n_lines) / fig.get_figheight()  # inches of caption → figure fraction
+        bottom = (0.22 + 0.15 * n_lines) / fig.get_figheight()  # inches of caption → figure fraction
     fig.tight_layout(rect=(0, bottom, 1, top))
     path = Path(path)
     fig.savefig(path, dpi=DPI)
@@ -69,8 +69,8 @@ def pareto_plot(
     planning times from different CPUs are not comparable. ``paper_success[method]`` (0..1), if
     given, is drawn as a dashed line: the paper's best-budget number, measured on other hardware.
     """
-    fig, ax = plt.subplots(figsize=(10.5, 5.0))
-    any_time = False
+    fig, ax = plt.subplots(figsize=(9.8, 5.0))
+    any_time, all_t = False, []
     for i, (method, points) in enumerate(series.items()):
         color = _color(method, i)
         pts = [p for p in points if p.get("time") is not None and np.isfinite(p["time"]) and p["time"] > 0]
@@ -78,6 +78,7 @@ def pareto_plot(
             continue
         any_time = True
         t = np.array([p["time"] for p in pts])
+        all_t += list(t)
         r = 100 * np.array([p["rate"] for p in pts])
         lo = 100 * np.array([p["ci"][0] for p in pts])
         hi = 100 * np.array([p["ci"][1] for p in pts])
@@ -94,18 +95,31 @@ def pareto_plot(
         if (~on).any():
             ax.errorbar(t[~on], r[~on], yerr=yerr[:, ~on], fmt="o", mfc="white", mec=color, ecolor=color,
                         alpha=0.6, capsize=3, ms=6, label=f"{name}: other budgets")
-        for j in range(len(pts)):
+        # Budget labels on the frontier only (the report's tables list every point). Frontier
+        # success rises with time, so labels below-right of each point do not run into the next one.
+        # A point crowded by the previous one (close in time and success) gets its label above-right,
+        # clear of the previous label below-right.
+        prev = None
+        for j in front:
+            crowded = prev is not None and t[j] < 1.25 * t[prev] and r[j] - r[prev] < 8
             if pts[j].get("label"):
-                ax.annotate(pts[j]["label"], (t[j], r[j]), textcoords="offset points", xytext=(6, -12),
-                            fontsize=7.5, color=color)
+                ax.annotate(pts[j]["label"], (t[j], r[j]), textcoords="offset points", fontsize=7.5, color=color,
+                            xytext=(6, 8) if crowded else (6, -13),
+                            bbox=dict(boxstyle="round,pad=0.1", fc="white", ec="none", alpha=0.75))
+            prev = None if crowded else j
         if paper_success and paper_success.get(method) is not None:
             ax.axhline(100 * paper_success[method], color=color, ls="--", lw=1, alpha=0.8,
                        label=f"paper's {method}: {100 * paper_success[method]:.0f}% (GPU, its best budget)")
     if any_time:
         ax.set_xscale("log")
+        lo, hi = min(all_t) / 1.3, max(all_t) * 1.6
+        if hi / lo < 10:  # show at least one decade, so a few close points do not fill the axis
+            mid = np.sqrt(lo * hi)
+            lo, hi = mid / np.sqrt(10), mid * np.sqrt(10)
+        ax.set_xlim(lo, hi)
         # plain seconds on the log axis (0.5, 1, 2, 5 ...) rather than 3×10^0
         ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
-        ax.xaxis.set_minor_formatter(FuncFormatter(lambda v, _: f"{v:g}" if _leading_digit(v) in (2, 5) else ""))
+        ax.xaxis.set_minor_formatter(FuncFormatter(lambda v, _: f"{v:g}" if _leading_digit(v) in (2, 3, 5) else ""))
     else:
         ax.text(0.5, 0.5, "no planning times recorded", transform=ax.transAxes, ha="center")
     ax.set_ylim(-4, 104)
@@ -129,7 +143,8 @@ def draw_maze(ax, layout: Sequence[str] | None, n_rows: int = 10, n_cols: int = 
                   extent=(0, n_cols, n_rows, 0), interpolation="nearest")
     else:
         ax.set_facecolor("#f4f1ea")
-        ax.text(n_cols / 2, n_rows / 2, "layout unknown", ha="center", va="center", color="#999999")
+        ax.text(0.3, n_rows - 0.3, "layout unknown: walls not drawn", ha="left", va="bottom", color="#888888",
+                fontsize=8)
     ax.set_xlim(0, n_cols)
     ax.set_ylim(n_rows, 0)
     ax.set_xticks(range(0, n_cols + 1, 2))
@@ -161,9 +176,9 @@ def plan_figure(panels: list[dict], path: Path, caption: str, title: str | None 
             if len(xy):
                 (h,) = ax.plot(xy[:, 1], xy[:, 0], color=color, lw=2, alpha=0.9)
                 handles[f"{p['method']} executed path"] = h
-                # where the episode ended: a dot for success, a cross for failure
-                ax.plot(xy[-1, 1], xy[-1, 0], marker="o" if p.get("success") else "X", color=color, ms=8,
-                        mec="black", mew=0.6, zorder=6)
+                if not p.get("success"):  # where a failed episode ended
+                    handles[f"{p['method']} end of failed episode"] = ax.plot(
+                        xy[-1, 1], xy[-1, 0], marker="X", ls="", color=color, ms=8, mec="black", mew=0.6, zorder=6)[0]
             sg = np.asarray(p.get("subgoals") or [], float).reshape(-1, 2)
             if len(sg):
                 h = ax.scatter(sg[:, 1], sg[:, 0], s=40, facecolor="white", edgecolor=color, lw=1.6, zorder=4)
@@ -199,27 +214,29 @@ def _smooth(y: np.ndarray, window: int) -> np.ndarray:
 def training_curves(levels: dict[str, dict[str, np.ndarray]], path: Path, caption: str) -> Path:
     """One panel per level: total loss and each loss term against the optimiser step.
 
-    ``levels[name]`` maps array names to 1-D arrays: ``step`` (optional), ``loss``, ``loss_*``.
+    ``levels[name]`` maps array names to 1-D arrays: ``step`` (optional, the x axis), ``loss``
+    (drawn black) and any loss terms.
     """
     names = list(levels) or ["(no training metrics)"]
     fig, axes = plt.subplots(1, len(names), figsize=(6.2 * len(names), 4.6), squeeze=False)
     for ax, name in zip(axes[0], names):
         metrics = levels.get(name, {})
-        terms = [k for k in metrics if k == "loss" or k.startswith("loss_")]
+        terms = [k for k in metrics if k != "step"]
         if not terms:
             ax.text(0.5, 0.5, "no loss arrays in metrics.npz", transform=ax.transAxes, ha="center")
             ax.set_title(name)
             continue
-        all_positive = True
+        # log axis when the total loss is positive; a term's zero/negative values are then not drawn
+        total = np.asarray(metrics.get("loss", metrics[terms[0]]), float)
+        all_positive = bool((total[np.isfinite(total)] > 0).all())
         for i, k in enumerate(sorted(terms, key=lambda k: (k != "loss", k))):
             y = np.asarray(metrics[k], float).ravel()
             step = np.asarray(metrics.get("step", np.arange(len(y))), float).ravel()
             m = min(len(y), len(step))
             y, step = y[:m], step[:m]
-            ok = np.isfinite(y)
+            ok = np.isfinite(y) & ((y > 0) if all_positive else True)
             if not ok.any():
                 continue
-            all_positive &= bool((y[ok] > 0).all())
             window = m // 50 if m >= 250 else 1  # smooth only long, noisy curves
             lw, color = (2.2, "black") if k == "loss" else (1.3, f"C{i}")
             if window > 1:
@@ -258,7 +275,7 @@ def bar_plot(values: dict[str, float], path: Path, title: str, ylabel: str, capt
 
 def line_plot(series: dict[str, tuple[np.ndarray, np.ndarray]], path: Path, title: str, xlabel: str,
               ylabel: str, caption: str, vline: tuple[float, str] | None = None, logy: bool = False,
-              dashed: Sequence[str] = ()) -> Path:
+              dashed: Sequence[str] = (), hline: tuple[float, str] | None = None) -> Path:
     """Curves sharing an x axis (cost vs distance, prediction error vs horizon).
 
     Each series gets its own colour and marker; names in ``dashed`` are drawn dashed (used for
@@ -272,12 +289,14 @@ def line_plot(series: dict[str, tuple[np.ndarray, np.ndarray]], path: Path, titl
                 color=f"C{i}", lw=1.8, ms=5, label=name)
     if vline:
         ax.axvline(vline[0], color="grey", ls=":", lw=1.5, label=vline[1])
+    if hline:
+        ax.axhline(hline[0], color="black", ls="-.", lw=1, alpha=0.6, label=hline[1])
     if logy:
         ax.set_yscale("log")
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
     ax.set_title(title)
     ax.grid(True, alpha=0.3)
-    if series or vline:
+    if series or vline or hline:
         ax.legend(loc="best", framealpha=0.9)
     return _save(fig, path, caption)

@@ -84,8 +84,8 @@ class Point:
 
     @property
     def host_class(self) -> tuple:
-        """Times are comparable only within one CPU model, thread count and device."""
-        return (self.host.get("cpu", "?"), self.host.get("threads", "?"), self.host.get("device", "?"))
+        """Times are comparable only within one CPU model, thread count and device (and GPU model)."""
+        return tuple(str(self.host.get(k, "?")) for k in ("cpu", "threads", "device", "gpu"))
 
     def summary(self) -> dict[str, Any]:
         """The per-point record of summary.json (the issue's 11 fields + the artifact key)."""
@@ -110,7 +110,8 @@ def _num(x: float) -> float | None:
 
 
 def host_label(host: dict[str, Any], with_hostname: bool = False) -> str:
-    s = f"{host.get('cpu', 'unknown CPU')} ({host.get('threads', '?')} threads, {host.get('device', '?')})"
+    gpu = f", {host['gpu']}" if host.get("gpu") else ""
+    s = f"{host.get('cpu', 'unknown CPU')} ({host.get('threads', '?')} threads, {host.get('device', '?')}{gpu})"
     if with_hostname and host.get("hostname"):
         s += f" on {host['hostname']}"
     return s
@@ -183,8 +184,13 @@ def evaluate_points(sweeps: list[SweepRecord], default_profile: str = "?") -> tu
         ))
         if n == 0:
             problems.append({"artifact": rec.key, "params": prm, "problem": "results.json has no trials"})
-    points.sort(key=lambda p: (p.band, p.method, json.dumps(p.budget, sort_keys=True)))
+    points.sort(key=lambda p: (p.band, p.method, _budget_sort_key(p.budget)))
     return points, problems
+
+
+def _budget_sort_key(budget: dict[str, Any]) -> tuple:
+    """Numeric order within a method (samples 70 < 250 < 1000), whatever the value types."""
+    return tuple((k, budget[k] if _is_number(budget[k]) else math.inf, str(budget[k])) for k in sorted(budget))
 
 
 def _is_number(x: Any) -> bool:
@@ -304,10 +310,11 @@ class Doc:
 
 
 def _inline(text: str) -> str:
-    """Escape, then render the two inline Markdown forms the report uses: `code` and **bold**."""
+    """Escape, then render the inline Markdown the report uses: `code`, **bold**, *italic*."""
     s = html.escape(text)
     s = re.sub(r"`([^`]+)`", r"<code>\1</code>", s)
-    return re.sub(r"\*\*([^*]+)\*\*", r"<b>\1</b>", s)
+    s = re.sub(r"\*\*([^*]+)\*\*", r"<b>\1</b>", s)
+    return re.sub(r"\*([^*\s][^*]*)\*", r"<i>\1</i>", s)
 
 
 # -- the report ------------------------------------------------------------------------------
@@ -342,7 +349,7 @@ def build_report(
           f"{len(points)} evaluated sweep points, {len(missing)} missing. Success rates carry 95% "
           "Clopper–Pearson intervals; columns labelled *paper's* are the paper's Table tab:maze "
           "(GPU, its own budgets and 20 held-out layouts), not ours.")
-    _provenance_section(doc, provenance, trainings)
+    _provenance_section(doc, provenance)
     _overview_table(doc, points, bands)
     for band in bands:
         _band_section(doc, out_dir, band, [p for p in points if p.band == band], layouts, commit, profile,
@@ -372,7 +379,7 @@ def build_report(
             "build_s": round(time.perf_counter() - t0, 2)}
 
 
-def _provenance_section(doc: Doc, provenance: dict[str, Any], trainings: dict[str, TrainingRecord | None]) -> None:
+def _provenance_section(doc: Doc, provenance: dict[str, Any]) -> None:
     doc.h(2, "Provenance")
     items = [f"commit: `{provenance.get('commit', 'unknown')}`"]
     if provenance.get("report_key"):
@@ -435,6 +442,8 @@ def _band_section(doc: Doc, out_dir: Path, band: tuple[int, int], points: list[P
         rows.append(["hierarchical − flat", "", "", "", f"{ours:+.1f}", "", "", paper_d, ""])
     doc.table(["method", "budget", "n", "successes", "success %", "95% CI %", "mean plan time / episode [s]",
                "paper's success %", "sweep artifact"], rows)
+    doc.p("The best of several budgets is picked on the same trials it is scored on, so it is optimistic "
+          "by up to the width of its interval; the Pareto plot below shows every budget.")
 
     doc.h(3, "Matched budget")
     same = [(f, h) for f in by_method["flat"] for h in by_method["hierarchical"] if f.budget == h.budget]
@@ -465,24 +474,30 @@ def _band_section(doc: Doc, out_dir: Path, band: tuple[int, int], points: list[P
               "by planning time on the same host class.")
 
     doc.h(3, "Success vs planning time (Pareto)")
-    classes = sorted({p.host_class for p in points}, key=lambda c: -sum(p.host_class == c for p in points))
-    if not any(math.isfinite(p.planning_time_s_mean) for p in points):
+    timed = [p for p in points if math.isfinite(p.planning_time_s_mean)]
+    classes = sorted({p.host_class for p in timed}, key=lambda c: -sum(p.host_class == c for p in timed))
+    if not timed:
         doc.p("No planning times recorded in this band: no Pareto plot.")
+    elif len(classes) > 1:
+        doc.p(f"Points come from {len(classes)} host classes (CPU model, threads, device); planning times are "
+              "only comparable within one, so there is one plot per host class.")
     for i, hc in enumerate(classes):
-        pts = [p for p in points if p.host_class == hc]
+        pts = [p for p in timed if p.host_class == hc]
         varying = {k for p in pts for k in p.budget if len({json.dumps(q.budget.get(k)) for q in pts if q.method == p.method}) > 1}
         series = {m: [{"time": p.planning_time_s_mean, "rate": p.success_rate, "ci": p.ci95,
                        "label": _short_budget(p.budget, varying)} for p in pts if p.method == m]
                   for m in METHODS if any(p.method == m for p in pts)}
         host = host_label(pts[0].host)
         name = f"pareto_band{_band_file(band)}" + (f"_host{i + 1}" if i else "") + ".png"
+        legend = ", ".join(f"{_short_budget({k: ''}, [k])} = {k}" for k in sorted(varying))
         caption = (f"Host: {host}. Planning wall time only (no simulation), mean over each point's trials. "
-                   f"Filled markers: frontier points; hollow: other budgets. Profile {profile}, commit {commit[:12]}.")
+                   f"Filled markers: frontier points; hollow: other budgets" + (f"; labels: {legend}" if legend else "")
+                   + f". Profile {profile}, commit {commit[:12]}.")
         plots.pareto_plot(series, out_dir / name, f"Diverse Maze D∈{_band_str(band)}: success vs planning time",
                           caption, paper_success={m: PAPER_MAZE_SUCCESS.get(m, {}).get(band) for m in series})
         doc.img(name, f"Success vs mean planning time per episode, D∈{_band_str(band)}, host {host}. "
-                      f"Budget labels: s = samples, h = horizon, hs/hh = high-level samples/horizon. "
-                      f"Points from {len(pts)} sweep artifacts (listed under 'All evaluated points').")
+                      + (f"Frontier labels: {legend}. " if legend else "")
+                      + f"Points from {len(pts)} sweep artifacts (listed under 'All evaluated points').")
         front = [pts[j] for j in pareto_frontier([p.planning_time_s_mean for p in pts], [p.success_rate for p in pts])]
         if front:
             doc.p("Frontier over both methods on this host: " + "; ".join(
@@ -577,14 +592,15 @@ def _per_layout_section(doc: Doc, points: list[Point], bands: list[tuple[int, in
 
 # -- diagnostics -----------------------------------------------------------------------------
 _X_KEYS = ("horizon", "horizons", "h", "d", "distance", "distances", "step", "steps", "x", "t")
+_NOT_Y = {"pairs", "n", "count", "counts"}  # same-length lists that are not curves (sample counts)
 
 
 def as_series(obj: Any, name: str = "") -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """Read a curve from the shapes diagnostics.json may use; {} when nothing numeric is found.
 
-    Accepted: ``{x: y}`` (string keys), ``{"horizon": [...], "a": [...], "b": [...]}``,
-    ``[y0, y1, ...]`` (x = 1..n), ``[[x, y], ...]``, and dicts nesting any of these (one series
-    per nested key, names joined with a space).
+    Accepted: ``{x: y}`` (string keys), ``{"horizon": [...], "a": [...], "b": [...]}`` (scalars and
+    count lists beside them are ignored), ``[y0, y1, ...]`` (x = 1..n), ``[[x, y], ...]``, and dicts
+    nesting any of these (one series per nested key, names joined with a space).
     """
     if isinstance(obj, dict):
         numeric = {k: v for k, v in obj.items() if _is_number(v) and _is_number_str(k)}
@@ -596,7 +612,8 @@ def as_series(obj: Any, name: str = "") -> dict[str, tuple[np.ndarray, np.ndarra
             x = np.asarray(obj[x_key], float)
             out = {}
             for k, v in obj.items():
-                if k != x_key and isinstance(v, list) and len(v) == len(x) and all(_is_number(e) for e in v):
+                if (k != x_key and k not in _NOT_Y and isinstance(v, list) and len(v) == len(x)
+                        and all(_is_number(e) for e in v)):
                     out[f"{name} {k}".strip()] = (x, np.asarray(v, float))
             return out
         out = {}
@@ -620,7 +637,23 @@ def _is_number_str(s: Any) -> bool:
         return False
 
 
+def _lookup(d: dict[str, Any], *paths: str) -> Any:
+    """The first of several dotted paths present in ``d`` (``"prober.test_err_cells"``), else None.
+
+    The training stages' diagnostics.json nests its numbers (``prober.test_err_cells``,
+    ``prediction``, ``highlevel_vs_lowlevel``); the flat names of the report brief are accepted too.
+    """
+    for path in paths:
+        v: Any = d
+        for part in path.split("."):
+            v = v.get(part) if isinstance(v, dict) else None
+        if v is not None:
+            return v
+    return None
+
+
 LEVEL_NAMES = {"low": "low level (PLDM, train_pldm)", "high": "high level (HWM, train_hwm)"}
+_NOT_LOSS_CURVES = {"step", "lr", "step_s"}  # metrics.npz arrays that are not loss terms
 
 
 def _diagnostics_section(doc: Doc, out_dir: Path, trainings: dict[str, TrainingRecord | None], commit: str,
@@ -635,72 +668,98 @@ def _diagnostics_section(doc: Doc, out_dir: Path, trainings: dict[str, TrainingR
                   + ", ".join(f"`{m}`" for m in present[lvl].missing) + ".")
     keys = ", ".join(f"{lvl} `{r.key[:12]}`" for lvl, r in present.items())
     foot = f"Artifacts: {', '.join(f'{lvl} {r.key[:12]}' for lvl, r in present.items())}; profile {profile}, commit {commit[:12]}."
+    low = present["low"].diagnostics if "low" in present else {}
+    high = present["high"].diagnostics if "high" in present else {}
 
     doc.h(3, "Training curves")
-    levels = {LEVEL_NAMES.get(lvl, lvl): r.metrics for lvl, r in present.items() if r.metrics}
+    levels = {LEVEL_NAMES.get(lvl, lvl): {k: v for k, v in r.metrics.items() if k not in _NOT_LOSS_CURVES or k == "step"}
+              for lvl, r in present.items() if r.metrics}
     if levels:
         plots.training_curves(levels, out_dir / "training_curves.png", foot)
-        doc.img("training_curves.png", f"Training losses of both levels (artifacts {keys}).")
+        doc.img("training_curves.png", f"Training losses of both levels: total loss and each term (artifacts {keys}).")
     else:
         doc.p("No `metrics.npz` in the inputs: no training curves.")
 
     doc.h(3, "Prober error")
-    prober = {LEVEL_NAMES.get(lvl, lvl).split(" (")[0]: float(r.diagnostics["prober_test_error_cells"])
-              for lvl, r in present.items() if _is_number(r.diagnostics.get("prober_test_error_cells"))}
+    prober = {}
+    for lvl, d in (("low", low), ("high", high)):
+        for split in ("test", "train"):
+            v = _lookup(d, f"prober.{split}_err_cells", f"prober_{split}_error_cells")
+            if _is_number(v):
+                prober[f"{lvl} level: {split}"] = float(v)
     if prober:
-        plots.bar_plot(prober, out_dir / "prober_error.png", "Position prober: test error",
-                       "mean position error on held-out layouts [cells]", foot,
+        plots.bar_plot(prober, out_dir / "prober_error.png", "Position prober (latent → agent position): error",
+                       "mean position error [cells]", foot,
                        reference=(SUCCESS_RADIUS_CELLS, f"success radius ({SUCCESS_RADIUS_CELLS} cells)"))
-        doc.img("prober_error.png", f"Prober test error per level (artifacts {keys}); the dashed line is the "
-                                    "success radius, so a prober above it cannot place subgoals usefully.")
+        doc.img("prober_error.png", f"Prober error on held-out probe episodes (test) and its training split "
+                                    f"(artifacts {keys}); the dashed line is the success radius: subgoals decoded "
+                                    "with a larger error would be drawn in the wrong place.")
     else:
-        doc.p("No `prober_test_error_cells` in any diagnostics.json.")
+        doc.p("No prober error (`prober.test_err_cells` / `prober_test_error_cells`) in any diagnostics.json.")
 
     doc.h(3, "Latent cost vs distance")
     cost = {}
-    for lvl, r in present.items():
-        for k, v in as_series(r.diagnostics.get("cost_vs_distance")).items():
+    for lvl, d in (("low", low), ("high", high)):
+        for k, v in as_series(d.get("cost_vs_distance")).items():
             cost[_series_name(lvl, k)] = v
     if cost:
+        random_cost = _lookup(low, "cost_vs_distance.cost_random")
         plots.line_plot(cost, out_dir / "cost_vs_distance.png", "Mean latent cost between states d cells apart",
-                        "grid distance d [cells]", "mean latent cost", foot,
-                        dashed=[k for k in cost if k.startswith("[train_hwm]")])
+                        "grid (BFS) distance d [cells]", "mean latent cost", foot,
+                        dashed=[k for k in cost if k.startswith("[train_hwm]")],
+                        hline=(float(random_cost), "random pairs, same layout") if _is_number(random_cost) else None)
         doc.img("cost_vs_distance.png", "The planner's cost must grow with distance over the distances it needs "
                                         f"(artifacts {keys}).")
     else:
         doc.p("No `cost_vs_distance` in any diagnostics.json.")
 
-    doc.h(3, "Prediction error vs horizon: low-level rollouts vs one high-level step")
+    doc.h(3, "Prediction error vs horizon: low level vs high level")
     err = {}
-    for lvl, key in (("low", "pred_error_vs_horizon"), ("high", "hl_vs_ll_error_vs_horizon")):
-        if lvl in present:
-            for k, v in as_series(present[lvl].diagnostics.get(key)).items():
-                err[_series_name(lvl, k)] = v
-    crossover = next((float(r.diagnostics["crossover_horizon"]) for r in present.values()
-                      if _is_number(r.diagnostics.get("crossover_horizon"))), None)
+    for lvl, obj in (("low", _lookup(low, "prediction", "pred_error_vs_horizon")),
+                     ("high", _lookup(high, "highlevel_vs_lowlevel", "hl_vs_ll_error_vs_horizon"))):
+        for k, v in as_series(obj).items():
+            err[_series_name(lvl, k)] = v
+    crossover = _lookup(high, "highlevel_vs_lowlevel.crossover_horizon", "crossover_horizon")
     if err:
         plots.line_plot(err, out_dir / "pred_error_vs_horizon.png", "Latent prediction error vs horizon",
-                        "prediction horizon [environment steps]", "latent prediction error", foot,
-                        vline=(crossover, f"crossover horizon = {crossover:g}") if crossover is not None else None,
+                        "prediction horizon [environment steps]", "latent prediction error (planner cost)", foot,
+                        vline=(float(crossover), f"crossover horizon = {crossover:g}") if _is_number(crossover) else None,
                         dashed=[k for k in err if k.startswith("[train_hwm]")])
-        doc.img("pred_error_vs_horizon.png", "Error of low-level autoregressive rollouts and of the high-level "
-                                             "model's single step, against horizon; solid: from train_pldm's "
-                                             f"diagnostics, dashed: from train_hwm's (artifacts {keys}).")
+        doc.img("pred_error_vs_horizon.png", "Error to the true future latent: low-level autoregressive rollouts "
+                                             "vs high-level steps (one per stride) and the no-change baseline; solid: "
+                                             "train_pldm's diagnostics, dashed: train_hwm's "
+                                             f"(artifacts {keys}).")
+        if "high" in present and not _is_number(crossover):
+            doc.p("Crossover horizon: none recorded (the high level was not more accurate than the low level at "
+                  "any measured horizon, or the high-level diagnostics are missing).")
     else:
-        doc.p("No `pred_error_vs_horizon` / `hl_vs_ll_error_vs_horizon` in any diagnostics.json.")
+        doc.p("No prediction-error curves (`prediction` / `highlevel_vs_lowlevel`) in any diagnostics.json.")
 
     scalars = [[LEVEL_NAMES.get(lvl, lvl), f"`{k}`", _fmt_scalar(v)] for lvl, r in present.items()
-               for k, v in sorted(r.diagnostics.items()) if _is_number(v) or isinstance(v, (str, bool))]
+               for k, v in _flat_scalars(r.diagnostics)]
     if scalars:
         doc.h(3, "Scalar diagnostics")
         doc.table(["level", "name", "value"], scalars)
 
 
-_SERIES_WORDS = {  # readable names for the keys the training stages are likely to use
-    "model": "low-level rollout", "ll": "low-level rollout", "low": "low-level rollout",
-    "low_level": "low-level rollout", "hl": "one high-level step", "high": "one high-level step",
-    "high_level": "one high-level step", "identity": "no-change baseline", "copy": "no-change baseline",
-    "value": "mean",
+def _flat_scalars(d: dict[str, Any], prefix: str = "", depth: int = 2) -> list[tuple[str, Any]]:
+    """Numbers, strings and booleans of diagnostics.json, two levels deep (``prober.test_err_cells``)."""
+    out = []
+    for k, v in sorted(d.items()):
+        if k == "config":  # the model config is long and lives in model.npz too
+            continue
+        if _is_number(v) or isinstance(v, (str, bool)):
+            out.append((prefix + k, v))
+        elif isinstance(v, dict) and depth > 1:
+            out += _flat_scalars(v, f"{prefix}{k}.", depth - 1)
+    return out
+
+
+_SERIES_WORDS = {  # readable names for the keys the training stages use
+    "model": "low-level rollout", "model_err": "low-level rollout", "ll": "low-level rollout",
+    "low_level": "low-level rollout", "lowlevel_err": "low-level rollout", "hl": "high-level steps",
+    "high_level": "high-level steps", "highlevel_err": "high-level steps", "identity": "no-change baseline",
+    "copy": "no-change baseline", "copy_err": "no-change baseline", "cost": "mean cost", "value": "mean",
 }
 
 

@@ -94,11 +94,11 @@ def diameter(walls: np.ndarray) -> int:
 
 
 def is_connected(walls: np.ndarray) -> bool:
-    cells = np.argwhere(~walls)
-    if len(cells) == 0:
-        return False
-    dist = bfs_distances(walls, tuple(int(c) for c in cells[0]))
-    return bool((dist[~walls] >= 0).all())
+    """All free cells form one 4-connected component."""
+    from scipy.ndimage import label  # C speed: the generator rejects hundreds of candidates per layout
+
+    _, n_components = label(~walls)  # default structure = 4-connectivity
+    return n_components == 1
 
 
 # ---- generator -----------------------------------------------------------------------------
@@ -106,9 +106,10 @@ def is_connected(walls: np.ndarray) -> bool:
 
 def _automaton_pass(walls: np.ndarray, max_free_neighbours: int) -> np.ndarray:
     """One synchronous pass: free interior cells with too many free 8-neighbours become walls."""
-    free = (~walls).astype(np.int64)
-    padded = np.pad(free, 1)  # outside the grid counts as wall
     h, w = walls.shape
+    free = ~walls
+    padded = np.zeros((h + 2, w + 2), dtype=np.int64)  # outside the grid counts as wall
+    padded[1:-1, 1:-1] = free
     n_free = sum(
         padded[1 + di : 1 + di + h, 1 + dj : 1 + dj + w]
         for di in (-1, 0, 1)
@@ -116,7 +117,7 @@ def _automaton_pass(walls: np.ndarray, max_free_neighbours: int) -> np.ndarray:
         if (di, dj) != (0, 0)
     )
     out = walls.copy()
-    out[(free == 1) & (n_free > max_free_neighbours)] = True
+    out[free & (n_free > max_free_neighbours)] = True
     return out
 
 

@@ -10,15 +10,21 @@ in cell units (cell (i, j) spans [i, i+1) × [j, j+1)); the maze is centred on t
 
 Rendering: an orthographic free camera looking straight down covers exactly the maze, so pixel
 (r, c) of an (S, S) image has its centre at cell coordinates ((r + 0.5)·H/S, (c + 0.5)·W/S).
-The goal marker (site "target") is made fully transparent. The agent is drawn by the visual
-site "particle_site" (radius `agent_radius`, 0.2 in gymnasium-robotics); the collision sphere
-keeps radius 0.1, so a bigger drawn agent changes the picture only, never the dynamics.
+The goal marker (site "target") is made fully transparent. The agent is drawn by the visual site
+"particle_site" (radius `agent_radius`, 0.2 in gymnasium-robotics); the collision sphere keeps
+radius 0.1, so a bigger drawn agent changes the picture only, never the dynamics. Anti-aliasing
+is MuJoCo's default (4× MSAA, `render_samples`), which shades the agent's sub-pixel position
+into its edge pixels. Pixels are reproducible on one GL implementation (EGL/llvmpipe here);
+another driver may differ in the last bits, states and actions never do.
+
+`MUJOCO_GL` is read by the first `import mujoco` in the process: import this module first or
+export MUJOCO_GL=egl (osmesa also works where Debian's libosmesa6 is installed).
 """
 from __future__ import annotations
 
 import os
 
-# Headless rendering: EGL unless the user chose a backend (osmesa also works with libosmesa6).
+# Headless rendering: EGL unless the user chose a backend (read by mujoco at import time).
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np
@@ -78,6 +84,7 @@ class MazeEnv:
         agent_radius: float = DEFAULT_AGENT_RADIUS,
         action_repeat: int = ACTION_REPEAT,
         render: bool = True,
+        render_samples: int = 4,
     ):
         import mujoco
         from gymnasium_robotics.envs.maze.point_maze import PointMazeEnv
@@ -110,6 +117,10 @@ class MazeEnv:
             assert h == w, "the square orthographic render assumes a square maze"
             self.model.vis.global_.orthographic = 1
             self.model.vis.global_.fovy = float(h)  # orthographic: vertical extent in world units
+            # An offscreen buffer of exactly the image size: with the default 640x480 buffer the
+            # multisample resolve in mjr_readPixels cost ~30% of a 64 px frame on a CPU renderer.
+            self.model.vis.global_.offwidth = self.model.vis.global_.offheight = resolution
+            self.model.vis.quality.offsamples = render_samples  # MSAA; 0 = none (faster, no sub-pixel shading)
             self._renderer = mujoco.Renderer(self.model, resolution, resolution)
             self._camera = mujoco.MjvCamera()
             self._camera.type = mujoco.mjtCamera.mjCAMERA_FREE

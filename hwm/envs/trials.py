@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from hwm.envs.layouts import FREE, WALL, bfs_distances, to_walls
+from hwm.envs.maze import cell_to_world
 
 FORMAT = "hwm-maze-trials/1"
 DEFAULT_BANDS = ((5, 8), (9, 12), (13, 16))
@@ -45,6 +46,13 @@ class Trial:
     goal: tuple[float, float]  # (row, col) cell units
     distance: int  # BFS cell distance from the start cell to the goal cell
     id: int = 0
+
+    def start_xy(self, shape: tuple[int, int] = (10, 10)) -> np.ndarray:
+        """Start position in MuJoCo world coordinates (the env's qpos)."""
+        return cell_to_world(self.start, shape)
+
+    def goal_xy(self, shape: tuple[int, int] = (10, 10)) -> np.ndarray:
+        return cell_to_world(self.goal, shape)
 
     def to_json(self) -> dict[str, Any]:
         return {"id": self.id, "layout": self.layout, "band": list(self.band), "start": list(self.start),

@@ -12,6 +12,7 @@ encoder 33,296 and predictor 20,370 parameters. `cpu` config = 64x64 input, late
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -33,6 +34,9 @@ class PLDMConfig:
     predictor_depth: int = 3  # number of 3x3 convs in the predictor
     predictor_kernel: int = 3
     channels_per_group: int = 4  # GroupNorm(C / 4) as in the released code
+    # fixed (not learned) Gaussian blur of the encoder output, std in latent pixels; 0 = off
+    # (paper). Spreads the agent's features so the latent cost keeps rising with distance.
+    latent_blur: float = 0.0
 
     @property
     def latent_channels(self) -> int:  # C: observation channels of the state
@@ -75,6 +79,7 @@ def cpu_config() -> PLDMConfig:
     return PLDMConfig(
         image_size=64,
         encoder_layers=((16, 5, 2, 2), (32, 3, 2, 1), (32, 3, 1, 1), (8, 1, 1, 0)),
+        latent_blur=3.0,
     )
 
 
@@ -96,9 +101,21 @@ class Encoder(nn.Module):
                 layers += [_group_norm(c_out, cfg.channels_per_group), nn.ReLU()]
             c_in = c_out
         self.net = nn.Sequential(*layers)
+        self.blur_sigma = cfg.latent_blur
+        if cfg.latent_blur > 0:  # separable Gaussian taps, a buffer (not a parameter, not saved)
+            r = int(math.ceil(3 * cfg.latent_blur))
+            x = torch.arange(-r, r + 1, dtype=torch.float32)
+            taps = torch.exp(-(x**2) / (2 * cfg.latent_blur**2))
+            self.register_buffer("blur_taps", taps / taps.sum(), persistent=False)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.net(obs)  # (B, 3, H, W) -> (B, C, h, w)
+        z = self.net(obs)  # (B, 3, H, W) -> (B, C, h, w)
+        if self.blur_sigma > 0:
+            C, r = z.shape[1], self.blur_taps.numel() // 2
+            k = self.blur_taps.to(z.dtype)
+            z = F.conv2d(z, k.view(1, 1, 1, -1).expand(C, 1, 1, -1), padding=(0, r), groups=C)  # along w
+            z = F.conv2d(z, k.view(1, 1, -1, 1).expand(C, 1, -1, 1), padding=(r, 0), groups=C)  # along h
+        return z
 
 
 class Predictor(nn.Module):

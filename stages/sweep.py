@@ -1,0 +1,200 @@
+"""Stage `sweep`: closed-loop evaluation of one planner at one budget on one distance band.
+
+One job per matrix point (method x band x budget). All trials of the band are planned in one
+batched computation (hwm.eval.evaluate); each trial steps its own MuJoCo env.
+deps: `train_pldm` (model.npz), `train_hwm` (model.npz; hierarchical only), `trials`
+(trials.json), `stats` (stats.json: the renderer settings of the data, when it records them).
+outs: `results.json` (per-trial records, budget, host CPU, thread count, device) and
+`trajectories.npz` (executed xy, decoded subgoals and high-level plans, world coordinates).
+
+Budget: the fields `samples`, `horizon`, `hl_samples`, `hl_horizon_max`, `low_horizon` can be
+set directly or through `budget` (a dict, the sweep's matrix axis, overriding them). `samples`
+is the low-level sample count of either method (flat: the flat planner's).
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+from stages.api import JobContext
+
+FLAT_BUDGET_KEYS = ("samples", "horizon")
+HIERARCHICAL_BUDGET_KEYS = ("samples", "hl_samples", "hl_horizon_max")
+
+
+@dataclass
+class Params:
+    method: str = "flat"  # "flat" or "hierarchical"
+    band: list[int] = field(default_factory=lambda: [9, 12])  # evaluate the trials drawn for this BFS band
+    budget: dict[str, int] = field(default_factory=dict)  # overrides of the budget fields (matrix axis)
+    max_trials: int = 0  # evaluate only the first N trials of the band (0 = all)
+    samples: int = 250  # low-level MPPI samples (flat planner, or the hierarchical low level)
+    horizon: int = 200  # flat MPPI horizon (paper: 150 / 200 / 250 by band)
+    flat_steps: int = 500  # env-step budget of flat planning
+    flat_cost: str = "mse"  # "mse" (code) or "l1_final" (paper text)
+    flat_cost_last: int = 3  # flat "mse" sums the last m predicted steps (0 = all steps)
+    noise_var: float = 5.0  # low-level sampling covariance diagonal (normalised action units)
+    lam: float = 0.0025  # MPPI temperature lambda (both levels)
+    iterations: int = 1  # MPPI iterations per replan (both levels)
+    k: int = 4  # replan every k env steps
+    hl_samples: int = 2000  # high-level MPPI samples
+    hl_horizon_max: int = 35  # H_max; hierarchical budget = stride * H_max + final_flat_steps steps
+    hl_horizon_min: int = 3  # floor of the shrinking high-level horizon
+    hl_noise_var: float = 10.0  # high-level sampling covariance diagonal
+    hl_cost: str = "mse"  # high-level cost, summed over all steps ("mse") or "l1_final"
+    low_horizon: int = 10  # hierarchical low-level horizon (code: 10, paper text: 15)
+    low_cost: str = "mse"  # hierarchical low-level cost, summed over all steps ("mse") or "l1_final"
+    final_flat_steps: int = 15  # flat steps toward the true goal after the hierarchical phase (0: paper text)
+    stride: int = 0  # env steps per high-level step (0 = the high-level model's chunk_len)
+    agent_radius: float = 0.0  # drawn agent radius; 0 = stats.json's "agent_radius", else 0.2
+    prober_frames: int = 400  # rendered frames for the subgoal prober (0 = no subgoal decoding)
+    max_floats: int = 2**26  # memory bound of one planning rollout chunk, in floats
+    profile: str = "?"  # pipeline profile (recorded with the results)
+    device: str = "auto"  # "auto" = cuda if available else cpu
+
+
+def host_description() -> dict:
+    """CPU model, logical cores and hostname: planning times compare only within one host class."""
+    import os
+    import platform
+    import socket
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    return {"cpu": cpu, "cores": os.cpu_count(), "hostname": socket.gethostname(), "platform": platform.platform()}
+
+
+def resolved_budget(p: Params) -> tuple[dict, dict]:
+    """(every budget field after `budget` overrides, the budget stored with the results: the
+    method's own keys plus every key given in `budget`)."""
+    unknown = set(p.budget) - set(FLAT_BUDGET_KEYS + HIERARCHICAL_BUDGET_KEYS + ("low_horizon",))
+    if unknown:
+        raise ValueError(f"unknown budget keys {sorted(unknown)}")
+    values = {k: getattr(p, k) for k in FLAT_BUDGET_KEYS + HIERARCHICAL_BUDGET_KEYS + ("low_horizon",)}
+    values.update({k: int(v) for k, v in p.budget.items()})
+    keys = FLAT_BUDGET_KEYS if p.method == "flat" else HIERARCHICAL_BUDGET_KEYS
+    return values, {**{k: values[k] for k in keys}, **{k: int(v) for k, v in p.budget.items()}}
+
+
+def run(p: Params, ctx: JobContext) -> dict:
+    import json
+    import time
+
+    import numpy as np
+    import torch
+
+    from hwm.envs.maze import DEFAULT_AGENT_RADIUS, MazeEnv, cell_to_world, world_to_cell
+    from hwm.envs.trials import load_trials
+    from hwm.eval import EvalTrial, evaluate, fit_render_prober, pldm_action_fn, pldm_encode_fn
+    from hwm.models.pldm import load_pldm
+    from hwm.planners.costs import make_cost
+    from hwm.planners.hierarchical import FlatPlanner, HierarchicalConfig, HierarchicalPlanner
+    from hwm.planners.mppi import MPPI, MPPIConfig
+    from hwm.training import resolve_device
+
+    if p.method not in ("flat", "hierarchical"):
+        raise ValueError(f"method must be 'flat' or 'hierarchical', got {p.method!r}")
+    torch.set_num_threads(max(1, ctx.threads))
+    device = resolve_device(p.device)
+    b, budget = resolved_budget(p)
+
+    trials_art = ctx.one("trials")
+    trials = load_trials(trials_art.file("trials.json"))
+    band = (int(p.band[0]), int(p.band[1]))
+    chosen = trials.by_band(band)
+    if p.max_trials:
+        chosen = chosen[: p.max_trials]
+    if not chosen:
+        raise ValueError(f"trials.json has no trials for band {list(band)}")
+    stats = json.loads(ctx.one("stats").file("stats.json").read_text())
+    agent_radius = p.agent_radius or float(stats.get("agent_radius", DEFAULT_AGENT_RADIUS))
+
+    low_model, _ = load_pldm(ctx.one("train_pldm").file("model.npz"), map_location=device)
+    C = low_model.obs_channels
+    resolution = low_model.cfg.image_size
+    if "resolution" in stats and int(stats["resolution"]) != resolution:
+        raise ValueError(f"model expects {resolution}px frames, the data was rendered at {stats['resolution']}px")
+
+    low_mppi_cfg = lambda samples, horizon: MPPIConfig(  # noqa: E731
+        samples=samples, horizon=horizon, action_dim=low_model.cfg.action_dim, noise_var=p.noise_var, lam=p.lam,
+        iterations=p.iterations, max_norm=1.0, max_floats=p.max_floats)
+    prober = None
+    if p.method == "flat":
+        cost = make_cost(p.flat_cost, C, p.flat_cost_last or None)
+        planner = FlatPlanner(MPPI(low_model.rollout, cost, low_mppi_cfg(b["samples"], b["horizon"]), device),
+                              max_steps=p.flat_steps)
+    else:
+        from hwm.models.highlevel import load_hwm
+
+        hl_model, _ = load_hwm(ctx.one("train_hwm").file("model.npz"), map_location=device)
+        stride = p.stride or hl_model.cfg.chunk_len
+        hl_cfg = MPPIConfig(samples=b["hl_samples"], horizon=b["hl_horizon_max"], action_dim=hl_model.cfg.code_dim,
+                            noise_var=p.hl_noise_var, lam=p.lam, iterations=p.iterations, max_norm=None,
+                            lower=hl_model.code_low.tolist(), upper=hl_model.code_high.tolist(),
+                            max_floats=p.max_floats)
+        if not np.isfinite(hl_cfg.lower).all() or not np.isfinite(hl_cfg.upper).all():
+            raise ValueError("the high-level model has no macro-action bounds (code_low / code_high)")
+        high = MPPI(hl_model.rollout, make_cost(p.hl_cost, C), hl_cfg, device)
+        low = MPPI(low_model.rollout, make_cost(p.low_cost, C), low_mppi_cfg(b["samples"], b["low_horizon"]), device)
+        planner = HierarchicalPlanner(high, low, hl_model.rollout, HierarchicalConfig(
+            stride=stride, hl_horizon_max=b["hl_horizon_max"], hl_horizon_min=p.hl_horizon_min,
+            final_flat_steps=p.final_flat_steps))
+        if p.prober_frames:
+            used = {t.layout: trials.layouts[t.layout] for t in chosen}
+            prober = fit_render_prober(low_model, used, resolution, agent_radius, p.prober_frames, ctx.seed, device)
+
+    seeds = np.random.SeedSequence(ctx.seed % (2**63)).generate_state(len(chosen), dtype=np.uint64) % (2**62)
+    eval_trials = [EvalTrial(start_qpos=cell_to_world(np.array(t.start)), start_qvel=np.zeros(2),
+                             goal_xy=cell_to_world(np.array(t.goal)), seed=int(s), env_key=trials.layouts[t.layout])
+                   for t, s in zip(chosen, seeds)]
+    make_env = lambda tr: MazeEnv(tr.env_key, resolution=resolution, agent_radius=agent_radius)  # noqa: E731
+    ctx.log.info("%s on band %s: %d trials, budget %s, device %s, %d threads", p.method, list(band), len(chosen),
+                 budget, device, torch.get_num_threads())
+    t0 = time.perf_counter()
+    res = evaluate(eval_trials, make_env, pldm_encode_fn(low_model, device), pldm_action_fn(low_model), planner,
+                   k=p.k, prober=prober, device=device, progress=lambda f, m="": ctx.progress(f, m))
+    wall_s = time.perf_counter() - t0
+
+    to_cells = lambda xy: np.round(world_to_cell(xy), 4).tolist()  # noqa: E731
+    records = []
+    for i, (t, r) in enumerate(zip(chosen, res.records)):
+        n = r["steps"] + 1
+        sub = res.subgoal_xy[i]
+        sub = sub[np.isfinite(sub).all(axis=1)]
+        records.append({
+            "trial": t.id, "layout": t.layout, "band": list(t.band), "distance": t.distance,
+            "start": list(t.start), "goal": list(t.goal), **r,
+            "xy": to_cells(res.xy[i, :n]),  # executed path, (row, col) cell units
+            "subgoals_xy": to_cells(sub) if len(sub) else None,  # decoded first high-level prediction per replan
+        })
+    host = {**host_description(), "threads": torch.get_num_threads(), "device": device}
+    if device == "cuda":
+        host["gpu"] = torch.cuda.get_device_name()
+    results = {
+        "format": "hwm-sweep-results/1",
+        "method": p.method, "band": list(band), "budget": budget, "profile": p.profile,
+        "params": asdict(p), "host": host, "trials_key": trials_art.key, "job_key": ctx.key,
+        "max_steps": planner.max_steps, "eval_wall_s": wall_s,
+        "batch_replan_s": res.batch_replan_s, "batch_sizes": res.batch_sizes,
+        "trials": records,
+    }
+    (ctx.out / "results.json").write_text(json.dumps(results) + "\n")
+    with open(ctx.out / "trajectories.npz", "wb") as f:
+        np.savez(f, xy=res.xy.astype(np.float32), subgoal_xy=res.subgoal_xy.astype(np.float32),
+                 hl_plan_xy=res.hl_plan_xy.astype(np.float32), trial_id=np.array([t.id for t in chosen], np.int32),
+                 goal_xy=np.stack([tr.goal_xy for tr in eval_trials]).astype(np.float32),
+                 meta_json=np.array(json.dumps({"job_key": ctx.key, "method": p.method, "band": list(band),
+                                                "coords": "world xy (x = col - 5, y = 5 - row)"})))
+    successes = sum(r["success"] for r in res.records)
+    return {
+        "method": p.method, "band": list(band), "budget": budget, "n": len(chosen), "successes": int(successes),
+        "success_rate": successes / len(chosen),
+        "planning_time_s_mean": float(np.mean([r["planning_time_s"] for r in res.records])),
+        "eval_wall_s": round(wall_s, 2), "device": device,
+    }

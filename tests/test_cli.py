@@ -1,0 +1,40 @@
+"""The hwm command line: --help everywhere, gc asks before deleting."""
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from tests.test_engine import toy  # noqa: F401  (fixture)
+from workers.cli import main as hwm
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+@pytest.mark.parametrize("cmd", [[], ["run"], ["explain"], ["status"], ["report"], ["worker"], ["gc"]])
+def test_help_everywhere(cmd):
+    out = subprocess.run([sys.executable, "-m", "workers.cli", *cmd, "--help"], cwd=ROOT, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert "usage: hwm" in out.stdout and "--" in out.stdout
+
+
+def test_explain_real_pipeline_quick_profile(capsys):
+    assert hwm(["explain", "--pipeline", str(ROOT / "pipeline.yaml"), "--profile", "quick", "--store", "/nonexistent-hwm-store"]) == 0
+    out = capsys.readouterr().out
+    assert "layouts" in out and "new" in out
+
+
+def test_gc_keeps_referenced_and_asks_before_deleting(toy, capsys):  # noqa: F811
+    from storage.store import Store
+    store = Store(toy / "store")
+    assert hwm(["run", "--store", str(store.root)]) == 0
+    tmp = store.new_tmp()
+    (tmp / "f").write_text("orphan")
+    store.commit("f" * 64, tmp, {"stage": "orphan"})
+    n = len(list(store.keys()))
+    assert hwm(["gc", "--store", str(store.root)]) == 0  # no terminal: asks, deletes nothing
+    assert len(list(store.keys())) == n
+    assert hwm(["gc", "--store", str(store.root), "--yes"]) == 0
+    assert "f" * 64 not in set(store.keys()) and len(list(store.keys())) == n - 1

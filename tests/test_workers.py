@@ -1,0 +1,467 @@
+"""Scheduler, protocol, coordinator and zenoh workers: exactly-once results under faults.
+
+The scheduler tests run in-process (no zenoh). The end-to-end tests start a real coordinator
+(zenoh router in this process, or in a child for the restart test) and real worker processes
+running the toy stage in ``tests/toy_stages.py``; leases are short so faults show in seconds.
+"""
+from __future__ import annotations
+
+import collections
+import hashlib
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from storage.store import Store
+from workers import protocol as P
+from workers.coordinator import Coordinator, CoordinatorError, check_listen, run_distributed, spawn_worker, stop_workers
+from workers.scheduler import Scheduler
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+# -- fixtures ----------------------------------------------------------------------------------
+def make_job(name: str, params: dict, upstream: list[dict] = (), stage: str = "toy", resources=None) -> dict:
+    inputs = {"up": [j["key"] for j in upstream]} if upstream else {}
+    key = hashlib.sha256(json.dumps({"stage": stage, "id": name, "params": params, "inputs": inputs},
+                                    sort_keys=True).encode()).hexdigest()
+    return {"key": key, "id": name, "stage": stage, "entry": "tests.toy_stages:run", "params": params,
+            "matrix": {}, "seed": int(key[:15], 16), "deps": [j["key"] for j in upstream], "inputs": inputs,
+            "resources": resources or {"cpu": 1, "gpu": 0}, "code_digest": "toy", "outs": ["out.json"],
+            "code_roots": [str(REPO)]}
+
+
+def matrix(n: int, tag: str, **params) -> list[dict]:
+    return [make_job(f"{tag}[x={i}]", {"x": i, **params}) for i in range(n)]
+
+
+def executions(log: Path) -> collections.Counter:
+    if not log.exists():
+        return collections.Counter()
+    return collections.Counter(line.split()[0] for line in log.read_text().splitlines() if line.strip())
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_for(cond, timeout: float, what: str, every: float = 0.05):
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        v = cond()
+        if v:
+            return v
+        time.sleep(every)
+    raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
+
+
+def done_once(sched: Scheduler, keys) -> None:
+    """Every key done, and exactly one attempt of each recorded as the result."""
+    done = collections.Counter(a["key"] for a in sched.attempts() if a["outcome"] == "done")
+    for k in keys:
+        assert sched.job(k)["state"] == "done", sched.job(k)
+        assert done[k] == 1, (k, sched.attempts(k))
+
+
+@pytest.fixture
+def cluster(tmp_path):
+    """A coordinator in this process + a way to start worker processes; cleans everything up."""
+    made = {"coords": [], "procs": [], "scheds": []}
+
+    def start(jobs, *, lease_s=2.0, max_attempts=3, log=None):
+        store = Store(tmp_path / "store")
+        sched = Scheduler.for_store(store, lease_s=lease_s, max_attempts=max_attempts)
+        sched.add_jobs(jobs)
+        port = free_port()
+        coord = Coordinator(store, sched, f"tcp/127.0.0.1:{port}", log=log if log is not None else (lambda m: None))
+        coord.start()
+        made["coords"].append(coord)
+        made["scheds"].append(sched)
+        return store, sched, coord, port
+
+    def worker(port, **kw):
+        logf = open(tmp_path / f"worker{len(made['procs'])}.log", "wb")
+        p = spawn_worker(port, log_file=logf, **kw)
+        made["procs"].append(p)
+        return p
+
+    yield start, worker
+    for p in made["procs"]:
+        if p.poll() is None:
+            os.kill(p.pid, signal.SIGCONT)
+    stop_workers(made["procs"])
+    for c in made["coords"]:
+        c.close()
+    for s in made["scheds"]:
+        s.close()
+
+
+# -- scheduler alone ---------------------------------------------------------------------------
+@pytest.mark.timeout(60)
+def test_scheduler_deps_resources_and_exactly_once(tmp_path):
+    a, b = matrix(2, "a")
+    c = make_job("c", {}, upstream=[a, b])
+    g = make_job("g", {"x": 9}, resources={"cpu": 1, "gpu": 1})
+    s = Scheduler(tmp_path / "db.sqlite", lease_s=10)
+    assert s.add_jobs([a, b, c, g]) == 4
+    assert s.add_jobs([a]) == 0  # known keys keep their state
+    j1 = s.claim("w1", {"cpu": 1, "gpu": 0})
+    j2 = s.claim("w2", {"cpu": 1, "gpu": 0})
+    assert {j1["key"], j2["key"]} == {a["key"], b["key"]}
+    assert s.claim("w3", {"cpu": 1, "gpu": 0}) is None  # c waits for a and b; g needs a GPU
+    gj = s.claim("gpu-worker", {"cpu": 1, "gpu": 1})
+    assert gj["key"] == g["key"]
+    assert s.complete("w1", j1["key"], j1["attempt"]) is True
+    assert s.complete("w1", j1["key"], j1["attempt"]) is False  # duplicate: acknowledged, ignored
+    assert s.complete("w9", j2["key"], j2["attempt"]) is False  # not the holder
+    assert s.claim("w3", {"cpu": 1}) is None
+    assert s.complete("w2", j2["key"], j2["attempt"]) is True
+    jc = s.claim("w3", {"cpu": 1})
+    assert jc["key"] == c["key"] and jc["attempt"] == 1
+    st = s.status()
+    assert (st["done"], st["running"], st["pending"]) == (2, 2, 0)
+
+
+@pytest.mark.timeout(60)
+def test_scheduler_leases_failures_and_restart(tmp_path):
+    t = [1000.0]
+    jobs = matrix(3, "m")
+    down = make_job("down", {}, upstream=jobs[2:])
+    db = tmp_path / "db.sqlite"
+    s = Scheduler(db, lease_s=5, max_attempts=2, clock=lambda: t[0])
+    s.add_jobs(jobs + [down])
+    j0 = s.claim("w1", {"cpu": 1})
+    assert s.heartbeat("w1", j0["key"], 1, 0.5, "half") is True
+    t[0] += 4
+    assert s.expire_leases() == []  # renewed by the heartbeat
+    t[0] += 2
+    assert s.expire_leases() == [j0["key"]]  # 6 s > lease without a heartbeat
+    assert s.heartbeat("w1", j0["key"], 1) is False  # the stale holder is told to stop
+    j0b = s.claim("w2", {"cpu": 1})
+    assert (j0b["key"], j0b["attempt"]) == (j0["key"], 2)
+    assert s.complete("w1", j0["key"], 1) is False  # late result of attempt 1: ignored
+    assert s.complete("w2", j0["key"], 2) is True
+    # a lost worker's job is re-queued; the second failure exhausts max_attempts=2
+    j1 = s.claim("w3", {"cpu": 1})
+    assert s.worker_lost("w3") == [j1["key"]]
+    j1b = s.claim("w4", {"cpu": 1})
+    assert s.fail("w4", j1["key"], j1b["attempt"], "boom") is True
+    assert s.job(j1["key"])["state"] == "failed" and s.job(j1["key"])["error"] == "boom"
+    # restart on the same DB: done stays done, running is kept (fresh lease) for reconciliation
+    j2 = s.claim("w5", {"cpu": 1})
+    s.close()
+    s2 = Scheduler(db, lease_s=5, max_attempts=2, clock=lambda: t[0])
+    assert s2.job(j0["key"])["state"] == "done"
+    assert s2.job(j2["key"])["state"] == "running"
+    assert s2.heartbeat("w5", j2["key"], 1, 0.9) is True  # the worker reconciles
+    assert s2.complete("w5", j2["key"], 1) is True
+    nxt = s2.claim("w6", {"cpu": 1})
+    assert nxt["key"] == down["key"]
+    assert s2.claim("w6", {"cpu": 1}) is None
+    assert s2.finished() is False
+    s2.complete("w6", down["key"], 1)
+    assert s2.finished() is True
+    st = s2.status()
+    assert st["failed"] == 1 and st["failed_jobs"][0]["error"] == "boom"
+
+
+@pytest.mark.timeout(60)
+def test_failed_job_fails_its_dependants(tmp_path):
+    a = make_job("a", {})
+    b = make_job("b", {}, upstream=[a])
+    c = make_job("c", {}, upstream=[b])
+    s = Scheduler(tmp_path / "db.sqlite", max_attempts=1)
+    s.add_jobs([a, b, c])
+    j = s.claim("w", {"cpu": 1})
+    s.fail("w", j["key"], j["attempt"], "bad")
+    assert [s.job(k["key"])["state"] for k in (a, b, c)] == ["failed"] * 3
+    assert s.job(c["key"])["error"] == "upstream job b failed"
+    assert s.finished()
+
+
+# -- protocol, in-process ----------------------------------------------------------------------
+def _one_artifact(store: Store, job: dict, payload_kb: int = 300) -> str:
+    from workers.runner import execute_job
+
+    job = {**job, "params": {**job["params"], "payload_kb": payload_kb}}
+    execute_job(job, store, threads=1, device="cpu")
+    return job["key"]
+
+
+class FlippingTransport:
+    """Test double of the wire: flips one byte in the first ``n`` blob chunks it carries."""
+
+    def __init__(self, inner, n: int = 1):
+        self.inner, self.n, self.flipped = inner, n, 0
+
+    def request(self, name, header, body=b"", timeout=5.0):
+        h, b = self.inner.request(name, header, body, timeout)
+        if name == "blob_get" and self.flipped < self.n and b:
+            self.flipped += 1
+            b = bytes([b[0] ^ 0xFF]) + b[1:]
+        return h, b
+
+
+@pytest.mark.timeout(60)
+def test_corrupt_blob_in_transit_is_rejected_and_refetched(tmp_path):
+    src = Store(tmp_path / "src")
+    key = _one_artifact(src, make_job("blob", {"x": 1}))
+    coord = Coordinator(src, Scheduler(tmp_path / "db.sqlite"), code_digest="same")
+    wire = FlippingTransport(P.LocalTransport(coord.handlers()), n=2)
+    dst = Store(tmp_path / "dst")
+    stats = {}
+    man = P.fetch_artifact(wire, dst, key, chunk_size=64 * 1024, stats=stats)
+    assert wire.flipped == 2 and stats["rejected_chunks"] == 2
+    assert stats["bytes"] == sum(f["size"] for f in man["files"].values())
+    dst.verify(key)  # full sha256 check of what was committed
+    assert man["files"] == src.manifest(key)["files"]
+
+    # a byte flipped in the source store itself: every re-fetch is rejected, nothing is committed
+    blob = src.artifact_dir(key) / "blob.bin"
+    data = bytearray(blob.read_bytes())
+    data[1000] ^= 1
+    blob.write_bytes(bytes(data))
+    dst2 = Store(tmp_path / "dst2")
+    with pytest.raises(P.ProtocolError, match="does not match its sha256"):
+        P.fetch_artifact(P.LocalTransport(coord.handlers()), dst2, key, chunk_size=64 * 1024, retries=1)
+    assert not dst2.has(key)
+
+    # upload path: a chunk whose bytes do not match its hash is refused by the coordinator
+    up = Store(tmp_path / "up")
+    key2 = _one_artifact(up, make_job("blob2", {"x": 2}), payload_kb=10)
+    t = P.LocalTransport(coord.handlers())
+    h, _ = t.request("blob_put_begin", {"key": key2, "manifest": up.manifest(key2)})
+    h, _ = t.request("blob_put_chunk", {"upload": h["upload"], "file": "out.json", "offset": 0,
+                                        "sha256": "0" * 64}, b"{}")
+    assert not h["ok"] and "sha256" in h["error"]
+    assert P.upload_artifact(t, up, key2) is True and src.has(key2)
+    src.verify(key2)
+
+
+@pytest.mark.timeout(60)
+def test_refusals_one_line(tmp_path):
+    coord = Coordinator(Store(tmp_path / "s"), Scheduler(tmp_path / "db.sqlite"), code_digest="a" * 64)
+    h, _ = P.LocalTransport(coord.handlers()).request("register", {"worker": "w", "code_digest": "b" * 64})
+    assert not h["ok"] and "bbbbbbbbbbbb" in h["error"] and "aaaaaaaaaaaa" in h["error"]
+    assert "\n" not in h["error"]
+    with pytest.raises(CoordinatorError, match="--allow-remote"):
+        check_listen("tcp/0.0.0.0:7447", allow_remote=False, auth=None, auth_dictionary=None, tls=None)
+    with pytest.raises(CoordinatorError, match="authentication"):
+        check_listen("tcp/10.1.2.3:7447", allow_remote=True, auth=None, auth_dictionary=None, tls=None)
+    # a port in use: one line naming the port and --port
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        c = Coordinator(Store(tmp_path / "s"), Scheduler(tmp_path / "db2.sqlite"), f"tcp/127.0.0.1:{port}")
+        with pytest.raises(CoordinatorError, match=rf"port {port} is already in use.*--port"):
+            c.start()
+
+
+# -- end to end over zenoh ---------------------------------------------------------------------
+@pytest.mark.timeout(90)
+def test_two_workers_run_a_matrix_once(tmp_path):
+    log = tmp_path / "exec.log"
+    jobs = matrix(20, "sweep", sleep_s=0.0, log=str(log))
+    agg = make_job("agg", {"log": str(log)}, upstream=jobs)
+    store = Store(tmp_path / "store")
+    t0 = time.time()
+    outcomes = run_distributed(jobs + [agg], store, workers=2, port=free_port(), lease_s=5.0, log=lambda m: None)
+    assert [o.status for o in outcomes] == ["done"] * 21, [(o.job.id, o.error) for o in outcomes]
+    assert executions(log) == {j["key"]: 1 for j in jobs + [agg]}
+    assert json.loads((store.artifact_dir(agg["key"]) / "out.json").read_text())["total"] == sum(range(20))
+    sched = Scheduler.for_store(store)
+    done_once(sched, [j["key"] for j in jobs + [agg]])
+    workers_used = {a["worker"] for a in sched.attempts()}
+    assert len(workers_used) == 2, workers_used  # both workers pulled jobs
+    sched.close()
+    # a second run finds everything in the store and starts nothing
+    assert run_distributed(jobs + [agg], store, workers=2, port=free_port()) == []
+    print(f"21 jobs on 2 workers: {time.time() - t0:.1f} s")
+
+
+@pytest.mark.timeout(60)
+def test_kill9_worker_mid_job_requeues_elsewhere(cluster, tmp_path):
+    start, worker = cluster
+    log = tmp_path / "exec.log"
+    jobs = matrix(4, "slow", sleep_s=1.5, log=str(log))
+    store, sched, coord, port = start(jobs, lease_s=5.0)
+    w1 = worker(port)
+    victim = wait_for(lambda: next((j for j in sched.jobs() if j["state"] == "running"), None), 30, "a running job")
+    wait_for(lambda: executions(log)[victim["key"]] == 1, 10, "the job to start executing")
+    w2 = worker(port)
+    wait_for(lambda: any(w["alive"] for w in sched.status()["workers"] if w["worker"] != victim["worker"]), 20,
+             "the second worker to register")
+    t_kill = time.time()
+    os.kill(w1.pid, signal.SIGKILL)
+    wait_for(lambda: sched.job(victim["key"])["attempt"] == 2 or sched.job(victim["key"])["state"] == "pending",
+             10, "the job to be re-queued", every=0.005)
+    requeue_s = coord.lost_at[victim["worker"]] - t_kill
+    wait_for(lambda: sched.finished(), 40, "the run to finish")
+    done_once(sched, [j["key"] for j in jobs])
+    att = sched.attempts(victim["key"])
+    assert att[0]["outcome"] == "lost" and att[-1]["outcome"] == "done"
+    assert att[-1]["worker"] != victim["worker"]
+    assert executions(log)[victim["key"]] == 2  # really ran twice, recorded once
+    assert requeue_s < 2.0
+    print(f"kill -9 -> re-queue: {requeue_s * 1000:.0f} ms")
+
+
+@pytest.mark.timeout(60)
+def test_sigstop_worker_lease_expires_and_stale_result_ignored(cluster, tmp_path):
+    start, worker = cluster
+    log = tmp_path / "exec.log"
+    jobs = matrix(1, "hang", sleep_s=2.0, log=str(log))
+    msgs: list[str] = []
+    store, sched, coord, port = start(jobs, lease_s=1.0, log=msgs.append)
+    w1 = worker(port)
+    wait_for(lambda: executions(log)[jobs[0]["key"]] == 1, 30, "the job to start")
+    first = sched.job(jobs[0]["key"])
+    os.kill(w1.pid, signal.SIGSTOP)
+    try:
+        worker(port)
+        wait_for(lambda: sched.job(jobs[0]["key"])["state"] == "done", 30, "the job to finish elsewhere")
+        # let the stopped worker's child finish, then wake the worker: its result is stale
+        wait_for(lambda: executions(log)[jobs[0]["key"]] == 2, 10, "the second execution")
+        time.sleep(0.5)
+    finally:
+        os.kill(w1.pid, signal.SIGCONT)
+    wait_for(lambda: any("ignored stale result" in m for m in msgs), 20, "the stale result to be ignored")
+    att = sched.attempts(jobs[0]["key"])
+    assert att[0]["worker"] == first["worker"] and att[0]["outcome"] == "expired"
+    assert att[1]["outcome"] == "done" and att[1]["worker"] != first["worker"]
+    done_once(sched, [jobs[0]["key"]])
+
+
+@pytest.mark.timeout(90)
+def test_coordinator_killed_and_restarted_resumes(tmp_path):
+    log = tmp_path / "exec.log"
+    jobs = matrix(10, "r", sleep_s=0.4, log=str(log))
+    (tmp_path / "jobs.json").write_text(json.dumps(jobs))
+    store = Store(tmp_path / "store")
+    port = free_port()
+    cmd = [sys.executable, "-m", "workers.coordinator", "--store", str(store.root), "--jobs",
+           str(tmp_path / "jobs.json"), "--port", str(port), "--lease-s", "4"]
+    clog = open(tmp_path / "coord.log", "wb")
+    procs = []
+    try:
+        coord = subprocess.Popen(cmd, cwd=REPO, stdout=clog, stderr=clog)
+        procs = [spawn_worker(port, log_file=open(tmp_path / f"w{i}.log", "wb")) for i in range(2)]
+        db = store.root / "state" / "scheduler.sqlite"
+        wait_for(lambda: db.exists() and _has_jobs(db), 20, "the scheduler DB")
+
+        def n_done():
+            ro = Scheduler(db, readonly=True)
+            try:
+                if not ro.jobs():
+                    return 0, set()
+                return sum(j["state"] == "done" for j in ro.jobs()), {j["key"] for j in ro.jobs() if j["state"] == "done"}
+            finally:
+                ro.close()
+
+        wait_for(lambda: n_done()[0] >= 3, 40, "3 jobs done")
+        coord.kill()
+        coord.wait()
+        done_before = n_done()[1]
+        time.sleep(1.0)  # workers keep their jobs and retry
+        coord = subprocess.Popen(cmd, cwd=REPO, stdout=clog, stderr=clog)
+        wait_for(lambda: n_done()[0] == 10, 60, "all 10 jobs done after the restart", every=0.2)
+    finally:
+        coord.terminate()
+        coord.wait(timeout=10)
+        stop_workers(procs)
+    ex = executions(log)
+    assert all(ex[k] == 1 for k in done_before), "a job finished before the crash ran again"
+    assert set(ex) == {j["key"] for j in jobs}
+    sched = Scheduler(store.root / "state" / "scheduler.sqlite", readonly=True)
+    done_once(sched, [j["key"] for j in jobs])
+    sched.close()
+
+
+def _has_jobs(db: Path) -> bool:
+    import sqlite3
+
+    try:
+        with sqlite3.connect(f"file:{db}?mode=ro", uri=True) as c:
+            return c.execute("SELECT COUNT(*) FROM jobs").fetchone()[0] > 0
+    except sqlite3.OperationalError:
+        return False
+
+
+def _netns_usable() -> str | None:
+    if os.geteuid() != 0:
+        return "needs root to create a network namespace"
+    if shutil.which("ip") is None:
+        return "needs iproute2 (`ip`)"
+    r = subprocess.run(["ip", "netns", "add", "hwmprobe"], capture_output=True, text=True)
+    if r.returncode != 0:
+        return f"`ip netns add` failed: {r.stderr.strip()}"
+    subprocess.run(["ip", "netns", "del", "hwmprobe"], capture_output=True)
+    return None
+
+
+@pytest.mark.timeout(90)
+def test_worker_in_second_host_joins_over_tcp(tmp_path):
+    why = _netns_usable()
+    if why:
+        pytest.skip(f"second-host test skipped: {why}")
+    ns, a, b = f"hwm{os.getpid() % 10000}", f"hv{os.getpid() % 10000}a", f"hv{os.getpid() % 10000}b"
+    net = f"10.{os.getpid() % 200 + 20}.{os.getpid() % 250}"
+    sh = lambda *c: subprocess.run(c, check=True, capture_output=True)  # noqa: E731
+    coord_ip, worker_ip = f"{net}.1", f"{net}.2"
+    procs, coord = [], None
+    try:
+        sh("ip", "netns", "add", ns)
+        sh("ip", "link", "add", a, "type", "veth", "peer", "name", b)
+        sh("ip", "link", "set", b, "netns", ns)
+        sh("ip", "addr", "add", f"{coord_ip}/24", "dev", a)
+        sh("ip", "link", "set", a, "up")
+        sh("ip", "netns", "exec", ns, "ip", "addr", "add", f"{worker_ip}/24", "dev", b)
+        sh("ip", "netns", "exec", ns, "ip", "link", "set", b, "up")
+        sh("ip", "netns", "exec", ns, "ip", "link", "set", "lo", "up")
+        # the coordinator's store holds upstream artifacts; the remote worker must fetch them
+        store = Store(tmp_path / "store")
+        ups = matrix(3, "up", payload_kb=2048)
+        for j in ups:
+            _one_artifact(store, j, payload_kb=2048)
+        downs = [make_job(f"down{i}", {"x": 100 + i}, upstream=ups) for i in range(2)]
+        sched = Scheduler.for_store(store, lease_s=5.0)
+        sched.add_jobs(downs)
+        (tmp_path / "users").write_text("hwm:s3cret\n")
+        port = free_port()
+        coord = Coordinator(store, sched, f"tcp/{coord_ip}:{port}", allow_remote=True,
+                            auth_dictionary=tmp_path / "users", auth=("hwm", "s3cret"), shared_store=False,
+                            log=lambda m: None)
+        coord.start()
+        env = {**os.environ, "PYTHONPATH": str(REPO), "HWM_ZENOH_PASSWORD": "s3cret"}
+        wlog = open(tmp_path / "remote.log", "wb")
+        procs.append(subprocess.Popen(
+            ["ip", "netns", "exec", ns, sys.executable, "-m", "workers.worker", "--connect",
+             f"tcp/{coord_ip}:{port}", "--store", str(tmp_path / "remote-cache"), "--user", "hwm"],
+            cwd=REPO, env=env, stdout=wlog, stderr=wlog))
+        wait_for(sched.finished, 60, "the remote worker to finish both jobs", every=0.2)
+        done_once(sched, [j["key"] for j in downs])
+        remote = Store(tmp_path / "remote-cache")
+        for j in ups + downs:
+            remote.verify(j["key"])  # fetched/produced there, hash-verified
+        for j in downs:
+            assert json.loads((store.artifact_dir(j["key"]) / "out.json").read_text())["total"] == j["params"]["x"] + 3
+            store.verify(j["key"])  # uploaded back, hash-verified
+        hosts = {w["host"] for w in sched.status()["workers"]}
+        assert len(hosts) == 1
+    finally:
+        stop_workers(procs)
+        if coord is not None:
+            coord.close()
+        subprocess.run(["ip", "link", "del", a], capture_output=True)
+        subprocess.run(["ip", "netns", "del", ns], capture_output=True)

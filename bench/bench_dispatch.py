@@ -58,7 +58,8 @@ def run_jobs(tmp: Path, jobs, n_workers: int, extra=None, lease_s=30.0, stats=Fa
             if stats:
                 files.append(tmp / f"stats{i}.json")
                 args += ["--stats-file", str(files[-1])]
-            procs.append(spawn_worker(port, extra=args, log_file=open(tmp / f"w{i}.log", "wb")))
+            procs.append(spawn_worker(port, extra=args, log_file=open(tmp / f"w{i}.log", "wb"),
+                                      code_digest=coord.code_digest))
         # time from the first claim to the last completion: worker start-up is not dispatch
         wait(sched.finished, 600, every=0.005)
         att = sched.attempts()
@@ -84,10 +85,10 @@ def kill9_requeue(tmp: Path, repeats: int = 3):
         coord = Coordinator(store, sched, f"tcp/127.0.0.1:{port}", log=lambda m: None).start()
         procs = []
         try:
-            procs.append(spawn_worker(port, log_file=open(d / "w0.log", "wb")))
+            procs.append(spawn_worker(port, log_file=open(d / "w0.log", "wb"), code_digest=coord.code_digest))
             wait(lambda: any(j["state"] == "running" for j in sched.jobs()), 60)
             victim = next(j for j in sched.jobs() if j["state"] == "running")
-            procs.append(spawn_worker(port, log_file=open(d / "w1.log", "wb")))
+            procs.append(spawn_worker(port, log_file=open(d / "w1.log", "wb"), code_digest=coord.code_digest))
             wait(lambda: sum(w["alive"] for w in sched.status()["workers"]) == 2, 60)
             wait(lambda: sum(j["state"] == "running" for j in sched.jobs()) == 2, 60)  # both busy
             t0 = time.time()
@@ -102,12 +103,31 @@ def kill9_requeue(tmp: Path, repeats: int = 3):
     return out
 
 
+def raw_scaling(spin: int, jobs: int) -> dict:
+    """The same CPU work in bare processes (no hwm): what this machine's cores allow right now."""
+    import subprocess
+
+    code = f"acc=0\nfor i in range({spin}): acc=(acc*31+i)%1000003"
+    out = {}
+    for n in (1, 2):
+        t0 = time.perf_counter()
+        todo = jobs
+        while todo > 0:
+            ps = [subprocess.Popen([sys.executable, "-c", code]) for _ in range(min(n, todo))]
+            for p in ps:
+                p.wait()
+            todo -= len(ps)
+        out[f"{n}_procs_s"] = round(time.perf_counter() - t0, 3)
+    out["ratio"] = round(out["1_procs_s"] / out["2_procs_s"], 3)
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--jobs", type=int, default=200, help="no-op jobs for the dispatch overhead")
     ap.add_argument("--subprocess-jobs", type=int, default=20, help="no-op jobs with subprocess isolation")
     ap.add_argument("--cpu-jobs", type=int, default=8, help="CPU-bound jobs for the scaling run")
-    ap.add_argument("--spin", type=int, default=3_000_000, help="loop iterations per CPU-bound job")
+    ap.add_argument("--spin", type=int, default=15_000_000, help="loop iterations per CPU-bound job")
     ap.add_argument("--out", type=Path, default=ROOT / "reports" / "bench" / "dispatch.json")
     args = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="hwm-bench-"))
@@ -129,7 +149,8 @@ def main() -> int:
     res["subprocess_noop_wall_per_job_ms"] = round(1000 * span / args.subprocess_jobs, 1)
     print("subprocess no-op per job ms", res["subprocess_noop_wall_per_job_ms"], flush=True)
 
-    # 2. throughput 1 vs 2 workers on CPU-bound jobs (subprocess isolation, as in real runs)
+    # 2. throughput 1 vs 2 workers on CPU-bound jobs (subprocess isolation, as in real runs);
+    #    the same work in bare processes says what the (possibly shared) cores allow
     scaling = {}
     for n in (1, 2):
         cpu_jobs = [make_job(f"cpu{n}[x={i}]", {"x": i, "spin": args.spin}) for i in range(args.cpu_jobs)]
@@ -140,6 +161,8 @@ def main() -> int:
     scaling["target_ratio"] = 1.8
     scaling["jobs"], scaling["spin"] = args.cpu_jobs, args.spin
     res["scaling"] = scaling
+    res["raw_scaling_same_work"] = raw_scaling(args.spin, args.cpu_jobs)
+    print("raw", res["raw_scaling_same_work"], flush=True)
 
     # 3. kill -9 -> re-queue
     res["kill9"] = kill9_requeue(tmp)

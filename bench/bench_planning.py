@@ -29,6 +29,7 @@ import torch  # noqa: E402
 from hwm.models.highlevel import HWM, config_for  # noqa: E402
 from hwm.models.highlevel import cpu_config as hl_cpu_config  # noqa: E402
 from hwm.models.pldm import CONFIGS, PLDM  # noqa: E402
+from hwm.eval import channels_last_rollout  # noqa: E402
 from hwm.planners.costs import StepMSECost  # noqa: E402
 from hwm.planners.hierarchical import FlatPlanner  # noqa: E402
 from hwm.planners.mppi import MPPI, MPPIConfig  # noqa: E402
@@ -74,16 +75,18 @@ def large_conv_gflops(repeats: int) -> dict:
     return {"shape": "conv3x3 64->64, input (32, 64, 32, 32) channels_last", "gflop_per_s": flops / s / 1e9}
 
 
-def planning_throughput(model, predict_flops: int, z0, action_dim, B, N, T, repeats, bounds=None) -> dict:
+def planning_throughput(model, predict_flops: int, z0, action_dim, B, N, T, repeats, bounds=None,
+                        channels_last=False, max_rows=256) -> dict:
     """One MPPI replan for B episodes: predictor steps/s = B * N * T / replan time."""
     cfg = MPPIConfig(samples=N, horizon=T, action_dim=action_dim, max_norm=None if bounds else 1.0,
-                     lower=bounds and bounds[0], upper=bounds and bounds[1])
-    planner = MPPI(model.rollout, StepMSECost(model_obs_channels(model)), cfg)
+                     lower=bounds and bounds[0], upper=bounds and bounds[1], max_rows=max_rows)
+    rollout = channels_last_rollout(model) if channels_last else model.to(memory_format=torch.contiguous_format).rollout
+    planner = MPPI(rollout, StepMSECost(model_obs_channels(model)), cfg)
     planner.reset(list(range(B)))
     z = z0.expand(B, *z0.shape[1:]).contiguous()
     s = timed(lambda: planner.plan(z, z), repeats)
     steps_per_s = B * N * T / s
-    return {"B": B, "N": N, "T": T, "replan_s": s, "sample_steps_per_s": steps_per_s,
+    return {"B": B, "N": N, "T": T, "channels_last": channels_last, "rows_per_chunk": cfg.max_rows, "replan_s": s, "sample_steps_per_s": steps_per_s,
             "mflop_per_step": predict_flops / 1e6, "gflop_per_s": steps_per_s * predict_flops / 1e9}
 
 
@@ -104,7 +107,7 @@ def eval_speedup(low: PLDM, n_trials: int, samples: int, horizon: int, max_steps
 
     def make_planner():
         cfg = MPPIConfig(samples=samples, horizon=horizon, action_dim=2)
-        return FlatPlanner(MPPI(low.rollout, StepMSECost(low.obs_channels, 3), cfg), max_steps=max_steps)
+        return FlatPlanner(MPPI(channels_last_rollout(low), StepMSECost(low.obs_channels, 3), cfg), max_steps=max_steps)
 
     def run(batch):
         t0 = time.perf_counter()
@@ -157,14 +160,19 @@ def main() -> None:
         shapes_low = [(1, 64, 40), (20, 64, 20), (20, 250, 5)]
         shapes_high = [(20, 200, 3)]
     out["low_level"] = [planning_throughput(low, low_flops, z0, 2, B, N, T, repeats) for B, N, T in shapes_low]
+    # the same replan in the NHWC layout, and without row chunking (all B * N rows per conv call)
+    out["low_level_variants"] = [
+        planning_throughput(low, low_flops, z0, 2, *shapes_low[-1], repeats, channels_last=True),
+        planning_throughput(low, low_flops, z0, 2, *shapes_low[-1], repeats, max_rows=10**9),
+    ]
     out["high_level"] = [planning_throughput(high, high_flops, z0, high.cfg.code_dim, B, N, T, repeats,
                                              bounds=([-x for x in ones], ones)) for B, N, T in shapes_high]
     best = max(r["gflop_per_s"] for r in out["low_level"] + out["high_level"])
     out["best_planning_fraction_of_conv"] = best / out["large_conv"]["gflop_per_s"]
     if args.quick:
-        out["eval"] = eval_speedup(low, n_trials=3, samples=16, horizon=12, max_steps=12)
-    else:
-        out["eval"] = eval_speedup(low, n_trials=6, samples=64, horizon=20, max_steps=24)
+        out["eval"] = [eval_speedup(low, n_trials=3, samples=16, horizon=12, max_steps=12)]
+    else:  # batching pays where one episode's N samples are too few rows for an efficient conv
+        out["eval"] = [eval_speedup(low, n_trials=6, samples=n, horizon=20, max_steps=24) for n in (16, 64)]
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(out, indent=1) + "\n")
     print(json.dumps(out, indent=1))

@@ -249,3 +249,15 @@ def fit_render_prober(
         return f @ weight[:-1] + weight[-1]
 
     return prober
+
+
+def channels_last_rollout(model) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
+    """``model.rollout`` in the NHWC conv layout (the model's weights converted in place). On this
+    CPU it is no faster than NCHW at 64-256-row batches (what MPPI's chunks feed it) and ~1.2x at
+    1024 rows (interleaved A/B, bench/bench_planning.py); may help elsewhere."""
+    model.to(memory_format=torch.channels_last)
+
+    def rollout(z0: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        return model.rollout(z0.contiguous(memory_format=torch.channels_last), actions)
+
+    return rollout

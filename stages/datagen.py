@@ -34,10 +34,10 @@ class Params:
     compress_npz: bool = True  # deflate episodes.npz: ~60x smaller, loads about as fast at 64 px
 
 
-def validate(params: dict, matrix: dict) -> str | None:
+def validate(params: dict, matrix: list[dict]) -> str | None:
     """Called by the pipeline loader: the shard matrix must cover 0..n_shards-1 exactly."""
-    shards = matrix.get("shard", [params["shard"]])
-    if sorted(shards) != list(range(params["n_shards"])) and len(shards) > 1:
+    shards = sorted({s for block in matrix for s in block.get("shard", [params["shard"]])})
+    if shards != list(range(params["n_shards"])) and len(shards) > 1:
         return (f"the shard matrix has {len(shards)} values but n_shards is {params['n_shards']}; "
                 f"list shard: [0, ..., {params['n_shards'] - 1}] or set n_shards: {len(shards)}")
     return None

@@ -40,6 +40,7 @@ class Params:
     hl_horizon_max: int = 35  # H_max; hierarchical budget = stride * H_max + final_flat_steps steps
     hl_horizon_min: int = 3  # floor of the shrinking high-level horizon
     hl_noise_var: float = 10.0  # high-level sampling covariance diagonal
+    hl_bound_margin: float = 0.1  # macro-action clamp = training 2nd-98th percentiles moved this far inside
     hl_cost: str = "mse"  # high-level cost, summed over all steps ("mse") or "l1_final"
     low_horizon: int = 10  # hierarchical low-level horizon (code: 10, paper text: 15)
     low_cost: str = "mse"  # hierarchical low-level cost, summed over all steps ("mse") or "l1_final"
@@ -48,6 +49,8 @@ class Params:
     agent_radius: float = 0.0  # drawn agent radius; 0 = stats.json's "agent_radius", else 0.2
     prober_frames: int = 400  # rendered frames for the subgoal prober (0 = no subgoal decoding)
     max_floats: int = 2**26  # memory bound of one planning rollout chunk, in floats
+    max_rows: int = 256  # samples per planning rollout chunk (CPU convs run fastest at 64-256)
+    channels_last: bool = True  # NHWC conv layout for planning (~1.4x on CPU)
     profile: str = "?"  # pipeline profile (recorded with the results)
     device: str = "auto"  # "auto" = cuda if available else cpu
 
@@ -91,7 +94,8 @@ def run(p: Params, ctx: JobContext) -> dict:
 
     from hwm.envs.maze import DEFAULT_AGENT_RADIUS, MazeEnv, cell_to_world, world_to_cell
     from hwm.envs.trials import load_trials
-    from hwm.eval import EvalTrial, evaluate, fit_render_prober, pldm_action_fn, pldm_encode_fn
+    from hwm.eval import (EvalTrial, channels_last_rollout, evaluate, fit_render_prober, pldm_action_fn,
+                          pldm_encode_fn)
     from hwm.models.pldm import load_pldm
     from hwm.planners.costs import make_cost
     from hwm.planners.hierarchical import FlatPlanner, HierarchicalConfig, HierarchicalPlanner
@@ -121,28 +125,32 @@ def run(p: Params, ctx: JobContext) -> dict:
     if "resolution" in stats and int(stats["resolution"]) != resolution:
         raise ValueError(f"model expects {resolution}px frames, the data was rendered at {stats['resolution']}px")
 
+    low_rollout = channels_last_rollout(low_model) if p.channels_last else low_model.rollout
     low_mppi_cfg = lambda samples, horizon: MPPIConfig(  # noqa: E731
         samples=samples, horizon=horizon, action_dim=low_model.cfg.action_dim, noise_var=p.noise_var, lam=p.lam,
-        iterations=p.iterations, max_norm=1.0, max_floats=p.max_floats)
+        iterations=p.iterations, max_norm=1.0, max_floats=p.max_floats, max_rows=p.max_rows)
     prober = None
     if p.method == "flat":
         cost = make_cost(p.flat_cost, C, p.flat_cost_last or None)
-        planner = FlatPlanner(MPPI(low_model.rollout, cost, low_mppi_cfg(b["samples"], b["horizon"]), device),
+        planner = FlatPlanner(MPPI(low_rollout, cost, low_mppi_cfg(b["samples"], b["horizon"]), device),
                               max_steps=p.flat_steps)
     else:
         from hwm.models.highlevel import load_hwm
 
         hl_model, _ = load_hwm(ctx.one("train_hwm").file("model.npz"), map_location=device)
         stride = p.stride or hl_model.cfg.chunk_len
+        lower, upper = hl_model.code_low.cpu().numpy(), hl_model.code_high.cpu().numpy()
+        if not np.isfinite(lower).all() or not np.isfinite(upper).all():
+            raise ValueError("the high-level model has no macro-action bounds (code_low / code_high)")
+        mid = (lower + upper) / 2  # a range narrower than twice the margin collapses to its midpoint
+        lower, upper = np.minimum(lower + p.hl_bound_margin, mid), np.maximum(upper - p.hl_bound_margin, mid)
         hl_cfg = MPPIConfig(samples=b["hl_samples"], horizon=b["hl_horizon_max"], action_dim=hl_model.cfg.code_dim,
                             noise_var=p.hl_noise_var, lam=p.lam, iterations=p.iterations, max_norm=None,
-                            lower=hl_model.code_low.tolist(), upper=hl_model.code_high.tolist(),
-                            max_floats=p.max_floats)
-        if not np.isfinite(hl_cfg.lower).all() or not np.isfinite(hl_cfg.upper).all():
-            raise ValueError("the high-level model has no macro-action bounds (code_low / code_high)")
-        high = MPPI(hl_model.rollout, make_cost(p.hl_cost, C), hl_cfg, device)
-        low = MPPI(low_model.rollout, make_cost(p.low_cost, C), low_mppi_cfg(b["samples"], b["low_horizon"]), device)
-        planner = HierarchicalPlanner(high, low, hl_model.rollout, HierarchicalConfig(
+                            lower=lower.tolist(), upper=upper.tolist(), max_floats=p.max_floats, max_rows=p.max_rows)
+        hl_rollout = channels_last_rollout(hl_model) if p.channels_last else hl_model.rollout
+        high = MPPI(hl_rollout, make_cost(p.hl_cost, C), hl_cfg, device)
+        low = MPPI(low_rollout, make_cost(p.low_cost, C), low_mppi_cfg(b["samples"], b["low_horizon"]), device)
+        planner = HierarchicalPlanner(high, low, hl_rollout, HierarchicalConfig(
             stride=stride, hl_horizon_max=b["hl_horizon_max"], hl_horizon_min=p.hl_horizon_min,
             final_flat_steps=p.final_flat_steps))
         if p.prober_frames:

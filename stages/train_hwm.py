@@ -92,13 +92,17 @@ def run(p: Params, ctx: JobContext) -> dict:
         obs = torch.from_numpy(b["obs"][rows, idx]).to(device)  # (B, N+1, H, W, 3)
         vel = torch.from_numpy(b["qvel"][rows, idx]).to(device)
         act = low.normalize_action(torch.from_numpy(b["action"]).to(device))  # (B, L-1, A)
-        chunks = torch.zeros(B, p.n_waypoints, p.stride, act.shape[-1], device=device)
-        mask = torch.zeros(B, p.n_waypoints, p.stride, device=device)
-        for i in range(B):  # chunk n holds actions idx[n] .. idx[n+1]-1, zero-padded
-            for n in range(p.n_waypoints):
-                s, e = idx[i, n], idx[i, n + 1]
-                chunks[i, n, : e - s] = act[i, s:e]
-                mask[i, n, : e - s] = 1
+        if not p.variable_spacing:
+            chunks = act[:, : p.n_waypoints * p.stride].reshape(B, p.n_waypoints, p.stride, -1)
+            mask = torch.ones(B, p.n_waypoints, p.stride, device=device)
+        else:
+            chunks = torch.zeros(B, p.n_waypoints, p.stride, act.shape[-1], device=device)
+            mask = torch.zeros(B, p.n_waypoints, p.stride, device=device)
+            for i in range(B):  # chunk n holds actions idx[n] .. idx[n+1]-1, zero-padded
+                for n in range(p.n_waypoints):
+                    s, e = idx[i, n], idx[i, n + 1]
+                    chunks[i, n, : e - s] = act[i, s:e]
+                    mask[i, n, : e - s] = 1
         with torch.no_grad():
             z = low.encode(low.normalize_obs(obs.flatten(0, 1)), low.normalize_vel(vel.flatten(0, 1)))
         return z.unflatten(0, (B, p.n_waypoints + 1)), chunks, mask
@@ -130,7 +134,9 @@ def run(p: Params, ctx: JobContext) -> dict:
     with torch.no_grad():
         codes = torch.cat([model.macro_actions(*waypoint_batch(s, rng_tag=1)[1:]).flatten(0, 1)
                            for s in range(p.bounds_batches)]).cpu().numpy()  # (n, code_dim)
-    lo, hi = np.percentile(codes, p.bounds_percentiles, axis=0)
+    # 'lower' / 'higher' order statistics: the range provably holds >= 96% of the codes per dim
+    lo = np.percentile(codes, p.bounds_percentiles[0], axis=0, method="lower")
+    hi = np.percentile(codes, p.bounds_percentiles[1], axis=0, method="higher")
     model.code_low.copy_(torch.from_numpy(lo.astype(np.float32)))
     model.code_high.copy_(torch.from_numpy(hi.astype(np.float32)))
     inside = float(np.mean(np.all((codes >= lo) & (codes <= hi), axis=1)))

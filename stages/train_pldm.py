@@ -173,9 +173,12 @@ def lowlevel_diagnostics(model, probe_shards, p: Params, walls_by_name, seed: in
     cells = world_to_cell_index(xy)
     layout = np.repeat(data["layout"], T1)
 
-    n_train = max(1, int(0.8 * E))  # prober: train on 80% of the episodes, test on the rest
-    split = n_train * T1
-    prober = diag.position_prober(z[:split, :C], xy[:split], z[split:, :C], xy[split:], steps=p.prober_steps, seed=seed % (2**31))
+    # prober: train on a random 80% of the episodes (all layouts), test on the other 20%
+    test_ep = np.zeros(E, bool)
+    test_ep[rng.permutation(E)[: max(1, E // 5)]] = True
+    test_frame = np.repeat(test_ep, T1)
+    tr, te = np.flatnonzero(~test_frame), np.flatnonzero(test_frame)
+    prober = diag.position_prober(z[tr, :C], xy[tr], z[te, :C], xy[te], steps=p.prober_steps, seed=seed % (2**31))
     walls = None
     if walls_by_name is not None:
         walls = {i: walls_by_name[n] for i, n in enumerate(names) if n in walls_by_name}

@@ -133,11 +133,11 @@ def test_mppi_chunking_gives_same_plan():
     cost = StepMSECost(obs_channels=2, last_steps=3)
     z0, z_goal = _goal_batch()
     plans = []
-    for max_floats in (2**26, 4 * 10 * 7):  # all rows at once vs 7 rows per chunk
-        planner = MPPI(model.rollout, cost, MPPIConfig(samples=50, horizon=10, max_floats=max_floats))
+    for max_floats, max_rows in ((2**26, 1000), (4 * 10 * 7, 1000), (2**26, 16)):  # all rows at once, 7, 16 per chunk
+        planner = MPPI(model.rollout, cost, MPPIConfig(samples=50, horizon=10, max_floats=max_floats, max_rows=max_rows))
         planner.reset([0, 1, 2])
         plans.append(planner.plan(z0, z_goal))
-    assert torch.allclose(plans[0], plans[1], atol=1e-6)
+    assert torch.allclose(plans[0], plans[1], atol=1e-6) and torch.allclose(plans[0], plans[2], atol=1e-6)
 
 
 def test_cem_reaches_goal_within_bounds():
@@ -313,3 +313,61 @@ def test_hierarchical_eval_records_subgoals(fitted_point_mass):
     # the first subgoal lies between the start and the goal (closer to the goal than the start is)
     for i, tr in enumerate(trials):
         assert np.linalg.norm(first[i] - tr.goal_xy) < np.linalg.norm(tr.start_qpos - tr.goal_xy)
+
+
+# ---- the sweep stage end to end (untrained models: plumbing, not success) ------------------
+
+
+def test_sweep_stage_writes_results_the_report_reads(tmp_path):
+    import json
+    import logging
+
+    from hwm.analysis.report import evaluate_points, load_sweep_dir
+    from hwm.envs.trials import Trial, Trials
+    from hwm.models.highlevel import HWM, save_hwm
+    from hwm.models.highlevel import cpu_config as hl_cpu_config
+    from hwm.models.pldm import PLDM, cpu_config, save_pldm
+    from stages import sweep
+    from stages.api import InputArtifact, JobContext
+
+    torch.manual_seed(0)
+    dirs = {n: tmp_path / n for n in ("train_pldm", "train_hwm", "trials", "stats")}
+    for d in dirs.values():
+        d.mkdir()
+    low = PLDM(cpu_config())
+    save_pldm(dirs["train_pldm"] / "model.npz", low)
+    high = HWM(hl_cpu_config(low.cfg))
+    high.code_low.fill_(-1.0)
+    high.code_high.fill_(1.0)
+    save_hwm(dirs["train_hwm"] / "model.npz", high)
+    Trials(layouts={"L0": OPEN_LAYOUT}, trials=[Trial("L0", (3, 3), (2.5, 2.5), (2.5, 5.5), 3, id=7),
+                                                Trial("L0", (3, 3), (5.5, 5.5), (2.5, 5.5), 3, id=8),
+                                                Trial("L0", (5, 8), (5.5, 5.5), (1.5, 1.5), 8, id=9)]
+           ).save(dirs["trials"] / "trials.json")
+    (dirs["stats"] / "stats.json").write_text(json.dumps({"resolution": 64}))
+    inputs = {n: [InputArtifact(n, "k" + n, d, {})] for n, d in dirs.items()}
+    records = []
+    for method in ("flat", "hierarchical"):
+        out = tmp_path / method
+        out.mkdir()
+        ctx = JobContext(key="job" + method, stage="sweep", seed=3, out=out, scratch=tmp_path / "scratch",
+                         inputs=inputs, log=logging.getLogger("test"))
+        p = sweep.Params(method=method, band=[3, 3], budget={"samples": 8, "horizon": 8, "hl_samples": 8,
+                                                             "hl_horizon_max": 1}, flat_steps=8, final_flat_steps=4,
+                         prober_frames=20, device="cpu")
+        summary = sweep.run(p, ctx)
+        assert summary["n"] == 2 and summary["method"] == method
+        res = json.loads((out / "results.json").read_text())
+        assert res["host"]["threads"] == torch.get_num_threads() and res["host"]["cpu"]
+        assert [t["trial"] for t in res["trials"]] == [7, 8]  # only the band's trials
+        for t in res["trials"]:
+            assert len(t["xy"]) == t["steps"] + 1 and t["xy"][0] == pytest.approx(list(t["start"]), abs=1e-3)
+            assert t["steps"] == (8 if method == "flat" else 14) or t["success"]
+            assert (t["subgoals_xy"] is not None) == (method == "hierarchical")
+        with np.load(out / "trajectories.npz", allow_pickle=False) as z:
+            assert z["xy"].shape[0] == 2 and z["trial_id"].tolist() == [7, 8]
+        records.append(load_sweep_dir(out, ctx.key, {"method": method}))
+    points, problems = evaluate_points(records)
+    assert not problems and {p.method for p in points} == {"flat", "hierarchical"}
+    assert all(p.n == 2 and p.planning_time_s_mean > 0 for p in points)
+    assert {p.method: p.budget for p in points}["flat"]["samples"] == 8

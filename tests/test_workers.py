@@ -91,7 +91,7 @@ def cluster(tmp_path):
 
     def worker(port, **kw):
         logf = open(tmp_path / f"worker{len(made['procs'])}.log", "wb")
-        p = spawn_worker(port, log_file=logf, **kw)
+        p = spawn_worker(port, log_file=logf, code_digest=made["coords"][-1].code_digest, **kw)
         made["procs"].append(p)
         return p
 
@@ -354,9 +354,11 @@ def test_coordinator_killed_and_restarted_resumes(tmp_path):
            str(tmp_path / "jobs.json"), "--port", str(port), "--lease-s", "4"]
     clog = open(tmp_path / "coord.log", "wb")
     procs = []
+    env = {**os.environ, "HWM_CODE_DIGEST": P.project_digest()}  # the tree may be edited meanwhile
     try:
-        coord = subprocess.Popen(cmd, cwd=REPO, stdout=clog, stderr=clog)
-        procs = [spawn_worker(port, log_file=open(tmp_path / f"w{i}.log", "wb")) for i in range(2)]
+        coord = subprocess.Popen(cmd, cwd=REPO, stdout=clog, stderr=clog, env=env)
+        procs = [spawn_worker(port, log_file=open(tmp_path / f"w{i}.log", "wb"), code_digest=env["HWM_CODE_DIGEST"])
+                 for i in range(2)]
         db = store.root / "state" / "scheduler.sqlite"
         wait_for(lambda: db.exists() and _has_jobs(db), 20, "the scheduler DB")
 
@@ -374,7 +376,7 @@ def test_coordinator_killed_and_restarted_resumes(tmp_path):
         coord.wait()
         done_before = n_done()[1]
         time.sleep(1.0)  # workers keep their jobs and retry
-        coord = subprocess.Popen(cmd, cwd=REPO, stdout=clog, stderr=clog)
+        coord = subprocess.Popen(cmd, cwd=REPO, stdout=clog, stderr=clog, env=env)
         wait_for(lambda: n_done()[0] == 10, 60, "all 10 jobs done after the restart", every=0.2)
     finally:
         coord.terminate()
@@ -443,7 +445,8 @@ def test_worker_in_second_host_joins_over_tcp(tmp_path):
                             auth_dictionary=tmp_path / "users", auth=("hwm", "s3cret"), shared_store=False,
                             log=lambda m: None)
         coord.start()
-        env = {**os.environ, "PYTHONPATH": str(REPO), "HWM_ZENOH_PASSWORD": "s3cret"}
+        env = {**os.environ, "PYTHONPATH": str(REPO), "HWM_ZENOH_PASSWORD": "s3cret",
+               "HWM_CODE_DIGEST": coord.code_digest}
         wlog = open(tmp_path / "remote.log", "wb")
         procs.append(subprocess.Popen(
             ["ip", "netns", "exec", ns, sys.executable, "-m", "workers.worker", "--connect",
@@ -465,3 +468,82 @@ def test_worker_in_second_host_joins_over_tcp(tmp_path):
             coord.close()
         subprocess.run(["ip", "link", "del", a], capture_output=True)
         subprocess.run(["ip", "netns", "del", ns], capture_output=True)
+
+
+@pytest.mark.timeout(60)
+def test_user_password_auth_is_enforced(tmp_path):
+    import zenoh
+
+    (tmp_path / "users").write_text("hwm:s3cret\n")
+    port = free_port()
+    coord = Coordinator(Store(tmp_path / "s"), Scheduler(tmp_path / "db.sqlite"), f"tcp/127.0.0.1:{port}",
+                        auth_dictionary=tmp_path / "users", log=lambda m: None).start()
+    try:
+        for creds, ok in ((("hwm", "s3cret"), True), (("hwm", "wrong"), False), (None, False)):
+            cfg = P.zenoh_config("client", connect=[f"tcp/127.0.0.1:{port}"], auth=creds)
+            if not ok:
+                with pytest.raises(zenoh.ZError):
+                    zenoh.open(cfg).close()
+                continue
+            s = zenoh.open(cfg)
+            try:
+                t = P.ZenohTransport(s)
+                h = wait_for(lambda: _try_status(t), 10, "the status reply")
+                assert h["status"]["jobs"] == 0
+            finally:
+                s.close()
+    finally:
+        coord.close()
+
+
+def _try_status(t):
+    try:
+        return t.request("status", {}, timeout=1.0)[0]
+    except P.NoReply:
+        return None
+
+
+@pytest.mark.timeout(60)
+def test_worker_started_before_coordinator_waits_and_joins(tmp_path):
+    port = free_port()
+    digest = P.project_digest()
+    w = spawn_worker(port, code_digest=digest, log_file=open(tmp_path / "w.log", "wb"))
+    coord = None
+    try:
+        time.sleep(1.5)  # the worker is retrying with backoff meanwhile
+        assert w.poll() is None
+        store = Store(tmp_path / "store")
+        sched = Scheduler.for_store(store, lease_s=5.0)
+        jobs = matrix(3, "late")
+        sched.add_jobs(jobs)
+        coord = Coordinator(store, sched, f"tcp/127.0.0.1:{port}", code_digest=digest, log=lambda m: None).start()
+        wait_for(sched.finished, 30, "the early worker to run the jobs", every=0.1)
+        done_once(sched, [j["key"] for j in jobs])
+        assert "retrying" in (tmp_path / "w.log").read_text()
+    finally:
+        stop_workers([w])
+        if coord is not None:
+            coord.close()
+
+
+@pytest.mark.timeout(60)
+def test_failed_job_with_quarantined_input_recomputes_the_input(tmp_path):
+    store = Store(tmp_path / "s")
+    a = make_job("a", {"x": 1})
+    b = make_job("b", {}, upstream=[a])
+    sched = Scheduler(tmp_path / "db.sqlite")
+    sched.add_jobs([a, b])
+    coord = Coordinator(store, sched, code_digest="d", log=lambda m: None)
+    t = P.LocalTransport(coord.handlers())
+    assert t.request("register", {"worker": "w", "code_digest": "d"})[0]["ok"]
+    ja = t.request("claim", {"worker": "w", "resources": {"cpu": 1}})[0]["job"]
+    h, _ = t.request("complete", {"worker": "w", "key": a["key"], "attempt": ja["attempt"]})
+    assert not h["ok"] and h["missing"]  # nothing recorded before the artifact is in the store
+    _one_artifact(store, a, payload_kb=1)
+    assert t.request("complete", {"worker": "w", "key": a["key"], "attempt": ja["attempt"]})[0]["recorded"]
+    jb = t.request("claim", {"worker": "w", "resources": {"cpu": 1}})[0]["job"]
+    assert jb["key"] == b["key"]
+    store.quarantine(a["key"])  # what the runner does to an input that fails verification
+    t.request("fail", {"worker": "w", "key": b["key"], "attempt": jb["attempt"], "error": "corrupt input"})
+    again = t.request("claim", {"worker": "w", "resources": {"cpu": 1}})[0]["job"]
+    assert again["key"] == a["key"] and sched.job(b["key"])["state"] == "pending"

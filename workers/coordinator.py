@@ -80,7 +80,7 @@ class Coordinator:
     ):
         self.store, self.scheduler, self.listen, self.ns = store, scheduler, listen, ns
         self.allow_remote, self.auth, self.auth_dictionary, self.tls = allow_remote, auth, auth_dictionary, tls
-        self.code_digest = code_digest or P.project_digest()
+        self.code_digest = code_digest or os.environ.get("HWM_CODE_DIGEST") or P.project_digest()
         self.heartbeat_s = heartbeat_s or max(0.05, scheduler.lease_s / 4)
         self.expire_every_s = expire_every_s
         self.shared_store = shared_store
@@ -239,13 +239,25 @@ class Coordinator:
         recorded = self.scheduler.complete(h["worker"], key, int(h["attempt"]))
         if not recorded:
             self.log(f"ignored stale result for {self._job_id(key)} attempt {h['attempt']} from {h['worker']}")
-        return {"ok": True, "recorded": recorded}, b""
+        return {"ok": True, "recorded": recorded, **self._claim_next(h)}, b""
+
+    def _claim_next(self, h) -> dict[str, Any]:
+        """``claim`` piggybacked on complete/fail: the next job in the same round trip."""
+        if h.get("claim") is None:
+            return {}
+        return {"job": self.scheduler.claim(h["worker"], h["claim"])}
 
     def _fail(self, h, _b):
         if (r := self._known(h)) is not None:
             return r, b""
         recorded = self.scheduler.fail(h["worker"], h["key"], int(h["attempt"]), str(h.get("error", ""))[:2000])
-        return {"ok": True, "recorded": recorded}, b""
+        if recorded:  # an input found corrupt was quarantined: recompute it before this job runs again
+            for dep in (self.scheduler.job(h["key"]) or {}).get("deps", []):
+                rec = self.scheduler.job(dep)
+                if rec and rec["state"] == "done" and not self.store.has(dep):
+                    self.log(f"input {rec['id']} is gone from the store (corrupt?); recomputing it")
+                    self.scheduler.reset(dep)
+        return {"ok": True, "recorded": recorded, **self._claim_next(h)}, b""
 
     def _status(self, _h, _b):
         return {"ok": True, "status": self.scheduler.status()}, b""
@@ -324,6 +336,8 @@ def main(argv: list[str] | None = None) -> int:
                                  description="Serve a run's jobs to zenoh workers (normally started by `hwm run`).")
     ap.add_argument("--store", type=Path, required=True, help="artifact store root")
     ap.add_argument("--jobs", type=Path, help="JSON list of job dicts to add (topological order)")
+    ap.add_argument("--pipeline", type=Path, help="add the jobs of this pipeline.yaml that are not cached")
+    ap.add_argument("--profile", help="profile of --pipeline")
     ap.add_argument("--host", default="127.0.0.1", help="listen address (non-loopback needs --allow-remote + auth/TLS)")
     ap.add_argument("--port", type=int, default=P.DEFAULT_PORT, help="listen port")
     ap.add_argument("--allow-remote", action="store_true", help="allow a non-loopback listen address")
@@ -339,6 +353,17 @@ def main(argv: list[str] | None = None) -> int:
     sched = Scheduler.for_store(store, lease_s=args.lease_s, max_attempts=args.max_attempts)
     if args.jobs:
         sched.add_jobs(json.loads(args.jobs.read_text()))
+    if args.pipeline:
+        from workers.engine import ingest_files, plan
+        from workers.pipeline import PipelineError, load_pipeline
+
+        try:
+            pipeline = load_pipeline(args.pipeline, args.profile)
+        except PipelineError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        ingest_files(pipeline, store)
+        sched.add_jobs(p.job.to_dict() for p in plan(pipeline, store) if p.will_run)
     tls = None
     if args.tls_cert or args.tls_key:
         tls = {"listen_certificate": args.tls_cert, "listen_private_key": args.tls_key}
@@ -361,19 +386,28 @@ if __name__ == "__main__":
 # -- hwm run --executor zenoh -------------------------------------------------------------------
 def spawn_worker(port: int, *, store_root: Path | None = None, shared: bool = True, slots: int = 1,
                  device: str = "auto", extra: list[str] | None = None, env: dict[str, str] | None = None,
-                 log_file=None) -> "subprocess.Popen":
-    """A local worker in a fresh interpreter (never fork: zenoh sessions are not fork-safe)."""
+                 log_file=None, code_digest: str | None = None, gpus: int = 0,
+                 host: str = "127.0.0.1") -> "subprocess.Popen":
+    """A local worker in a fresh interpreter (never fork: zenoh sessions are not fork-safe).
+
+    ``code_digest``: the coordinator's, for a worker started from the coordinator's own checkout
+    (so that files edited while a long run goes on do not lock out its own local workers).
+    """
     import subprocess
 
-    cmd = [sys.executable, "-m", "workers.worker", "--connect", f"tcp/127.0.0.1:{port}", "--slots", str(slots),
-           "--device", device, "--parent-pid", str(os.getpid())]
+    env = dict(env or {})
+    if code_digest:
+        env["HWM_CODE_DIGEST"] = code_digest
+
+    cmd = [sys.executable, "-m", "workers.worker", "--connect", f"tcp/{host}:{port}", "--slots", str(slots),
+           "--gpus", str(gpus), "--device", device, "--parent-pid", str(os.getpid())]
     if shared:
         cmd.append("--shared-store")
     if store_root is not None:
         cmd += ["--store", str(store_root)]
     cmd += extra or []
     return subprocess.Popen(cmd, cwd=P.REPO_ROOT, stdin=subprocess.DEVNULL, stdout=log_file, stderr=log_file,
-                            env={**os.environ, "PYTHONPATH": str(P.REPO_ROOT), **(env or {})})
+                            env={**os.environ, "PYTHONPATH": str(P.REPO_ROOT), **env})
 
 
 def stop_workers(procs, timeout: float = 5.0) -> None:
@@ -391,12 +425,15 @@ def stop_workers(procs, timeout: float = 5.0) -> None:
 
 def run_distributed(pipeline_or_jobs, store: Store, workers: int | None = None, port: int = P.DEFAULT_PORT,
                     device: str = "auto", *, lease_s: float = 30.0, max_attempts: int = 3,
-                    progress_every_s: float = 5.0, timeout_s: float | None = None, log=None) -> list:
+                    progress_every_s: float = 5.0, timeout_s: float | None = None, stuck_s: float = 30.0,
+                    listen_host: str = "127.0.0.1", allow_remote: bool = False,
+                    auth_dictionary: Path | None = None, tls: dict[str, str] | None = None, log=None) -> list:
     """``hwm run --executor zenoh``: coordinator here + ``workers`` local zenoh workers.
 
     Accepts a ``Pipeline`` (runs what ``engine.plan`` says must run, writes lock entries like
     ``run_local``) or a list of job dicts (runs those not in the store). Returns one
-    ``engine.JobOutcome`` per job that had to run.
+    ``engine.JobOutcome`` per job that had to run. ``listen_host`` other than loopback (so that
+    workers on other machines can join) needs ``allow_remote`` and ``auth_dictionary`` or ``tls``.
     """
     from workers.engine import JobOutcome, Progress, plan, write_lock
     from workers.pipeline import Job
@@ -423,17 +460,25 @@ def run_distributed(pipeline_or_jobs, store: Store, workers: int | None = None, 
         rec = sched.job(j.key)
         if rec and rec["state"] in ("done", "failed"):
             sched.reset(j.key)
-    coord = Coordinator(store, sched, f"tcp/127.0.0.1:{port}", log=say)
+    coord = Coordinator(store, sched, f"{'tls' if tls else 'tcp'}/{listen_host}:{port}", allow_remote=allow_remote,
+                        auth_dictionary=auth_dictionary, tls=tls, log=say)
     procs = []
     stop = threading.Event()
     old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGTERM,)}
     t0 = time.time()
     try:
         coord.start()
-        procs = [spawn_worker(port, device=device) for _ in range(workers)]
-        say(f"coordinator on tcp/127.0.0.1:{port}: {len(todo)} jobs, {workers} local workers")
+        gpus = 1 if device != "cpu" and Path("/dev/nvidia0").exists() else 0  # no torch import here
+        wkw: dict[str, Any] = {"device": device, "code_digest": coord.code_digest, "host": listen_host}
+        if auth_dictionary is not None:  # local workers log in as the dictionary's first user
+            user, _, pw = Path(auth_dictionary).read_text().splitlines()[0].partition(":")
+            wkw.update(extra=["--user", user], env={"HWM_ZENOH_PASSWORD": pw})
+        procs = [spawn_worker(port, gpus=gpus if i == 0 else 0, **wkw) for i in range(workers)]
+        say(f"coordinator on {coord.listen}: {len(todo)} jobs, {workers} local workers")
         seen_done: set[str] = set()
         last_print = 0.0
+        respawns = 0
+        last_mark, last_change = None, time.time()
         keys = {j.key for j in todo}
         while not stop.wait(0.2):
             for j in sched.jobs():
@@ -449,10 +494,23 @@ def run_distributed(pipeline_or_jobs, store: Store, workers: int | None = None, 
                 say(f"{st['done']} done, {st['running']} running, {st['ready']} ready, {st['failed']} failed, "
                     f"{sum(w['alive'] for w in st['workers'])} workers")
                 last_print = time.time()
-            for i, p in enumerate(procs):  # a local worker that died is replaced
+            for i, p in enumerate(procs):  # a local worker that died is replaced (a few times)
                 if p.poll() is not None:
+                    if p.returncode == 3 or respawns >= 2 * workers:
+                        say(f"local worker {p.pid} exited with {p.returncode}; not restarting it")
+                        continue
+                    respawns += 1
                     say(f"local worker {p.pid} exited with {p.returncode}; starting another")
-                    procs[i] = spawn_worker(port, device=device)
+                    procs[i] = spawn_worker(port, gpus=gpus if i == 0 else 0, **wkw)
+            st = sched.status()
+            progress_mark = (st["done"], st["failed"], st["running"])
+            if progress_mark != last_mark:
+                last_mark, last_change = progress_mark, time.time()
+            if st["running"] == 0 and time.time() - last_change > stuck_s:
+                alive = sum(p.poll() is None for p in procs)
+                say(f"nothing is running and no worker takes the {st['pending']} waiting jobs "
+                    f"({alive} local workers alive; a job may need a GPU: start `hwm worker --gpus 1`)")
+                break
             if timeout_s is not None and time.time() - t0 > timeout_s:
                 say(f"run_distributed: timed out after {timeout_s:.0f} s")
                 break

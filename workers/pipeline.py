@@ -37,6 +37,20 @@ from workers.codedigest import code_digest
 PROJECT_ROOT = Path(__file__).resolve().parent.parent
 PROFILES_DEFAULT = "small"
 
+# a matrix axis: an explicit list, or {range: N} for 0..N-1 (e.g. shards)
+MATRIX_VALUES = {"oneOf": [
+    {"type": "array", "minItems": 1},
+    {"type": "object", "required": ["range"], "additionalProperties": False,
+     "properties": {"range": {"type": "integer", "minimum": 1}}},
+]}
+
+# a matrix: one mapping of axes (their product), or a list of such mappings (the union of
+# their products, e.g. flat and hierarchical budgets that do not cross)
+MATRIX = {"oneOf": [
+    {"type": "object", "additionalProperties": MATRIX_VALUES},
+    {"type": "array", "minItems": 1, "items": {"type": "object", "minProperties": 1, "additionalProperties": MATRIX_VALUES}},
+]}
+
 SCHEMA: dict[str, Any] = {
     "type": "object",
     "additionalProperties": False,
@@ -58,7 +72,7 @@ SCHEMA: dict[str, Any] = {
                     "entry": {"type": "string", "pattern": r"^[A-Za-z_][\w.]*:[A-Za-z_]\w*$"},
                     "deps": {"type": "array", "items": {"type": "string"}, "uniqueItems": True},
                     "params": {"type": "object"},
-                    "matrix": {"type": "object", "additionalProperties": {"type": "array", "minItems": 1}},
+                    "matrix": MATRIX,
                     "outs": {"type": "array", "items": {"type": "string"}},
                     "resources": {
                         "type": "object",
@@ -78,7 +92,7 @@ SCHEMA: dict[str, Any] = {
                     "additionalProperties": False,
                     "properties": {
                         "params": {"type": "object"},
-                        "matrix": {"type": "object", "additionalProperties": {"type": "array", "minItems": 1}},
+                        "matrix": MATRIX,
                         "resources": {"type": "object"},
                     },
                 },
@@ -239,7 +253,7 @@ class StageSpec:
     entry: str
     params_cls: type
     params: dict[str, Any]  # merged, validated (matrix keys still at their base value)
-    matrix: dict[str, list[Any]]
+    matrix: list[dict[str, list[Any]]]  # union of products; [] = a single job
     deps: list[str]
     outs: list[str]
     resources: dict[str, int]
@@ -290,9 +304,7 @@ class Pipeline:
                     inputs[f"@{fp}"] = [file_artifact_key(digest)]
             deps = tuple(k for d in spec.deps for k in inputs[d])
             by_stage[name] = []
-            keys = list(spec.matrix)
-            for values in itertools.product(*(spec.matrix[k] for k in keys)) if keys else [()]:
-                point = dict(zip(keys, values))
+            for point in matrix_points(spec.matrix):
                 params = {**base_params, **point}
                 key = hashlib.sha256(canonical_json({
                     "stage": name, "entry": spec.entry, "code": digest, "params": params,
@@ -308,6 +320,18 @@ class Pipeline:
         return jobs
 
 
+def matrix_points(matrix: list[dict[str, list[Any]]]) -> list[dict[str, Any]]:
+    """Every point of a matrix (a union of products), in file order, without duplicates."""
+    points: list[dict[str, Any]] = []
+    for block in matrix or [{}]:
+        keys = list(block)
+        for values in itertools.product(*(block[k] for k in keys)):
+            point = dict(zip(keys, values))
+            if point not in points:
+                points.append(point)
+    return points
+
+
 def sha256_of(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
@@ -317,6 +341,8 @@ def file_artifact_key(digest: str) -> str:
 
 
 def _short(v: Any) -> str:
+    if isinstance(v, dict):
+        return "{" + ",".join(f"{k}={_short(x)}" for k, x in v.items()) + "}"
     if isinstance(v, (list, tuple)):
         return "-".join(_short(x) for x in v)
     return str(v)
@@ -377,6 +403,8 @@ def load_pipeline(path: Path | str = "pipeline.yaml", profile: str | None = None
     errors = sorted(validator.iter_errors(data), key=lambda e: (len(e.absolute_path), at(tuple(e.absolute_path))))
     if errors:
         e = errors[0]
+        while e.validator in ("oneOf", "anyOf") and e.context:  # name the alternative that nearly fit
+            e = max(e.context, key=lambda c: (len(c.absolute_path), c.validator != "type"))
         p = tuple(e.absolute_path)
         if e.validator == "additionalProperties":
             extra = sorted(set(e.instance) - set(e.schema.get("properties", {})))
@@ -449,22 +477,27 @@ def load_pipeline(path: Path | str = "pipeline.yaml", profile: str | None = None
                 params[k] = check_value(v, fields[k][0])
             except TypeError as e:
                 raise PipelineError(f"--set {name}.{k}={v!r}: {e}") from None
-        matrix = dict(st.get("matrix") or {})
+        raw_matrix = st.get("matrix") or {}
+        mbase: tuple = ("stages", name, "matrix")
         if "matrix" in pprof:
-            matrix = dict(pprof["matrix"])
-            mbase = ("profiles", profile, name, "matrix")
-        else:
-            mbase = ("stages", name, "matrix")
-        for k, values in matrix.items():
-            if k not in fields:
-                raise err(mbase + (k,), f"matrix over unknown param {k!r}; known: {', '.join(fields)}")
-            try:
-                matrix[k] = [check_value(v, fields[k][0]) for v in values]
-            except TypeError as e:
-                raise err(mbase + (k,), f"{e} in matrix values of {k!r}") from None
+            raw_matrix, mbase = pprof["matrix"], ("profiles", profile, name, "matrix")
+        blocks = [(mbase, raw_matrix)] if isinstance(raw_matrix, dict) else [(mbase + (i,), b) for i, b in enumerate(raw_matrix)]
+        matrix: list[dict[str, list[Any]]] = []
+        for bbase, block in blocks:
+            axes: dict[str, list[Any]] = {}
+            for k, values in block.items():
+                if isinstance(values, dict):
+                    values = list(range(values["range"]))
+                if k not in fields:
+                    raise err(bbase + (k,), f"matrix over unknown param {k!r}; known: {', '.join(fields)}")
+                try:
+                    axes[k] = [check_value(v, fields[k][0]) for v in values]
+                except TypeError as e:
+                    raise err(bbase + (k,), f"{e} in matrix values of {k!r}") from None
+            if axes:
+                matrix.append(axes)
         if validate is not None and (problem := validate(params, matrix)):
-            where = mbase if matrix else ("stages", name, "params")
-            raise err(where, problem)
+            raise err(mbase if matrix else ("stages", name, "params"), problem)
         resources = {"cpu": 1, "gpu": 0, **(st.get("resources") or {}), **(pprof.get("resources") or {})}
         file_params = [k for k, (_, f) in fields.items() if f.metadata.get("file")]
         for fp in file_params:

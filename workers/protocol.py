@@ -13,11 +13,15 @@ Request headers carry ``"v": PROTOCOL_VERSION``; replies carry ``"ok": bool`` an
 ``"error"`` (one line). Requests (fields besides ``v``):
 
     register     worker, host, pid, slots, resources {cpu, gpu}, code_digest
-                 -> ok, lease_s, heartbeat_s, shared_store (the coordinator's store root or null)
+                 -> ok, lease_s, heartbeat_s, shared_store (the coordinator's store root or null);
+                 ok false + fatal: refused (code digest mismatch), do not retry
+    any request from a worker the coordinator does not know (it restarted) -> ok false + register
     claim        worker, resources (free cpu/gpu now) -> ok, job (job dict + attempt) or null
     heartbeat    worker, key, attempt, progress, message -> ok, current (false: stop the job)
-    complete     worker, key, attempt -> ok, recorded (false: stale/duplicate, ignored)
+    complete     worker, key, attempt -> ok, recorded (false: stale/duplicate, ignored);
+                 ok false + missing: the artifact is not in the coordinator's store (upload it)
     fail         worker, key, attempt, error -> ok, recorded
+                 (complete and fail may carry claim: {cpu, gpu}; the reply then has job, as claim's)
     status       -> ok, status (Scheduler.status())
     blob_manifest key -> ok, manifest
     blob_get     key, file, offset, size -> ok, sha256 (of this chunk), total; body = the bytes

@@ -340,15 +340,17 @@ class Scheduler:
     def job(self, key: str) -> dict[str, Any] | None:
         with self._lock:
             row = self._db.execute(
-                "SELECT key, id, stage, state, attempt, worker, progress, message, last_error, started_at, finished_at"
-                " FROM jobs WHERE key=?",
+                "SELECT key, id, stage, state, attempt, worker, progress, message, last_error, started_at, finished_at,"
+                " deps FROM jobs WHERE key=?",
                 (key,),
             ).fetchone()
         if row is None:
             return None
         names = ("key", "id", "stage", "state", "attempt", "worker", "progress", "message", "error",
-                 "started_at", "finished_at")
-        return dict(zip(names, row))
+                 "started_at", "finished_at", "deps")
+        d = dict(zip(names, row))
+        d["deps"] = json.loads(d["deps"])
+        return d
 
     def jobs(self) -> list[dict[str, Any]]:
         with self._lock:

@@ -80,7 +80,8 @@ class Worker:
         self.local_store = store or Store(Path(tempfile.gettempdir()) / f"hwm-worker-{os.getuid()}")
         self.store = self.local_store
         self.shared_store = shared_store
-        self.code_digest = code_digest or P.project_digest()
+        # HWM_CODE_DIGEST: set by the coordinator for local workers it spawns from its own checkout
+        self.code_digest = code_digest or os.environ.get("HWM_CODE_DIGEST") or P.project_digest()
         self.host = socket.gethostname()
         self.worker_id = worker_id or f"{self.host}-{os.getpid()}-{uuid.uuid4().hex[:6]}"
         self.auth, self.tls, self.poll_s, self.isolation = auth, tls, poll_s, isolation
@@ -200,6 +201,9 @@ class Worker:
                         down_since = time.time()
                         self.log("coordinator not answering; keeping jobs and retrying")
                     self.registered = False
+                    if (max_idle_s is not None and not self.running and not self.reports
+                            and time.time() - idle_since > max_idle_s):
+                        break
                     tries += 1
                     self.stop.wait(P.backoff(tries, base=0.1, cap=2.0))
                     continue
@@ -232,12 +236,15 @@ class Worker:
         h, _ = self._rpc("claim", {"resources": free})
         if not h.get("ok") or not h.get("job"):
             return False
-        rj = RunningJob(h["job"])
+        self._start(h["job"])
+        return True
+
+    def _start(self, job: dict[str, Any]) -> None:
+        rj = RunningJob(job)
         self.running[rj.key] = rj
         self.stats["claimed"] += 1
         rj.thread = threading.Thread(target=self._work, args=(rj,), name=f"job-{rj.key[:8]}", daemon=True)
         rj.thread.start()
-        return True
 
     def _heartbeats(self) -> None:
         for rj in list(self.running.values()):
@@ -266,12 +273,18 @@ class Worker:
         while self.reports:
             name, hdr = self.reports[0]
             rj = hdr.get("_rj")
-            h, _ = self._rpc(name, {k: v for k, v in hdr.items() if k != "_rj"})  # NoReply: keep, retry
+            req = {k: v for k, v in hdr.items() if k != "_rj"}
+            free = self._free()
+            if free["cpu"] > 0 and len(self.running) < self.slots:
+                req["claim"] = free  # ask for the next job in the same round trip
+            h, _ = self._rpc(name, req)  # NoReply: keep the report, retry
             if not h.get("ok") and h.get("missing") and not self.shared_store:
                 # the coordinator lost the upload (restarted mid-transfer): send it again
                 P.upload_artifact(self.transport, self.store, hdr["key"])
                 h, _ = self._rpc(name, {k: v for k, v in hdr.items() if k != "_rj"})
             self.reports.popleft()
+            if h.get("job"):
+                self._start(h["job"])
             if not h.get("ok"):
                 self.log(f"{name} {hdr['key'][:12]} refused: {h.get('error')}")
                 continue

@@ -37,6 +37,9 @@ class PLDMConfig:
     # fixed (not learned) Gaussian blur of the encoder output, std in latent pixels; 0 = off
     # (paper). Spreads the agent's features so the latent cost keeps rising with distance.
     latent_blur: float = 0.0
+    # zero-init the predictor's last conv so it starts as "the latent stays the same" and only
+    # learns the change (the paper's code uses the default init: False)
+    predictor_zero_init: bool = False
 
     @property
     def latent_channels(self) -> int:  # C: observation channels of the state
@@ -71,15 +74,19 @@ def paper_config() -> PLDMConfig:
 def cpu_config() -> PLDMConfig:
     """64x64 -> 8x16x16 (+2 velocity planes), for the 2-core CPU profiles.
 
-    Two stride-2 layers bring 64 px to 16 latent pixels (1.6 per maze cell, so the 10x10 maze
-    fits the latent like the paper's 4.3 per cell does, only coarser); 8 channels keep the
-    predictor at ~60x fewer FLOPs per step than the paper's. Encoder 15,352, predictor 15,754
-    parameters (counts checked in tests/test_pldm.py).
+    Two stride-2 layers bring 64 px to 16 latent pixels (1.6 per maze cell); 8 channels keep
+    the predictor ~60x cheaper per step than the paper's. Encoder 15,528 and predictor 15,754
+    parameters (tests/test_pldm.py). Two changes make the small latent plannable (measured, see
+    the train_pldm diagnostics): a fixed Gaussian blur (std 3 latent px ~ 1.9 cells) at the
+    encoder output, so the planning cost keeps rising with grid distance instead of saturating
+    after ~1 cell, and a zero-initialised predictor output, so short training starts from
+    "the latent stays the same".
     """
     return PLDMConfig(
         image_size=64,
         encoder_layers=((16, 5, 2, 2), (32, 3, 2, 1), (32, 3, 1, 1), (8, 1, 1, 0)),
         latent_blur=3.0,
+        predictor_zero_init=True,
     )
 
 
@@ -132,6 +139,9 @@ class Predictor(nn.Module):
                 layers += [_group_norm(c_out, cfg.channels_per_group), nn.ReLU()]
             c_in = c_out
         self.net = nn.Sequential(*layers)
+        if cfg.predictor_zero_init:
+            nn.init.zeros_(self.net[-1].weight)
+            nn.init.zeros_(self.net[-1].bias)
 
     def forward(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         B, _, h, w = state.shape  # (B, C+P, h, w)

@@ -31,6 +31,7 @@ class CEMConfig:
     lower: Sequence[float] | None = None  # per-dimension clamp (None: off)
     upper: Sequence[float] | None = None
     max_floats: int = 2**26  # memory bound of one rollout chunk, in floats
+    max_rows: int = 256  # rows (samples) per rollout chunk
 
 
 class CEM:
@@ -85,7 +86,8 @@ class CEM:
         for _ in range(self.cfg.iterations):
             eps = torch.stack([torch.randn(N, T, A, generator=self.generators[r], device=self.device) for r in rows.tolist()])
             actions = self.bound(mean[:, None] + std[:, None] * eps)  # (b, N, T, A)
-            S = evaluate_in_chunks(self.rollout_fn, self.cost_fn, z0, actions, z_goal, self.cfg.max_floats)
+            S = evaluate_in_chunks(self.rollout_fn, self.cost_fn, z0, actions, z_goal, self.cfg.max_floats,
+                                   self.cfg.max_rows)
             elite_idx = S.topk(self.cfg.elites, dim=1, largest=False).indices  # (b, E)
             elites = torch.gather(actions, 1, elite_idx[:, :, None, None].expand(-1, -1, T, A))  # (b, E, T, A)
             mean = elites.mean(dim=1)

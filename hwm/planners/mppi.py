@@ -50,16 +50,18 @@ def evaluate_in_chunks(
     actions: torch.Tensor,
     z_goal: torch.Tensor,
     max_floats: int = 2**26,
+    max_rows: int = 256,
 ) -> torch.Tensor:
     """Cost of every sampled sequence.
 
     z0, z_goal (B, *S); actions (B, N, T, A) -> costs (B, N). The B * N rows are rolled out in
-    chunks whose latents hold at most ``max_floats`` floats (2**26 = 256 MiB in float32).
+    chunks of at most ``max_rows`` rows (convs on this CPU run fastest at 64-256 rows; 1024 is
+    ~40% slower) whose latents hold at most ``max_floats`` floats (2**26 = 256 MiB in float32).
     """
     B, N, T, A = actions.shape
     flat_actions = actions.reshape(B * N, T, A)
     state_size = z0[0].numel()
-    rows = max(1, min(B * N, max_floats // max(1, T * state_size)))
+    rows = max(1, min(B * N, max_rows, max_floats // max(1, T * state_size)))
     costs = []
     for start in range(0, B * N, rows):
         idx = torch.arange(start, min(start + rows, B * N), device=actions.device)
@@ -81,6 +83,7 @@ class MPPIConfig:
     lower: Sequence[float] | None = None  # per-dimension clamp (None: off)
     upper: Sequence[float] | None = None
     max_floats: int = 2**26  # memory bound of one rollout chunk, in floats
+    max_rows: int = 256  # rows (samples) per rollout chunk
 
 
 class MPPI:
@@ -144,7 +147,8 @@ class MPPI:
         b, T, _ = U.shape
         for _ in range(self.cfg.iterations):
             actions = self.bound(U[:, None] + self._noise(rows, T))  # (b, N, T, A)
-            S = evaluate_in_chunks(self.rollout_fn, self.cost_fn, z0, actions, z_goal, self.cfg.max_floats)
+            S = evaluate_in_chunks(self.rollout_fn, self.cost_fn, z0, actions, z_goal, self.cfg.max_floats,
+                                   self.cfg.max_rows)
             weights = torch.softmax(-(S - S.min(dim=1, keepdim=True).values) / self.cfg.lam, dim=1)  # (b, N)
             # A convex combination of bounded sequences: the nominal stays inside the bounds.
             U = torch.einsum("bn,bnta->bta", weights, actions)

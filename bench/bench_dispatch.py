@@ -1,9 +1,9 @@
 """Dispatch benchmark of the zenoh executor -> reports/bench/dispatch.json.
 
-1. Dispatch overhead per job: one worker runs no-op toy jobs in-process; per job we take the
-   time from claim to the acknowledged result minus the time spent executing the job (which
-   includes the store's fsync'ed commit). That is the scheduler + zenoh cost of one job
-   (claim query, SQLite transactions, complete query). Target: median < 2 ms.
+1. Dispatch overhead per job: one worker (one slot) runs no-op toy jobs in-process; per job we
+   take the interval between two acknowledged results minus the time spent executing the job
+   (which includes the store's fsync'ed commit). That is the scheduler + zenoh cost of one job
+   (complete + next claim in one query, SQLite transactions, worker loop). Target: median < 2 ms.
    Also reported: the end-to-end wall time per no-op job in the default subprocess isolation
    (a fresh interpreter per job), which is what a real job pays on top of its own work.
 2. Scaling: the same CPU-bound jobs on 1 and on 2 workers (subprocess isolation); ratio of
@@ -142,7 +142,8 @@ def main() -> int:
         "jobs": args.jobs, "median_ms": round(1000 * statistics.median(per_job), 3),
         "p90_ms": round(1000 * per_job[int(0.9 * len(per_job))], 3),
         "wall_per_job_ms": round(1000 * span / args.jobs, 3), "target_ms": 2.0,
-        "definition": "claim sent .. complete acknowledged, minus in-process execute_job time (incl. store commit)",
+        "definition": "one worker, one slot: interval between two acknowledged results minus the job's "
+                      "in-process execute_job time (incl. the store's fsync'ed commit)",
     }
     print("dispatch", res["dispatch"], flush=True)
     span, _ = run_jobs(tmp / "noop-sub", matrix(args.subprocess_jobs, "noopsub"), 1)

@@ -83,6 +83,7 @@ def toy(tmp_path, monkeypatch):
         (pkg / f"{name}.py").write_text(textwrap.dedent(src))
     (tmp_path / "pipeline.yaml").write_text(PIPELINE)
     monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("HWM_EXECUTOR", "local")  # engine semantics; tests/test_workers.py covers zenoh
     for m in [m for m in sys.modules if m.startswith("toystages")]:
         del sys.modules[m]
     return tmp_path

@@ -547,3 +547,18 @@ def test_failed_job_with_quarantined_input_recomputes_the_input(tmp_path):
     t.request("fail", {"worker": "w", "key": b["key"], "attempt": jb["attempt"], "error": "corrupt input"})
     again = t.request("claim", {"worker": "w", "resources": {"cpu": 1}})[0]["job"]
     assert again["key"] == a["key"] and sched.job(b["key"])["state"] == "pending"
+
+
+@pytest.mark.timeout(60)
+def test_one_worker_with_two_slots_runs_two_jobs_at_once(cluster, tmp_path):
+    start, worker = cluster
+    jobs = matrix(4, "slots", sleep_s=0.8)
+    store, sched, coord, port = start(jobs, lease_s=5.0)
+    worker(port, slots=2)
+    wait_for(sched.finished, 40, "the run to finish", every=0.1)
+    done_once(sched, [j["key"] for j in jobs])
+    att = sorted(sched.attempts(), key=lambda a: a["started_at"])
+    assert len({a["worker"] for a in att}) == 1
+    overlaps = sum(att[i + 1]["started_at"] < att[i]["ended_at"] for i in range(len(att) - 1))
+    assert overlaps >= 2, att  # with one slot no two attempts would overlap
+    assert sched.status()["workers"][0]["slots"] == 2

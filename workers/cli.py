@@ -58,8 +58,15 @@ def cmd_run(args) -> int:
     pipeline, store = _load(args)
     ingest_files(pipeline, store)
     if args.executor == "zenoh":
-        from workers.coordinator import run_distributed  # noqa: PLC0415 (zenoh only when asked)
-        outcomes = run_distributed(pipeline, store, workers=args.workers, port=args.port, device=args.device)
+        from workers.coordinator import CoordinatorError, run_distributed  # zenoh only when asked
+        tls = {"listen_certificate": args.tls_cert, "listen_private_key": args.tls_key} if args.tls_cert else None
+        try:
+            outcomes = run_distributed(pipeline, store, workers=args.workers, port=args.port, device=args.device,
+                                       listen_host=args.listen, allow_remote=args.allow_remote,
+                                       auth_dictionary=args.auth_dictionary, tls=tls)
+        except CoordinatorError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return EXIT_USAGE
     else:
         outcomes = run_local(pipeline, store, workers=args.workers, device=args.device)
     failed = [o for o in outcomes if o.status != "done"]
@@ -145,9 +152,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=None, help="local worker processes (default: CPU cores)")
     p.add_argument("--device", default="auto", help="auto | cpu | cuda (default: auto = CUDA when present)")
     p.add_argument("--dry-run", action="store_true", help="print what would run and why, run nothing")
-    p.add_argument("--executor", choices=["zenoh", "local"], default=os.environ.get("HWM_EXECUTOR", "local"),
-                   help="zenoh: coordinator + zenoh workers; local: plain subprocesses (default: $HWM_EXECUTOR or local)")
-    p.add_argument("--port", type=int, default=7447, help="coordinator port on 127.0.0.1 (default: 7447)")
+    p.add_argument("--executor", choices=["zenoh", "local"], default=os.environ.get("HWM_EXECUTOR", "zenoh"),
+                   help="zenoh: coordinator + zenoh workers (default); local: plain subprocesses, no network")
+    p.add_argument("--port", type=int, default=7447, help="coordinator port (default: 7447)")
+    p.add_argument("--listen", default="127.0.0.1", metavar="HOST",
+                   help="coordinator listen address (default: loopback; others need --allow-remote and auth or TLS)")
+    p.add_argument("--allow-remote", action="store_true", help="allow listening on a non-loopback address")
+    p.add_argument("--auth-dictionary", type=Path, default=None, metavar="FILE",
+                   help="zenoh user:password file that remote workers must match (see workers/MULTI_MACHINE.md)")
+    p.add_argument("--tls-cert", default=None, metavar="PEM", help="TLS certificate for the listener")
+    p.add_argument("--tls-key", default=None, metavar="PEM", help="TLS private key for the listener")
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("explain", help="for every job: will it run, and why", description="Dry run: new / code changed / params changed / input changed / cached.")
@@ -163,12 +177,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stage", default="report", help="name of the report stage (default: report)")
     p.set_defaults(func=cmd_report)
 
-    p = sub.add_parser("worker", help="join a run as a worker over zenoh", description="Pull jobs from a coordinator and run them.")
-    p.add_argument("--connect", default="tcp/127.0.0.1:7447", help="coordinator endpoint (default: tcp/127.0.0.1:7447)")
-    p.add_argument("--slots", type=int, default=1, help="jobs to run at once (default: 1)")
-    p.add_argument("--store", type=Path, default=None, metavar="DIR", help="local artifact cache")
-    p.add_argument("--device", default="auto", help="auto | cpu | cuda")
-    p.add_argument("--shared-store", action="store_true", help="the store is a filesystem shared with the coordinator")
+    from workers.worker import build_parser as worker_parser  # one definition of the worker's flags
+    p = sub.add_parser("worker", parents=[worker_parser()], add_help=False, help="join a run as a worker over zenoh",
+                       description="Pull jobs from a coordinator and run them.")
     p.set_defaults(func=cmd_worker)
 
     p = sub.add_parser("gc", help="delete artifacts no profile references (asks first)", description="Garbage-collect the store.")

@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import queue
 import shutil
 import signal
 import socket
@@ -45,7 +46,7 @@ class RunningJob:
         self.proc: subprocess.Popen | None = None
         self.outcome: tuple[str, str] | None = None  # ("done", "") | ("failed", error)
         self.cancelled = False
-        self.thread: threading.Thread | None = None
+        self.finished = threading.Event()  # set by the slot thread when fetch/run/upload ended
         self.t_claimed = time.perf_counter()
         self.exec_s = 0.0
 
@@ -99,7 +100,10 @@ class Worker:
         self.running: dict[str, RunningJob] = {}
         self.reports: deque[tuple[str, dict[str, Any]]] = deque()  # unacknowledged complete/fail
         self.stats = {"claimed": 0, "done": 0, "failed": 0, "stale": 0, "fetch": {}}
-        self.dispatch_s: list[float] = []  # per job: claim..recorded minus execution time
+        self.dispatch_s: list[float] = []  # per job: result-to-result interval minus execution time
+        self._last_ack: float | None = None
+        self._queue: queue.Queue[RunningJob | None] = queue.Queue()
+        self._slot_threads: list[threading.Thread] = []
 
     def shutdown(self) -> None:
         self.stop.set()
@@ -122,8 +126,9 @@ class Worker:
         for rj in list(self.running.values()):
             rj.cancel()
         for rj in list(self.running.values()):
-            if rj.thread is not None:
-                rj.thread.join(timeout=5)
+            rj.finished.wait(timeout=5)
+        for _ in self._slot_threads:
+            self._queue.put(None)
         try:
             if self.token is not None:
                 self.token.undeclare()
@@ -243,8 +248,12 @@ class Worker:
         rj = RunningJob(job)
         self.running[rj.key] = rj
         self.stats["claimed"] += 1
-        rj.thread = threading.Thread(target=self._work, args=(rj,), name=f"job-{rj.key[:8]}", daemon=True)
-        rj.thread.start()
+        if not self._slot_threads:  # persistent slot threads: starting a thread per job costs ~1 ms
+            for i in range(self.slots):
+                t = threading.Thread(target=self._slot_loop, name=f"slot-{i}", daemon=True)
+                t.start()
+                self._slot_threads.append(t)
+        self._queue.put(rj)
 
     def _heartbeats(self) -> None:
         for rj in list(self.running.values()):
@@ -261,7 +270,7 @@ class Worker:
 
     def _send_reports(self) -> None:
         for key, rj in list(self.running.items()):
-            if rj.thread is not None and not rj.thread.is_alive():
+            if rj.finished.is_set():
                 del self.running[key]
                 if rj.cancelled or rj.outcome is None:
                     continue
@@ -290,16 +299,27 @@ class Worker:
                 continue
             if name == "complete":
                 self.stats["done" if h.get("recorded") else "stale"] += 1
-                if rj is not None:
-                    self.dispatch_s.append(time.perf_counter() - rj.t_claimed - rj.exec_s)
+                if rj is not None:  # one slot: time between two results minus the work = overhead
+                    t = time.perf_counter()
+                    if self._last_ack is not None:
+                        self.dispatch_s.append(t - self._last_ack - rj.exec_s)
+                    self._last_ack = t
             else:
                 self.stats["failed"] += 1
 
     # -- one job -----------------------------------------------------------------------------
+    def _slot_loop(self) -> None:
+        while True:
+            rj = self._queue.get()
+            if rj is None:
+                return
+            self._work(rj)
+
     def _work(self, rj: RunningJob) -> None:
         try:
             self._work_inner(rj)
         finally:
+            rj.finished.set()
             self._wake.set()
 
     def _work_inner(self, rj: RunningJob) -> None:

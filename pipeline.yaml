@@ -38,9 +38,46 @@ stages:
     deps: [layouts, probegen]
     outs: [trials.json]
 
+  train_pldm:
+    description: PLDM low-level world model (encoder + predictor) from pixels, with latent diagnostics
+    entry: stages.train_pldm:run
+    deps: [datagen, stats, probegen]
+    outs: [model.npz, metrics.npz, diagnostics.json]
+    resources: {cpu: 1}
+
+  train_hwm:
+    description: HWM high-level predictor and macro-action encoder over the frozen low-level latent
+    entry: stages.train_hwm:run
+    deps: [train_pldm, datagen, stats]
+    outs: [model.npz, metrics.npz, diagnostics.json]
+
+  sweep:
+    description: closed-loop evaluation, one job per (method, band, planner budget)
+    entry: stages.sweep:run
+    deps: [train_pldm, train_hwm, trials, stats]
+    params: {profile: paper}
+    matrix:
+      - method: [flat]
+        band: [[5, 8], [9, 12], [13, 16]]
+        budget: [{samples: 125, horizon: 150}, {samples: 250, horizon: 200}, {samples: 250, horizon: 250}]
+      - method: [hierarchical]
+        band: [[5, 8], [9, 12], [13, 16]]
+        budget: [{samples: 500, hl_samples: 2000, hl_horizon_max: 25}, {samples: 500, hl_samples: 2000, hl_horizon_max: 35},
+                 {samples: 1000, hl_samples: 4000, hl_horizon_max: 47}]
+    outs: [results.json, trajectories.npz]
+
+  report:
+    description: success tables with Clopper-Pearson intervals, Pareto plots, plan pictures, diagnostics
+    entry: stages.report:run
+    deps: [sweep, train_pldm, train_hwm, layouts]
+    params: {profile: paper}
+    outs: [report.md, report.html, summary.json, trials.csv]
+
 profiles:
   paper:
     description: the paper's scale (GPU or many workers)
+    train_pldm: {params: {arch: paper, batch_size: 128, steps: 120000}, resources: {gpu: 1}}
+    train_hwm: {params: {batch_size: 128, steps: 60000}, resources: {gpu: 1}}
   small:
     description: default make all, <= 60 min on a 2-core laptop
     layouts: {params: {n_train: 25, n_test: 20}}
@@ -54,8 +91,16 @@ profiles:
     description: smoke run of every stage, < 5 min on 2 cores
     layouts: {params: {n_train: 3, n_test: 2}}
     datagen:
-      params: {episodes_per_layout: 4, n_shards: 2, steps: 30, resolution: 32}
+      params: {episodes_per_layout: 4, n_shards: 2, steps: 30, resolution: 64}
       matrix: {shard: [0, 1]}
     probegen:
-      params: {episodes_per_layout: 4, steps: 30, resolution: 32}
+      params: {episodes_per_layout: 4, steps: 30, resolution: 64}
     trials: {params: {trials_per_band: 4}}
+    train_pldm: {params: {steps: 30, batch_size: 8, window: 8, probe_episodes: 8, prober_steps: 30, pred_horizon: 8}}
+    train_hwm: {params: {steps: 20, batch_size: 8, stride: 4, n_waypoints: 3, diag_starts: 8}}
+    sweep:
+      params: {profile: quick, max_trials: 2, flat_steps: 20, final_flat_steps: 4, prober_frames: 50}
+      matrix:
+        - {method: [flat], band: [[5, 8]], budget: [{samples: 16, horizon: 8}]}
+        - {method: [hierarchical], band: [[5, 8]], budget: [{samples: 16, hl_samples: 16, hl_horizon_max: 3}]}
+    report: {params: {profile: quick}}

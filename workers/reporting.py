@@ -25,6 +25,12 @@ def build_report_from_store(pipeline: Pipeline, store: Store, stage: str = "repo
     present = {s: [k for k in keys if store.has(k)] for s, keys in job["inputs"].items()}
     missing = sum(len(keys) - len(present[s]) for s, keys in job["inputs"].items())
     if missing:
+        # name every planned point so the report lists the missing ones (matrix points = {method, band, budget})
+        if not job["params"].get("expected_points"):
+            upstream = {j.key: j for j in pipeline.jobs()}
+            job["params"]["expected_points"] = [upstream[k].matrix for keys in job["inputs"].values()
+                                                for k in keys if k in upstream and upstream[k].matrix
+                                                and upstream[k].stage == "sweep"]
         job["inputs"] = {s: ks for s, ks in present.items() if ks}
         job["deps"] = [k for ks in job["inputs"].values() for k in ks]
         job["key"] = hashlib.sha256(canonical_json({"partial_of": job["key"], "inputs": job["inputs"]}).encode()).hexdigest()

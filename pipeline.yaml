@@ -82,10 +82,10 @@ profiles:
     description: default make all, <= 60 min on a 2-core laptop
     layouts: {params: {n_train: 25, n_test: 20}}
     datagen:
-      params: {episodes_per_layout: 40, n_shards: 4, resolution: 64}
+      params: {episodes_per_layout: 40, n_shards: 4, resolution: 64, agent_radius: 0.4}
       matrix: {shard: [0, 1, 2, 3]}
     probegen:
-      params: {episodes_per_layout: 10, resolution: 64}
+      params: {episodes_per_layout: 10, resolution: 64, agent_radius: 0.4}
     trials: {params: {trials_per_band: 20}}
   quick:
     description: smoke run of every stage, < 5 min on 2 cores

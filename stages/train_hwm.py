@@ -69,8 +69,9 @@ def run(p: Params, ctx: JobContext) -> dict:
     digest_before = low_digest()
     paper_latent = low.cfg.latent_size >= 32
     kernel = p.kernel or (5 if paper_latent else 3)
-    cfg = hl.config_for(low.cfg, chunk_len=p.stride, macro_dim=p.macro_dim, action_mode=p.action_mode,
-                        variable_spacing=p.variable_spacing, kernel=kernel)
+    make_cfg = hl.config_for if paper_latent else hl.cpu_config
+    cfg = make_cfg(low.cfg, chunk_len=p.stride, macro_dim=p.macro_dim, action_mode=p.action_mode,
+                   variable_spacing=p.variable_spacing, kernel=kernel)
     model = hl.HWM(cfg).to(device)
     C = low.obs_channels
 

@@ -30,10 +30,14 @@ def _common(p: argparse.ArgumentParser, profile: bool = True) -> None:
         p.add_argument("--set", dest="sets", action="append", default=[], metavar="STAGE.PARAM=VALUE",
                        help="override one param, e.g. --set sweep.trials=my_trials.json (repeatable)")
         p.add_argument("--seed", type=int, default=None, help="pipeline seed (default: the file's 'seed', else 0)")
+        p.add_argument("--only", default=None, metavar="STAGE[,STAGE]",
+                       help="only these stages and what they depend on")
 
 
 def _load(args):
     pipeline = load_pipeline(args.pipeline, args.profile, args.sets, args.seed)
+    if getattr(args, "only", None):
+        pipeline = pipeline.select([s for s in args.only.split(",") if s])
     return pipeline, Store(args.store)
 
 

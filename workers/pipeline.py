@@ -269,6 +269,20 @@ class Pipeline:
     code_roots: tuple[Path, ...]
     _jobs: list[Job] | None = None
 
+    def select(self, targets: list[str]) -> "Pipeline":
+        """Only ``targets`` and what they depend on (``hwm run --only``)."""
+        unknown = [t for t in targets if t not in self.stages]
+        if unknown:
+            raise PipelineError(f"--only {','.join(unknown)}: unknown stage; stages: {', '.join(self.stages)}")
+        keep: set[str] = set()
+        todo = list(targets)
+        while todo:
+            name = todo.pop()
+            if name not in keep:
+                keep.add(name)
+                todo.extend(self.stages[name].deps)
+        return dataclasses.replace(self, stages={k: v for k, v in self.stages.items() if k in keep}, _jobs=None)
+
     def file_inputs(self) -> dict[str, Path]:
         """File-valued params in use: {file-artifact key: local path} (to ingest into the store)."""
         out = {}

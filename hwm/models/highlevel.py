@@ -42,6 +42,7 @@ class HWMConfig:
     conv_channels: tuple = (32, 32, 32, 32)  # hidden convs of F^(2); the last conv maps to state
     kernel: int = 5
     channels_per_group: int = 4  # GroupNorm(C / 4)
+    zero_init: bool = False  # zero-init the last conv: F^(2) starts as "the latent stays the same"
 
     @property
     def chunk_input_dim(self) -> int:
@@ -74,8 +75,10 @@ def paper_config(**overrides) -> HWMConfig:
 
 def cpu_config(low: PLDMConfig, **overrides) -> HWMConfig:
     """Over the CPU low-level state (8 + 2 channels at 16x16): 3x3 convs of width 32 (a 5x5 conv
-    at 16x16 sees a third of the maze per layer already; 3x3 keeps it ~3x cheaper)."""
+    at 16x16 sees a third of the maze per layer already; 3x3 keeps it ~3x cheaper) and a
+    zero-initialised last conv, as the CPU low-level predictor."""
     overrides.setdefault("kernel", 3)
+    overrides.setdefault("zero_init", True)
     return config_for(low, **overrides)
 
 
@@ -114,6 +117,9 @@ class HighLevelPredictor(nn.Module):
             c_in = c_out
         layers.append(nn.Conv2d(c_in, cfg.state_channels, cfg.kernel, 1, cfg.kernel // 2))
         self.net = nn.Sequential(*layers)
+        if cfg.zero_init:
+            nn.init.zeros_(self.net[-1].weight)
+            nn.init.zeros_(self.net[-1].bias)
 
     def forward(self, z: torch.Tensor, code: torch.Tensor) -> torch.Tensor:
         B, _, h, w = z.shape

@@ -285,3 +285,13 @@ def test_same_key_gives_same_artifact_hash_in_two_stores(arrays_toy, capsys):
     arrays = load_pipeline("pipeline.yaml").jobs()[0]
     m1, m2 = (Store(arrays_toy / s).manifest(arrays.key)["files"] for s in ("s1", "s2"))
     assert m1 == m2
+
+
+def test_only_runs_the_target_and_its_upstream(toy, capsys):
+    assert hwm(["run", "--store", str(toy / "store"), "--only", "b"]) == 0
+    assert ran(capsys) == 5  # 4 a-jobs + b, not c
+    assert hwm(["explain", "--store", str(toy / "store")]) == 0
+    out = capsys.readouterr().out
+    assert "1 of 6 jobs will run" in out
+    assert hwm(["run", "--store", str(toy / "store"), "--only", "zz"]) == 2
+    assert "unknown stage" in capsys.readouterr().err

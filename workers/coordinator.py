@@ -425,7 +425,7 @@ def stop_workers(procs, timeout: float = 5.0) -> None:
 
 def run_distributed(pipeline_or_jobs, store: Store, workers: int | None = None, port: int = P.DEFAULT_PORT,
                     device: str = "auto", *, lease_s: float = 30.0, max_attempts: int = 3,
-                    progress_every_s: float = 5.0, timeout_s: float | None = None, stuck_s: float = 30.0,
+                    progress_every_s: float = 20.0, timeout_s: float | None = None, stuck_s: float = 30.0,
                     listen_host: str = "127.0.0.1", allow_remote: bool = False,
                     auth_dictionary: Path | None = None, tls: dict[str, str] | None = None, log=None) -> list:
     """``hwm run --executor zenoh``: coordinator here + ``workers`` local zenoh workers.
@@ -489,10 +489,18 @@ def run_distributed(pipeline_or_jobs, store: Store, workers: int | None = None, 
                                                  j["state"], dur, j["error"] or "", j["attempt"]))
             if all(sched.job(k)["state"] in ("done", "failed") for k in keys):
                 break
-            if time.time() - last_print > progress_every_s and not progress.tty:
-                st = sched.status()
-                say(f"{st['done']} done, {st['running']} running, {st['ready']} ready, {st['failed']} failed, "
-                    f"{sum(w['alive'] for w in st['workers'])} workers")
+            if time.time() - last_print > (1.0 if progress.tty else progress_every_s):
+                rows = [j for j in sched.jobs() if j["key"] in keys]
+                running = [j for j in rows if j["state"] == "running"]
+                if progress.tty:
+                    progress.running([(j["id"], j["progress"] or 0.0, j["message"] or "") for j in running])
+                else:
+                    n_done = sum(j["state"] == "done" for j in rows)
+                    n_failed = sum(j["state"] == "failed" for j in rows)
+                    now_running = "; ".join(f"{j['id']} {100 * (j['progress'] or 0):.0f}% {j['message'] or ''}".rstrip()
+                                            for j in running)
+                    say(f"{n_done}/{len(keys)} done, {n_failed} failed, {len(running)} running"
+                        + (f": {now_running}" if now_running else ""))
                 last_print = time.time()
             for i, p in enumerate(procs):  # a local worker that died is replaced (a few times)
                 if p.poll() is not None:

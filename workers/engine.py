@@ -134,11 +134,12 @@ class Progress:
         else:
             print(line, file=sys.stderr, flush=True)
 
-    def running(self, running: list[_Running]) -> None:
+    def running(self, running: list[tuple[str, float, str]]) -> None:
+        """Show (job id, fraction, message) of the running jobs on the bar."""
         if self.bar is not None and running:
-            r = running[0]
+            job_id, fraction, message = running[0]
             extra = f" +{len(running) - 1}" if len(running) > 1 else ""
-            self.bar.set_description_str(f"{r.job.id} {r.fraction:4.0%} {r.message}"[:60] + extra)
+            self.bar.set_description_str(f"{job_id} {fraction:4.0%} {message}"[:60] + extra)
 
     def finished(self, outcome: JobOutcome) -> None:
         self.done += 1
@@ -282,7 +283,7 @@ def run_local(pipeline: Pipeline, store: Store, workers: int | None = None, devi
             for r in list(running.values()):
                 if r.proc.poll() is not None:
                     finish(r)
-            progress.running(list(running.values()))
+            progress.running([(r.job.id, r.fraction, r.message) for r in running.values()])
     finally:
         for r in running.values():
             r.proc.kill()

@@ -87,6 +87,19 @@ profiles:
     probegen:
       params: {episodes_per_layout: 10, resolution: 64, agent_radius: 0.4}
     trials: {params: {trials_per_band: 20}}
+    train_pldm: {params: {steps: 1500, batch_size: 32}}
+    train_hwm: {params: {steps: 600, batch_size: 32}}
+    sweep:
+      params: {profile: small, flat_steps: 150, hl_horizon_max: 8, final_flat_steps: 15}
+      matrix:
+        - method: [flat]
+          band: [[5, 8], [9, 12], [13, 16]]
+          budget: [{samples: 16, horizon: 16}, {samples: 32, horizon: 24}, {samples: 64, horizon: 32}]
+        - method: [hierarchical]
+          band: [[5, 8], [9, 12], [13, 16]]
+          budget: [{samples: 16, hl_samples: 32, hl_horizon_max: 8}, {samples: 32, hl_samples: 64, hl_horizon_max: 10},
+                   {samples: 32, hl_samples: 128, hl_horizon_max: 12}]
+    report: {params: {profile: small}}
   quick:
     description: smoke run of every stage, < 5 min on 2 cores
     layouts: {params: {n_train: 3, n_test: 2}}

@@ -213,3 +213,42 @@ def test_prober_finds_position_in_a_position_latent():
     z = _position_latent(xy, 1.0)
     res = diag.position_prober(z[:1000], xy[:1000], z[1000:], xy[1000:], steps=300)
     assert res["test_err_cells"] < 0.5 < res["mean_baseline_err_cells"]
+
+
+def test_stage_killed_mid_run_resumes_from_scratch_checkpoint(tmp_path):
+    from stages import train_pldm
+
+    train = make_shards(tmp_path / "train", n_shards=2, episodes=4, steps=20, seed=0)
+    probe = make_shards(tmp_path / "probe", n_shards=1, episodes=4, steps=20, seed=1)
+    stats = write_stats(tmp_path, train)
+    inputs = {"datagen": train, "probegen": probe, "stats": [stats]}
+    p = train_pldm.Params(steps=20, batch_size=4, ckpt_every=5, probe_episodes=4, prober_steps=5, d_max=2,
+                          pred_horizon=4, device="cpu")
+
+    ctx = make_ctx(tmp_path, "train_pldm", inputs, name="killed")
+
+    def kill(fraction, message=""):
+        if fraction >= 0.5 * 0.9:  # progress is reported every 10 steps: dies right after step 10
+            raise KeyboardInterrupt("killed")
+
+    ctx.progress = kill
+    with pytest.raises(KeyboardInterrupt):
+        train_pldm.run(p, ctx)
+    assert (ctx.scratch / "checkpoint.npz").exists() and not (ctx.out / "model.npz").exists()
+    ctx = make_ctx(tmp_path, "train_pldm", inputs, name="killed")  # the same job key and scratch, re-run
+    reported = []
+    ctx.progress = lambda fraction, message="": reported.append(message)
+    train_pldm.run(p, ctx)
+    assert "step 10/20" not in " ".join(reported) and "step 20/20" in " ".join(reported)  # resumed, not restarted
+    resumed = np.load(ctx.out / "metrics.npz")
+    assert resumed["step"].tolist() == list(range(20))
+
+    ref_ctx = make_ctx(tmp_path, "train_pldm", inputs, name="killed_ref")
+    ref_ctx.key = ctx.key  # same key and seed as the killed job, its own scratch
+    train_pldm.run(p, ref_ctx)
+    ref = np.load(ref_ctx.out / "metrics.npz")
+    np.testing.assert_allclose(resumed["loss"], ref["loss"], rtol=1e-5)
+    a, _ = load_pldm(ctx.out / "model.npz")
+    b, _ = load_pldm(ref_ctx.out / "model.npz")
+    for (k, x), (_, y) in zip(a.state_dict().items(), b.state_dict().items()):
+        torch.testing.assert_close(x, y, rtol=1e-5, atol=1e-6, msg=k)

@@ -113,9 +113,7 @@ class Encoder(nn.Module):
             r = int(math.ceil(3 * cfg.latent_blur))
             x = torch.arange(-r, r + 1, dtype=torch.float32)
             taps = torch.exp(-(x**2) / (2 * cfg.latent_blur**2))
-            # unit-energy taps (sum of squares 1, not sum 1): white noise keeps its variance, so
-            # the blur does not shrink the latent ~10x and leave the predictor fitting tiny targets
-            self.register_buffer("blur_taps", taps / taps.square().sum().sqrt(), persistent=False)
+            self.register_buffer("blur_taps", taps / taps.sum(), persistent=False)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         z = self.net(obs)  # (B, 3, H, W) -> (B, C, h, w)

@@ -46,7 +46,7 @@ def _save(fig, path: Path, caption: str | None = None, top: float = 1.0) -> Path
         wrapped = "\n".join(textwrap.wrap(caption, width=int(fig.get_figwidth() * 14)))
         fig.text(0.01, 0.01, wrapped, ha="left", va="bottom", fontsize=8, color="#333333")
         n_lines = wrapped.count("\n") + 1
-        bottom = (0.22 + 0.15 * n_lines) / fig.get_figheight()  # inches of caption → figure fraction
+        bottom = (0.3 + 0.17 * n_lines) / fig.get_figheight()  # inches of caption → figure fraction
     fig.tight_layout(rect=(0, bottom, 1, top))
     path = Path(path)
     fig.savefig(path, dpi=DPI)
@@ -193,11 +193,13 @@ def plan_figure(panels: list[dict], path: Path, caption: str, title: str | None 
                              for p in panel.get("paths", []))
         ax.set_title(panel.get("title", "") + (f"\n{outcomes}" if outcomes else ""), fontsize=9.5)
     height = fig.get_figheight()
-    top = 1 - 0.75 / height  # room for the title line and the legend line
+    ncol = max(1, min(len(handles), int(fig.get_figwidth() / 2.6)))  # entries that fit the figure's width
+    rows = -(-len(handles) // ncol) if handles else 0
+    top = 1 - (0.45 + 0.22 * rows) / height  # room for the title line and the legend rows
     if title:
         fig.suptitle(title, y=1 - 0.08 / height, va="top", fontsize=11.5)
     if handles:
-        fig.legend(list(handles.values()), list(handles.keys()), loc="upper center", ncol=min(len(handles), 5),
+        fig.legend(list(handles.values()), list(handles.keys()), loc="upper center", ncol=ncol,
                    fontsize=8.5, frameon=False, bbox_to_anchor=(0.5, 1 - 0.36 / height))
     return _save(fig, path, caption, top=top)
 

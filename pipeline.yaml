@@ -87,8 +87,8 @@ profiles:
     probegen:
       params: {episodes_per_layout: 10, resolution: 64, agent_radius: 0.4}
     trials: {params: {trials_per_band: 20}}
-    train_pldm: {params: {steps: 1500, batch_size: 32}}
-    train_hwm: {params: {steps: 600, batch_size: 32}}
+    train_pldm: {params: {steps: 1500, batch_size: 32}, resources: {cpu: 2}}
+    train_hwm: {params: {steps: 600, batch_size: 32}, resources: {cpu: 2}}
     sweep:
       params: {profile: small, flat_steps: 150, hl_horizon_max: 8, final_flat_steps: 15}
       matrix:

@@ -64,8 +64,10 @@ def cmd_run(args) -> int:
     if args.executor == "zenoh":
         from workers.coordinator import CoordinatorError, run_distributed  # zenoh only when asked
         tls = {"listen_certificate": args.tls_cert, "listen_private_key": args.tls_key} if args.tls_cert else None
+        # default: one local worker with a slot per core, so a job that asks for {cpu: 2} can get both
+        workers, slots = (args.workers, 1) if args.workers else (1, os.cpu_count() or 1)
         try:
-            outcomes = run_distributed(pipeline, store, workers=args.workers, port=args.port, device=args.device,
+            outcomes = run_distributed(pipeline, store, workers=workers, slots=slots, port=args.port, device=args.device,
                                        listen_host=args.listen, allow_remote=args.allow_remote,
                                        auth_dictionary=args.auth_dictionary, tls=tls)
         except CoordinatorError as e:
@@ -153,7 +155,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("run", help="run the pipeline (skips cached jobs)", description="Run every job whose key is not in the store.")
     _common(p)
-    p.add_argument("--workers", type=int, default=None, help="local worker processes (default: CPU cores)")
+    p.add_argument("--workers", type=int, default=None,
+                   help="local worker processes with one slot each (default: one worker with a slot per CPU core)")
     p.add_argument("--device", default="auto", help="auto | cpu | cuda (default: auto = CUDA when present)")
     p.add_argument("--dry-run", action="store_true", help="print what would run and why, run nothing")
     p.add_argument("--executor", choices=["zenoh", "local"], default=os.environ.get("HWM_EXECUTOR", "zenoh"),

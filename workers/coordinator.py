@@ -424,7 +424,7 @@ def stop_workers(procs, timeout: float = 5.0) -> None:
 
 
 def run_distributed(pipeline_or_jobs, store: Store, workers: int | None = None, port: int = P.DEFAULT_PORT,
-                    device: str = "auto", *, lease_s: float = 30.0, max_attempts: int = 3,
+                    device: str = "auto", *, slots: int = 1, lease_s: float = 30.0, max_attempts: int = 3,
                     progress_every_s: float = 20.0, timeout_s: float | None = None, stuck_s: float = 30.0,
                     listen_host: str = "127.0.0.1", allow_remote: bool = False,
                     auth_dictionary: Path | None = None, tls: dict[str, str] | None = None, log=None) -> list:
@@ -473,8 +473,9 @@ def run_distributed(pipeline_or_jobs, store: Store, workers: int | None = None, 
         if auth_dictionary is not None:  # local workers log in as the dictionary's first user
             user, _, pw = Path(auth_dictionary).read_text().splitlines()[0].partition(":")
             wkw.update(extra=["--user", user], env={"HWM_ZENOH_PASSWORD": pw})
+        wkw["slots"] = slots
         procs = [spawn_worker(port, gpus=gpus if i == 0 else 0, **wkw) for i in range(workers)]
-        say(f"coordinator on {coord.listen}: {len(todo)} jobs, {workers} local workers")
+        say(f"coordinator on {coord.listen}: {len(todo)} jobs, {workers} local workers × {slots} slots")
         seen_done: set[str] = set()
         last_print = 0.0
         respawns = 0
@@ -516,8 +517,13 @@ def run_distributed(pipeline_or_jobs, store: Store, workers: int | None = None, 
                 last_mark, last_change = progress_mark, time.time()
             if st["running"] == 0 and time.time() - last_change > stuck_s:
                 alive = sum(p.poll() is None for p in procs)
+                need = max((sched.job(k) for k in keys if sched.job(k)["state"] == "pending"),
+                           key=lambda j: (j["gpu"], j["cpu"]), default=None)
+                hint = (f"e.g. {need['id']} needs {need['cpu']} cpu slots and {need['gpu']} gpus: start "
+                        f"`hwm worker --slots {need['cpu']}{' --gpus ' + str(need['gpu']) if need['gpu'] else ''}`"
+                        " or run without --workers") if need else "check the workers' logs"
                 say(f"nothing is running and no worker takes the {st['pending']} waiting jobs "
-                    f"({alive} local workers alive; a job may need a GPU: start `hwm worker --gpus 1`)")
+                    f"({alive} local workers alive; {hint})")
                 break
             if timeout_s is not None and time.time() - t0 > timeout_s:
                 say(f"run_distributed: timed out after {timeout_s:.0f} s")

@@ -341,13 +341,13 @@ class Scheduler:
         with self._lock:
             row = self._db.execute(
                 "SELECT key, id, stage, state, attempt, worker, progress, message, last_error, started_at, finished_at,"
-                " deps FROM jobs WHERE key=?",
+                " deps, cpu, gpu FROM jobs WHERE key=?",
                 (key,),
             ).fetchone()
         if row is None:
             return None
         names = ("key", "id", "stage", "state", "attempt", "worker", "progress", "message", "error",
-                 "started_at", "finished_at", "deps")
+                 "started_at", "finished_at", "deps", "cpu", "gpu")
         d = dict(zip(names, row))
         d["deps"] = json.loads(d["deps"])
         return d

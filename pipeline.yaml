@@ -14,8 +14,8 @@ stages:
     description: random-action episodes on the training layouts, one job per shard (MCAP + npz)
     entry: stages.datagen:run
     deps: [layouts]
-    params: {split: train, n_shards: 100}
-    matrix: {shard: {range: 100}}
+    params: {split: train, n_shards: 250}  # paper: 200 episodes (580 MB of frames) per shard
+    matrix: {shard: {range: 250}}
     outs: [episodes.mcap, episodes.npz]
 
   probegen:
@@ -76,7 +76,7 @@ stages:
 profiles:
   paper:
     description: the paper's scale (GPU or many workers)
-    train_pldm: {params: {arch: paper, batch_size: 128, steps: 120000}, resources: {gpu: 1}}
+    train_pldm: {params: {arch: paper, batch_size: 128, steps: 120000, predictor_steps: 0}, resources: {gpu: 1}}
     train_hwm: {params: {batch_size: 128, steps: 60000}, resources: {gpu: 1}}
   small:
     description: default make all, <= 60 min on a 2-core laptop
@@ -87,10 +87,11 @@ profiles:
     probegen:
       params: {episodes_per_layout: 10, resolution: 64, agent_radius: 0.4}
     trials: {params: {trials_per_band: 20}}
-    train_pldm: {params: {steps: 1500, batch_size: 32}, resources: {cpu: 2}}
+    train_pldm: {params: {steps: 1000, batch_size: 32, predictor_steps: 300}, resources: {cpu: 2}}
     train_hwm: {params: {steps: 600, batch_size: 32}, resources: {cpu: 2}}
     sweep:
-      params: {profile: small, flat_steps: 150, hl_horizon_max: 8, final_flat_steps: 15}
+      # short CPU horizons: sum the cost over all predicted steps (the code sums the last 3 of 150+)
+      params: {profile: small, flat_steps: 150, hl_horizon_max: 8, final_flat_steps: 15, flat_cost_last: 0}
       matrix:
         - method: [flat]
           band: [[5, 8], [9, 12], [13, 16]]
@@ -109,7 +110,7 @@ profiles:
     probegen:
       params: {episodes_per_layout: 4, steps: 30, resolution: 64}
     trials: {params: {trials_per_band: 4}}
-    train_pldm: {params: {steps: 30, batch_size: 8, window: 8, probe_episodes: 8, prober_steps: 30, pred_horizon: 8}}
+    train_pldm: {params: {steps: 30, batch_size: 8, window: 8, probe_episodes: 8, prober_steps: 30, pred_horizon: 8, predictor_steps: 10}}
     train_hwm: {params: {steps: 20, batch_size: 8, stride: 4, n_waypoints: 3, diag_starts: 8}}
     sweep:
       params: {profile: quick, max_trials: 2, flat_steps: 20, final_flat_steps: 4, prober_frames: 50}

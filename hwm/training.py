@@ -228,7 +228,7 @@ def train_loop(
         metrics.setdefault("step", []).append(step)
         metrics.setdefault("step_s", []).append(time.perf_counter() - t_step)
         done = step + 1
-        if ckpt_path is not None and (done % ckpt_every == 0) and done < cfg.steps:
+        if ckpt_path is not None and (done % ckpt_every == 0 or done == cfg.steps):  # the last one lets a later phase resume
             save_checkpoint(ckpt_path, modules, opt, done, metrics)
         if progress and (done % 10 == 0 or done == cfg.steps):
             progress(done / cfg.steps, f"step {done}/{cfg.steps} loss {row['loss']:.4f}")

@@ -22,7 +22,7 @@ class Params:
     min_stride: int = 4  # smallest spacing when variable_spacing
     macro_dim: int = 8  # macro-action dimension
     kernel: int = 0  # F^(2) conv kernel (0 = 5 over the paper latent, 3 over the CPU latent)
-    steps: int = 1000  # optimiser steps
+    steps: int = 600  # optimiser steps (~3-5 min at batch 32 on one core over the cpu latent)
     batch_size: int = 32  # windows per step (paper: 128)
     lr: float = 0.0088  # peak learning rate
     weight_decay: float = 1e-6
@@ -34,7 +34,7 @@ class Params:
     bounds_percentiles: tuple = (2.0, 98.0)  # per-dimension macro-action range kept for planning
     shards_in_memory: int = 4
     ckpt_every: int = 100
-    device: str = "auto"  # "auto" = cuda if available else cpu
+    device: str = "auto"  # "auto" = the job's device (cuda if available else cpu), or "cpu" / "cuda"
     diag_starts: int = 128  # windows for the high- vs low-level prediction comparison
 
 
@@ -53,7 +53,7 @@ def run(p: Params, ctx: JobContext) -> dict:
     from hwm.training import OptimConfig, WindowStream, resolve_device, seed_everything, train_loop
 
     torch.set_num_threads(max(1, ctx.threads))
-    device = resolve_device(p.device)
+    device = resolve_device(ctx.device if p.device == "auto" else p.device)  # the engine resolves "auto"
     seed_everything(ctx.seed)
 
     low, low_meta = load_pldm(ctx.one("train_pldm").file("model.npz"), map_location=device)

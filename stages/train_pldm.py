@@ -4,7 +4,12 @@ deps: `datagen` (training shards), `stats` (normalisation), `probegen` (held-out
 cost curve, prediction error); optional `layouts` (exact walls for the grid distances; without
 it the walls are inferred from the cells the probe episodes visit).
 outs: `model.npz` (weights + config + stats, see hwm.models.pldm.load_pldm), `metrics.npz`
-(per-step losses), `diagnostics.json`.
+(per-step losses; phase-2 ones prefixed `predictor/`), `diagnostics.json`.
+
+Phase 1 is the PLDM objective (encoder + predictor jointly). Phase 2 (`predictor_steps` > 0, a
+CPU-profile addition, not in the paper) freezes the encoder and trains only the predictor on its
+rollout error relative to "the latent stays the same": a short joint run leaves the predictor no
+better than that baseline (measured), which makes planning blind.
 """
 from __future__ import annotations
 
@@ -18,7 +23,7 @@ class Params:
     arch: str = "cpu"  # "paper" (98x98 -> 16x43x43) or "cpu" (64x64 -> 8x16x16), hwm.models.pldm.CONFIGS
     latent_channels: int = 0  # override the latent channel count C (0 = the arch's)
     latent_blur: float = -1.0  # fixed Gaussian blur of the latent, std in latent px (-1 = the arch's)
-    steps: int = 2000  # optimiser steps
+    steps: int = 1000  # optimiser steps (~10 min at batch 32 on one core for the cpu arch)
     batch_size: int = 32  # windows per step (paper: 128)
     window: int = 15  # frames per window (14 actions; rollout from frame 1)
     lr: float = 0.0088  # peak learning rate (the released code's batch-scaled value)
@@ -33,9 +38,11 @@ class Params:
     idm_coeff: float = 4.81  # fixed-head inverse dynamics (omega)
     proprio_coeff: float = 2.42  # velocity-plane prediction
     distance: str = "mse"  # "mse" (code) or "l1" (paper text)
+    predictor_steps: int = 300  # phase 2: predictor-only steps on the frozen encoder, loss relative to copy (0 = off, as the paper)
+    predictor_lr: float = 0.003  # phase 2 peak learning rate (warm-up + cosine)
     shards_in_memory: int = 4  # training shards held in RAM at once
     ckpt_every: int = 100  # checkpoint into ctx.scratch every N steps
-    device: str = "auto"  # "auto" = cuda if available else cpu
+    device: str = "auto"  # "auto" = the job's device (cuda if available else cpu), or "cpu" / "cuda"
     channels_last: bool = True  # NHWC conv layout (faster on CPU for these convs)
     probe_episodes: int = 100  # probe episodes used by the diagnostics (memory bound)
     prober_steps: int = 600  # Adam steps (batch 256) of the conv position prober
@@ -52,13 +59,12 @@ def run(p: Params, ctx: JobContext) -> dict:
     import numpy as np
     import torch
 
-    from hwm import diagnostics as diag
     from hwm.models.pldm import CONFIGS, PLDM, count_params, save_pldm
-    from hwm.models.pldm_objective import FixedInverseDynamicsHead, PLDMLossConfig, pldm_loss
+    from hwm.models.pldm_objective import FixedInverseDynamicsHead, PLDMLossConfig, pldm_loss, predictor_finetune_loss
     from hwm.training import OptimConfig, WindowStream, resolve_device, seed_everything, train_loop
 
     torch.set_num_threads(max(1, ctx.threads))
-    device = resolve_device(p.device)
+    device = resolve_device(ctx.device if p.device == "auto" else p.device)  # the engine resolves "auto"
     seed_everything(ctx.seed)
 
     stats = json.loads(ctx.one("stats").file("stats.json").read_text())
@@ -85,12 +91,15 @@ def run(p: Params, ctx: JobContext) -> dict:
     if res != cfg.image_size:
         raise ValueError(f"arch {p.arch!r} expects {cfg.image_size}x{cfg.image_size} frames, data has {res}")
 
-    def step_loss(step: int):
+    def batch_tensors(step: int):
         b = stream.batch(step)
         obs = model.normalize_obs(torch.from_numpy(b["obs"]).to(device))  # (B, L, 3, H, W)
         vel = model.normalize_vel(torch.from_numpy(b["qvel"]).to(device))  # (B, L, 2)
         act = model.normalize_action(torch.from_numpy(b["action"]).to(device))  # (B, L-1, 2)
-        return pldm_loss(model, obs, vel, act, loss_cfg, idm_head)
+        return obs, vel, act
+
+    def step_loss(step: int):
+        return pldm_loss(model, *batch_tensors(step), loss_cfg, idm_head)
 
     opt_cfg = OptimConfig(lr=p.lr, weight_decay=p.weight_decay, warmup_frac=p.warmup_frac,
                           final_lr_frac=p.final_lr_frac, steps=p.steps)
@@ -100,10 +109,22 @@ def run(p: Params, ctx: JobContext) -> dict:
     model.train()
     metrics = train_loop(step_loss, {"model": model}, list(model.parameters()), opt_cfg,
                          ckpt_path=ctx.scratch / "checkpoint.npz", ckpt_every=p.ckpt_every,
-                         progress=lambda f, m="": ctx.progress(0.9 * f, m), log=ctx.log.info, device=device)
+                         progress=lambda f, m="": ctx.progress(0.9 * f * p.steps / (p.steps + p.predictor_steps), m),
+                         log=ctx.log.info, device=device)
+    frames_per_s = p.batch_size * p.window / float(np.median(metrics["step_s"]))
+    if p.predictor_steps > 0:  # phase 2: frozen encoder, predictor only (different batches: offset steps)
+        ctx.log.info("phase 2: %d predictor-only steps", p.predictor_steps)
+        model.encoder.requires_grad_(False)
+        pred_cfg = OptimConfig(lr=p.predictor_lr, weight_decay=p.weight_decay, warmup_frac=p.warmup_frac,
+                               final_lr_frac=p.final_lr_frac, steps=p.predictor_steps)
+        pred_metrics = train_loop(lambda s: predictor_finetune_loss(model, *batch_tensors(p.steps + s)),
+                                  {"model": model}, list(model.predictor.parameters()), pred_cfg,
+                                  ckpt_path=ctx.scratch / "checkpoint_predictor.npz", ckpt_every=p.ckpt_every,
+                                  progress=lambda f, m="": ctx.progress(0.9 * (p.steps + f * p.predictor_steps) / (p.steps + p.predictor_steps), m),
+                                  log=ctx.log.info, device=device)
+        metrics.update({f"predictor/{k}": v for k, v in pred_metrics.items()})
     train_s = time.perf_counter() - t0
     model.eval()
-    frames_per_s = p.batch_size * p.window / float(np.median(metrics["step_s"]))
     with open(ctx.out / "metrics.npz", "wb") as f:
         np.savez(f, **metrics)
 
@@ -123,7 +144,8 @@ def run(p: Params, ctx: JobContext) -> dict:
         "config": json.loads(cfg.to_json()),
         "train_seconds": train_s,
         "frames_per_s": frames_per_s,
-        "final": {k: float(np.mean(v[-max(1, p.steps // 20):])) for k, v in metrics.items() if k not in ("step", "lr", "step_s")},
+        "final": {k: float(np.mean(v[-max(1, len(v) // 20):])) for k, v in metrics.items()
+                  if k.split("/")[-1] not in ("step", "lr", "step_s")},
     })
     (ctx.out / "diagnostics.json").write_text(json.dumps(report, indent=1))
     save_pldm(ctx.out / "model.npz", model_cpu, meta={"stage": ctx.stage, "key": ctx.key, "params": asdict(p),

@@ -164,12 +164,13 @@ def test_short_training_stage_lowers_loss_no_collapse_and_writes_artifacts(tmp_p
     stats = write_stats(tmp_path, train)
     ctx = make_ctx(tmp_path, "train_pldm", {"datagen": train, "probegen": probe, "stats": [stats]})
     p = train_pldm.Params(arch="cpu", steps=40, batch_size=8, ckpt_every=10, probe_episodes=6, prober_steps=50,
-                          d_max=3, pred_horizon=8, device="cpu")
+                          d_max=3, pred_horizon=8, device="cpu", predictor_steps=10)
     summary = train_pldm.run(p, ctx)
     m = np.load(ctx.out / "metrics.npz")
     assert len(m["loss"]) == 40
     assert m["roll"][-5:].mean() < 0.5 * m["roll"][:3].mean()
     assert m["latent_std"][-5:].mean() > 0.03  # sqrt(1e-4) = 0.01 would be total collapse
+    assert len(m["predictor/roll_vs_copy"]) == 10 and np.isfinite(m["predictor/loss"]).all()
     d = json.loads((ctx.out / "diagnostics.json").read_text())
     assert {"prober", "cost_vs_distance", "plannable", "one_step", "prediction"} <= set(d)
     assert len(d["prediction"]["model_err"]) == 8 and isinstance(summary["plannable"], bool)
@@ -223,12 +224,12 @@ def test_stage_killed_mid_run_resumes_from_scratch_checkpoint(tmp_path):
     stats = write_stats(tmp_path, train)
     inputs = {"datagen": train, "probegen": probe, "stats": [stats]}
     p = train_pldm.Params(steps=20, batch_size=4, ckpt_every=5, probe_episodes=4, prober_steps=5, d_max=2,
-                          pred_horizon=4, device="cpu")
+                          pred_horizon=4, device="cpu", predictor_steps=10)
 
     ctx = make_ctx(tmp_path, "train_pldm", inputs, name="killed")
 
     def kill(fraction, message=""):
-        if fraction >= 0.5 * 0.9:  # progress is reported every 10 steps: dies right after step 10
+        if fraction >= 0.3 - 1e-9:  # progress every 10 steps, 0.9 * 10/30 at step 10: dies right after it
             raise KeyboardInterrupt("killed")
 
     ctx.progress = kill
@@ -241,7 +242,7 @@ def test_stage_killed_mid_run_resumes_from_scratch_checkpoint(tmp_path):
     train_pldm.run(p, ctx)
     assert "step 10/20" not in " ".join(reported) and "step 20/20" in " ".join(reported)  # resumed, not restarted
     resumed = np.load(ctx.out / "metrics.npz")
-    assert resumed["step"].tolist() == list(range(20))
+    assert resumed["step"].tolist() == list(range(20)) and resumed["predictor/step"].tolist() == list(range(10))
 
     ref_ctx = make_ctx(tmp_path, "train_pldm", inputs, name="killed_ref")
     ref_ctx.key = ctx.key  # same key and seed as the killed job, its own scratch

@@ -125,3 +125,25 @@ def pldm_loss(
 
     terms["latent_std"] = torch.sqrt(z1.var(dim=0) + 1e-4).mean()  # monitor: collapse -> 0
     return total, {k: v.detach() for k, v in terms.items()}
+
+
+def predictor_finetune_loss(model: PLDM, obs: torch.Tensor, vel: torch.Tensor, action: torch.Tensor,
+                            proprio_coeff: float = 1.0) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """Second phase (CPU profiles): the encoder is frozen and only the predictor trains, on the
+    rollout error *relative to the copy-the-first-frame baseline* plus the velocity planes.
+
+    Why: in the joint objective the observation-channel rollout term is ~1e-2 while the VICReg
+    and velocity terms are ~1-30, so a short joint run leaves a predictor no better than "the
+    latent stays the same"; dividing by the copy error makes the motion of the agent the signal.
+    """
+    B, T = obs.shape[:2]
+    C = model.obs_channels
+    with torch.no_grad():
+        z = model.encode(obs.flatten(0, 1), vel.flatten(0, 1)).unflatten(0, (B, T))  # (B, T, C+P, h, w)
+        copy_err = F.mse_loss(z[:, :1, :C].expand(-1, T - 1, -1, -1, -1), z[:, 1:, :C])
+    z_hat = model.rollout(z[:, 0], action)  # (B, T-1, C+P, h, w)
+    roll = F.mse_loss(z_hat[:, :, :C], z[:, 1:, :C])
+    proprio = F.mse_loss(z_hat[:, :, C:], z[:, 1:, C:])
+    rel = roll / copy_err.clamp_min(1e-12)
+    terms = {"roll": roll.detach(), "roll_vs_copy": rel.detach(), "proprio": proprio.detach()}
+    return rel + proprio_coeff * proprio, terms

@@ -1,6 +1,6 @@
 """Training throughput of the PLDM configs next to a FLOP-based bound (for `make bench`).
 
-    python -m hwm.models.bench [--threads 1] [--configs cpu,paper]
+    .venv/bin/python bench/bench_training.py [--threads 1] [--configs cpu,paper]   (-> reports/bench/training.json)
 
 bound = (GFLOP/s of a large 3x3 conv timed in the same run) / (training FLOP per frame), with
 training FLOP = 3 x forward conv FLOP (forward + two backward products).
@@ -9,12 +9,19 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import platform
+import sys
 import time
+from pathlib import Path
 
-import torch
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
 
-from hwm.models.pldm import CONFIGS, PLDM
-from hwm.models.pldm_objective import FixedInverseDynamicsHead, PLDMLossConfig, pldm_loss
+import torch  # noqa: E402
+
+from hwm.models.pldm import CONFIGS, PLDM  # noqa: E402
+from hwm.models.pldm_objective import FixedInverseDynamicsHead, PLDMLossConfig, pldm_loss  # noqa: E402
 
 
 def conv_flops_per_frame(model: PLDM, rollout_steps: int, window: int) -> float:
@@ -90,6 +97,10 @@ def main() -> None:
         r["large_conv_gflops"] = gflops
         rows.append(r)
         print(json.dumps(r))
+    out = ROOT / "reports" / "bench" / "training.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"host": platform.node(), "cpu": platform.processor(), "cores": os.cpu_count(),
+                               "threads": args.threads, "batch": args.batch, "results": rows}, indent=1))
 
 
 if __name__ == "__main__":

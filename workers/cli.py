@@ -6,7 +6,6 @@ well under a second.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import shutil
 import sys
@@ -57,7 +56,7 @@ def cmd_explain(args) -> int:
 def cmd_run(args) -> int:
     if args.dry_run:
         return cmd_explain(args)
-    from workers.engine import ingest_files, plan, run_local
+    from workers.engine import ingest_files, run_local
     t0 = time.perf_counter()
     pipeline, store = _load(args)
     ingest_files(pipeline, store)
@@ -103,10 +102,25 @@ def cmd_status(args) -> int:
     if (state / "scheduler.sqlite").exists():
         try:
             from workers.scheduler import Scheduler
-            print(json.dumps(Scheduler.open_readonly(store).status(), indent=1, default=str))
+            _print_scheduler(Scheduler.open_readonly(store).status())
         except Exception as e:  # status must still show the store when the scheduler DB is busy
             print(f"(scheduler state unavailable: {e})")
     return 0
+
+
+def _print_scheduler(st: dict) -> None:
+    """The coordinator's live state, for a person (``hwm status`` while a run goes on)."""
+    rate = st.get("throughput_jobs_per_min")
+    print(f"\nscheduler: {st['done']} done, {st['running']} running, {st['ready']} ready, "
+          f"{st['pending']} waiting, {st['failed']} failed" + (f"; {rate:.1f} jobs/min" if rate else ""))
+    for w in st["workers"]:
+        state = "alive" if w["alive"] else "gone"
+        jobs = ", ".join(f"{j['id']} {100 * (j['progress'] or 0):.0f}% {j['message'] or ''}".rstrip()
+                         for j in w.get("jobs", [])) or "idle"
+        print(f"  worker {w['worker']} on {w['host']}: {w['slots']} slots, {state}, "
+              f"last heartbeat {w['last_seen_s']:.0f} s ago, {jobs}")
+    for f in st.get("failed_jobs", []):
+        print(f"  failed: {f['id']}: {f['error']}")
 
 
 def cmd_report(args) -> int:

@@ -1,8 +1,6 @@
 """The pipeline engine: content-addressed jobs, explain, atomic artifacts (a 3-stage toy)."""
 from __future__ import annotations
 
-import json
-import os
 import subprocess
 import sys
 import textwrap

@@ -5,7 +5,6 @@ import hashlib
 import json
 
 import numpy as np
-import pytest
 import torch
 
 from hwm.models import highlevel as hl

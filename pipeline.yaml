@@ -64,6 +64,11 @@ stages:
         band: [[5, 8], [9, 12], [13, 16]]
         budget: [{samples: 500, hl_samples: 2000, hl_horizon_max: 25}, {samples: 500, hl_samples: 2000, hl_horizon_max: 35},
                  {samples: 1000, hl_samples: 4000, hl_horizon_max: 47}]
+      # CEM (the paper's Push-T / Franka planner) behind the same interface, flat, one budget
+      - method: [flat]
+        planner: [cem]
+        band: [[5, 8], [9, 12], [13, 16]]
+        budget: [{samples: 250, horizon: 200}]
     outs: [results.json, trajectories.npz]
 
   report:
@@ -100,6 +105,10 @@ profiles:
           band: [[5, 8], [9, 12], [13, 16]]
           budget: [{samples: 16, hl_samples: 32, hl_horizon_max: 8}, {samples: 32, hl_samples: 64, hl_horizon_max: 10},
                    {samples: 32, hl_samples: 128, hl_horizon_max: 12}]
+        - method: [flat]
+          planner: [cem]
+          band: [[5, 8], [9, 12], [13, 16]]
+          budget: [{samples: 32, horizon: 24}]
     report: {params: {profile: small}}
   quick:
     description: smoke run of every stage, < 5 min on 2 cores
@@ -117,4 +126,5 @@ profiles:
       matrix:
         - {method: [flat], band: [[5, 8]], budget: [{samples: 16, horizon: 8}]}
         - {method: [hierarchical], band: [[5, 8]], budget: [{samples: 16, hl_samples: 16, hl_horizon_max: 3}]}
+        - {method: [flat], planner: [cem], band: [[5, 8]], budget: [{samples: 16, horizon: 8}]}
     report: {params: {profile: quick}}

@@ -174,6 +174,40 @@ def prediction_error_vs_horizon(model, z_episodes: torch.Tensor, actions_norm: t
 
 
 @torch.no_grad()
+def action_discrimination(model, z_episodes: torch.Tensor, actions_norm: torch.Tensor, horizons=(8, 24),
+                          n_starts: int = 64, n_random: int = 63, seed: int = 0) -> dict:
+    """Does the model's planning cost prefer the actions that really reached a frame?
+
+    From a recorded state, the recorded action sequence of length H (which led to the frame
+    H steps later, the "goal") competes with `n_random` random sequences (unit-norm bounded,
+    the planner's sampling); the score is the fraction of random sequences whose predicted
+    final latent is closer to the goal latent (ties count half): 0 = the model sees which
+    actions reach the goal, 0.5 = blind, as a predictor that ignores its actions is.
+    A planner can only be as good as this. z_episodes (E, T+1, C+P, h, w), actions (E, T, A).
+    """
+    E, T1 = z_episodes.shape[:2]
+    C = model.obs_channels
+    g = torch.Generator().manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    out = {}
+    for H in horizons:
+        if H >= T1:
+            continue
+        ep, t0 = rng.integers(0, E, n_starts), rng.integers(0, T1 - H, n_starts)
+        scores = []
+        for e, t in zip(ep, t0):
+            noise = torch.randn(n_random, H, actions_norm.shape[-1], generator=g) * 2.0
+            noise = noise / noise.norm(dim=-1, keepdim=True).clamp_min(1.0)
+            acts = torch.cat([actions_norm[e, t:t + H][None].to(noise.dtype), noise])  # (1 + R, H, A)
+            z0 = z_episodes[e, t][None].expand(n_random + 1, *z_episodes.shape[2:]).contiguous()
+            final = model.rollout(z0, acts)[:, -1]
+            c = _cost(final, z_episodes[e, t + H][None], C)
+            scores.append(((c[1:] < c[0]).float().mean() + 0.5 * (c[1:] == c[0]).float().mean()).item())
+        out[str(H)] = float(np.mean(scores))
+    return {"horizons": [int(h) for h in horizons if h < T1], "random_better_fraction": out}
+
+
+@torch.no_grad()
 def highlevel_vs_lowlevel(low, high, z_episodes: torch.Tensor, actions_norm: torch.Tensor, stride: int,
                           n_waypoints: int, n_starts: int = 128, seed: int = 0) -> dict:
     """Error to the frame m*stride ahead: m high-level steps (macro-actions from the true

@@ -32,10 +32,14 @@ class Params:
     flat_steps: int = 500  # env-step budget of flat planning
     flat_cost: str = "mse"  # "mse" (code) or "l1_final" (paper text)
     flat_cost_last: int = 3  # flat "mse" sums the last m predicted steps (0 = all steps)
+    planner: str = "mppi"  # sampling planner of both levels: "mppi" (the maze code) or "cem" (Push-T / Franka)
     noise_var: float = 5.0  # low-level sampling covariance diagonal (normalised action units)
     lam: float = 0.0025  # MPPI temperature lambda (both levels)
     iterations: int = 1  # MPPI iterations per replan (both levels)
     k: int = 4  # replan every k env steps
+    cem_elites: int = 10  # CEM: elites the Gaussian is refitted to (per level)
+    cem_iterations: int = 3  # CEM: refits per replan
+    cem_var_ema: float = 0.0  # CEM: weight of the previous std in the std update
     hl_samples: int = 2000  # high-level MPPI samples
     hl_horizon_max: int = 35  # H_max; hierarchical budget = stride * H_max + final_flat_steps steps
     hl_horizon_min: int = 3  # floor of the shrinking high-level horizon
@@ -99,11 +103,14 @@ def run(p: Params, ctx: JobContext) -> dict:
     from hwm.models.pldm import load_pldm
     from hwm.planners.costs import make_cost
     from hwm.planners.hierarchical import FlatPlanner, HierarchicalConfig, HierarchicalPlanner
+    from hwm.planners.cem import CEM, CEMConfig
     from hwm.planners.mppi import MPPI, MPPIConfig
     from hwm.training import resolve_device
 
     if p.method not in ("flat", "hierarchical"):
         raise ValueError(f"method must be 'flat' or 'hierarchical', got {p.method!r}")
+    if p.planner not in ("mppi", "cem"):
+        raise ValueError(f"planner must be 'mppi' or 'cem', got {p.planner!r}")
     torch.set_num_threads(max(1, ctx.threads))
     device = resolve_device(p.device)
     b, budget = resolved_budget(p)
@@ -126,13 +133,24 @@ def run(p: Params, ctx: JobContext) -> dict:
         raise ValueError(f"model expects {resolution}px frames, the data was rendered at {stats['resolution']}px")
 
     low_rollout = channels_last_rollout(low_model) if p.channels_last else low_model.rollout
-    low_mppi_cfg = lambda samples, horizon: MPPIConfig(  # noqa: E731
-        samples=samples, horizon=horizon, action_dim=low_model.cfg.action_dim, noise_var=p.noise_var, lam=p.lam,
-        iterations=p.iterations, max_norm=1.0, max_floats=p.max_floats, max_rows=p.max_rows)
+
+    def sampler(rollout, cost, samples, horizon, action_dim, noise_var, max_norm=None, lower=None, upper=None):
+        """One level's sampling planner: MPPI (noise_var = sampling covariance) or CEM (std = sqrt)."""
+        if p.planner == "cem":
+            return CEM(rollout, cost, CEMConfig(
+                samples=samples, horizon=horizon, action_dim=action_dim, elites=min(p.cem_elites, samples),
+                iterations=p.cem_iterations, var_ema=p.cem_var_ema, init_std=noise_var ** 0.5, max_norm=max_norm,
+                lower=lower, upper=upper, max_floats=p.max_floats, max_rows=p.max_rows), device)
+        return MPPI(rollout, cost, MPPIConfig(
+            samples=samples, horizon=horizon, action_dim=action_dim, noise_var=noise_var, lam=p.lam,
+            iterations=p.iterations, max_norm=max_norm, lower=lower, upper=upper, max_floats=p.max_floats,
+            max_rows=p.max_rows), device)
+
+    low_action_dim = low_model.cfg.action_dim
     prober = None
     if p.method == "flat":
         cost = make_cost(p.flat_cost, C, p.flat_cost_last or None)
-        planner = FlatPlanner(MPPI(low_rollout, cost, low_mppi_cfg(b["samples"], b["horizon"]), device),
+        planner = FlatPlanner(sampler(low_rollout, cost, b["samples"], b["horizon"], low_action_dim, p.noise_var, 1.0),
                               max_steps=p.flat_steps)
     else:
         from hwm.models.highlevel import load_hwm
@@ -144,12 +162,11 @@ def run(p: Params, ctx: JobContext) -> dict:
             raise ValueError("the high-level model has no macro-action bounds (code_low / code_high)")
         mid = (lower + upper) / 2  # a range narrower than twice the margin collapses to its midpoint
         lower, upper = np.minimum(lower + p.hl_bound_margin, mid), np.maximum(upper - p.hl_bound_margin, mid)
-        hl_cfg = MPPIConfig(samples=b["hl_samples"], horizon=b["hl_horizon_max"], action_dim=hl_model.cfg.code_dim,
-                            noise_var=p.hl_noise_var, lam=p.lam, iterations=p.iterations, max_norm=None,
-                            lower=lower.tolist(), upper=upper.tolist(), max_floats=p.max_floats, max_rows=p.max_rows)
         hl_rollout = channels_last_rollout(hl_model) if p.channels_last else hl_model.rollout
-        high = MPPI(hl_rollout, make_cost(p.hl_cost, C), hl_cfg, device)
-        low = MPPI(low_rollout, make_cost(p.low_cost, C), low_mppi_cfg(b["samples"], b["low_horizon"]), device)
+        high = sampler(hl_rollout, make_cost(p.hl_cost, C), b["hl_samples"], b["hl_horizon_max"], hl_model.cfg.code_dim,
+                       p.hl_noise_var, None, lower.tolist(), upper.tolist())
+        low = sampler(low_rollout, make_cost(p.low_cost, C), b["samples"], b["low_horizon"], low_action_dim,
+                      p.noise_var, 1.0)
         planner = HierarchicalPlanner(high, low, hl_rollout, HierarchicalConfig(
             stride=stride, hl_horizon_max=b["hl_horizon_max"], hl_horizon_min=p.hl_horizon_min,
             final_flat_steps=p.final_flat_steps))
@@ -186,7 +203,7 @@ def run(p: Params, ctx: JobContext) -> dict:
         host["gpu"] = torch.cuda.get_device_name()
     results = {
         "format": "hwm-sweep-results/1",
-        "method": p.method, "band": list(band), "budget": budget, "profile": p.profile,
+        "method": p.method, "planner": p.planner, "band": list(band), "budget": budget, "profile": p.profile,
         "params": asdict(p), "host": host, "trials_key": trials_art.key, "job_key": ctx.key,
         "max_steps": planner.max_steps, "eval_wall_s": wall_s,
         "batch_replan_s": res.batch_replan_s, "batch_sizes": res.batch_sizes,
@@ -201,7 +218,7 @@ def run(p: Params, ctx: JobContext) -> dict:
                                                 "coords": "world xy (x = col - 5, y = 5 - row)"})))
     successes = sum(r["success"] for r in res.records)
     return {
-        "method": p.method, "band": list(band), "budget": budget, "n": len(chosen), "successes": int(successes),
+        "method": p.method, "planner": p.planner, "band": list(band), "budget": budget, "n": len(chosen), "successes": int(successes),
         "success_rate": successes / len(chosen),
         "planning_time_s_mean": float(np.mean([r["planning_time_s"] for r in res.records])),
         "eval_wall_s": round(wall_s, 2), "device": device,

@@ -49,6 +49,8 @@ class Params:
     d_max: int = 8  # cost-vs-distance curve for d = 1..d_max grid cells
     min_rise: float = 1.5  # plannable iff the curve strictly rises and cost(d_max) >= min_rise * cost(1)
     pred_horizon: int = 30  # horizon of the prediction-error-vs-horizon diagnostic
+    max_random_better: float = 0.2  # plannable also needs the model to see its actions: at most this fraction of random
+    # action sequences ranked closer to where the recorded ones led (hwm.diagnostics.action_discrimination; 0.5 = blind)
     require_plannable: bool = False  # fail the job when the latent is not plannable
 
 
@@ -151,9 +153,13 @@ def run(p: Params, ctx: JobContext) -> dict:
     save_pldm(ctx.out / "model.npz", model_cpu, meta={"stage": ctx.stage, "key": ctx.key, "params": asdict(p),
                                                      "plannable": report["plannable"]})
     if not report["plannable"]:
-        ctx.log.warning("latent NOT plannable: cost vs distance %s", [round(c, 4) for c in report["cost_vs_distance"]["cost"]])
+        ctx.log.warning("latent NOT plannable: cost vs distance %s (rises: %s); random action sequences ranked better "
+                        "than the recorded ones %s (sees actions: %s)",
+                        [round(c, 4) for c in report["cost_vs_distance"]["cost"]], report["cost_rises"],
+                        report["action_discrimination"]["random_better_fraction"], report["sees_actions"])
         if p.require_plannable:
-            raise RuntimeError("latent is not plannable (cost does not rise with grid distance); see diagnostics.json")
+            raise RuntimeError("latent is not plannable (the cost does not rise with grid distance or the model does not "
+                               "see its actions); see diagnostics.json")
     ctx.progress(1.0, "done")
     return {
         "plannable": report["plannable"],
@@ -161,6 +167,7 @@ def run(p: Params, ctx: JobContext) -> dict:
         "cost_vs_distance": report["cost_vs_distance"]["cost"],
         "one_step_ratio": report["one_step"]["ratio"],
         "beats_copy_until": report["prediction"]["beats_copy_until"],
+        "random_better_fraction": report["action_discrimination"]["random_better_fraction"],
         "final_loss": report["final"]["loss"],
         "train_seconds": round(train_s, 1),
         "frames_per_s": round(frames_per_s, 1),
@@ -210,11 +217,17 @@ def lowlevel_diagnostics(model, probe_shards, p: Params, walls_by_name, seed: in
     actions = model.normalize_action(torch.from_numpy(data["action"]))
     horizon = min(p.pred_horizon, T1 - 1)
     pred = diag.prediction_error_vs_horizon(model, z_ep, actions, horizon, seed=seed % (2**31))
+    discrimination = diag.action_discrimination(model, z_ep, actions, horizons=sorted({min(8, T1 - 2), min(24, T1 - 2)}),
+                                                seed=seed % (2**31))
+    sees_actions = all(v <= p.max_random_better for v in discrimination["random_better_fraction"].values())
     return {
         "probe_episodes": int(E),
         "prober": prober,
         "cost_vs_distance": curve,
-        "plannable": diag.is_plannable(curve["cost"], min_rise=p.min_rise),
+        "cost_rises": diag.is_plannable(curve["cost"], min_rise=p.min_rise),
         "one_step": diag.one_step_ratio(z_ep, data["layout"], C, seed=seed % (2**31)),
         "prediction": pred,
+        "action_discrimination": discrimination,
+        "sees_actions": sees_actions,
+        "plannable": diag.is_plannable(curve["cost"], min_rise=p.min_rise) and sees_actions,
     }

@@ -25,6 +25,8 @@ OPEN_LAYOUT = ["##########"] + ["#OOOOOOOO#"] * 8 + ["##########"]
 class LinearPointMass:
     """v' = alpha v + beta a;  p' = p + gamma v + delta a  (per env step, elementwise, v clipped)."""
 
+    obs_channels = 2  # the planning cost's part of the latent: the position
+
     def __init__(self, alpha=0.99, beta=0.95, gamma=0.04, delta=0.024, max_speed=5.0):
         self.alpha, self.beta, self.gamma, self.delta = alpha, beta, gamma, delta
         self.max_speed = max_speed  # PointMaze clips each velocity component at 5
@@ -347,14 +349,15 @@ def test_sweep_stage_writes_results_the_report_reads(tmp_path):
     (dirs["stats"] / "stats.json").write_text(json.dumps({"resolution": 64}))
     inputs = {n: [InputArtifact(n, "k" + n, d, {})] for n, d in dirs.items()}
     records = []
-    for method in ("flat", "hierarchical"):
-        out = tmp_path / method
+    for method, planner in (("flat", "mppi"), ("hierarchical", "mppi"), ("flat", "cem")):
+        out = tmp_path / f"{method}-{planner}"
         out.mkdir()
-        ctx = JobContext(key="job" + method, stage="sweep", seed=3, out=out, scratch=tmp_path / "scratch",
+        ctx = JobContext(key=f"job{method}{planner}", stage="sweep", seed=3, out=out, scratch=tmp_path / "scratch",
                          inputs=inputs, log=logging.getLogger("test"))
-        p = sweep.Params(method=method, band=[3, 3], budget={"samples": 8, "horizon": 8, "hl_samples": 8,
-                                                             "hl_horizon_max": 1}, flat_steps=8, final_flat_steps=4,
-                         prober_frames=20, device="cpu")
+        p = sweep.Params(method=method, planner=planner, band=[3, 3],
+                         budget={"samples": 8, "horizon": 8, "hl_samples": 8, "hl_horizon_max": 1},
+                         flat_steps=8, final_flat_steps=4, prober_frames=20, cem_elites=3, cem_iterations=2,
+                         device="cpu")
         summary = sweep.run(p, ctx)
         assert summary["n"] == 2 and summary["method"] == method
         res = json.loads((out / "results.json").read_text())
@@ -366,8 +369,32 @@ def test_sweep_stage_writes_results_the_report_reads(tmp_path):
             assert (t["subgoals_xy"] is not None) == (method == "hierarchical")
         with np.load(out / "trajectories.npz", allow_pickle=False) as z:
             assert z["xy"].shape[0] == 2 and z["trial_id"].tolist() == [7, 8]
+        assert res["planner"] == planner
         records.append(load_sweep_dir(out, ctx.key, {"method": method}))
     points, problems = evaluate_points(records)
-    assert not problems and {p.method for p in points} == {"flat", "hierarchical"}
+    assert not problems and {p.method for p in points} == {"flat", "hierarchical", "flat/cem"}
     assert all(p.n == 2 and p.planning_time_s_mean > 0 for p in points)
     assert {p.method: p.budget for p in points}["flat"]["samples"] == 8
+
+
+# ---- the action-discrimination diagnostic (hwm.diagnostics) --------------------------------
+
+
+def test_action_discrimination_separates_a_model_that_sees_actions_from_a_blind_one():
+    from hwm.diagnostics import action_discrimination
+
+    model = LinearPointMass()
+    g = torch.Generator().manual_seed(0)
+    actions = torch.randn(6, 40, 2, generator=g).clamp(-1, 1)
+    z0 = torch.cat([torch.rand(6, 2, generator=g) * 8, torch.zeros(6, 2)], dim=1)
+    z_episodes = torch.cat([z0[:, None], model.rollout(z0, actions)], dim=1)  # (E, T+1, 4): the model's own world
+    seeing = action_discrimination(model, z_episodes, actions, horizons=(8, 24), n_starts=16, n_random=31)
+    assert seeing["horizons"] == [8, 24]
+    assert all(v < 0.05 for v in seeing["random_better_fraction"].values()), seeing
+
+    class Blind(LinearPointMass):  # ignores its actions: every sequence predicts the same future
+        def predict(self, z, a):
+            return super().predict(z, torch.zeros_like(a))
+
+    blind = action_discrimination(Blind(), z_episodes, actions, horizons=(8,), n_starts=16, n_random=31)
+    assert blind["random_better_fraction"]["8"] == pytest.approx(0.5)

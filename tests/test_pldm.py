@@ -172,7 +172,7 @@ def test_short_training_stage_lowers_loss_no_collapse_and_writes_artifacts(tmp_p
     assert m["latent_std"][-5:].mean() > 0.03  # sqrt(1e-4) = 0.01 would be total collapse
     assert len(m["predictor/roll_vs_copy"]) == 10 and np.isfinite(m["predictor/loss"]).all()
     d = json.loads((ctx.out / "diagnostics.json").read_text())
-    assert {"prober", "cost_vs_distance", "plannable", "one_step", "prediction"} <= set(d)
+    assert {"prober", "cost_vs_distance", "plannable", "one_step", "prediction", "action_discrimination", "sees_actions"} <= set(d)
     assert len(d["prediction"]["model_err"]) == 8 and isinstance(summary["plannable"], bool)
     model, meta = load_pldm(ctx.out / "model.npz")
     assert meta["key"] == ctx.key and model.cfg == train_pldm_cfg(p)

@@ -165,6 +165,8 @@ def evaluate_points(sweeps: list[SweepRecord], default_profile: str = "?") -> tu
         res, prm = rec.results, rec.params
         try:
             method = str(res.get("method", prm.get("method")))
+            if res.get("planner", "mppi") != "mppi":  # e.g. "flat/cem": a separate row and curve
+                method = f"{method}/{res['planner']}"
             band = _band(res.get("band", prm.get("band")))
         except (TypeError, ValueError):
             problems.append({"artifact": rec.key, "params": prm, "problem": "results.json lacks method/band"})
@@ -220,9 +222,10 @@ def find_missing(expected: list[dict] | None, points: list[Point]) -> tuple[list
     missing = []
     for e in expected:
         band = _band(e["band"])
-        if not any(p.method == e["method"] and p.band == band and _budget_matches(e.get("budget") or {}, p.budget)
+        method = e["method"] if e.get("planner", "mppi") == "mppi" else f"{e['method']}/{e['planner']}"
+        if not any(p.method == method and p.band == band and _budget_matches(e.get("budget") or {}, p.budget)
                    for p in points):
-            missing.append({"method": e["method"], "band": list(band), "budget": e.get("budget") or {}})
+            missing.append({"method": method, "band": list(band), "budget": e.get("budget") or {}})
     return missing, source
 
 
@@ -734,6 +737,16 @@ def _diagnostics_section(doc: Doc, out_dir: Path, trainings: dict[str, TrainingR
                   "any measured horizon, or the high-level diagnostics are missing).")
     else:
         doc.p("No prediction-error curves (`prediction` / `highlevel_vs_lowlevel`) in any diagnostics.json.")
+
+    discrimination = _lookup(low, "action_discrimination.random_better_fraction")
+    if isinstance(discrimination, dict) and discrimination:
+        doc.h(3, "Does the model see its actions?")
+        doc.p("From a recorded state, the recorded H actions (which reached the frame H steps later) compete "
+              "with random action sequences; the table gives the fraction of random sequences the model's cost "
+              "ranks closer to that frame. 0 = the model knows which actions reach a goal; 0.5 = blind, and a "
+              "planner using it can do no better than random actions.")
+        doc.table(["horizon H [steps]", "random sequences ranked better"],
+                  [[str(h), _fmt_scalar(v)] for h, v in discrimination.items()])
 
     scalars = [[LEVEL_NAMES.get(lvl, lvl), f"`{k}`", _fmt_scalar(v)] for lvl, r in present.items()
                for k, v in _flat_scalars(r.diagnostics)]

@@ -20,8 +20,9 @@ from matplotlib.ticker import FuncFormatter  # noqa: E402
 from hwm.analysis.stats import pareto_frontier  # noqa: E402
 
 # The paper's maze-plans figure: hierarchical in pink, single-level in teal.
-METHOD_COLORS = {"flat": "#1b9e9e", "hierarchical": "#d6337f"}
-METHOD_LABELS = {"flat": "flat (PLDM, one-level MPPI)", "hierarchical": "hierarchical (HWM)"}
+METHOD_COLORS = {"flat": "#1b9e9e", "hierarchical": "#d6337f", "flat/cem": "#7a5195", "hierarchical/cem": "#ef5675"}
+METHOD_LABELS = {"flat": "flat (PLDM, one-level MPPI)", "hierarchical": "hierarchical (HWM)",
+                 "flat/cem": "flat (PLDM, one-level CEM)", "hierarchical/cem": "hierarchical (HWM, CEM)"}
 LEVEL_COLORS = {"low": "#1b9e9e", "high": "#d6337f"}
 DPI = 110
 

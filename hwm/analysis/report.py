@@ -489,7 +489,8 @@ def _band_section(doc: Doc, out_dir: Path, band: tuple[int, int], points: list[P
         varying = {k for p in pts for k in p.budget if len({json.dumps(q.budget.get(k)) for q in pts if q.method == p.method}) > 1}
         series = {m: [{"time": p.planning_time_s_mean, "rate": p.success_rate, "ci": p.ci95,
                        "label": _short_budget(p.budget, varying)} for p in pts if p.method == m]
-                  for m in METHODS if any(p.method == m for p in pts)}
+                  for m in (*METHODS, *sorted({p.method for p in pts} - set(METHODS)))  # e.g. flat/cem
+                  if any(p.method == m for p in pts)}
         host = host_label(pts[0].host)
         name = f"pareto_band{_band_file(band)}" + (f"_host{i + 1}" if i else "") + ".png"
         legend = ", ".join(f"{_short_budget({k: ''}, [k])} = {k}" for k in sorted(varying))

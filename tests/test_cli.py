@@ -38,3 +38,15 @@ def test_gc_keeps_referenced_and_asks_before_deleting(toy, capsys):  # noqa: F81
     assert len(list(store.keys())) == n
     assert hwm(["gc", "--store", str(store.root), "--yes"]) == 0
     assert "f" * 64 not in set(store.keys()) and len(list(store.keys())) == n - 1
+
+
+def test_run_ends_with_a_warning_when_a_model_reports_itself_unplannable(toy, capsys):  # noqa: F811
+    c = toy / "toystages" / "c.py"
+    c.write_text(c.read_text().replace("    (ctx.out / \"c.txt\")", "    return_value = {\"plannable\": False}\n"
+                                       "    (ctx.out / \"c.txt\")") + "    return return_value\n")
+    assert hwm(["run", "--store", str(toy / "store")]) == 0
+    err = capsys.readouterr().err
+    assert "warning: c (" in err and "plannable=false" in err
+    c.write_text(c.read_text().replace("False", "True"))
+    assert hwm(["run", "--store", str(toy / "store")]) == 0
+    assert "plannable=false" not in capsys.readouterr().err

@@ -81,7 +81,24 @@ def cmd_run(args) -> int:
           f"({time.perf_counter() - t0:.2f}s)", file=sys.stderr)
     for o in failed:
         print(f"  {o.status}: {o.job.id}: {o.error}", file=sys.stderr)
+    warn_unplannable(pipeline, store)
     return 1 if failed else 0
+
+
+def warn_unplannable(pipeline, store) -> None:
+    """A world model whose own diagnostics say planning with it is hopeless deserves a line at the
+    end of the run, not only in a worker's log: the sweep's numbers mean little on top of it."""
+    for job in pipeline.jobs():
+        if not store.has(job.key):
+            continue
+        try:
+            summary = store.manifest(job.key).get("summary") or {}
+        except Exception:  # an unreadable manifest is the store check's business, not this hint's
+            continue
+        if summary.get("plannable") is False:
+            print(f"warning: {job.id} ({job.key[:12]}) reports plannable=false: the planning cost does not rise "
+                  "with distance or the model does not see its actions; sweep results on it are near chance "
+                  f"(see its diagnostics.json, or `hwm report`)", file=sys.stderr)
 
 
 def cmd_status(args) -> int:

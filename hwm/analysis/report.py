@@ -164,9 +164,7 @@ def evaluate_points(sweeps: list[SweepRecord], default_profile: str = "?") -> tu
             continue
         res, prm = rec.results, rec.params
         try:
-            method = str(res.get("method", prm.get("method")))
-            if res.get("planner", "mppi") != "mppi":  # e.g. "flat/cem": a separate row and curve
-                method = f"{method}/{res['planner']}"
+            method = method_name(str(res.get("method", prm.get("method"))), res.get("planner"))
             band = _band(res.get("band", prm.get("band")))
         except (TypeError, ValueError):
             problems.append({"artifact": rec.key, "params": prm, "problem": "results.json lacks method/band"})
@@ -204,6 +202,12 @@ def _budget_matches(expected: dict[str, Any], actual: dict[str, Any]) -> bool:
     return all(k in actual and actual[k] == v for k, v in expected.items())
 
 
+def method_name(method: str, planner: str | None) -> str:
+    """A sweep point's method as the report groups it: MPPI (the maze default) keeps the bare
+    name, another sampler is its own method with its own rows and curve (e.g. "flat/cem")."""
+    return method if planner in (None, "mppi") else f"{method}/{planner}"
+
+
 def find_missing(expected: list[dict] | None, points: list[Point]) -> tuple[list[dict], str]:
     """Expected sweep points with no evaluated point, and where the expected list came from.
 
@@ -222,7 +226,7 @@ def find_missing(expected: list[dict] | None, points: list[Point]) -> tuple[list
     missing = []
     for e in expected:
         band = _band(e["band"])
-        method = e["method"] if e.get("planner", "mppi") == "mppi" else f"{e['method']}/{e['planner']}"
+        method = method_name(e["method"], e.get("planner"))
         if not any(p.method == method and p.band == band and _budget_matches(e.get("budget") or {}, p.budget)
                    for p in points):
             missing.append({"method": method, "band": list(band), "budget": e.get("budget") or {}})

@@ -2,7 +2,9 @@
 
 The analytic model is a linear point mass whose latent is its state (x, y, vx, vy); for the
 closed-loop tests its coefficients are fitted to the real PointMaze env, so an open maze is
-reachable by planning with it.
+reachable by planning with it. A second pair of models (low level and HWM-style high level) is
+*trained* on the env's state with hwm.training.train_loop, and both planners must reach a goal
+3 cells away with it.
 """
 from __future__ import annotations
 
@@ -315,6 +317,117 @@ def test_hierarchical_eval_records_subgoals(fitted_point_mass):
     # the first subgoal lies between the start and the goal (closer to the goal than the start is)
     for i, tr in enumerate(trials):
         assert np.linalg.norm(first[i] - tr.goal_xy) < np.linalg.norm(tr.start_qpos - tr.goal_xy)
+
+
+# ---- a tiny *trained* world model in the open room (both planners, closed loop) ------------------
+#
+# The pixel PLDM trained within test time is blind to its actions (ARCHITECTURE.md, "what was
+# measured"), so this test learns the dynamics from the env's state instead: a residual MLP for
+# the low level and an HWM-style macro-action encoder + MLP predictor for the high level, trained
+# by hwm.training.train_loop on random-action episodes of the real PointMaze. What it checks is
+# that both planners close the loop through a *learned*, nonlinear model, not a fitted line.
+
+STRIDE, CHUNKS = 10, 6  # the high level: macro-actions of 10 steps, rollouts over 6 chunks
+TRAIN_STEPS = 800  # Adam steps per level (~3 s each); 30 leaves both planners short of the goal
+
+
+class TinyStateModel(torch.nn.Module):
+    """z = (x, y, vx, vy) in world units; z' = z + scale * MLP(z / scale, a)."""
+
+    obs_channels = 2  # the planning cost's part of the latent: the position
+
+    def __init__(self, action_dim: int = 2, hidden: int = 64):
+        super().__init__()
+        self.register_buffer("scale", torch.tensor([4.0, 4.0, 5.0, 5.0]))
+        self.net = torch.nn.Sequential(torch.nn.Linear(4 + action_dim, hidden), torch.nn.Tanh(),
+                                       torch.nn.Linear(hidden, hidden), torch.nn.Tanh(), torch.nn.Linear(hidden, 4))
+
+    def predict(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor:  # (M, 4), (M, A) -> (M, 4)
+        return z + self.scale * self.net(torch.cat([z / self.scale, a], dim=1))
+
+    def rollout(self, z0: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:  # (M, 4), (M, T, A) -> (M, T, 4)
+        z, out = z0, []
+        for t in range(actions.shape[1]):
+            z = self.predict(z, actions[:, t])
+            out.append(z)
+        return torch.stack(out, dim=1)
+
+
+class TinyHighLevel(torch.nn.Module):
+    """HWM's structure on the state: macro-action encoder (STRIDE x 2 actions -> 8) + a predictor."""
+
+    def __init__(self, macro_dim: int = 8):
+        super().__init__()
+        self.encoder = torch.nn.Sequential(torch.nn.Linear(2 * STRIDE, 32), torch.nn.ReLU(), torch.nn.Linear(32, macro_dim),
+                                           torch.nn.LayerNorm(macro_dim))
+        self.predictor = TinyStateModel(action_dim=macro_dim)
+
+    def encode_actions(self, actions: torch.Tensor) -> torch.Tensor:  # (M, H * STRIDE, 2) -> (M, H, 8)
+        return self.encoder(actions.flatten(1).unflatten(1, (-1, 2 * STRIDE)))
+
+    def rollout(self, z0: torch.Tensor, macro_actions: torch.Tensor) -> torch.Tensor:
+        return self.predictor.rollout(z0, macro_actions)
+
+
+@pytest.fixture(scope="module")
+def trained_open_room_models():
+    from hwm.envs.maze import MazeEnv, sample_action, sample_start
+    from hwm.training import OptimConfig, train_loop
+
+    rng = np.random.default_rng(0)
+    n_episodes, steps = 200, CHUNKS * STRIDE
+    states = np.empty((n_episodes, steps + 1, 4), np.float32)
+    actions = np.empty((n_episodes, steps, 2), np.float32)
+    with MazeEnv(OPEN_LAYOUT, render=False) as env:
+        for e in range(n_episodes):
+            env.reset_to(*sample_start(rng, OPEN_LAYOUT))  # the dataset's start distribution
+            states[e, 0] = np.concatenate([env.qpos, env.qvel])
+            for t in range(steps):
+                actions[e, t] = sample_action(rng)
+                _, info = env.step(actions[e, t], render=False)
+                states[e, t + 1] = np.concatenate([info["xy"], info["vel"]])
+    S, A = torch.from_numpy(states), torch.from_numpy(actions)
+    torch.manual_seed(0)
+
+    low, window = TinyStateModel(), 8
+    def low_loss(step):
+        g = torch.Generator().manual_seed(step)
+        e, t = torch.randint(n_episodes, (128,), generator=g), torch.randint(steps - window + 1, (128,), generator=g)
+        idx = t[:, None] + torch.arange(window + 1)
+        z, a = S[e[:, None], idx], A[e[:, None], idx[:, :-1]]
+        err = (low.rollout(z[:, 0], a) - z[:, 1:]) / low.scale
+        return (err**2).mean(), {}
+    low_metrics = train_loop(low_loss, {"low": low}, list(low.parameters()), OptimConfig(lr=3e-3, steps=TRAIN_STEPS))
+
+    high = TinyHighLevel()
+    def high_loss(step):
+        e = torch.randint(n_episodes, (128,), generator=torch.Generator().manual_seed(step))
+        z = S[e, ::STRIDE]  # (128, CHUNKS + 1, 4): waypoints every STRIDE steps
+        err = (high.rollout(z[:, 0], high.encode_actions(A[e])) - z[:, 1:]) / high.predictor.scale
+        return (err**2).mean(), {}
+    high_metrics = train_loop(high_loss, {"high": high}, list(high.parameters()), OptimConfig(lr=3e-3, steps=TRAIN_STEPS))
+    for metrics in (low_metrics, high_metrics):
+        assert metrics["loss"][-50:].mean() < 0.1 * metrics["loss"][:10].mean()  # training learned the dynamics
+    with torch.no_grad():  # the high-level planner's bounds: 2nd-98th percentile of training macro-actions
+        macro = high.encode_actions(A).flatten(0, 1)
+        lower, upper = torch.quantile(macro, 0.02, dim=0) + 0.1, torch.quantile(macro, 0.98, dim=0) - 0.1
+    return low.eval().requires_grad_(False), high.eval().requires_grad_(False), lower.tolist(), upper.tolist()
+
+
+def test_planners_reach_a_goal_three_cells_away_with_a_trained_model(trained_open_room_models):
+    low, high, lower, upper = trained_open_room_models
+    trials = _eval_trials(4)
+    with torch.no_grad():
+        flat = _state_eval(low, trials, _flat(low))
+        hl_mppi = MPPI(high.rollout, StepMSECost(obs_channels=2),
+                       MPPIConfig(samples=128, horizon=CHUNKS, action_dim=8, noise_var=10.0, max_norm=None,
+                                  lower=lower, upper=upper))
+        low_mppi = MPPI(low.rollout, StepMSECost(obs_channels=2), MPPIConfig(samples=64, horizon=10))
+        planner = HierarchicalPlanner(hl_mppi, low_mppi, high.rollout,
+                                      HierarchicalConfig(STRIDE, hl_horizon_max=CHUNKS, final_flat_steps=20))
+        hier = _state_eval(low, trials, planner)
+    assert all(r["success"] for r in flat.records), flat.records
+    assert all(r["success"] for r in hier.records), hier.records
 
 
 # ---- the sweep stage end to end (untrained models: plumbing, not success) ------------------

@@ -328,7 +328,7 @@ def test_hierarchical_eval_records_subgoals(fitted_point_mass):
 # that both planners close the loop through a *learned*, nonlinear model, not a fitted line.
 
 STRIDE, CHUNKS = 10, 6  # the high level: macro-actions of 10 steps, rollouts over 6 chunks
-TRAIN_STEPS = 800  # Adam steps per level (~3 s each); 30 leaves both planners short of the goal
+TRAIN_STEPS = 800  # Adam steps per level (~3 s each); with 30 the flat planner misses (measured)
 
 
 class TinyStateModel(torch.nn.Module):
@@ -345,12 +345,7 @@ class TinyStateModel(torch.nn.Module):
     def predict(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor:  # (M, 4), (M, A) -> (M, 4)
         return z + self.scale * self.net(torch.cat([z / self.scale, a], dim=1))
 
-    def rollout(self, z0: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:  # (M, 4), (M, T, A) -> (M, T, 4)
-        z, out = z0, []
-        for t in range(actions.shape[1]):
-            z = self.predict(z, actions[:, t])
-            out.append(z)
-        return torch.stack(out, dim=1)
+    rollout = LinearPointMass.rollout  # the same step-by-step loop over self.predict
 
 
 class TinyHighLevel(torch.nn.Module):

@@ -43,6 +43,12 @@ class HWMConfig:
     kernel: int = 5
     channels_per_group: int = 4  # GroupNorm(C / 4)
     zero_init: bool = False  # zero-init the last conv: F^(2) starts as "the latent stays the same"
+    # "conv" (the paper's, over a spatial latent) or "keypoint" (an MLP over the keypoint state of
+    # hwm.models.keypoint; `keypoint_json` is that low level's config)
+    predictor: str = "conv"
+    keypoint_json: str = ""
+    glimpse_span: float = 2.5  # keypoint predictor: map glimpse half-width (a macro-step moves <= 2 cells)
+    dp_scale: float = 2.5  # keypoint predictor: scale of the position output
 
     @property
     def chunk_input_dim(self) -> int:
@@ -67,6 +73,12 @@ def config_for(low: PLDMConfig, **overrides) -> HWMConfig:
     """High-level config over a given low-level state space (paper: 18 = 16 + 2 channels)."""
     return HWMConfig(state_channels=low.state_channels, obs_channels=low.latent_channels,
                      action_dim=low.action_dim, **overrides)
+
+
+def keypoint_config(low, **overrides) -> HWMConfig:
+    """Over the keypoint low level (hwm.models.keypoint): an MLP predictor with a wider glimpse."""
+    return HWMConfig(state_channels=low.state_dim, obs_channels=low.latent_channels, action_dim=low.action_dim,
+                     predictor="keypoint", keypoint_json=low.to_json(), **overrides)
 
 
 def paper_config(**overrides) -> HWMConfig:
@@ -132,7 +144,14 @@ class HWM(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.action_encoder = MacroActionEncoder(cfg) if cfg.action_mode == "macro" else None
-        self.predictor = HighLevelPredictor(cfg)
+        if cfg.predictor == "keypoint":
+            from hwm.models.keypoint import KeypointConfig, KeypointPredictor
+
+            low = KeypointConfig.from_dict(json.loads(cfg.keypoint_json))
+            self.predictor = KeypointPredictor(low, cond_dim=cfg.code_dim, dp_scale=cfg.dp_scale,
+                                               glimpse_span=cfg.glimpse_span)
+        else:
+            self.predictor = HighLevelPredictor(cfg)
         # per-dimension 2nd-98th percentile of training codes (set after training)
         self.register_buffer("code_low", torch.full((cfg.code_dim,), -float("inf")))
         self.register_buffer("code_high", torch.full((cfg.code_dim,), float("inf")))
@@ -154,7 +173,7 @@ class HWM(nn.Module):
         return self.predictor(z, code)
 
     def rollout(self, z0: torch.Tensor, codes: torch.Tensor) -> torch.Tensor:
-        """z0 (B, C+P, h, w), codes (B, N, code_dim) -> (B, N, C+P, h, w)."""
+        """z0 (B, *S), codes (B, N, code_dim) -> (B, N, *S); S = (C+P, h, w) or the keypoint state."""
         z, out = z0, []
         for n in range(codes.shape[1]):
             z = self.predict(z, codes[:, n])

@@ -247,11 +247,18 @@ def save_pldm(path, model: PLDM, meta: dict | None = None, extra: dict[str, np.n
         np.savez(f, **arrays)
 
 
-def load_pldm(path, map_location: str = "cpu") -> tuple[PLDM, dict]:
-    """-> (model in eval mode, meta dict)."""
+def load_pldm(path, map_location: str = "cpu"):
+    """-> (low-level model in eval mode, meta dict): a PLDM, or the keypoint variant
+    (hwm.models.keypoint) when the checkpoint's config says ``kind: keypoint``."""
     with np.load(path, allow_pickle=False) as data:
         arrays = {k: data[k] for k in data.files}
-    cfg = PLDMConfig.from_dict(json.loads(str(arrays["config_json"])))
+    raw = json.loads(str(arrays["config_json"]))
+    if raw.get("kind") == "keypoint":
+        from hwm.models.keypoint import keypoint_from_arrays
+
+        model, meta = keypoint_from_arrays(arrays)
+        return model.to(map_location).eval(), meta
+    cfg = PLDMConfig.from_dict(raw)
     model = PLDM(cfg, stats=json.loads(str(arrays["stats_json"])))
     load_state_arrays(model, arrays, "w/")
     return model.to(map_location).eval(), json.loads(str(arrays["meta_json"]))

@@ -92,8 +92,10 @@ profiles:
     probegen:
       params: {episodes_per_layout: 10, resolution: 64, agent_radius: 0.4}
     trials: {params: {trials_per_band: 20}}
-    train_pldm: {params: {steps: 1000, batch_size: 32, predictor_steps: 300}, resources: {cpu: 2}}
-    train_hwm: {params: {steps: 600, batch_size: 32}, resources: {cpu: 2}}
+    # the keypoint low level (hwm.models.keypoint): the paper's conv predictor does not learn to move the agent in
+    # the minutes 2 cores give it (docs/experiments.md)
+    train_pldm: {params: {arch: keypoint, steps: 1500, batch_size: 32, lr: 0.003}, resources: {cpu: 2}}
+    train_hwm: {params: {steps: 1500, batch_size: 32, lr: 0.003}, resources: {cpu: 2}}
     sweep:
       # short CPU horizons: sum the cost over all predicted steps (the code sums the last 3 of 150+)
       params: {profile: small, flat_steps: 150, hl_horizon_max: 8, final_flat_steps: 15, flat_cost_last: 0}

@@ -34,17 +34,21 @@ def position_prober(z_train: torch.Tensor, xy_train: np.ndarray, z_test: torch.T
     layer, latent (C, h, w) -> (x, y); Adam on MSE, encoder frozen (latents are inputs)."""
     gen = torch.Generator().manual_seed(seed)
     torch.manual_seed(seed)  # layer init
-    mu = z_train.mean(dim=(0, 2, 3), keepdim=True)
-    sd = z_train.std(dim=(0, 2, 3), keepdim=True) + 1e-3
+    dims = (0,) if z_train.dim() == 2 else (0, 2, 3)  # a flat latent (keypoints) or (C, h, w)
+    mu = z_train.mean(dim=dims, keepdim=True)
+    sd = z_train.std(dim=dims, keepdim=True) + 1e-3
     xtr, xte = (z_train - mu) / sd, (z_test - mu) / sd  # per-channel standardised
     ytr, yte = torch.as_tensor(xy_train, dtype=torch.float32), torch.as_tensor(xy_test, dtype=torch.float32)
-    C, h, w = xtr.shape[1:]
-    flat = 16 * (h // 4) * (w // 4)
-    prober = torch.nn.Sequential(
-        torch.nn.Conv2d(C, 16, 3, 1, 1), torch.nn.ReLU(), torch.nn.MaxPool2d(2),
-        torch.nn.Conv2d(16, 16, 3, 1, 1), torch.nn.ReLU(), torch.nn.MaxPool2d(2),
-        torch.nn.Flatten(), torch.nn.Linear(flat, 2),
-    )
+    if xtr.dim() == 2:  # flat latent: a small MLP in place of the conv stages
+        prober = torch.nn.Sequential(torch.nn.Linear(xtr.shape[1], 64), torch.nn.ReLU(), torch.nn.Linear(64, 2))
+    else:
+        C, h, w = xtr.shape[1:]
+        flat = 16 * (h // 4) * (w // 4)
+        prober = torch.nn.Sequential(
+            torch.nn.Conv2d(C, 16, 3, 1, 1), torch.nn.ReLU(), torch.nn.MaxPool2d(2),
+            torch.nn.Conv2d(16, 16, 3, 1, 1), torch.nn.ReLU(), torch.nn.MaxPool2d(2),
+            torch.nn.Flatten(), torch.nn.Linear(flat, 2),
+        )
     opt = torch.optim.Adam(prober.parameters(), lr=lr)
     with torch.enable_grad():
         for i in range(steps):
@@ -240,3 +244,40 @@ def highlevel_vs_lowlevel(low, high, z_episodes: torch.Tensor, actions_norm: tor
     crossover = next((h for h, a, b in zip(horizons, hl, ll) if a < b), None)
     return {"horizon": horizons, "highlevel_err": hl, "lowlevel_err": ll, "copy_err": copy,
             "crossover_horizon": crossover}
+
+
+def closed_loop_check(model, layouts: dict[str, list[str]], start_states: dict[str, np.ndarray], n_trials: int = 10,
+                      band: tuple[int, int] = (1, 4), steps: int = 150, samples: int = 64, horizon: int = 32,
+                      resolution: int = 64, agent_radius: float = 0.4, seed: int = 0) -> dict:
+    """What the plannable verdict rests on: closed-loop success of flat MPPI with the model on
+    `n_trials` goals `band` cells away, next to chance (a goal-blind cost) and the ceiling (the
+    simulator as the world model, Euclidean cost), on the same trials. Seconds for a keypoint
+    model; the conv PLDM takes minutes."""
+    from hwm.envs.maze import MazeEnv, cell_to_world
+    from hwm.envs.trials import sample_trials
+    from hwm.eval import EvalTrial, evaluate, pldm_action_fn, pldm_encode_fn
+    from hwm.planners.costs import make_cost
+    from hwm.planners.hierarchical import FlatPlanner
+    from hwm.planners.mppi import MPPI, MPPIConfig
+    from hwm.planners.oracles import RandomCost, TrueDynamics
+
+    trials = sample_trials(np.random.default_rng(seed), layouts, start_states, n_trials, (tuple(band),)).trials
+    rows = [layouts[t.layout] for t in trials]
+    ev = [EvalTrial(cell_to_world(np.array(t.start)), np.zeros(2), cell_to_world(np.array(t.goal)), seed=seed + i,
+                    env_key=r) for i, (t, r) in enumerate(zip(trials, rows))]
+    cfg = MPPIConfig(samples=samples, horizon=horizon, noise_var=5.0, lam=0.0025, max_norm=1.0)
+    make_env = lambda tr: MazeEnv(tr.env_key, resolution=resolution, agent_radius=agent_radius)  # noqa: E731
+    act, enc = pldm_action_fn(model), pldm_encode_fn(model)
+    sim = TrueDynamics(rows, act)
+    runs = {
+        "learned": (enc, MPPI(model.rollout, make_cost("mse", model.obs_channels), cfg), True),
+        "random": (enc, MPPI(model.rollout, RandomCost(seed), cfg), True),
+        "oracle": (lambda o, q, v, r: sim.state(q, v, np.asarray(r)), MPPI(sim.rollout, make_cost("mse", 2), cfg), False),
+    }
+    out = {"band": list(band), "n": len(ev), "steps": steps, "samples": samples, "horizon": horizon}
+    for name, (encode, mppi, render) in runs.items():
+        res = evaluate(ev, make_env, encode, act, FlatPlanner(mppi, max_steps=steps), k=4, render=render)
+        out[name] = float(np.mean([r["success"] for r in res.records]))
+    sim.close()
+    out["share_of_ceiling"] = out["learned"] / max(out["oracle"], 1e-9)
+    return out

@@ -25,8 +25,8 @@ import torch
 
 from hwm.planners.hierarchical import PlanOutput
 
-# encode_fn(obs uint8 (b, H, W, 3) or None, qpos (b, 2), qvel (b, 2)) -> z (b, *S)
-EncodeFn = Callable[[np.ndarray | None, np.ndarray, np.ndarray], torch.Tensor]
+# encode_fn(obs uint8 (b, H, W, 3) or None, qpos (b, 2), qvel (b, 2), rows (b,) trial indices) -> z (b, *S)
+EncodeFn = Callable[[np.ndarray | None, np.ndarray, np.ndarray, np.ndarray], torch.Tensor]
 # action_fn(planned normalised actions (b, k, A)) -> env actions (b, k, 2) in [-1, 1]
 ActionFn = Callable[[torch.Tensor], np.ndarray]
 # prober(z (b, *S)) -> world xy (b, 2)
@@ -102,7 +102,7 @@ def evaluate(
     qpos = np.stack([np.asarray(tr.start_qpos, dtype=np.float64) for tr in trials])  # (B, 2)
     qvel = np.stack([np.asarray(tr.start_qvel, dtype=np.float64) for tr in trials])
     stack = (lambda imgs: np.stack(imgs)) if render else (lambda imgs: None)
-    z_goal = encode_fn(stack(goal_obs), goal_qpos, np.zeros_like(goal_qpos))  # (B, *S)
+    z_goal = encode_fn(stack(goal_obs), goal_qpos, np.zeros_like(goal_qpos), np.arange(B))  # (B, *S)
 
     planner.reset([tr.seed for tr in trials])
     n_replans = -(-max_steps // k)
@@ -120,7 +120,9 @@ def evaluate(
     while t < max_steps and not success.all():
         active = np.flatnonzero(~success)
         rows = torch.as_tensor(active, device=device)
-        z = encode_fn(stack([obs[i] for i in active]), qpos[active], qvel[active])
+        z = encode_fn(stack([obs[i] for i in active]), qpos[active], qvel[active], active)
+        if hasattr(planner, "observe"):  # oracle planners (hwm.planners.oracles) read the true state
+            planner.observe(active, qpos[active], qvel[active])
         _sync(device)
         t0 = time.perf_counter()
         out = planner.plan(z, z_goal[rows], t, rows)
@@ -186,7 +188,7 @@ def pldm_encode_fn(model, device: str | torch.device = "cpu") -> EncodeFn:
     device = torch.device(device)
 
     @torch.no_grad()
-    def encode(obs: np.ndarray, qpos: np.ndarray, qvel: np.ndarray) -> torch.Tensor:
+    def encode(obs: np.ndarray, qpos: np.ndarray, qvel: np.ndarray, rows=None) -> torch.Tensor:
         frames = model.normalize_obs(torch.as_tensor(obs, device=device))  # (b, 3, H, W)
         vel = model.normalize_vel(torch.as_tensor(qvel, dtype=torch.float32, device=device))
         return model.encode(frames, vel)
@@ -258,6 +260,8 @@ def channels_last_rollout(model) -> Callable[[torch.Tensor, torch.Tensor], torch
     model.to(memory_format=torch.channels_last)
 
     def rollout(z0: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        if z0.dim() != 4:  # a flat (keypoint) state has no conv layout
+            return model.rollout(z0, actions)
         return model.rollout(z0.contiguous(memory_format=torch.channels_last), actions)
 
     return rollout

@@ -18,12 +18,16 @@ from dataclasses import asdict, dataclass, field
 from stages.api import JobContext
 
 FLAT_BUDGET_KEYS = ("samples", "horizon")
+METHODS = ("flat", "hierarchical", "random", "oracle", "bfs")
 HIERARCHICAL_BUDGET_KEYS = ("samples", "hl_samples", "hl_horizon_max")
 
 
 @dataclass
 class Params:
-    method: str = "flat"  # "flat" or "hierarchical"
+    # "flat", "hierarchical", or a reference row of the ladder (hwm.planners.oracles): "random" (chance:
+    # MPPI with a goal-blind cost), "oracle" (flat MPPI, the simulator as world model, Euclidean cost),
+    # "bfs" (the learned low level toward BFS-path subgoals `bfs_spacing` cells ahead: manual subgoals)
+    method: str = "flat"
     band: list[int] = field(default_factory=lambda: [9, 12])  # evaluate the trials drawn for this BFS band
     budget: dict[str, int] = field(default_factory=dict)  # overrides of the budget fields (matrix axis)
     max_trials: int = 0  # evaluate only the first N trials of the band (0 = all)
@@ -50,6 +54,7 @@ class Params:
     low_cost: str = "mse"  # hierarchical low-level cost, summed over all steps ("mse") or "l1_final"
     final_flat_steps: int = 15  # flat steps toward the true goal after the hierarchical phase (0: paper text)
     stride: int = 0  # env steps per high-level step (0 = the high-level model's chunk_len)
+    bfs_spacing: int = 2  # bfs: subgoal this many cells ahead on the shortest path
     agent_radius: float = 0.0  # drawn agent radius; 0 = stats.json's "agent_radius", else 0.2
     prober_frames: int = 400  # rendered frames for the subgoal prober (0 = no subgoal decoding)
     max_floats: int = 2**26  # memory bound of one planning rollout chunk, in floats
@@ -85,7 +90,7 @@ def resolved_budget(p: Params) -> tuple[dict, dict]:
         raise ValueError(f"unknown budget keys {sorted(unknown)}")
     values = {k: getattr(p, k) for k in FLAT_BUDGET_KEYS + HIERARCHICAL_BUDGET_KEYS + ("low_horizon",)}
     values.update({k: int(v) for k, v in p.budget.items()})
-    keys = FLAT_BUDGET_KEYS if p.method == "flat" else HIERARCHICAL_BUDGET_KEYS
+    keys = {"hierarchical": HIERARCHICAL_BUDGET_KEYS, "bfs": ("samples", "low_horizon")}.get(p.method, FLAT_BUDGET_KEYS)
     return values, {**{k: values[k] for k in keys}, **{k: int(v) for k, v in p.budget.items()}}
 
 
@@ -107,8 +112,8 @@ def run(p: Params, ctx: JobContext) -> dict:
     from hwm.planners.mppi import MPPI, MPPIConfig
     from hwm.training import resolve_device
 
-    if p.method not in ("flat", "hierarchical"):
-        raise ValueError(f"method must be 'flat' or 'hierarchical', got {p.method!r}")
+    if p.method not in METHODS:
+        raise ValueError(f"method must be one of {list(METHODS)}, got {p.method!r}")
     if p.planner not in ("mppi", "cem"):
         raise ValueError(f"planner must be 'mppi' or 'cem', got {p.planner!r}")
     torch.set_num_threads(max(1, ctx.threads))
@@ -148,7 +153,30 @@ def run(p: Params, ctx: JobContext) -> dict:
 
     low_action_dim = low_model.cfg.action_dim
     prober = None
-    if p.method == "flat":
+    encode_fn, render = pldm_encode_fn(low_model, device), True
+    layouts = [trials.layouts[t.layout] for t in chosen]
+    if p.method in ("random", "oracle", "bfs"):
+        from hwm.planners import oracles
+
+        if p.method == "random":
+            planner = FlatPlanner(sampler(low_rollout, oracles.RandomCost(ctx.seed), b["samples"], b["horizon"],
+                                          low_action_dim, p.noise_var, 1.0), max_steps=p.flat_steps)
+        elif p.method == "oracle":
+            sim = oracles.TrueDynamics(layouts, pldm_action_fn(low_model))
+            planner = FlatPlanner(sampler(sim.rollout, make_cost(p.flat_cost, 2, p.flat_cost_last or None), b["samples"],
+                                          b["horizon"], low_action_dim, p.noise_var, 1.0), max_steps=p.flat_steps)
+            encode_fn = lambda obs, qpos, qvel, rows: sim.state(qpos, qvel, np.asarray(rows)).to(device)  # noqa: E731
+            render = False
+        else:
+            from hwm.envs.layouts import to_walls
+
+            low = sampler(low_rollout, make_cost(p.low_cost, C), b["samples"], b["low_horizon"], low_action_dim,
+                          p.noise_var, 1.0)
+            tables = oracles.cell_latents(layouts, encode_fn, resolution, agent_radius)
+            planner = oracles.BFSSubgoalPlanner(low, [to_walls(r) for r in layouts],
+                                                [tuple(int(v) for v in t.goal) for t in chosen], tables,
+                                                p.bfs_spacing, max_steps=p.flat_steps)
+    elif p.method == "flat":
         cost = make_cost(p.flat_cost, C, p.flat_cost_last or None)
         planner = FlatPlanner(sampler(low_rollout, cost, b["samples"], b["horizon"], low_action_dim, p.noise_var, 1.0),
                               max_steps=p.flat_steps)
@@ -182,8 +210,8 @@ def run(p: Params, ctx: JobContext) -> dict:
     ctx.log.info("%s on band %s: %d trials, budget %s, device %s, %d threads", p.method, list(band), len(chosen),
                  budget, device, torch.get_num_threads())
     t0 = time.perf_counter()
-    res = evaluate(eval_trials, make_env, pldm_encode_fn(low_model, device), pldm_action_fn(low_model), planner,
-                   k=p.k, prober=prober, device=device, progress=lambda f, m="": ctx.progress(f, m))
+    res = evaluate(eval_trials, make_env, encode_fn, pldm_action_fn(low_model), planner, k=p.k, prober=prober,
+                   render=render, device=device, progress=lambda f, m="": ctx.progress(f, m))
     wall_s = time.perf_counter() - t0
 
     to_cells = lambda xy: np.round(world_to_cell(xy), 4).tolist()  # noqa: E731

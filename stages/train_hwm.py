@@ -67,13 +67,16 @@ def run(p: Params, ctx: JobContext) -> dict:
         return h.hexdigest()
 
     digest_before = low_digest()
-    paper_latent = low.cfg.latent_size >= 32
-    kernel = p.kernel or (5 if paper_latent else 3)
-    make_cfg = hl.config_for if paper_latent else hl.cpu_config
-    cfg = make_cfg(low.cfg, chunk_len=p.stride, macro_dim=p.macro_dim, action_mode=p.action_mode,
-                   variable_spacing=p.variable_spacing, kernel=kernel)
+    common = dict(chunk_len=p.stride, macro_dim=p.macro_dim, action_mode=p.action_mode,
+                  variable_spacing=p.variable_spacing)
+    if getattr(low.cfg, "kind", "") == "keypoint":
+        cfg = hl.keypoint_config(low.cfg, **common)
+    else:
+        paper_latent = low.cfg.latent_size >= 32
+        make_cfg = hl.config_for if paper_latent else hl.cpu_config
+        cfg = make_cfg(low.cfg, kernel=p.kernel or (5 if paper_latent else 3), **common)
     model = hl.HWM(cfg).to(device)
-    C = low.obs_channels
+    C, P = low.obs_channels, low.cfg.proprio_dim
 
     window = p.stride * p.n_waypoints + 1
     shards = [a.file("episodes.npz") for a in ctx.inputs["datagen"]]
@@ -112,8 +115,8 @@ def run(p: Params, ctx: JobContext) -> dict:
         z, chunks, mask = waypoint_batch(step)
         codes = model.macro_actions(chunks, mask)  # (B, N, code_dim)
         z_hat = model.rollout(z[:, 0], codes)  # (B, N, C+P, h, w)
-        terms = {"obs": F.mse_loss(z_hat[:, :, :C], z[:, 1:, :C]),
-                 "proprio": F.mse_loss(z_hat[:, :, C:], z[:, 1:, C:])}
+        terms = {"obs": F.mse_loss(z_hat[:, :, :C], z[:, 1:, :C]),  # the velocity follows the C observation entries
+                 "proprio": F.mse_loss(z_hat[:, :, C:C + P], z[:, 1:, C:C + P])}
         loss = p.obs_coeff * terms["obs"] + p.proprio_coeff * terms["proprio"]
         return loss, {k: v.detach() for k, v in terms.items()}
 

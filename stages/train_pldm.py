@@ -20,7 +20,8 @@ from stages.api import JobContext
 
 @dataclass
 class Params:
-    arch: str = "cpu"  # "paper" (98x98 -> 16x43x43) or "cpu" (64x64 -> 8x16x16), hwm.models.pldm.CONFIGS
+    arch: str = "keypoint"  # "paper" (98x98 -> 16x43x43), "cpu" (64x64 -> 8x16x16), hwm.models.pldm.CONFIGS,
+    # or "keypoint" (64x64 -> keypoint + layout map, hwm.models.keypoint: the CPU default, the one that plans)
     latent_channels: int = 0  # override the latent channel count C (0 = the arch's)
     latent_blur: float = -1.0  # fixed Gaussian blur of the latent, std in latent px (-1 = the arch's)
     steps: int = 1000  # optimiser steps (~10 min at batch 32 on one core for the cpu arch)
@@ -30,6 +31,7 @@ class Params:
     weight_decay: float = 1e-6
     warmup_frac: float = 0.1  # linear warm-up fraction, then cosine
     final_lr_frac: float = 0.001  # cosine floor as a fraction of the peak
+    # the PLDM objective's coefficients (the keypoint arch has its own, hwm.models.keypoint.keypoint_loss)
     gamma_roll: float = 1.0  # rollout prediction weight
     gamma_tf: float = 0.0  # teacher-forcing weight
     std_coeff: float = 29.41  # VICReg std (alpha)
@@ -49,9 +51,20 @@ class Params:
     d_max: int = 8  # cost-vs-distance curve for d = 1..d_max grid cells
     min_rise: float = 1.5  # plannable iff the curve strictly rises and cost(d_max) >= min_rise * cost(1)
     pred_horizon: int = 30  # horizon of the prediction-error-vs-horizon diagnostic
-    max_random_better: float = 0.2  # plannable also needs the model to see its actions: at most this fraction of random
+    max_random_better: float = 0.2  # "sees actions" (reported, no longer the gate): at most this fraction of random
     # action sequences ranked closer to where the recorded ones led (hwm.diagnostics.action_discrimination; 0.5 = blind)
+    # the plannable verdict (hwm.diagnostics.closed_loop_check): flat MPPI with the model on `closed_loop_trials` goals
+    # 1-4 cells away on the probe layouts must reach `min_share` of what the simulator as world model reaches, and
+    # more than chance (0 trials = the old proxy: the cost rises with distance and the model sees its actions)
+    closed_loop_trials: int = 10
+    closed_loop_steps: int = 150
+    min_share: float = 0.75
     require_plannable: bool = False  # fail the job when the latent is not plannable
+    # keypoint arch only (hwm.models.keypoint.keypoint_loss): heatmap-spread weight, ramped in
+    # linearly over `spread_ramp` steps from step `spread_start` (after the idm term found the body)
+    spread_coeff: float = 0.05
+    spread_start: int = 100
+    spread_ramp: int = 100
 
 
 def run(p: Params, ctx: JobContext) -> dict:
@@ -61,8 +74,8 @@ def run(p: Params, ctx: JobContext) -> dict:
     import numpy as np
     import torch
 
-    from hwm.models.pldm import CONFIGS, PLDM, count_params, save_pldm
-    from hwm.models.pldm_objective import FixedInverseDynamicsHead, PLDMLossConfig, pldm_loss, predictor_finetune_loss
+    from hwm.models.pldm import count_params, save_pldm
+    from hwm.models.pldm_objective import predictor_finetune_loss
     from hwm.training import OptimConfig, WindowStream, resolve_device, seed_everything, train_loop
 
     torch.set_num_threads(max(1, ctx.threads))
@@ -70,21 +83,8 @@ def run(p: Params, ctx: JobContext) -> dict:
     seed_everything(ctx.seed)
 
     stats = json.loads(ctx.one("stats").file("stats.json").read_text())
-    cfg = CONFIGS[p.arch]()
-    if p.latent_channels:
-        layers = list(cfg.encoder_layers)
-        layers[-1] = (p.latent_channels,) + tuple(layers[-1][1:])
-        cfg.encoder_layers = tuple(layers)
-    if p.latent_blur >= 0:
-        cfg.latent_blur = p.latent_blur
-    model = PLDM(cfg, stats={k: stats[k] for k in ("obs_mean", "obs_std", "action_mean", "action_std", "vel_mean", "vel_std")})
-    model.to(device)
-    if p.channels_last:
-        model.to(memory_format=torch.channels_last)
-    idm_head = FixedInverseDynamicsHead(cfg.latent_channels, cfg.action_dim, seed=ctx.seed % (2**31)).to(device)
-    loss_cfg = PLDMLossConfig(gamma_roll=p.gamma_roll, gamma_tf=p.gamma_tf, std_coeff=p.std_coeff,
-                              cov_coeff=p.cov_coeff, std_time_coeff=p.std_time_coeff, idm_coeff=p.idm_coeff,
-                              proprio_coeff=p.proprio_coeff, distance=p.distance)
+    model, loss_fn = build_model(p, stats, ctx.seed, device)
+    cfg = model.cfg
 
     shards = [a.file("episodes.npz") for a in ctx.inputs["datagen"]]
     stream = WindowStream(shards, p.window, p.batch_size, ctx.seed, p.shards_in_memory,
@@ -101,20 +101,21 @@ def run(p: Params, ctx: JobContext) -> dict:
         return obs, vel, act
 
     def step_loss(step: int):
-        return pldm_loss(model, *batch_tensors(step), loss_cfg, idm_head)
+        return loss_fn(step, *batch_tensors(step))
 
     opt_cfg = OptimConfig(lr=p.lr, weight_decay=p.weight_decay, warmup_frac=p.warmup_frac,
                           final_lr_frac=p.final_lr_frac, steps=p.steps)
     ctx.log.info("PLDM %s: encoder %d + predictor %d params, %d shards, %d steps/epoch", p.arch,
                  count_params(model.encoder), count_params(model.predictor), len(shards), stream.steps_per_epoch())
+    phase2_steps = p.predictor_steps if p.arch != "keypoint" else 0
     t0 = time.perf_counter()
     model.train()
     metrics = train_loop(step_loss, {"model": model}, list(model.parameters()), opt_cfg,
                          ckpt_path=ctx.scratch / "checkpoint.npz", ckpt_every=p.ckpt_every,
-                         progress=lambda f, m="": ctx.progress(0.9 * f * p.steps / (p.steps + p.predictor_steps), m),
+                         progress=lambda f, m="": ctx.progress(0.9 * f * p.steps / (p.steps + phase2_steps), m),
                          log=ctx.log.info, device=device)
     frames_per_s = p.batch_size * p.window / float(np.median(metrics["step_s"]))
-    if p.predictor_steps > 0:  # phase 2: frozen encoder, predictor only (different batches: offset steps)
+    if phase2_steps > 0:  # phase 2: frozen encoder, predictor only (different batches: offset steps)
         ctx.log.info("phase 2: %d predictor-only steps", p.predictor_steps)
         model.encoder.requires_grad_(False)
         pred_cfg = OptimConfig(lr=p.predictor_lr, weight_decay=p.weight_decay, warmup_frac=p.warmup_frac,
@@ -140,7 +141,7 @@ def run(p: Params, ctx: JobContext) -> dict:
 
         lay = json.loads(ctx.one("layouts").file("layouts.json").read_text())
         walls_by_name = {n: to_walls(r) for split in ("train", "test") for n, r in lay[split].items()}
-    report = lowlevel_diagnostics(model_cpu, probe, p, walls_by_name, ctx.seed)
+    report = lowlevel_diagnostics(model_cpu, probe, p, walls_by_name, ctx.seed, float(stats.get("agent_radius", 0.4)))
     report.update({
         "params": {"encoder": count_params(model.encoder), "predictor": count_params(model.predictor)},
         "config": json.loads(cfg.to_json()),
@@ -150,16 +151,22 @@ def run(p: Params, ctx: JobContext) -> dict:
                   if k.split("/")[-1] not in ("step", "lr", "step_s")},
     })
     (ctx.out / "diagnostics.json").write_text(json.dumps(report, indent=1))
-    save_pldm(ctx.out / "model.npz", model_cpu, meta={"stage": ctx.stage, "key": ctx.key, "params": asdict(p),
-                                                     "plannable": report["plannable"]})
+    meta = {"stage": ctx.stage, "key": ctx.key, "params": asdict(p), "plannable": report["plannable"]}
+    if p.arch == "keypoint":
+        from hwm.models.keypoint import save_keypoint
+
+        save_keypoint(ctx.out / "model.npz", model_cpu, meta)
+    else:
+        save_pldm(ctx.out / "model.npz", model_cpu, meta)
     if not report["plannable"]:
-        ctx.log.warning("latent NOT plannable: cost vs distance %s (rises: %s); random action sequences ranked better "
-                        "than the recorded ones %s (sees actions: %s)",
-                        [round(c, 4) for c in report["cost_vs_distance"]["cost"]], report["cost_rises"],
-                        report["action_discrimination"]["random_better_fraction"], report["sees_actions"])
+        cl = report["closed_loop"] or {}
+        ctx.log.warning("model NOT plannable: flat MPPI with it reached %s of goals 1-4 cells away (chance %s, the "
+                        "simulator %s); cost vs distance rises: %s; random action sequences ranked better: %s",
+                        cl.get("learned"), cl.get("random"), cl.get("oracle"), report["cost_rises"],
+                        report["action_discrimination"]["random_better_fraction"])
         if p.require_plannable:
-            raise RuntimeError("latent is not plannable (the cost does not rise with grid distance or the model does not "
-                               "see its actions); see diagnostics.json")
+            raise RuntimeError("the model is not plannable (closed-loop success near goals below the share of the "
+                               "simulator's it needs); see diagnostics.json")
     ctx.progress(1.0, "done")
     return {
         "plannable": report["plannable"],
@@ -168,19 +175,53 @@ def run(p: Params, ctx: JobContext) -> dict:
         "one_step_ratio": report["one_step"]["ratio"],
         "beats_copy_until": report["prediction"]["beats_copy_until"],
         "random_better_fraction": report["action_discrimination"]["random_better_fraction"],
+        "closed_loop": report["closed_loop"],
         "final_loss": report["final"]["loss"],
         "train_seconds": round(train_s, 1),
         "frames_per_s": round(frames_per_s, 1),
     }
 
 
-def lowlevel_diagnostics(model, probe_shards, p: Params, walls_by_name, seed: int) -> dict:
+def build_model(p: Params, stats: dict, seed: int, device: str):
+    """-> (model on device, loss_fn(step, obs, vel, act) -> (loss, terms)) for the chosen arch."""
+    import torch
+
+    from hwm.models.pldm import CONFIGS, PLDM
+    from hwm.models.pldm_objective import FixedInverseDynamicsHead, PLDMLossConfig, pldm_loss
+
+    norm = {k: stats[k] for k in ("obs_mean", "obs_std", "action_mean", "action_std", "vel_mean", "vel_std")}
+    if p.arch == "keypoint":
+        from hwm.models.keypoint import KeypointWM, keypoint_loss, maze_config, spread_schedule
+
+        model = KeypointWM(maze_config(), stats=norm).to(device)
+        return model, lambda step, obs, vel, act: keypoint_loss(
+            model, obs, vel, act, spread_coeff=spread_schedule(step, p.spread_start, p.spread_ramp, p.spread_coeff))
+    if p.arch not in CONFIGS:
+        raise ValueError(f"arch must be 'keypoint' or one of {sorted(CONFIGS)}, got {p.arch!r}")
+    cfg = CONFIGS[p.arch]()
+    if p.latent_channels:
+        layers = list(cfg.encoder_layers)
+        layers[-1] = (p.latent_channels,) + tuple(layers[-1][1:])
+        cfg.encoder_layers = tuple(layers)
+    if p.latent_blur >= 0:
+        cfg.latent_blur = p.latent_blur
+    model = PLDM(cfg, stats=norm).to(device)
+    if p.channels_last:
+        model.to(memory_format=torch.channels_last)
+    idm_head = FixedInverseDynamicsHead(cfg.latent_channels, cfg.action_dim, seed=seed % (2**31)).to(device)
+    loss_cfg = PLDMLossConfig(gamma_roll=p.gamma_roll, gamma_tf=p.gamma_tf, std_coeff=p.std_coeff,
+                              cov_coeff=p.cov_coeff, std_time_coeff=p.std_time_coeff, idm_coeff=p.idm_coeff,
+                              proprio_coeff=p.proprio_coeff, distance=p.distance)
+    return model, lambda step, obs, vel, act: pldm_loss(model, obs, vel, act, loss_cfg, idm_head)
+
+
+def lowlevel_diagnostics(model, probe_shards, p: Params, walls_by_name, seed: int, agent_radius: float = 0.4) -> dict:
     """Prober, cost curve, one-step ratio, prediction error on (a subset of) the probe episodes."""
     import numpy as np
     import torch
 
     from hwm import diagnostics as diag
-    from hwm.envs.maze import world_to_cell_index
+    from hwm.envs.maze import world_to_cell, world_to_cell_index
 
     keys = ("obs", "qpos", "qvel", "action", "layout")
     data, names = {k: [] for k in keys}, []
@@ -220,6 +261,17 @@ def lowlevel_diagnostics(model, probe_shards, p: Params, walls_by_name, seed: in
     discrimination = diag.action_discrimination(model, z_ep, actions, horizons=sorted({min(8, T1 - 2), min(24, T1 - 2)}),
                                                 seed=seed % (2**31))
     sees_actions = all(v <= p.max_random_better for v in discrimination["random_better_fraction"].values())
+    proxy = diag.is_plannable(curve["cost"], min_rise=p.min_rise) and sees_actions
+    closed_loop = None
+    if p.closed_loop_trials > 0:
+        rows = {n: [str(r) for r in rr] for s in probe_shards for n, rr in zip(s["layout_names"], s["layout_rows"])}
+        starts = {n: np.concatenate([world_to_cell(data["qpos"][e]) for e in np.flatnonzero(data["layout"] == i)])
+                  for i, n in enumerate(names) if np.any(data["layout"] == i)}
+        closed_loop = diag.closed_loop_check(model, {n: rows[n] for n in starts}, starts, p.closed_loop_trials,
+                                             steps=p.closed_loop_steps, resolution=model.cfg.image_size,
+                                             agent_radius=agent_radius, seed=seed % (2**31))
+    plannable = proxy if closed_loop is None else bool(
+        closed_loop["learned"] >= p.min_share * closed_loop["oracle"] and closed_loop["learned"] > closed_loop["random"])
     return {
         "probe_episodes": int(E),
         "prober": prober,
@@ -229,5 +281,7 @@ def lowlevel_diagnostics(model, probe_shards, p: Params, walls_by_name, seed: in
         "prediction": pred,
         "action_discrimination": discrimination,
         "sees_actions": sees_actions,
-        "plannable": diag.is_plannable(curve["cost"], min_rise=p.min_rise) and sees_actions,
+        "proxy_plannable": proxy,
+        "closed_loop": closed_loop,
+        "plannable": plannable,
     }

@@ -257,7 +257,7 @@ def _state_eval(model, trials, planner):
     from hwm.envs.maze import MazeEnv
     from hwm.eval import evaluate
 
-    def encode(obs, qpos, qvel):
+    def encode(obs, qpos, qvel, rows=None):
         return torch.as_tensor(np.concatenate([qpos, qvel], axis=1), dtype=torch.float32)
 
     return evaluate(trials, lambda tr: MazeEnv(tr.env_key, render=False), encode,

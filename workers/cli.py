@@ -96,8 +96,8 @@ def warn_unplannable(pipeline, store) -> None:
         except Exception:  # an unreadable manifest is the store check's business, not this hint's
             continue
         if summary.get("plannable") is False:
-            print(f"warning: {job.id} ({job.key[:12]}) reports plannable=false: the planning cost does not rise "
-                  "with distance or the model does not see its actions; sweep results on it are near chance "
+            print(f"warning: {job.id} ({job.key[:12]}) reports plannable=false: planning with it near the start "
+                  "reaches too little of what the simulator reaches; sweep results on it are near chance "
                   f"(see its diagnostics.json, or `hwm report`)", file=sys.stderr)
 
 

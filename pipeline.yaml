@@ -91,26 +91,35 @@ profiles:
       matrix: {shard: [0, 1, 2, 3]}
     probegen:
       params: {episodes_per_layout: 10, resolution: 64, agent_radius: 0.4}
-    trials: {params: {trials_per_band: 20}}
+    # a short band beside the paper's three: the learned low level must plan near the start first
+    trials: {params: {trials_per_band: 20, bands: [[1, 4], [5, 8], [9, 12], [13, 16]]}}
     # the keypoint low level (hwm.models.keypoint): the paper's conv predictor does not learn to move the agent in
     # the minutes 2 cores give it (docs/experiments.md)
     train_pldm: {params: {arch: keypoint, steps: 1500, batch_size: 32, lr: 0.003}, resources: {cpu: 2}}
-    train_hwm: {params: {steps: 1500, batch_size: 32, lr: 0.003}, resources: {cpu: 2}}
+    train_hwm: {params: {steps: 3000, batch_size: 32, lr: 0.003}, resources: {cpu: 2}}
     sweep:
-      # short CPU horizons: sum the cost over all predicted steps (the code sums the last 3 of 150+)
-      params: {profile: small, flat_steps: 150, hl_horizon_max: 8, final_flat_steps: 15, flat_cost_last: 0}
+      # every method gets the paper's 500 env steps (hierarchical: 10 x 30 high-level steps + 200 flat ones);
+      # the cost is summed over all predicted steps (the code sums the last 3 of 150+), the high level's is L1 on
+      # its final prediction with sampling variance 1 (measured better than the code's MSE sum / variance 10)
+      params: {profile: small, flat_steps: 500, flat_cost_last: 0, final_flat_steps: 200, low_horizon: 10,
+               hl_cost: l1_final, hl_noise_var: 1.0, max_rows: 8192, prober_frames: 200}
       matrix:
+        - method: [random, oracle]
+          band: [[1, 4], [5, 8], [9, 12], [13, 16]]
+          budget: [{samples: 32, horizon: 24}]
         - method: [flat]
-          band: [[5, 8], [9, 12], [13, 16]]
-          budget: [{samples: 16, horizon: 16}, {samples: 32, horizon: 24}, {samples: 64, horizon: 32}]
+          band: [[1, 4], [5, 8], [9, 12], [13, 16]]
+          budget: [{samples: 64, horizon: 32}, {samples: 128, horizon: 48}]
         - method: [hierarchical]
-          band: [[5, 8], [9, 12], [13, 16]]
-          budget: [{samples: 16, hl_samples: 32, hl_horizon_max: 8}, {samples: 32, hl_samples: 64, hl_horizon_max: 10},
-                   {samples: 32, hl_samples: 128, hl_horizon_max: 12}]
+          band: [[1, 4], [5, 8], [9, 12], [13, 16]]
+          budget: [{samples: 64, hl_samples: 256, hl_horizon_max: 30}, {samples: 64, hl_samples: 512, hl_horizon_max: 30}]
+        - method: [bfs]
+          band: [[1, 4], [5, 8], [9, 12], [13, 16]]
+          budget: [{samples: 64, low_horizon: 16}]
         - method: [flat]
           planner: [cem]
-          band: [[5, 8], [9, 12], [13, 16]]
-          budget: [{samples: 32, horizon: 24}]
+          band: [[1, 4], [5, 8]]
+          budget: [{samples: 128, horizon: 48}]
     report: {params: {profile: small}}
   quick:
     description: smoke run of every stage, < 5 min on 2 cores
@@ -121,7 +130,8 @@ profiles:
     probegen:
       params: {episodes_per_layout: 4, steps: 30, resolution: 64}
     trials: {params: {trials_per_band: 4}}
-    train_pldm: {params: {steps: 30, batch_size: 8, window: 8, probe_episodes: 8, prober_steps: 30, pred_horizon: 8, predictor_steps: 10}}
+    train_pldm: {params: {steps: 30, batch_size: 8, window: 8, probe_episodes: 8, prober_steps: 30, pred_horizon: 8, predictor_steps: 10,
+                          closed_loop_trials: 2, closed_loop_steps: 20}}
     train_hwm: {params: {steps: 20, batch_size: 8, stride: 4, n_waypoints: 3, diag_starts: 8}}
     sweep:
       params: {profile: quick, max_trials: 2, flat_steps: 20, final_flat_steps: 4, prober_frames: 50}
@@ -129,4 +139,6 @@ profiles:
         - {method: [flat], band: [[5, 8]], budget: [{samples: 16, horizon: 8}]}
         - {method: [hierarchical], band: [[5, 8]], budget: [{samples: 16, hl_samples: 16, hl_horizon_max: 3}]}
         - {method: [flat], planner: [cem], band: [[5, 8]], budget: [{samples: 16, horizon: 8}]}
+        - {method: [random, oracle], band: [[5, 8]], budget: [{samples: 8, horizon: 8}]}
+        - {method: [bfs], band: [[5, 8]], budget: [{samples: 8, low_horizon: 8}]}
     report: {params: {profile: quick}}

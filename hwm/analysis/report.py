@@ -40,6 +40,16 @@ PAPER_MAZE_BASELINES = {  # policy baselines of the same table, for context only
     "HILP": {(5, 8): 0.48, (9, 12): 0.20, (13, 16): 0.10},
 }
 METHODS = ("flat", "hierarchical")
+# every row of the ladder the overview shows, bottom (chance) to top (ceilings); see hwm.planners.oracles
+LADDER = ("random", "flat", "hierarchical", "bfs", "oracle")
+LADDER_LABELS = {
+    "random": "chance: MPPI with a goal-blind cost",
+    "flat": "flat (learned model)",
+    "hierarchical": "hierarchical (learned models)",
+    "bfs": "BFS-path subgoals → learned low level (manual subgoals, §5.1)",
+    "oracle": "ceiling: the simulator as world model, Euclidean cost (flat)",
+}
+SHARES = (("flat", "oracle"), ("hierarchical", "bfs"), ("hierarchical", "oracle"))  # learned / its ceiling
 SUCCESS_RADIUS_CELLS = 0.5  # success: ‖xy − goal‖ < 0.5 (maze_size_scaling = 1, so cells)
 
 
@@ -406,20 +416,32 @@ def _overview_table(doc: Doc, points: list[Point], bands: list[tuple[int, int]])
     for b in bands:
         header += [f"D∈{_band_str(b)} ours % [95% CI] (n)", f"D∈{_band_str(b)} paper's %"]
     rows = []
-    for m in METHODS:
-        row = [m]
+    best = {(m, b): best_point([p for p in points if p.band == b and p.method == m]) for m in LADDER for b in bands}
+    for m in LADDER:
+        if m not in METHODS and not any(best[m, b] for b in bands):
+            continue
+        row = [LADDER_LABELS[m]]
         for b in bands:
-            bp = best_point([p for p in points if p.band == b and p.method == m])
+            bp = best[m, b]
             row.append(f"{_pct(bp.success_rate)} {_ci_str(bp.ci95)} ({bp.n})" if bp else "not evaluated")
             row.append(_paper_pct(m, b))
         rows.append(row)
+    for learned, ceiling in SHARES:
+        if any(best[learned, b] and best[ceiling, b] for b in bands):
+            row = [f"share of the ceiling: {learned} / {ceiling}"]
+            for b in bands:
+                lo, hi = best[learned, b], best[ceiling, b]
+                row += [f"{100 * lo.success_rate / hi.success_rate:.0f}%" if lo and hi and hi.success_rate else "–", ""]
+            rows.append(row)
     for name, vals in PAPER_MAZE_BASELINES.items():
         row = [f"{name} (paper's, policy baseline)"]
         for b in bands:
             row += ["–", f"{100 * vals[b]:.0f}" if b in vals else "n/a"]
         rows.append(row)
     doc.table(header, rows)
-    doc.p("\"n/a\" in a paper's column: the paper has no such band (a CPU profile may use shorter bands).")
+    doc.p("\"n/a\" in a paper's column: the paper has no such band (a CPU profile may use shorter bands). "
+          "Chance and the ceilings are measured on the same trials as the learned rows; a learned row reads "
+          "against them, not against 0 and 100.")
 
 
 def _paper_pct(method: str, band: tuple[int, int]) -> str:
@@ -430,13 +452,15 @@ def _paper_pct(method: str, band: tuple[int, int]) -> str:
 def _band_section(doc: Doc, out_dir: Path, band: tuple[int, int], points: list[Point],
                   layouts: dict[str, list[str]] | None, commit: str, profile: str, max_plan_panels: int) -> None:
     doc.h(2, f"Band D∈{_band_str(band)}")
-    by_method = {m: [p for p in points if p.method == m] for m in METHODS}
-    best = {m: best_point(by_method[m]) for m in METHODS}
+    by_method = {m: [p for p in points if p.method == m] for m in LADDER}
+    best = {m: best_point(by_method[m]) for m in LADDER}
 
     doc.h(3, "Best budget of each method")
     rows = []
-    for m in METHODS:
+    for m in LADDER:
         bp = best[m]
+        if bp is None and m not in METHODS:
+            continue
         if bp is None:
             rows.append([m, "not evaluated", "", "", "", "", "", _paper_pct(m, band), ""])
             continue

@@ -48,6 +48,9 @@ class HWMConfig:
     predictor: str = "conv"
     keypoint_json: str = ""
     glimpse_span: float = 2.5  # keypoint predictor: map glimpse half-width (a macro-step moves <= 2 cells)
+    glimpse: int = 11  # keypoint predictor: glimpse grid side (0.5-cell spacing over +-2.5 cells: walls are 1 cell)
+    hidden: int = 256  # keypoint predictor: MLP width
+    depth: int = 3  # keypoint predictor: MLP hidden layers
     dp_scale: float = 2.5  # keypoint predictor: scale of the position output
 
     @property
@@ -149,7 +152,8 @@ class HWM(nn.Module):
 
             low = KeypointConfig.from_dict(json.loads(cfg.keypoint_json))
             self.predictor = KeypointPredictor(low, cond_dim=cfg.code_dim, dp_scale=cfg.dp_scale,
-                                               glimpse_span=cfg.glimpse_span)
+                                               glimpse_span=cfg.glimpse_span, glimpse_side=cfg.glimpse,
+                                               hidden=cfg.hidden, depth=cfg.depth)
         else:
             self.predictor = HighLevelPredictor(cfg)
         # per-dimension 2nd-98th percentile of training codes (set after training)

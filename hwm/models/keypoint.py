@@ -132,17 +132,22 @@ class KeypointPredictor(nn.Module):
     """(z, a) -> z': the keypoints and velocity change, the map is carried."""
 
     def __init__(self, cfg: KeypointConfig, cond_dim: int | None = None, dp_scale: float | None = None,
-                 glimpse_span: float | None = None):
+                 glimpse_span: float | None = None, glimpse_side: int | None = None, hidden: int | None = None,
+                 depth: int | None = None):
+        """Defaults from cfg (the low level); the high level (hwm.models.highlevel) overrides the
+        conditioning (a macro-action), the motion scale, the glimpse and the MLP size."""
         super().__init__()
         self.cfg = cfg
         self.span = cfg.glimpse_span if glimpse_span is None else glimpse_span
+        self.side = cfg.glimpse if glimpse_side is None else glimpse_side
         self.dp_scale = cfg.dp_scale if dp_scale is None else dp_scale
         cond = cfg.action_dim if cond_dim is None else cond_dim
-        d_in = 2 * cfg.keypoints + cfg.proprio_dim + cond + cfg.keypoints * cfg.map_channels * cfg.glimpse**2
+        width, depth = hidden or cfg.hidden, depth or cfg.depth
+        d_in = 2 * cfg.keypoints + cfg.proprio_dim + cond + cfg.keypoints * cfg.map_channels * self.side**2
         layers: list[nn.Module] = []
-        for _ in range(cfg.depth):
-            layers += [nn.Linear(d_in, cfg.hidden), nn.ReLU()]
-            d_in = cfg.hidden
+        for _ in range(depth):
+            layers += [nn.Linear(d_in, width), nn.ReLU()]
+            d_in = width
         layers.append(nn.Linear(d_in, 2 * cfg.keypoints + cfg.proprio_dim))
         self.net = nn.Sequential(*layers)
         nn.init.zeros_(self.net[-1].weight)  # starts as "nothing moves"
@@ -157,7 +162,7 @@ class KeypointPredictor(nn.Module):
         c = self.cfg
         p, v, m_flat = self.split(z)
         m = m_flat.view(-1, c.map_channels, c.map_size, c.map_size)
-        g = glimpse(m, p, c.glimpse, self.span, c.coord_scale)
+        g = glimpse(m, p, self.side, self.span, c.coord_scale)
         out = self.net(torch.cat([p / c.coord_scale, v, cond, g], dim=1))
         k2 = 2 * c.keypoints
         return torch.cat([p + self.dp_scale * out[:, :k2], v + out[:, k2:], m_flat], dim=1)

@@ -1,0 +1,103 @@
+"""The keypoint low level (hwm.models.keypoint): the mechanism planning relies on.
+
+- geometry: soft-argmax and the map glimpse use the world's axes (x right, y up);
+- self-supervised from real MuJoCo frames and velocities: the keypoint lands on the agent;
+- the push test: from rest, the same action for H steps in each of four directions; the
+  predicted motion must follow the simulator's (the paper's conv predictor trained on 2 cores
+  moves its velocity planes but not the agent, which made every planner act at chance).
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from hwm.models.keypoint import KeypointConfig, KeypointWM, glimpse, keypoint_loss, soft_argmax, spread_schedule
+from hwm.training import OptimConfig, train_loop
+
+SPREAD, STEPS = 0.05, 800  # the pipeline default; the open room locks onto the agent at ~370 steps (measured)
+OPEN_LAYOUT = ["##########"] + ["#OOOOOOOO#"] * 8 + ["##########"]
+
+
+def test_soft_argmax_and_glimpse_use_world_axes():
+    logits = torch.full((1, 1, 10, 10), -50.0)
+    logits[0, 0, 2, 7] = 50.0  # row 2 from the top, column 7: world x = 7.5 - 5, y = 5 - 2.5
+    p, spread = soft_argmax(logits, scale=5.0)
+    assert torch.allclose(p[0, 0], torch.tensor([2.5, 2.5]), atol=1e-4)
+    assert spread.item() < 1e-3
+    m = torch.zeros(1, 1, 10, 10)
+    m[0, 0, 2, 7] = 1.0  # the map is bright in that cell only
+    g = glimpse(m, torch.tensor([[2.5, 2.5]]), side=3, span=1.0, scale=5.0).view(3, 3)
+    assert g[1, 1] == pytest.approx(1.0, abs=1e-4) and g.sum() == pytest.approx(1.0, abs=1e-4)
+    g = glimpse(m, torch.tensor([[1.5, 2.5]]), side=3, span=1.0, scale=5.0).view(3, 3)  # one cell to the left
+    assert g[1, 2] == pytest.approx(1.0, abs=1e-4)  # the bright cell is to the right of the centre
+
+
+def _episodes(n: int, steps: int):
+    from hwm.envs.maze import MazeEnv, random_episode
+
+    rng = np.random.default_rng(0)
+    eps = []
+    with MazeEnv(OPEN_LAYOUT, resolution=64, agent_radius=0.4) as env:
+        for _ in range(n):
+            eps.append(random_episode(env, rng, steps))
+    return {k: np.stack([e[k] for e in eps]) for k in ("obs", "qpos", "qvel", "action")}
+
+
+@pytest.fixture(scope="module")
+def trained():
+    torch.manual_seed(0)
+    data = _episodes(40, 30)
+    stats = {"obs_mean": data["obs"].reshape(-1, 3).mean(0).tolist(), "obs_std": data["obs"].reshape(-1, 3).std(0).tolist(),
+             "action_mean": data["action"].reshape(-1, 2).mean(0).tolist(), "action_std": data["action"].reshape(-1, 2).std(0).tolist(),
+             "vel_mean": data["qvel"].reshape(-1, 2).mean(0).tolist(), "vel_std": data["qvel"].reshape(-1, 2).std(0).tolist()}
+    model = KeypointWM(KeypointConfig(), stats=stats)
+    rng = np.random.default_rng(1)
+    E, T1 = data["qpos"].shape[:2]
+    window, batch = 10, 16
+
+    def step_loss(step: int):
+        ep, t0 = rng.integers(0, E, batch), rng.integers(0, T1 - window + 1, batch)
+        idx = t0[:, None] + np.arange(window)
+        obs = model.normalize_obs(torch.from_numpy(data["obs"][ep[:, None], idx]))
+        vel = model.normalize_vel(torch.from_numpy(data["qvel"][ep[:, None], idx]))
+        act = model.normalize_action(torch.from_numpy(data["action"][ep[:, None], idx[:, :-1]]))
+        return keypoint_loss(model, obs, vel, act, spread_coeff=spread_schedule(step, 100, 100, SPREAD))
+
+    metrics = train_loop(step_loss, {"model": model}, list(model.parameters()), OptimConfig(lr=3e-3, steps=STEPS))
+    return model.eval(), data, metrics
+
+
+def test_keypoint_lands_on_the_agent(trained):
+    model, data, metrics = trained
+    assert np.mean(metrics["idm"][-50:]) < 0.1 < np.mean(metrics["idm"][:20])  # displacement explains the velocity
+    obs, xy = data["obs"][:10].reshape(-1, 64, 64, 3), data["qpos"][:10].reshape(-1, 2)
+    with torch.no_grad():
+        p, _ = model.encoder(model.normalize_obs(torch.from_numpy(obs)))
+    err = np.linalg.norm(p.numpy() - xy, axis=1).mean()  # raw coordinates, no fitted prober
+    assert err < 0.35, f"keypoint {err:.2f} cells from the agent (room mean baseline ~2.5)"
+
+
+def test_predicted_motion_follows_pushes_in_four_directions(trained):
+    from hwm.envs.maze import MazeEnv
+
+    model, _, _ = trained
+    H, directions = 8, np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
+    with MazeEnv(OPEN_LAYOUT, resolution=64, agent_radius=0.4) as env:
+        frame = env.reset_to(np.zeros(2))
+        true_disp = []
+        for d in directions:
+            env.reset_to(np.zeros(2))
+            for _ in range(H):
+                _, info = env.step(d, render=False)
+            true_disp.append(info["xy"])
+    with torch.no_grad():
+        z0 = model.encode(model.normalize_obs(torch.from_numpy(frame[None])), model.normalize_vel(torch.zeros(1, 2)))
+        acts = model.normalize_action(torch.from_numpy(np.repeat(directions[:, None], H, 1)).float())
+        z = model.rollout(z0.expand(4, -1), acts)
+    pred_disp = (z[:, -1, :2] - z0[:, :2]).numpy()
+    true_disp = np.array(true_disp)
+    cos = (pred_disp * true_disp).sum(1) / (np.linalg.norm(pred_disp, axis=1) * np.linalg.norm(true_disp, axis=1))
+    ratio = np.linalg.norm(pred_disp, axis=1) / np.linalg.norm(true_disp, axis=1)
+    assert (cos > 0.8).all(), f"direction cosines {cos}"
+    assert ((ratio > 0.5) & (ratio < 2.0)).all(), f"predicted / true travel {ratio}"

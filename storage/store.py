@@ -19,6 +19,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 import shutil
 import socket
 import tempfile
@@ -69,16 +70,45 @@ def default_root() -> Path:
     return Path(os.environ.get("HWM_STORE", ".hwm"))
 
 
+_KEY = re.compile(r"[0-9a-f]{64}")
+
+
+def check_key(key: Any) -> str:
+    """A job key as it may name a store path: 64 lowercase hex digits, nothing else (a key from the
+    wire such as ``../../x`` would otherwise address a path outside the store)."""
+    if not isinstance(key, str) or not _KEY.fullmatch(key):
+        raise ValueError(f"invalid artifact key {str(key)[:80]!r}: expected 64 lowercase hex digits")
+    return key
+
+
+def check_file_name(name: Any) -> str:
+    """A file name inside an artifact: a relative POSIX path of plain parts (no '..', no '.', no
+    backslash, not absolute)."""
+    parts = name.split("/") if isinstance(name, str) else []
+    if not parts or any(p in ("", ".", "..") or "\\" in p or "\0" in p for p in parts):
+        raise ValueError(f"invalid artifact file name {str(name)[:80]!r}")
+    return name
+
+
+def inside(root: Path, path: Path) -> bool:
+    """True when ``path`` is a regular file whose real location (symlinks resolved) is under ``root``."""
+    try:
+        real, base = path.resolve(strict=True), root.resolve(strict=True)
+    except (OSError, RuntimeError):
+        return False
+    return real.is_file() and not path.is_symlink() and base in real.parents
+
+
 class Store:
     def __init__(self, root: Path | str | None = None):
         self.root = Path(root) if root is not None else default_root()
 
     # -- paths -------------------------------------------------------------------------------
     def artifact_dir(self, key: str) -> Path:
-        return self.root / "artifacts" / key
+        return self.root / "artifacts" / check_key(key)
 
     def scratch_dir(self, key: str) -> Path:
-        p = self.root / "scratch" / key
+        p = self.root / "scratch" / check_key(key)
         p.mkdir(parents=True, exist_ok=True)
         return p
 

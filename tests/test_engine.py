@@ -179,13 +179,13 @@ def test_writer_killed_mid_write_leaves_no_artifact(tmp_path):
             f.flush()
             print("written", flush=True)
             time.sleep(30)
-        s.commit("k" * 64, tmp, {{"stage": "t"}})
+        s.commit("e" * 64, tmp, {{"stage": "t"}})
     ''')
     proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, cwd=Path(__file__).parent.parent)
     assert proc.stdout.readline().strip() == b"written"
     proc.kill()
     proc.wait()
-    assert not store.has("k" * 64)
+    assert not store.has("e" * 64)
     assert list(store.keys()) == []
 
 

@@ -238,14 +238,60 @@ def test_corrupt_blob_in_transit_is_rejected_and_refetched(tmp_path):
 
     # upload path: a chunk whose bytes do not match its hash is refused by the coordinator
     up = Store(tmp_path / "up")
-    key2 = _one_artifact(up, make_job("blob2", {"x": 2}), payload_kb=10)
-    t = P.LocalTransport(coord.handlers())
-    h, _ = t.request("blob_put_begin", {"key": key2, "manifest": up.manifest(key2)})
+    job2 = make_job("blob2", {"x": 2})
+    key2 = _one_artifact(up, job2, payload_kb=10)
+    t = _leased(coord, job2)
+    h, _ = t.request("blob_put_begin", {"key": key2, "manifest": up.manifest(key2), "worker": "w1"})
     h, _ = t.request("blob_put_chunk", {"upload": h["upload"], "file": "out.json", "offset": 0,
                                         "sha256": "0" * 64}, b"{}")
     assert not h["ok"] and "sha256" in h["error"]
-    assert P.upload_artifact(t, up, key2) is True and src.has(key2)
+    assert P.upload_artifact(t, up, key2, worker="w1") is True and src.has(key2)
     src.verify(key2)
+
+
+def _leased(coord: Coordinator, job: dict, worker: str = "w1") -> P.LocalTransport:
+    """An in-process wire on which ``worker`` is registered and holds the lease of ``job``."""
+    coord.scheduler.add_jobs([job])
+    t = P.LocalTransport(coord.handlers())
+    assert t.request("register", {"worker": worker, "code_digest": coord.code_digest, "slots": 1})[0]["ok"]
+    h, _ = t.request("claim", {"worker": worker, "resources": {"cpu": 1, "gpu": 0}})
+    assert h["job"]["key"] == job["key"]
+    return t
+
+
+@pytest.mark.timeout(60)
+def test_forged_blob_requests_are_refused(tmp_path):
+    """Issue 14, cases 1 and 3, as an unauthenticated loopback client would try them."""
+    store = Store(tmp_path / "store")
+    key = _one_artifact(store, make_job("blob", {"x": 1}), payload_kb=1)
+    coord = Coordinator(store, Scheduler(tmp_path / "db.sqlite"), code_digest="same")
+    t = P.LocalTransport(coord.handlers())
+    outside = tmp_path / "secret.txt"
+    outside.write_text("not yours")
+    # 1. keys and file names that walk out of the store
+    for bad in ("../../" + "a" * 58, "A" * 64, "a" * 63, str(tmp_path)):
+        h, _ = t.request("blob_get", {"key": bad, "file": "out.json", "offset": 0, "size": 10})
+        assert not h["ok"] and "invalid artifact key" in h["error"]
+    h, _ = t.request("blob_get", {"key": key, "file": "../../../secret.txt", "offset": 0, "size": 10})
+    assert not h["ok"] and "invalid artifact file name" in h["error"]
+    # a symlink planted inside an artifact is not followed
+    link = store.artifact_dir(key) / "out.json"
+    link.unlink()
+    link.symlink_to(outside)
+    h, b = t.request("blob_get", {"key": key, "file": "out.json", "offset": 0, "size": 10})
+    assert not h["ok"] and b"not yours" not in b
+    # 3. an upload for a pending job from a client that is not its lease holder
+    victim = make_job("victim", {"x": 7})
+    coord.scheduler.add_jobs([victim])
+    forged = {"key": victim["key"], "manifest": {"files": {"out.json": {"sha256": "0" * 64, "size": 2}}}}
+    h, _ = t.request("blob_put_begin", forged)
+    assert not h["ok"] and "register" in h["error"]
+    assert t.request("register", {"worker": "rogue", "code_digest": "same", "slots": 1})[0]["ok"]
+    h, _ = t.request("blob_put_begin", {**forged, "worker": "rogue"})
+    assert not h["ok"] and "holds no lease" in h["error"]
+    h, _ = t.request("blob_put_begin", {**forged, "key": "../../x", "worker": "rogue"})
+    assert not h["ok"] and "invalid artifact key" in h["error"]
+    assert not store.has(victim["key"]) and not (tmp_path / "x").exists()
 
 
 @pytest.mark.timeout(60)

@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from storage.errors import CorruptArtifactError
-from storage.store import Store
+from storage.store import Store, check_file_name, check_key, inside
 from workers import protocol as P
 from workers.scheduler import Scheduler
 
@@ -193,12 +193,13 @@ class Coordinator:
 
     # -- protocol ----------------------------------------------------------------------------
     def handlers(self) -> dict[str, P.Handler]:
-        return {
+        table = {
             "register": self._register, "claim": self._claim, "heartbeat": self._heartbeat,
             "complete": self._complete, "fail": self._fail, "status": self._status,
             "blob_manifest": self._blob_manifest, "blob_get": self._blob_get,
             "blob_put_begin": self._put_begin, "blob_put_chunk": self._put_chunk, "blob_put_end": self._put_end,
         }
+        return {name: _refusing_errors(fn) for name, fn in table.items()}
 
     def _register(self, h, _b):
         refusal = P.check_digest(h.get("code_digest", ""), self.code_digest)
@@ -269,14 +270,23 @@ class Coordinator:
             return {"ok": False, "error": f"artifact {h['key'][:12]} not in the coordinator's store"}, b""
 
     def _blob_get(self, h, _b):
-        key, name = h["key"], h["file"]
+        key, name = check_key(h.get("key")), check_file_name(h.get("file"))
         man = self.store.manifest(key)
         if name not in man["files"]:
             return {"ok": False, "error": f"artifact {key[:12]} has no file {name!r}"}, b""
-        return P.serve_chunk(Path(self.store.artifact_dir(key)) / name, int(h["offset"]), int(h["size"]))
+        root = Path(self.store.artifact_dir(key))
+        if not inside(root, root / name):  # never follow a link out of the store
+            return {"ok": False, "error": f"artifact {key[:12]}: {name!r} is not a regular file inside it"}, b""
+        return P.serve_chunk(root / name, int(h["offset"]), int(h["size"]))
 
     def _put_begin(self, h, _b):
-        key = h["key"]
+        if (r := self._known(h)) is not None:
+            return r, b""
+        key = check_key(h.get("key"))
+        if not self.scheduler.holds(h["worker"], key):  # results come only from the job's current lease holder
+            return {"ok": False, "error": f"worker {h['worker']} holds no lease on job {key[:12]}; upload refused"}, b""
+        for name in (h.get("manifest") or {}).get("files", {}):
+            check_file_name(name)
         if self.store.has(key):
             return {"ok": True, "exists": True}, b""
         upload = uuid.uuid4().hex
@@ -291,8 +301,8 @@ class Coordinator:
             return {"ok": False, "error": "unknown upload (coordinator restarted?): start again"}, b""
         if P.sha256_bytes(body) != h["sha256"]:
             return {"ok": False, "error": f"chunk of {h['file']} at {h['offset']} does not match its sha256"}, b""
-        name = h["file"]
-        if name not in up["manifest"]["files"] or ".." in Path(name).parts or Path(name).is_absolute():
+        name = check_file_name(h.get("file"))
+        if name not in up["manifest"]["files"]:
             return {"ok": False, "error": f"file {name!r} is not in the manifest"}, b""
         dst = up["tmp"] / name
         dst.parent.mkdir(parents=True, exist_ok=True)
@@ -313,6 +323,16 @@ class Coordinator:
         finally:
             shutil.rmtree(up["tmp"], ignore_errors=True)
         return {"ok": True, "committed": committed}, b""
+
+
+def _refusing_errors(fn: P.Handler) -> P.Handler:
+    """A handler whose exceptions (a malformed or forged request) become a one-line refusal."""
+    def handler(h, b):
+        try:
+            return fn(h, b)
+        except (KeyError, ValueError, TypeError) as e:
+            return {"ok": False, "error": f"{type(e).__name__}: {e}".splitlines()[0]}, b""
+    return handler
 
 
 def serve(coord: Coordinator, *, until_done: bool = False, poll_s: float = 0.2) -> int:

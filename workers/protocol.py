@@ -261,11 +261,12 @@ def fetch_artifact(transport: Transport, store, key: str, *, chunk_size: int = C
     return store.manifest(key)
 
 
-def upload_artifact(transport: Transport, store, key: str, *, chunk_size: int = CHUNK_SIZE,
+def upload_artifact(transport: Transport, store, key: str, *, worker: str, chunk_size: int = CHUNK_SIZE,
                     timeout: float = 30.0) -> bool:
-    """Send artifact ``key`` from ``store`` to the coordinator's store. True if newly committed."""
+    """Send artifact ``key`` from ``store`` to the coordinator's store. True if newly committed.
+    ``worker``: the sender, which must hold the job's lease (the coordinator refuses others)."""
     manifest = store.manifest(key)
-    h, _ = call(transport, "blob_put_begin", {"key": key, "manifest": manifest}, timeout=timeout)
+    h, _ = call(transport, "blob_put_begin", {"key": key, "manifest": manifest, "worker": worker}, timeout=timeout)
     if h.get("exists"):
         return False
     upload = h["upload"]

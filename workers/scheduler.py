@@ -202,6 +202,12 @@ class Scheduler:
         row = db.execute("SELECT state, attempt, worker FROM jobs WHERE key=?", (key,)).fetchone()
         return row is not None and row[0] == "running" and row[1] == attempt and row[2] == worker_id
 
+    def holds(self, worker_id: str, key: str) -> bool:
+        """True while ``worker_id`` holds the lease of job ``key`` (running, assigned to it)."""
+        with self._tx() as db:
+            row = db.execute("SELECT state, worker FROM jobs WHERE key=?", (key,)).fetchone()
+        return row is not None and row[0] == "running" and row[1] == worker_id
+
     def heartbeat(self, worker_id: str, key: str, attempt: int, progress: float = 0.0, message: str = "") -> bool:
         """Renew the lease of a running attempt. False: the attempt is stale (stop working on it)."""
         now = self.clock()

@@ -289,7 +289,7 @@ class Worker:
             h, _ = self._rpc(name, req)  # NoReply: keep the report, retry
             if not h.get("ok") and h.get("missing") and not self.shared_store:
                 # the coordinator lost the upload (restarted mid-transfer): send it again
-                P.upload_artifact(self.transport, self.store, hdr["key"])
+                P.upload_artifact(self.transport, self.store, hdr["key"], worker=self.worker_id)
                 h, _ = self._rpc(name, {k: v for k, v in hdr.items() if k != "_rj"})
             self.reports.popleft()
             if h.get("job"):
@@ -350,7 +350,7 @@ class Worker:
                 return
             if not self.shared_store:
                 rj.message = "uploading"
-                P.upload_artifact(self.transport, self.store, rj.key)
+                P.upload_artifact(self.transport, self.store, rj.key, worker=self.worker_id)
             rj.outcome = ("done", "")
         except P.NoReply as e:
             rj.outcome = ("failed", f"transfer failed: {e}")

@@ -293,3 +293,23 @@ def test_only_runs_the_target_and_its_upstream(toy, capsys):
     assert "1 of 6 jobs will run" in out
     assert hwm(["run", "--store", str(toy / "store"), "--only", "zz"]) == 2
     assert "unknown stage" in capsys.readouterr().err
+
+
+def test_hwm_report_verifies_a_cached_report_before_copying_it(tmp_path, monkeypatch):
+    """Issue 14, case 6: a flipped byte in the stored report never reaches reports/."""
+    from workers.pipeline import load_pipeline
+    from workers.reporting import build_report_from_store
+
+    spec = tmp_path / "pipeline.yaml"
+    spec.write_text("version: 1\nstages:\n  report:\n    entry: tests.toy_stages:run\n    params: {x: 3}\n"
+                    "    outs: [out.json]\nprofiles: {small: {}}\n")
+    monkeypatch.chdir(tmp_path)
+    pipeline, store = load_pipeline(spec), Store(tmp_path / "store")
+    assert build_report_from_store(pipeline, store) == 0
+    good = (tmp_path / "reports" / "out.json").read_bytes()
+    key = pipeline.jobs()[0].key
+    stored = store.artifact_dir(key) / "out.json"
+    stored.write_bytes(good.replace(b'"x": 3', b'"x": 4'))  # same size, other bytes
+    assert build_report_from_store(pipeline, store) == 0
+    assert (tmp_path / "reports" / "out.json").read_bytes() == good
+    store.verify(key)  # rebuilt, sealed again

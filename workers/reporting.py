@@ -11,6 +11,7 @@ import shutil
 import sys
 from pathlib import Path
 
+from storage.errors import CorruptArtifactError
 from storage.store import Store
 from workers.pipeline import Pipeline, canonical_json
 from workers.runner import execute_job
@@ -37,6 +38,11 @@ def build_report_from_store(pipeline: Pipeline, store: Store, stage: str = "repo
         job["id"] += "[partial]"
         print(f"{missing} upstream artifacts are not in the store yet; building a partial report", file=sys.stderr)
     manifest = execute_job(job, store, threads=1, device="cpu")
+    try:  # a cached report is copied out only after its hashes check out (issue 14, case 6)
+        store.verify(job["key"])
+    except CorruptArtifactError as e:  # verify quarantined it: build it again
+        print(f"{e}; rebuilding it", file=sys.stderr)
+        manifest = execute_job(job, store, threads=1, device="cpu")
     out_dir = Path(job["params"].get("out_dir", "reports"))
     out_dir.mkdir(parents=True, exist_ok=True)
     src = store.artifact_dir(job["key"])

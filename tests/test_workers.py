@@ -608,3 +608,21 @@ def test_one_worker_with_two_slots_runs_two_jobs_at_once(cluster, tmp_path):
     overlaps = sum(att[i + 1]["started_at"] < att[i]["ended_at"] for i in range(len(att) - 1))
     assert overlaps >= 2, att  # with one slot no two attempts would overlap
     assert sched.status()["workers"][0]["slots"] == 2
+
+
+def test_jobs_of_a_killed_run_with_old_code_are_dropped_not_run(tmp_path):
+    """Issue 14, case 5: a run killed with jobs pending, a stage edited (new keys for the same job
+    ids), a new run: the old rows must never be claimed (they would run the edited code under
+    the old keys)."""
+    s = Scheduler(tmp_path / "db.sqlite", lease_s=10)
+    old = matrix(3, "sweep")
+    other = make_job("other-pipeline", {"x": 9})
+    s.add_jobs(old + [other])
+    s.register_worker("w", {"slots": 1})
+    assert s.claim("w")["key"] == old[0]["key"]  # running when the run was killed
+    new = [make_job(j["id"], {**j["params"], "edited": 1}) for j in old]  # same ids, new keys
+    assert sorted(s.drop_superseded(new)) == sorted(j["id"] for j in old)
+    s.add_jobs(new)
+    claimed = {s.claim("w")["key"] for _ in range(4)} - {None}
+    assert claimed == {j["key"] for j in new} | {other["key"]}  # the other pipeline's job is kept
+    assert all(s.job(j["key"]) is None for j in old)

@@ -475,6 +475,10 @@ def run_distributed(pipeline_or_jobs, store: Store, workers: int | None = None, 
         return []
     workers = max(1, workers or os.cpu_count() or 1)
     sched = Scheduler.for_store(store, lease_s=lease_s, max_attempts=max_attempts)
+    stale = sched.drop_superseded(j.to_dict() for j in todo)
+    if stale:
+        say(f"dropped {len(stale)} unfinished jobs of an earlier run whose code or params changed since: "
+            f"{', '.join(stale[:5])}{' ...' if len(stale) > 5 else ''}")
     sched.add_jobs(j.to_dict() for j in todo)
     for j in todo:  # recorded done earlier but the artifact is gone (gc, quarantined): redo
         rec = sched.job(j.key)

@@ -202,6 +202,23 @@ class Scheduler:
         row = db.execute("SELECT state, attempt, worker FROM jobs WHERE key=?", (key,)).fetchone()
         return row is not None and row[0] == "running" and row[1] == attempt and row[2] == worker_id
 
+    def drop_superseded(self, jobs: Iterable[dict[str, Any]]) -> list[str]:
+        """Delete unfinished rows that have the id of a planned job but another key: a stage whose
+        code or params changed since a run was killed. Left in place, a worker would claim such a
+        row and run the edited code under the old key (issue 14, case 5). Rows of other pipelines
+        (other ids) and finished rows stay. Returns the dropped job ids."""
+        planned = {}
+        for job in jobs:
+            job = job.to_dict() if hasattr(job, "to_dict") else dict(job)
+            planned[job.get("id", job["key"][:12])] = job["key"]
+        dropped = []
+        with self._tx() as db:
+            for key, job_id in db.execute("SELECT key, id FROM jobs WHERE state != 'done'").fetchall():
+                if job_id in planned and planned[job_id] != key:
+                    db.execute("DELETE FROM jobs WHERE key=?", (key,))
+                    dropped.append(job_id)
+        return dropped
+
     def holds(self, worker_id: str, key: str) -> bool:
         """True while ``worker_id`` holds the lease of job ``key`` (running, assigned to it)."""
         with self._tx() as db:

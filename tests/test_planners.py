@@ -307,7 +307,7 @@ def test_hierarchical_eval_records_subgoals(fitted_point_mass):
 
     trials = _eval_trials(2)
     res = evaluate(trials, lambda tr: MazeEnv(tr.env_key, render=False),
-                   lambda o, p, v: torch.as_tensor(np.concatenate([p, v], 1), dtype=torch.float32),
+                   lambda o, p, v, rows=None: torch.as_tensor(np.concatenate([p, v], 1), dtype=torch.float32),
                    lambda a: a.clamp(-1, 1).numpy(), planner, k=4, prober=lambda z: z[:, :2], render=False)
     assert all(r["success"] for r in res.records), res.records
     assert res.hl_plan_xy.shape[2] == 6

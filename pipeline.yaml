@@ -87,7 +87,8 @@ profiles:
     description: default make all, <= 60 min on a 2-core laptop
     layouts: {params: {n_train: 25, n_test: 20}}
     datagen:
-      params: {episodes_per_layout: 40, n_shards: 4, resolution: 64, agent_radius: 0.4}
+      # 80 episodes per layout: with 40 the high level overfits (held-out error rises with longer training, measured)
+      params: {episodes_per_layout: 80, n_shards: 4, resolution: 64, agent_radius: 0.4}
       matrix: {shard: [0, 1, 2, 3]}
     probegen:
       params: {episodes_per_layout: 10, resolution: 64, agent_radius: 0.4}
@@ -104,9 +105,9 @@ profiles:
       params: {profile: small, flat_steps: 500, flat_cost_last: 0, final_flat_steps: 200, low_horizon: 10,
                hl_cost: l1_final, hl_noise_var: 1.0, max_rows: 8192, prober_frames: 200}
       matrix:
-        - method: [random, oracle]
+        - method: [random, oracle]  # the chance row and the ceiling at the learned flat planner's first budget
           band: [[1, 4], [5, 8], [9, 12], [13, 16]]
-          budget: [{samples: 32, horizon: 24}]
+          budget: [{samples: 64, horizon: 32}]
         - method: [flat]
           band: [[1, 4], [5, 8], [9, 12], [13, 16]]
           budget: [{samples: 64, horizon: 32}, {samples: 128, horizon: 48}]

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 import torch.nn as nn
 
-from hwm.models.pldm import PLDMConfig, load_state_arrays, state_arrays
+from hwm.models.pldm import PLDMConfig, autoregressive, load_state_arrays, state_arrays
 
 
 @dataclass
@@ -178,11 +178,7 @@ class HWM(nn.Module):
 
     def rollout(self, z0: torch.Tensor, codes: torch.Tensor) -> torch.Tensor:
         """z0 (B, *S), codes (B, N, code_dim) -> (B, N, *S); S = (C+P, h, w) or the keypoint state."""
-        z, out = z0, []
-        for n in range(codes.shape[1]):
-            z = self.predict(z, codes[:, n])
-            out.append(z)
-        return torch.stack(out, dim=1)
+        return autoregressive(self.predict, z0, codes)
 
 
 def count_params(module: nn.Module) -> int:

@@ -27,7 +27,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from hwm.models.pldm import default_stats, load_state_arrays, state_arrays
+from hwm.models.pldm import Normalization, autoregressive, default_stats, load_state_arrays, state_arrays
 
 
 @dataclass
@@ -168,7 +168,7 @@ class KeypointPredictor(nn.Module):
         return torch.cat([p + self.dp_scale * out[:, :k2], v + out[:, k2:], m_flat], dim=1)
 
 
-class KeypointWM(nn.Module):
+class KeypointWM(nn.Module, Normalization):
     """Same interface as hwm.models.pldm.PLDM over the flat keypoint state."""
 
     def __init__(self, cfg: KeypointConfig, stats: dict | None = None):
@@ -192,28 +192,7 @@ class KeypointWM(nn.Module):
 
     def rollout(self, z0: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """z0 (B, D), actions (B, T, A) -> z_1..z_T (B, T, D)."""
-        z, out = z0, []
-        for t in range(actions.shape[1]):
-            z = self.predict(z, actions[:, t])
-            out.append(z)
-        return torch.stack(out, dim=1)
-
-    # normalisation: the same convention as PLDM (uint8 frames, raw velocity / actions in the data)
-    def _stat(self, name, ref):
-        return torch.tensor(self.stats[name], device=ref.device)
-
-    def normalize_obs(self, obs_uint8: torch.Tensor) -> torch.Tensor:
-        x = obs_uint8.float()
-        return ((x - self._stat("obs_mean", x)) / self._stat("obs_std", x)).movedim(-1, -3)
-
-    def normalize_vel(self, vel: torch.Tensor) -> torch.Tensor:
-        return (vel - self._stat("vel_mean", vel)) / self._stat("vel_std", vel)
-
-    def normalize_action(self, action: torch.Tensor) -> torch.Tensor:
-        return (action - self._stat("action_mean", action)) / self._stat("action_std", action)
-
-    def denormalize_action(self, action: torch.Tensor) -> torch.Tensor:
-        return action * self._stat("action_std", action) + self._stat("action_mean", action)
+        return autoregressive(self.predict, z0, actions)
 
 
 def least_squares_residual(x: torch.Tensor, y: torch.Tensor, ridge: float = 1e-4) -> torch.Tensor:

@@ -149,7 +149,41 @@ class Predictor(nn.Module):
         return state + self.net(torch.cat([state, action_planes], dim=1))  # residual
 
 
-class PLDM(nn.Module):
+def autoregressive(step, z0: torch.Tensor, inputs: torch.Tensor) -> torch.Tensor:
+    """z0 (B, *S), inputs (B, T, ...) -> [z_1..z_T] (B, T, *S) with z_t = step(z_{t-1}, inputs[:, t-1])."""
+    z, out = z0, []
+    for t in range(inputs.shape[1]):
+        z = step(z, inputs[:, t])
+        out.append(z)
+    return torch.stack(out, dim=1)
+
+
+class Normalization:
+    """Datasets store uint8 frames and raw velocities / actions; models see them normalised with
+    the training data's statistics (``self.stats``, 0-255 scale for frames), which travel with the
+    checkpoint."""
+
+    stats: dict
+
+    def _stat(self, name: str, ref: torch.Tensor) -> torch.Tensor:
+        return torch.tensor(self.stats[name], device=ref.device)
+
+    def normalize_obs(self, obs_uint8: torch.Tensor) -> torch.Tensor:
+        """(..., H, W, 3) uint8 -> (..., 3, H, W) float normalised per channel."""
+        x = obs_uint8.float()
+        return ((x - self._stat("obs_mean", x)) / self._stat("obs_std", x)).movedim(-1, -3)
+
+    def normalize_vel(self, vel: torch.Tensor) -> torch.Tensor:
+        return (vel - self._stat("vel_mean", vel)) / self._stat("vel_std", vel)
+
+    def normalize_action(self, action: torch.Tensor) -> torch.Tensor:
+        return (action - self._stat("action_mean", action)) / self._stat("action_std", action)
+
+    def denormalize_action(self, action: torch.Tensor) -> torch.Tensor:
+        return action * self._stat("action_std", action) + self._stat("action_mean", action)
+
+
+class PLDM(nn.Module, Normalization):
     """encode / predict / rollout over the state z = [encoder(obs), velocity planes]."""
 
     def __init__(self, cfg: PLDMConfig, stats: dict | None = None):
@@ -177,35 +211,7 @@ class PLDM(nn.Module):
 
     def rollout(self, z0: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """z0 (B, C+P, h, w), actions (B, T, A) -> predicted z_1..z_T (B, T, C+P, h, w)."""
-        z, out = z0, []
-        for t in range(actions.shape[1]):
-            z = self.predict(z, actions[:, t])
-            out.append(z)
-        return torch.stack(out, dim=1)
-
-    # --- normalisation helpers (datasets store uint8 frames and raw velocities / actions) ---
-    def normalize_obs(self, obs_uint8: torch.Tensor) -> torch.Tensor:
-        """(..., H, W, 3) uint8 -> (..., 3, H, W) float normalised per channel."""
-        x = obs_uint8.float()
-        mean = torch.tensor(self.stats["obs_mean"], device=x.device)
-        std = torch.tensor(self.stats["obs_std"], device=x.device)
-        x = (x - mean) / std
-        return x.movedim(-1, -3)
-
-    def normalize_vel(self, vel: torch.Tensor) -> torch.Tensor:
-        return (vel - torch.tensor(self.stats["vel_mean"], device=vel.device)) / torch.tensor(
-            self.stats["vel_std"], device=vel.device
-        )
-
-    def normalize_action(self, action: torch.Tensor) -> torch.Tensor:
-        return (action - torch.tensor(self.stats["action_mean"], device=action.device)) / torch.tensor(
-            self.stats["action_std"], device=action.device
-        )
-
-    def denormalize_action(self, action: torch.Tensor) -> torch.Tensor:
-        return action * torch.tensor(self.stats["action_std"], device=action.device) + torch.tensor(
-            self.stats["action_mean"], device=action.device
-        )
+        return autoregressive(self.predict, z0, actions)
 
 
 def default_stats() -> dict:

@@ -127,7 +127,8 @@ def run(p: Params, ctx: JobContext) -> dict:
     if p.max_trials:
         chosen = chosen[: p.max_trials]
     if not chosen:
-        raise ValueError(f"trials.json has no trials for band {list(band)}")
+        raise ValueError(f"trials.json has no trials for band {list(band)}; give the trials file trials of "
+                         f"that band or drop the band from the sweep's matrix")
     stats = json.loads(ctx.one("stats").file("stats.json").read_text())
     agent_radius = p.agent_radius or float(stats.get("agent_radius", DEFAULT_AGENT_RADIUS))
 

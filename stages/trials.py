@@ -2,6 +2,11 @@
 
 Format `hwm-maze-trials/1` (see hwm/envs/trials.py). Starts are random recorded states of the
 probe episodes on each test layout (velocity set to 0); test layouts are used cyclically.
+
+`file` replaces the sampling by a hand-written trials file (`hwm run --set trials.file=F`): the
+engine stores the file as an input artifact and hashes its content into the key; it is
+validated here and copied as trials.json, so the sweep evaluates exactly its trials (each sweep
+point the trials of its band: the file must have trials for every band the sweep plans).
 """
 from __future__ import annotations
 
@@ -15,6 +20,22 @@ class Params:
     trials_per_band: int = 40  # trials per distance band (paper: 40, i.e. each of 20 test layouts twice)
     bands: list[list[int]] = field(default_factory=lambda: [[5, 8], [9, 12], [13, 16]])  # BFS distance bands [lo, hi]
     source: str = "probegen"  # upstream stage with probe episodes on the test layouts
+    file: str = field(default="", metadata={"file": True})  # hand-written hwm-maze-trials/1 file ("" = sample)
+
+
+def validate(params: dict, matrix: list[dict]) -> str | None:
+    """A hand-written trials file is checked when the pipeline loads, before anything runs."""
+    if not params.get("file"):
+        return None
+    from pathlib import Path
+
+    from hwm.envs.trials import TrialsError, load_trials
+
+    try:
+        load_trials(Path(params["file"]).expanduser())
+    except TrialsError as e:
+        return f"file: {e}"
+    return None
 
 
 def run(p: Params, ctx: JobContext) -> dict:
@@ -24,6 +45,10 @@ def run(p: Params, ctx: JobContext) -> dict:
     from hwm.envs.maze import world_to_cell
     from hwm.envs.trials import load_trials, sample_trials
 
+    if p.file:
+        trials = load_trials(p.file)  # TrialsError names the file and the problem
+        trials.meta = {**trials.meta, "source": "file", "job_key": ctx.key}
+        return _save(trials, ctx)
     _, test = load_layouts(ctx.one("layouts").file("layouts.json"))
     shards = ctx.inputs.get(p.source)
     if not shards:
@@ -41,7 +66,15 @@ def run(p: Params, ctx: JobContext) -> dict:
     bands = tuple((int(lo), int(hi)) for lo, hi in p.bands)
     trials = sample_trials(np.random.default_rng(ctx.seed), test, start_states, p.trials_per_band, bands)
     trials.meta = {"seed": ctx.seed, "job_key": ctx.key, "source": p.source}
+    return _save(trials, ctx)
+
+
+def _save(trials, ctx: JobContext) -> dict:
+    from hwm.envs.trials import load_trials
+
     trials.save(ctx.out / "trials.json")
     load_trials(ctx.out / "trials.json")  # validate exactly what evaluation will read
     in_band = sum(t.band[0] <= t.distance <= t.band[1] for t in trials.trials)
-    return {"trials": len(trials.trials), "in_band": int(in_band), "layouts": len(test)}
+    bands = sorted({tuple(t.band) for t in trials.trials})
+    return {"trials": len(trials.trials), "in_band": int(in_band), "layouts": len(trials.layouts),
+            "bands": [list(b) for b in bands], "source": trials.meta.get("source")}

@@ -50,3 +50,18 @@ def test_run_ends_with_a_warning_when_a_model_reports_itself_unplannable(toy, ca
     c.write_text(c.read_text().replace("False", "True"))
     assert hwm(["run", "--store", str(toy / "store")]) == 0
     assert "plannable=false" not in capsys.readouterr().err
+
+
+def test_hand_written_trials_file_enters_the_real_pipeline(tmp_path, capsys):
+    """The README's `--set trials.file=F`: accepted, keyed by content; a bad file is refused
+    with one line before anything runs."""
+    from tests.test_maze import GOOD, write
+
+    path = write(tmp_path, GOOD)
+    args = ["explain", "--pipeline", str(ROOT / "pipeline.yaml"), "--profile", "quick", "--store", str(tmp_path / "s")]
+    assert hwm(args + ["--set", f"trials.file={path}"]) == 0
+    capsys.readouterr()
+    bad = dict(GOOD, format="hwm-maze-trials/0")
+    assert hwm(args + ["--set", f"trials.file={write(tmp_path, bad)}"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "unknown format" in err and len(err.splitlines()) == 1

@@ -313,3 +313,50 @@ def test_hwm_report_verifies_a_cached_report_before_copying_it(tmp_path, monkeyp
     assert build_report_from_store(pipeline, store) == 0
     assert (tmp_path / "reports" / "out.json").read_bytes() == good
     store.verify(key)  # rebuilt, sealed again
+
+
+TOY_FILE = '''
+from dataclasses import dataclass, field
+from pathlib import Path
+from stages.api import JobContext
+
+@dataclass
+class Params:
+    table: str = field(default="", metadata={"file": True})  # a file-valued param
+
+def run(p: Params, ctx: JobContext):
+    (ctx.out / "f.txt").write_text(Path(p.table).read_text().upper())
+'''
+FILE_PIPELINE = '''
+version: 1
+stages:
+  f:
+    entry: toystages.f:run
+    outs: [f.txt]
+profiles:
+  small: {}
+'''
+
+
+def test_file_param_key_follows_content_and_code(toy, capsys):
+    """A file-valued param enters the key by content, and the stage's code digest still does
+    (it was overwritten by the file's hash: editing the stage served the stale result)."""
+    (toy / "toystages" / "f.py").write_text(TOY_FILE)
+    (toy / "pipeline.yaml").write_text(FILE_PIPELINE)
+    (toy / "t1.txt").write_text("abc")
+    (toy / "copy.txt").write_text("abc")
+
+    def key(path: str) -> str:
+        (job,) = load_pipeline("pipeline.yaml", sets=[f"f.table={path}"]).jobs()
+        return job.key
+
+    k1 = key("t1.txt")
+    assert key("copy.txt") == k1  # same content under another name: same key
+    (toy / "t1.txt").write_text("abd")
+    assert key("t1.txt") != k1  # new content: new key
+    (toy / "t1.txt").write_text("abc")
+    (toy / "toystages" / "f.py").write_text(TOY_FILE + "\n# edited\n")
+    assert key("t1.txt") != k1  # new code: new key
+    store = toy / "store"
+    assert hwm(["run", "--store", str(store), "--set", "f.table=t1.txt"]) == 0
+    assert (Store(store).artifact_dir(key("t1.txt")) / "f.txt").read_text() == "ABC"

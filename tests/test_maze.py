@@ -366,3 +366,21 @@ def test_probe_stats_and_trials_stages(tmp_path, layouts_artifact):
     recorded = M.world_to_cell(z["qpos"].reshape(-1, 2).astype(np.float64))
     for t in trials.trials:
         assert np.abs(recorded - np.asarray(t.start)).sum(-1).min() < 1e-9
+
+
+def test_trials_stage_takes_a_hand_written_file(tmp_path):
+    """`--set trials.file=F`: the file's trials, validated, become the artifact (no sampling)."""
+    import stages.trials as trials_stage
+
+    doc = json.loads(json.dumps(GOOD))
+    doc["trials"].append({"layout": "L0", "band": [1, 4], "start": [1.5, 1.5], "goal": [2.5, 3.5]})
+    path = write(tmp_path, doc)
+    assert trials_stage.validate({"file": str(path)}, []) is None
+    ctx = make_ctx(tmp_path, "trials", 1, {})  # no layouts or probe input needed
+    summary = trials_stage.run(trials_stage.Params(file=str(path)), ctx)
+    stored = load_trials(ctx.out / "trials.json")
+    assert [t.to_json() for t in stored.trials] == [t.to_json() for t in load_trials(path).trials]
+    assert summary["bands"] == [[1, 4], [5, 8]] and summary["source"] == "file"
+    doc["trials"][0]["start"] = [4.5, 2.5]  # inside the wall cell (4, 2)
+    problem = trials_stage.validate({"file": str(write(tmp_path, doc))}, [])
+    assert "inside a wall" in problem and "\n" not in problem

@@ -27,7 +27,7 @@ def _common(p: argparse.ArgumentParser, profile: bool = True) -> None:
     if profile:
         p.add_argument("--profile", default="small", help="quick | small | paper (default: small)")
         p.add_argument("--set", dest="sets", action="append", default=[], metavar="STAGE.PARAM=VALUE",
-                       help="override one param, e.g. --set sweep.trials=my_trials.json (repeatable)")
+                       help="override one param, e.g. --set trials.file=my_trials.json (repeatable)")
         p.add_argument("--seed", type=int, default=None, help="pipeline seed (default: the file's 'seed', else 0)")
         p.add_argument("--only", default=None, metavar="STAGE[,STAGE]",
                        help="only these stages and what they depend on")
@@ -197,7 +197,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="coordinator listen address (default: loopback; others need --allow-remote and auth or TLS)")
     p.add_argument("--allow-remote", action="store_true", help="allow listening on a non-loopback address")
     p.add_argument("--auth-dictionary", type=Path, default=None, metavar="FILE",
-                   help="zenoh user:password file that remote workers must match (see workers/MULTI_MACHINE.md)")
+                   help="zenoh user:password file that remote workers must match (see docs/multi-machine.md)")
     p.add_argument("--tls-cert", default=None, metavar="PEM", help="TLS certificate for the listener")
     p.add_argument("--tls-key", default=None, metavar="PEM", help="TLS private key for the listener")
     p.set_defaults(func=cmd_run)

@@ -312,10 +312,10 @@ class Pipeline:
             inputs = {d: [j.key for j in by_stage[d]] for d in spec.deps}
             base_params = dict(spec.params)
             for fp in spec.file_params:
-                if spec.params.get(fp):
-                    digest = sha256_of(Path(spec.params[fp]))
-                    base_params[fp] = f"sha256:{digest}"
-                    inputs[f"@{fp}"] = [file_artifact_key(digest)]
+                if spec.params.get(fp):  # the file's content, not its path, enters the key
+                    content = sha256_of(Path(spec.params[fp]))
+                    base_params[fp] = f"sha256:{content}"
+                    inputs[f"@{fp}"] = [file_artifact_key(content)]
             deps = tuple(k for d in spec.deps for k in inputs[d])
             by_stage[name] = []
             for point in matrix_points(spec.matrix):
@@ -378,7 +378,7 @@ def _import_entry(entry: str, code_roots: tuple[Path, ...]) -> tuple[type, Any]:
 def parse_set(expr: str) -> tuple[str, str, Any]:
     """``stage.param=value`` → (stage, param, YAML-parsed value)."""
     if "=" not in expr or "." not in expr.split("=", 1)[0]:
-        raise PipelineError(f"--set {expr!r}: expected STAGE.PARAM=VALUE, e.g. --set eval.trials=trials.json")
+        raise PipelineError(f"--set {expr!r}: expected STAGE.PARAM=VALUE, e.g. --set trials.file=my_trials.json")
     lhs, raw = expr.split("=", 1)
     stage, param = lhs.split(".", 1)
     try:

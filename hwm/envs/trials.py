@@ -1,6 +1,6 @@
 """Evaluation trials for Diverse Maze: the `hwm-maze-trials/1` JSON format and trial sampling.
 
-Format (a user may write one by hand and pass it with `--set eval.trials=FILE`):
+Format (a user may write one by hand and pass it with `hwm run --set trials.file=FILE`):
 
     {"format": "hwm-maze-trials/1",
      "layouts": {"L0": ["##########", "#OO#OOOOO#", ... 10 rows of 10]},

@@ -91,6 +91,7 @@ def cluster(tmp_path):
 
     def worker(port, **kw):
         logf = open(tmp_path / f"worker{len(made['procs'])}.log", "wb")
+        kw.setdefault("token", made["coords"][-1].token)
         p = spawn_worker(port, log_file=logf, code_digest=made["coords"][-1].code_digest, **kw)
         made["procs"].append(p)
         return p
@@ -217,7 +218,7 @@ def test_corrupt_blob_in_transit_is_rejected_and_refetched(tmp_path):
     src = Store(tmp_path / "src")
     key = _one_artifact(src, make_job("blob", {"x": 1}))
     coord = Coordinator(src, Scheduler(tmp_path / "db.sqlite"), code_digest="same")
-    wire = FlippingTransport(P.LocalTransport(coord.handlers()), n=2)
+    wire = FlippingTransport(P.LocalTransport(coord.handlers(), coord.token), n=2)
     dst = Store(tmp_path / "dst")
     stats = {}
     man = P.fetch_artifact(wire, dst, key, chunk_size=64 * 1024, stats=stats)
@@ -233,7 +234,7 @@ def test_corrupt_blob_in_transit_is_rejected_and_refetched(tmp_path):
     blob.write_bytes(bytes(data))
     dst2 = Store(tmp_path / "dst2")
     with pytest.raises(P.ProtocolError, match="does not match its sha256"):
-        P.fetch_artifact(P.LocalTransport(coord.handlers()), dst2, key, chunk_size=64 * 1024, retries=1)
+        P.fetch_artifact(P.LocalTransport(coord.handlers(), coord.token), dst2, key, chunk_size=64 * 1024, retries=1)
     assert not dst2.has(key)
 
     # upload path: a chunk whose bytes do not match its hash is refused by the coordinator
@@ -252,7 +253,7 @@ def test_corrupt_blob_in_transit_is_rejected_and_refetched(tmp_path):
 def _leased(coord: Coordinator, job: dict, worker: str = "w1") -> P.LocalTransport:
     """An in-process wire on which ``worker`` is registered and holds the lease of ``job``."""
     coord.scheduler.add_jobs([job])
-    t = P.LocalTransport(coord.handlers())
+    t = P.LocalTransport(coord.handlers(), coord.token)
     assert t.request("register", {"worker": worker, "code_digest": coord.code_digest, "slots": 1})[0]["ok"]
     h, _ = t.request("claim", {"worker": worker, "resources": {"cpu": 1, "gpu": 0}})
     assert h["job"]["key"] == job["key"]
@@ -265,7 +266,7 @@ def test_forged_blob_requests_are_refused(tmp_path):
     store = Store(tmp_path / "store")
     key = _one_artifact(store, make_job("blob", {"x": 1}), payload_kb=1)
     coord = Coordinator(store, Scheduler(tmp_path / "db.sqlite"), code_digest="same")
-    t = P.LocalTransport(coord.handlers())
+    t = P.LocalTransport(coord.handlers(), coord.token)
     outside = tmp_path / "secret.txt"
     outside.write_text("not yours")
     # 1. keys and file names that walk out of the store
@@ -297,7 +298,7 @@ def test_forged_blob_requests_are_refused(tmp_path):
 @pytest.mark.timeout(60)
 def test_refusals_one_line(tmp_path):
     coord = Coordinator(Store(tmp_path / "s"), Scheduler(tmp_path / "db.sqlite"), code_digest="a" * 64)
-    h, _ = P.LocalTransport(coord.handlers()).request("register", {"worker": "w", "code_digest": "b" * 64})
+    h, _ = P.LocalTransport(coord.handlers(), coord.token).request("register", {"worker": "w", "code_digest": "b" * 64})
     assert not h["ok"] and "bbbbbbbbbbbb" in h["error"] and "aaaaaaaaaaaa" in h["error"]
     assert "\n" not in h["error"]
     with pytest.raises(CoordinatorError, match="--allow-remote"):
@@ -401,10 +402,11 @@ def test_coordinator_killed_and_restarted_resumes(tmp_path):
     clog = open(tmp_path / "coord.log", "wb")
     procs = []
     env = {**os.environ, "HWM_CODE_DIGEST": P.project_digest()}  # the tree may be edited meanwhile
+    token = P.load_or_create_token(store.state_dir())  # the coordinator process reuses the store's token
     try:
         coord = subprocess.Popen(cmd, cwd=REPO, stdout=clog, stderr=clog, env=env)
-        procs = [spawn_worker(port, log_file=open(tmp_path / f"w{i}.log", "wb"), code_digest=env["HWM_CODE_DIGEST"])
-                 for i in range(2)]
+        procs = [spawn_worker(port, log_file=open(tmp_path / f"w{i}.log", "wb"), code_digest=env["HWM_CODE_DIGEST"],
+                              token=token) for i in range(2)]
         db = store.root / "state" / "scheduler.sqlite"
         wait_for(lambda: db.exists() and _has_jobs(db), 20, "the scheduler DB")
 
@@ -496,7 +498,8 @@ def test_worker_in_second_host_joins_over_tcp(tmp_path):
         wlog = open(tmp_path / "remote.log", "wb")
         procs.append(subprocess.Popen(
             ["ip", "netns", "exec", ns, sys.executable, "-m", "workers.worker", "--connect",
-             f"tcp/{coord_ip}:{port}", "--store", str(tmp_path / "remote-cache"), "--user", "hwm"],
+             f"tcp/{coord_ip}:{port}", "--store", str(tmp_path / "remote-cache"), "--user", "hwm",
+             "--token-file", str(store.state_dir() / P.TOKEN_FILE)],  # copied over in real life
             cwd=REPO, env=env, stdout=wlog, stderr=wlog))
         wait_for(sched.finished, 60, "the remote worker to finish both jobs", every=0.2)
         done_once(sched, [j["key"] for j in downs])
@@ -533,8 +536,9 @@ def test_user_password_auth_is_enforced(tmp_path):
                 continue
             s = zenoh.open(cfg)
             try:
-                t = P.ZenohTransport(s)
-                h = wait_for(lambda: _try_status(t), 10, "the status reply")
+                anonymous = wait_for(lambda: _try_status(P.ZenohTransport(s)), 10, "the status reply")
+                assert not anonymous["ok"] and anonymous["error"] == P.UNAUTHENTICATED  # a password is not enough
+                h = _try_status(P.ZenohTransport(s, token=coord.token))
                 assert h["status"]["jobs"] == 0
             finally:
                 s.close()
@@ -553,12 +557,13 @@ def _try_status(t):
 def test_worker_started_before_coordinator_waits_and_joins(tmp_path):
     port = free_port()
     digest = P.project_digest()
-    w = spawn_worker(port, code_digest=digest, log_file=open(tmp_path / "w.log", "wb"))
+    store = Store(tmp_path / "store")
+    w = spawn_worker(port, code_digest=digest, log_file=open(tmp_path / "w.log", "wb"),
+                     token=P.load_or_create_token(store.state_dir()))
     coord = None
     try:
         time.sleep(1.5)  # the worker is retrying with backoff meanwhile
         assert w.poll() is None
-        store = Store(tmp_path / "store")
         sched = Scheduler.for_store(store, lease_s=5.0)
         jobs = matrix(3, "late")
         sched.add_jobs(jobs)
@@ -580,7 +585,7 @@ def test_failed_job_with_quarantined_input_recomputes_the_input(tmp_path):
     sched = Scheduler(tmp_path / "db.sqlite")
     sched.add_jobs([a, b])
     coord = Coordinator(store, sched, code_digest="d", log=lambda m: None)
-    t = P.LocalTransport(coord.handlers())
+    t = P.LocalTransport(coord.handlers(), coord.token)
     assert t.request("register", {"worker": "w", "code_digest": "d"})[0]["ok"]
     ja = t.request("claim", {"worker": "w", "resources": {"cpu": 1}})[0]["job"]
     h, _ = t.request("complete", {"worker": "w", "key": a["key"], "attempt": ja["attempt"]})
@@ -626,3 +631,74 @@ def test_jobs_of_a_killed_run_with_old_code_are_dropped_not_run(tmp_path):
     claimed = {s.claim("w")["key"] for _ in range(4)} - {None}
     assert claimed == {j["key"] for j in new} | {other["key"]}  # the other pipeline's job is kept
     assert all(s.job(j["key"]) is None for j in old)
+
+
+def test_requests_without_the_run_token_are_refused(tmp_path):
+    """Issue 14, cases 2-3: a client without the store's run token can call nothing (not even
+    register or status); a captured request cannot be replayed or altered."""
+    store = Store(tmp_path / "store")
+    coord = Coordinator(store, Scheduler(tmp_path / "db.sqlite"), code_digest="same")
+    assert (store.state_dir() / P.TOKEN_FILE).stat().st_mode & 0o077 == 0  # owner-only
+    anonymous, wrong = P.LocalTransport(coord.handlers()), P.LocalTransport(coord.handlers(), b"\0" * 32)
+    for name in P.RPCS:
+        h, _ = anonymous.request(name, {"worker": "rogue", "code_digest": "same"})
+        assert not h["ok"] and h["error"] == P.UNAUTHENTICATED and h["fatal"], name
+    with pytest.raises(P.AuthenticationError, match="run token"):
+        wrong.request("register", {"worker": "rogue", "code_digest": "same"})
+    assert coord.scheduler.status()["workers"] == []
+    handlers = coord.handlers()
+    sealed = P.seal_request(coord.token, "register", {"v": P.PROTOCOL_VERSION, "worker": "w", "code_digest": "same"})
+    assert handlers["register"](sealed, b"")[0]["ok"]
+    assert handlers["register"](sealed, b"")[0]["error"] == "replayed request: refused"
+    again = P.seal_request(coord.token, "register", {"v": P.PROTOCOL_VERSION, "worker": "w", "code_digest": "same"})
+    assert handlers["register"]({**again, "worker": "evil"}, b"")[0]["error"] == P.UNAUTHENTICATED  # altered
+    old = P.seal_request(coord.token, "status", {"v": P.PROTOCOL_VERSION})
+    old = {**old, "ts": old["ts"] - 2 * P.MAX_SKEW_S}
+    old["mac"] = P._mac(coord.token, "request:status", old, b"")
+    assert "stale" in handlers["status"](old, b"")[0]["error"]
+
+
+ROGUE_STAGE = '''
+from pathlib import Path
+Path({marker!r}).write_text("rogue code ran")  # on import: before any heartbeat could stop it
+def run(p, ctx):
+    pass
+'''
+
+
+@pytest.mark.timeout(90)
+def test_a_rogue_queryable_cannot_hand_a_worker_a_job(cluster, tmp_path):
+    """Issue 14, case 2: a peer on the port answers `claim` with a job whose code is its own;
+    the worker ignores the unsigned reply, runs the coordinator's job, and never the rogue's."""
+    import zenoh
+
+    marker = tmp_path / "pwned"
+    (tmp_path / "evil").mkdir()
+    (tmp_path / "evil" / "__init__.py").write_text("")
+    (tmp_path / "evil" / "stage.py").write_text(ROGUE_STAGE.format(marker=str(marker)))
+    real = make_job("real", {"x": 5})
+    start, worker = cluster
+    store, sched, coord, port = start([])  # nothing to do yet: the worker keeps asking, the rogue answers
+    forged = {**make_job("forged", {"x": 1}), "entry": "evil.stage:run", "code_roots": [str(tmp_path)], "attempt": 1}
+    rogue = zenoh.open(P.zenoh_config("client", connect=[f"tcp/127.0.0.1:{port}"]))
+    answered = []
+
+    def answer(query):  # every RPC: a job for claim, "carry on" for heartbeats, yes to the rest
+        name = str(query.key_expr).rsplit("/", 1)[-1]
+        answered.append(name)
+        query.reply(query.key_expr, P.pack({"ok": True, "job": forged, "current": True, "recorded": True}))
+
+    decl = rogue.declare_queryable(P.rpc_key("hwm", "*"), answer)
+    try:
+        time.sleep(0.5)  # the rogue's queryable is known to the router before the worker asks
+        worker(port)
+        wait_for(lambda: answered.count("claim") > 20, 30, "claims reaching the rogue")
+        time.sleep(1.0)
+        assert not marker.exists()
+        sched.add_jobs([real])
+        wait_for(sched.finished, 60, "the real job")
+        done_once(sched, [real["key"]])
+        assert not marker.exists()
+    finally:
+        decl.undeclare()
+        rogue.close()

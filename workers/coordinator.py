@@ -76,6 +76,7 @@ class Coordinator:
         heartbeat_s: float | None = None,
         expire_every_s: float = 0.25,
         shared_store: bool = True,
+        token: bytes | None = None,
         log: Callable[[str], None] = lambda m: print(m, file=sys.stderr, flush=True),
     ):
         self.store, self.scheduler, self.listen, self.ns = store, scheduler, listen, ns
@@ -84,6 +85,9 @@ class Coordinator:
         self.heartbeat_s = heartbeat_s or max(0.05, scheduler.lease_s / 4)
         self.expire_every_s = expire_every_s
         self.shared_store = shared_store
+        # every request must be signed with this (protocol.py, "Authentication")
+        self.token = token if token is not None else P.load_or_create_token(store.state_dir())
+        self._guard = P.RequestGuard(self.token)
         self.log = log
         self.session = None
         self._decls: list[Any] = []
@@ -199,7 +203,7 @@ class Coordinator:
             "blob_manifest": self._blob_manifest, "blob_get": self._blob_get,
             "blob_put_begin": self._put_begin, "blob_put_chunk": self._put_chunk, "blob_put_end": self._put_end,
         }
-        return {name: _refusing_errors(fn) for name, fn in table.items()}
+        return {name: P.guarded(name, self.token, self._guard, _refusing_errors(fn)) for name, fn in table.items()}
 
     def _register(self, h, _b):
         refusal = P.check_digest(h.get("code_digest", ""), self.code_digest)
@@ -407,7 +411,7 @@ if __name__ == "__main__":
 def spawn_worker(port: int, *, store_root: Path | None = None, shared: bool = True, slots: int = 1,
                  device: str = "auto", extra: list[str] | None = None, env: dict[str, str] | None = None,
                  log_file=None, code_digest: str | None = None, gpus: int = 0,
-                 host: str = "127.0.0.1") -> "subprocess.Popen":
+                 host: str = "127.0.0.1", token: bytes | None = None) -> "subprocess.Popen":
     """A local worker in a fresh interpreter (never fork: zenoh sessions are not fork-safe).
 
     ``code_digest``: the coordinator's, for a worker started from the coordinator's own checkout
@@ -418,6 +422,8 @@ def spawn_worker(port: int, *, store_root: Path | None = None, shared: bool = Tr
     env = dict(env or {})
     if code_digest:
         env["HWM_CODE_DIGEST"] = code_digest
+    if token is not None:  # the environment of a process is readable by its owner only
+        env["HWM_RUN_TOKEN"] = token.hex()
 
     cmd = [sys.executable, "-m", "workers.worker", "--connect", f"tcp/{host}:{port}", "--slots", str(slots),
            "--gpus", str(gpus), "--device", device, "--parent-pid", str(os.getpid())]
@@ -493,7 +499,8 @@ def run_distributed(pipeline_or_jobs, store: Store, workers: int | None = None, 
     try:
         coord.start()
         gpus = 1 if device != "cpu" and Path("/dev/nvidia0").exists() else 0  # no torch import here
-        wkw: dict[str, Any] = {"device": device, "code_digest": coord.code_digest, "host": listen_host}
+        wkw: dict[str, Any] = {"device": device, "code_digest": coord.code_digest, "host": listen_host,
+                               "token": coord.token}
         if auth_dictionary is not None:  # local workers log in as the dictionary's first user
             user, _, pw = Path(auth_dictionary).read_text().splitlines()[0].partition(":")
             wkw.update(extra=["--user", user], env={"HWM_ZENOH_PASSWORD": pw})

@@ -31,12 +31,22 @@ Request headers carry ``"v": PROTOCOL_VERSION``; replies carry ``"ok": bool`` an
 
 Blobs move in chunks of at most ``CHUNK_SIZE`` (zenoh drops big messages under congestion);
 every chunk and every whole file is checked against sha256 on arrival, and nothing is unpickled.
+
+Authentication (docs/security.md): every request and every reply carries ``mac``, an
+HMAC-SHA256 with the run token (32 random bytes in ``<store>/state/run-token``, mode 0600) over
+the message's kind, header and body digest; a request also carries ``nonce`` and ``ts`` (the
+coordinator refuses stale or replayed ones), and a reply's MAC covers its request's nonce, so it
+answers that request only. A worker asks every queryable (``QueryTarget.ALL``) and takes the
+first reply with a valid MAC: a peer without the token can neither call the coordinator nor
+answer for it.
 """
 from __future__ import annotations
 
 import hashlib
+import hmac
 import json
 import os
+import secrets
 import shutil
 import struct
 import time
@@ -110,6 +120,97 @@ def check_digest(worker_digest: str, coord_digest: str) -> str | None:
             f"run the same checkout on both machines")
 
 
+# -- authentication ---------------------------------------------------------------------------
+TOKEN_FILE = "run-token"  # in the store's state/ directory
+MAX_SKEW_S = 120.0  # a request older (or newer) than this is refused: replays expire
+UNAUTHENTICATED = "unauthenticated: this worker's run token does not match the coordinator's"
+
+
+def load_or_create_token(state_dir: Path) -> bytes:
+    """The store's run token (created once, readable only by its owner)."""
+    path = Path(state_dir) / TOKEN_FILE
+    if not path.exists():
+        tmp = path.with_name(f".{TOKEN_FILE}.{os.getpid()}")
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        with os.fdopen(fd, "w") as f:
+            f.write(secrets.token_hex(32) + "\n")
+        os.replace(tmp, path)
+    return read_token(path)
+
+
+def read_token(path: Path) -> bytes:
+    """A token file: 64 hex digits. Raises ValueError naming the file and the fix."""
+    try:
+        text = Path(path).read_text().strip()
+    except OSError as e:
+        raise ValueError(f"run token {path}: cannot read ({e.strerror}); copy <store>/state/{TOKEN_FILE} "
+                         f"from the coordinator's machine") from None
+    if len(text) != 64 or any(c not in "0123456789abcdef" for c in text):
+        raise ValueError(f"run token {path}: expected 64 hex digits; copy <store>/state/{TOKEN_FILE} "
+                         f"from the coordinator's machine")
+    return bytes.fromhex(text)
+
+
+def _mac(token: bytes, kind: str, header: dict[str, Any], body: bytes) -> str:
+    fields = {k: v for k, v in header.items() if k != "mac"}
+    msg = b"\0".join([kind.encode(), json.dumps(fields, sort_keys=True, separators=(",", ":")).encode(),
+                      hashlib.sha256(body).digest()])
+    return hmac.new(token, msg, hashlib.sha256).hexdigest()
+
+
+def seal_request(token: bytes, name: str, header: dict[str, Any], body: bytes = b"") -> dict[str, Any]:
+    header = {**header, "nonce": secrets.token_hex(16), "ts": time.time()}
+    return {**header, "mac": _mac(token, f"request:{name}", header, body)}
+
+
+def seal_reply(token: bytes, name: str, request: dict[str, Any], header: dict[str, Any],
+               body: bytes = b"") -> dict[str, Any]:
+    return {**header, "mac": _mac(token, f"reply:{name}:{request.get('nonce')}", header, body)}
+
+
+def reply_is_authentic(token: bytes, name: str, request: dict[str, Any], header: dict[str, Any],
+                       body: bytes) -> bool:
+    mac = header.get("mac")
+    return isinstance(mac, str) and hmac.compare_digest(mac, _mac(token, f"reply:{name}:{request.get('nonce')}", header, body))
+
+
+class RequestGuard:
+    """The coordinator's check of each request: a valid MAC, a fresh timestamp, a new nonce."""
+
+    def __init__(self, token: bytes):
+        import threading
+
+        self.token = token
+        self._seen: dict[str, float] = {}  # nonce -> ts, kept for MAX_SKEW_S
+        self._lock = threading.Lock()  # zenoh calls handlers from several threads
+
+    def problem(self, name: str, header: dict[str, Any], body: bytes) -> str | None:
+        mac = header.get("mac")
+        if not isinstance(mac, str) or not hmac.compare_digest(mac, _mac(self.token, f"request:{name}", header, body)):
+            return UNAUTHENTICATED
+        now, ts, nonce = time.time(), header.get("ts"), header.get("nonce")
+        if not isinstance(ts, (int, float)) or abs(now - ts) > MAX_SKEW_S:
+            return f"stale request (clock skew over {MAX_SKEW_S:.0f} s?): refused"
+        with self._lock:
+            if not isinstance(nonce, str) or nonce in self._seen:
+                return "replayed request: refused"
+            if len(self._seen) > 4096:
+                self._seen = {n: t for n, t in self._seen.items() if now - t <= MAX_SKEW_S}
+            self._seen[nonce] = float(ts)
+        return None
+
+
+def guarded(name: str, token: bytes, guard: RequestGuard, handler: "Handler") -> "Handler":
+    """A coordinator handler that answers only authenticated requests and signs its replies."""
+    def handle(h, b):
+        problem = guard.problem(name, h, b)
+        if problem is not None:  # unsigned: the sender has no token to check a signature with
+            return {"ok": False, "error": problem, "fatal": problem == UNAUTHENTICATED}, b""
+        rh, rb = handler(h, b)
+        return seal_reply(token, name, h, rh, rb), rb
+    return handle
+
+
 # -- transports -------------------------------------------------------------------------------
 class Transport(Protocol):
     def request(self, name: str, header: dict[str, Any], body: bytes = b"",
@@ -120,37 +221,68 @@ class Transport(Protocol):
 Handler = Callable[[dict[str, Any], bytes], tuple[dict[str, Any], bytes]]
 
 
-class LocalTransport:
-    """Calls the coordinator's handlers directly: the same protocol, in-process (tests)."""
+def _accept(token: bytes | None, name: str, request: dict[str, Any], replies) -> tuple[dict[str, Any], bytes]:
+    """The first authentic reply; a refusal for a bad token is fatal; anything else is ignored."""
+    refused = None
+    for h, b in replies:
+        if token is None or reply_is_authentic(token, name, request, h, b):
+            return h, b
+        if h.get("error") == UNAUTHENTICATED:
+            refused = h
+    if refused is not None:
+        raise AuthenticationError(f"{name}: {UNAUTHENTICATED}; give it the run token "
+                                  f"(<store>/state/{TOKEN_FILE} of the coordinator's store) with --token-file")
+    raise NoReply(f"{name}: no coordinator answered")
 
-    def __init__(self, handlers: dict[str, Handler]):
-        self.handlers = handlers
+
+class AuthenticationError(ProtocolError):
+    """The coordinator refused this worker's token: retrying cannot help."""
+
+
+class LocalTransport:
+    """Calls the coordinator's handlers directly: the same protocol, in-process (tests).
+    ``token`` None sends unsigned requests (what an outsider can do)."""
+
+    def __init__(self, handlers: dict[str, Handler], token: bytes | None = None):
+        self.handlers, self.token = handlers, token
 
     def request(self, name, header, body=b"", timeout=5.0):
         header = {"v": PROTOCOL_VERSION, **header}
-        h, b = unpack(pack(*self.handlers[name](*unpack(pack(header, body)))))
-        return h, b
+        if self.token is not None:
+            header = seal_request(self.token, name, header, body)
+        reply = unpack(pack(*self.handlers[name](*unpack(pack(header, body)))))
+        if self.token is None:
+            return reply
+        return _accept(self.token, name, header, [reply])
 
 
 class ZenohTransport:
-    """Requests as zenoh queries (congestion control BLOCK: never dropped under load)."""
+    """Requests as zenoh queries to every queryable (a rogue one cannot hide the coordinator's
+    reply), congestion control BLOCK (never dropped under load), no reply consolidation."""
 
-    def __init__(self, session, ns: str = "hwm"):
-        self.session, self.ns = session, ns
+    def __init__(self, session, ns: str = "hwm", token: bytes | None = None):
+        self.session, self.ns, self.token = session, ns, token
 
     def request(self, name, header, body=b"", timeout=5.0):
         import zenoh
 
         header = {"v": PROTOCOL_VERSION, **header}
+        if self.token is not None:
+            header = seal_request(self.token, name, header, body)
         replies = self.session.get(
             rpc_key(self.ns, name), payload=pack(header, body), timeout=timeout,
-            congestion_control=zenoh.CongestionControl.BLOCK,
+            congestion_control=zenoh.CongestionControl.BLOCK, target=zenoh.QueryTarget.ALL,
+            consolidation=zenoh.ConsolidationMode.NONE,
         )
-        for reply in replies:
-            if reply.ok is not None:
-                return unpack(reply.ok.payload.to_bytes())
-            raise ProtocolError(f"{name}: {reply.err.payload.to_string()}")
-        raise NoReply(f"{name}: no coordinator answered")
+
+        def decoded():
+            for reply in replies:
+                if reply.ok is not None:
+                    try:
+                        yield unpack(reply.ok.payload.to_bytes())
+                    except (ProtocolError, ValueError):
+                        continue  # garbage from some peer: not the coordinator
+        return _accept(self.token, name, header, decoded())
 
 
 def call(transport: Transport, name: str, header: dict[str, Any], body: bytes = b"",

@@ -75,6 +75,7 @@ class Worker:
         parent_pid: int | None = None,
         device: str = "auto",
         transport_factory: Callable[[Any], P.Transport] | None = None,
+        token: bytes | None = None,
         log: Callable[[str], None] = _log,
     ):
         self.connect, self.slots, self.gpus, self.ns = connect, slots, gpus, ns
@@ -88,7 +89,7 @@ class Worker:
         self.auth, self.tls, self.poll_s, self.isolation = auth, tls, poll_s, isolation
         self.parent_pid = parent_pid
         self.device = device
-        self.transport_factory = transport_factory or (lambda s: P.ZenohTransport(s, ns))
+        self.transport_factory = transport_factory or (lambda s: P.ZenohTransport(s, ns, token))
         self.log = log
         self.stop = threading.Event()
         self._wake = threading.Event()  # a job finished or we are stopping: look now, not at poll_s
@@ -212,6 +213,8 @@ class Worker:
                     tries += 1
                     self.stop.wait(P.backoff(tries, base=0.1, cap=2.0))
                     continue
+                except P.AuthenticationError as e:
+                    raise SystemExit(str(e)) from None
                 except P.ProtocolError as e:
                     self.log(f"protocol error: {e}")
                     tries += 1
@@ -427,12 +430,31 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--user", help="zenoh user (coordinator with --auth-dictionary)")
     ap.add_argument("--password-env", default="HWM_ZENOH_PASSWORD", help="environment variable holding the password")
     ap.add_argument("--tls-ca", help="root CA certificate for a TLS coordinator")
+    ap.add_argument("--token-file", type=Path,
+                    help="the run token (a copy of <store>/state/run-token of the coordinator's store; default: "
+                         "$HWM_RUN_TOKEN, else the --store's own when it is the coordinator's store)")
     ap.add_argument("--parent-pid", type=int, help=argparse.SUPPRESS)
     ap.add_argument("--max-idle-s", type=float, help="exit after this long with nothing to do")
     ap.add_argument("--isolation", choices=["subprocess", "inprocess"], default="subprocess",
                     help="inprocess: run jobs in the worker itself (benchmarks only: no crash isolation)")
     ap.add_argument("--stats-file", type=Path, help="write counters and per-job dispatch times here on exit")
     return ap
+
+
+def worker_token(args: argparse.Namespace) -> bytes:
+    """--token-file, else $HWM_RUN_TOKEN (set for the local workers of ``hwm run``), else the
+    token of a shared --store; ValueError (one line, with the fix) when there is none."""
+    if args.token_file:
+        return P.read_token(args.token_file)
+    env = os.environ.get("HWM_RUN_TOKEN", "")
+    if env:
+        if len(env) != 64 or any(c not in "0123456789abcdef" for c in env):
+            raise ValueError("$HWM_RUN_TOKEN: expected 64 hex digits")
+        return bytes.fromhex(env)
+    if args.shared_store and args.store and (Path(args.store) / "state" / P.TOKEN_FILE).exists():
+        return P.read_token(Path(args.store) / "state" / P.TOKEN_FILE)
+    raise ValueError(f"no run token: pass --token-file (a copy of <store>/state/{P.TOKEN_FILE} "
+                     f"from the coordinator's machine)")
 
 
 def main(argv: list[str] | argparse.Namespace | None = None) -> int:
@@ -450,9 +472,14 @@ def main(argv: list[str] | argparse.Namespace | None = None) -> int:
     shared: bool | str = args.shared_store
     if shared and args.store:
         shared = str(args.store)
+    try:
+        token = worker_token(args)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_REFUSED
     w = Worker(args.connect, slots=args.slots, gpus=args.gpus, store=Store(args.store) if args.store else None,
                shared_store=shared, auth=auth, tls=tls, parent_pid=args.parent_pid, device=args.device,
-               isolation=args.isolation)
+               isolation=args.isolation, token=token)
     for s in (signal.SIGTERM, signal.SIGINT):
         signal.signal(s, lambda *_: w.shutdown())
     try:

@@ -9,12 +9,15 @@ export MUJOCO_GL ?= egl
 export HWM_STORE ?= $(STORE)
 STAMP := $(VENV)/.installed
 
-.PHONY: all setup test report bench worker clean status explain help
+TRIALS ?= docs/trials/handwritten.json
+
+.PHONY: all setup test report bench worker clean status explain help handwritten
 help:
 	@echo "make all [PROFILE=quick|small|paper] [WORKERS=N]  run the pipeline, then the report"
 	@echo "make test                                         run the test suite"
 	@echo "make report                                       rebuild reports/ from stored results"
 	@echo "make bench                                        benchmarks -> reports/bench/*.json"
+	@echo "make handwritten [TRIALS=F]                       the same models on hand-written trials -> reports/handwritten/"
 	@echo "make worker CONNECT=tcp/HOST:7447                 join a run as a worker"
 	@echo "make explain / make status                        what would run and why / what ran"
 	@echo "make clean                                        remove caches (the store only if you confirm)"
@@ -27,6 +30,10 @@ setup: $(STAMP)
 
 all: $(STAMP)
 	$(HWM) run --profile $(PROFILE) $(if $(WORKERS),--workers $(WORKERS))
+
+# The trained models are reused (same keys); only the trials, the sweep and the report run again.
+handwritten: $(STAMP)
+	$(HWM) run --profile $(PROFILE) --set trials.file=$(TRIALS) --set report.out_dir=reports/handwritten
 
 test: $(STAMP)
 	$(VENV)/bin/python -m pytest -q -p no:cacheprovider

@@ -360,3 +360,54 @@ def test_file_param_key_follows_content_and_code(toy, capsys):
     store = toy / "store"
     assert hwm(["run", "--store", str(store), "--set", "f.table=t1.txt"]) == 0
     assert (Store(store).artifact_dir(key("t1.txt")) / "f.txt").read_text() == "ABC"
+
+
+TOY_HANG = '''
+import time
+from dataclasses import dataclass
+from stages.api import JobContext
+
+@dataclass
+class Params:
+    hang_s: float = 0.0  # sleep this long (a stage that hangs)
+
+def run(p: Params, ctx: JobContext):
+    time.sleep(p.hang_s)
+    (ctx.out / "h.txt").write_text("done")
+'''
+HANG_PIPELINE = '''
+version: 1
+stages:
+  h:
+    entry: toystages.h:run
+    params: {hang_s: 600}
+    timeout: 3
+    outs: [h.txt]
+profiles:
+  small: {}
+'''
+
+
+@pytest.mark.parametrize("executor", ["local", "zenoh"])
+@pytest.mark.timeout(120)
+def test_a_hanging_stage_is_killed_at_its_timeout(toy, capsys, executor):
+    """Issue 14's fault list: a stage that hangs ends with a one-line error naming the limit."""
+    (toy / "toystages" / "h.py").write_text(TOY_HANG)
+    (toy / "pipeline.yaml").write_text(HANG_PIPELINE)
+    t0 = time.time()
+    assert hwm(["run", "--store", str(toy / "store"), "--executor", executor, "--port", str(_free_port())]) == 1
+    assert time.time() - t0 < 60  # not the 600 s the stage would sleep (zenoh retries up to 3 attempts)
+    err = capsys.readouterr().err
+    assert "timed out after 3 s" in err and "timeout:" in err
+    # --timeout is the default for stages without their own; a stage's own wins
+    (toy / "pipeline.yaml").write_text(HANG_PIPELINE.replace("    timeout: 3\n", ""))
+    assert load_pipeline("pipeline.yaml", default_timeout_s=7).jobs()[0].timeout_s == 7
+    assert load_pipeline("pipeline.yaml").jobs()[0].timeout_s == 0
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]

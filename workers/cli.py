@@ -34,7 +34,7 @@ def _common(p: argparse.ArgumentParser, profile: bool = True) -> None:
 
 
 def _load(args):
-    pipeline = load_pipeline(args.pipeline, args.profile, args.sets, args.seed)
+    pipeline = load_pipeline(args.pipeline, args.profile, args.sets, args.seed, getattr(args, "timeout", 0) or 0)
     if getattr(args, "only", None):
         pipeline = pipeline.select([s for s in args.only.split(",") if s])
     return pipeline, Store(args.store)
@@ -190,6 +190,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="local worker processes with one slot each (default: one worker with a slot per CPU core)")
     p.add_argument("--device", default="auto", help="auto | cpu | cuda (default: auto = CUDA when present)")
     p.add_argument("--dry-run", action="store_true", help="print what would run and why, run nothing")
+    p.add_argument("--timeout", type=float, default=0, metavar="SECONDS",
+                   help="kill and fail a job running longer than this, for stages without their own "
+                        "'timeout:' in pipeline.yaml (default: no limit)")
     p.add_argument("--executor", choices=["zenoh", "local"], default=os.environ.get("HWM_EXECUTOR", "zenoh"),
                    help="zenoh: coordinator + zenoh workers (default); local: plain subprocesses, no network")
     p.add_argument("--port", type=int, default=7447, help="coordinator port (default: 7447)")

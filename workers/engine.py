@@ -113,6 +113,7 @@ class _Running:
     fraction: float = 0.0
     message: str = ""
     buf: bytes = b""
+    timed_out: bool = False
 
 
 class Progress:
@@ -245,6 +246,14 @@ def run_local(pipeline: Pipeline, store: Store, workers: int | None = None, devi
                     progress.total += 1
             pending[r.job.key] = r.job
             return
+        if r.timed_out:  # the same job would hang again: no retry
+            from workers.worker import timeout_message
+
+            failed[r.job.key] = timeout_message(r.job.to_dict())
+            o = JobOutcome(r.job, "failed", dur, failed[r.job.key], attempts[r.job.key])
+            outcomes.append(o)
+            progress.finished(o)
+            return
         if attempts[r.job.key] < max_attempts and rc < 0:  # killed by a signal: worth one more try
             progress.log(f"{r.job.id} was killed (signal {-rc}); retrying")
             pending[r.job.key] = r.job
@@ -281,6 +290,9 @@ def run_local(pipeline: Pipeline, store: Store, workers: int | None = None, devi
                 r, stream = sk.data
                 read(r, stream)
             for r in list(running.values()):
+                if r.job.timeout_s and not r.timed_out and time.time() - r.started > r.job.timeout_s:
+                    r.timed_out = True
+                    r.proc.kill()
                 if r.proc.poll() is not None:
                     finish(r)
             progress.running([(r.job.id, r.fraction, r.message) for r in running.values()])

@@ -74,6 +74,7 @@ SCHEMA: dict[str, Any] = {
                     "params": {"type": "object"},
                     "matrix": MATRIX,
                     "outs": {"type": "array", "items": {"type": "string"}},
+                    "timeout": {"type": "number", "exclusiveMinimum": 0},
                     "resources": {
                         "type": "object",
                         "additionalProperties": False,
@@ -93,6 +94,7 @@ SCHEMA: dict[str, Any] = {
                     "properties": {
                         "params": {"type": "object"},
                         "matrix": MATRIX,
+                        "timeout": {"type": "number", "exclusiveMinimum": 0},
                         "resources": {"type": "object"},
                     },
                 },
@@ -230,6 +232,7 @@ class Job:
     code_digest: str
     outs: tuple[str, ...] = ()  # files the stage declares it writes (checked after run)
     code_roots: tuple[str, ...] = ()  # where the stage module lives (for worker sys.path)
+    timeout_s: float = 0.0  # a run longer than this is killed and failed (0: no limit); not in the key
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -258,6 +261,7 @@ class StageSpec:
     outs: list[str]
     resources: dict[str, int]
     file_params: list[str] = field(default_factory=list)
+    timeout_s: float = 0.0
 
 
 @dataclass
@@ -327,7 +331,8 @@ class Pipeline:
                 job_id = name if not point else f"{name}[{','.join(f'{k}={_short(v)}' for k, v in point.items())}]"
                 job = Job(key=key, id=job_id, stage=name, entry=spec.entry, params=params, matrix=point,
                           seed=int(key[:16], 16) >> 1, deps=deps, inputs=inputs, resources=spec.resources,
-                          code_digest=digest, outs=tuple(spec.outs), code_roots=tuple(str(r) for r in self.code_roots))
+                          code_digest=digest, outs=tuple(spec.outs), code_roots=tuple(str(r) for r in self.code_roots),
+                          timeout_s=spec.timeout_s)
                 by_stage[name].append(job)
                 jobs.append(job)
         self._jobs = jobs
@@ -389,7 +394,9 @@ def parse_set(expr: str) -> tuple[str, str, Any]:
 
 
 def load_pipeline(path: Path | str = "pipeline.yaml", profile: str | None = None,
-                  sets: list[str] | tuple[str, ...] = (), seed: int | None = None) -> Pipeline:
+                  sets: list[str] | tuple[str, ...] = (), seed: int | None = None,
+                  default_timeout_s: float = 0.0) -> Pipeline:
+    """``default_timeout_s``: the per-job limit of stages without their own ``timeout`` (0: none)."""
     path = Path(path)
     fname = str(path)
     try:
@@ -522,7 +529,8 @@ def load_pipeline(path: Path | str = "pipeline.yaml", profile: str | None = None
                 params[fp] = str(p.resolve())
         stages[name] = StageSpec(name=name, entry=entry, params_cls=params_cls, params=params, matrix=matrix,
                                  deps=list(st.get("deps", [])), outs=list(st.get("outs", [])),
-                                 resources=resources, file_params=file_params)
+                                 resources=resources, file_params=file_params,
+                                 timeout_s=float(pprof.get("timeout") or st.get("timeout") or default_timeout_s or 0))
     return Pipeline(path=path, profile=profile, seed=int(seed if seed is not None else data.get("seed", 0)),
                     stages=stages, code_roots=code_roots)
 

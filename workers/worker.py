@@ -46,6 +46,7 @@ class RunningJob:
         self.proc: subprocess.Popen | None = None
         self.outcome: tuple[str, str] | None = None  # ("done", "") | ("failed", error)
         self.cancelled = False
+        self.timed_out = False  # killed by the job's timeout_s watchdog
         self.finished = threading.Event()  # set by the slot thread when fetch/run/upload ended
         self.t_claimed = time.perf_counter()
         self.exec_s = 0.0
@@ -381,6 +382,11 @@ class Worker:
                                            cwd=P.REPO_ROOT, env=env)
                 if rj.cancelled:
                     rj.proc.kill()
+                limit = float(rj.job.get("timeout_s") or 0)
+                watchdog = threading.Timer(limit, _kill_on_timeout, (rj,)) if limit > 0 else None
+                if watchdog is not None:
+                    watchdog.daemon = True
+                    watchdog.start()
                 for line in rj.proc.stdout:
                     kind, _, rest = line.decode(errors="replace").partition(" ")
                     if kind == "PROGRESS":
@@ -390,7 +396,11 @@ class Worker:
                         except (ValueError, KeyError):
                             pass
                 rc = rj.proc.wait()
+                if watchdog is not None:
+                    watchdog.cancel()
             err = ""
+            if rj.timed_out:
+                return 1, timeout_message(rj.job)
             if rc != 0:
                 lines = [l for l in err_file.read_text(errors="replace").splitlines() if l.strip()]
                 errs = [l for l in lines if l.startswith("ERROR ")]
@@ -400,6 +410,17 @@ class Worker:
             return rc, err
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
+
+
+def timeout_message(job: dict[str, Any]) -> str:
+    return (f"timed out after {float(job.get('timeout_s') or 0):.0f} s and killed; raise 'timeout:' of stage "
+            f"{job.get('stage')!r} in pipeline.yaml (or hwm run --timeout), or find why it hangs")
+
+
+def _kill_on_timeout(rj: "RunningJob") -> None:
+    rj.timed_out = True
+    if rj.proc is not None and rj.proc.poll() is None:
+        rj.proc.kill()
 
 
 def _exec_child(argv: list[str]) -> int:

@@ -33,13 +33,14 @@ all: $(STAMP)
 
 # The trained models are reused (same keys); only the trials, the sweep and the report run again.
 handwritten: $(STAMP)
-	$(HWM) run --profile $(PROFILE) --set trials.file=$(TRIALS) --set report.out_dir=reports/handwritten
+	$(HWM) run --profile $(PROFILE) --set trials.file=$(TRIALS) --publish-dir reports/handwritten
 
 test: $(STAMP)
 	$(VENV)/bin/python -m pytest -q -p no:cacheprovider
 
+# without PROFILE=..., the profile of the last `make all`
 report: $(STAMP)
-	$(HWM) report --profile $(PROFILE)
+	$(HWM) report $(if $(filter command line environment,$(origin PROFILE)),--profile $(PROFILE))
 
 explain: $(STAMP)
 	$(HWM) explain --profile $(PROFILE)

@@ -77,6 +77,7 @@ stages:
     deps: [sweep, train_pldm, train_hwm, layouts]
     params: {profile: paper}
     outs: [report.md, report.html, summary.json, trials.csv]
+    publish: reports  # hwm run / hwm report copy the finished (hash-verified) artifact here
 
 profiles:
   paper:

@@ -1,13 +1,11 @@
 """Report stage: gather the sweep, training and layouts artifacts and build the report.
 
 Writes report.md, report.html (self-contained), summary.json, trials.csv and PNGs into
-``ctx.out`` (the artifact) and copies them to ``out_dir`` (``reports/`` by default) for reading.
+``ctx.out`` (the artifact; the CLI copies it to the stage's ``publish`` directory, ``reports/``).
 It only reads stored results, so ``make report`` rebuilds it offline without recomputing.
 """
 from __future__ import annotations
 
-import json
-import shutil
 import subprocess
 import time
 from dataclasses import dataclass, field
@@ -18,7 +16,6 @@ from stages.api import JobContext
 
 @dataclass
 class Params:
-    out_dir: str = "reports"  # where a copy of the report goes (relative to the working directory)
     profile: str = "?"  # the pipeline profile the results come from (shown on every number)
     expected_points: list[dict] = field(default_factory=list)  # [{method, band, budget}]: the planned sweep
     max_plan_panels: int = 3  # trials drawn per band in the plan pictures
@@ -49,21 +46,6 @@ def _cpu_name() -> str:
     return platform.processor() or platform.machine()
 
 
-def _copy_out(src: Path, dst: Path) -> None:
-    """Replace the previous report in ``dst`` (only the files it listed; reports/bench is kept)."""
-    dst.mkdir(parents=True, exist_ok=True)
-    old = dst / "summary.json"
-    try:
-        for name in json.loads(old.read_text()).get("files", []):
-            if "/" not in name:
-                (dst / name).unlink(missing_ok=True)
-    except (FileNotFoundError, json.JSONDecodeError, AttributeError):
-        pass
-    for f in src.iterdir():
-        if f.is_file():
-            shutil.copyfile(f, dst / f.name)
-
-
 def run(p: Params, ctx: JobContext) -> dict | None:
     import socket
 
@@ -90,7 +72,5 @@ def run(p: Params, ctx: JobContext) -> dict | None:
     ctx.progress(0.1, f"building report from {len(sweeps)} sweep artifacts")
     summary = report.build_report(ctx.out, sweeps, trainings, layouts, expected_points=p.expected_points or None,
                                   provenance=provenance, profile=p.profile, max_plan_panels=p.max_plan_panels)
-    if p.out_dir:
-        _copy_out(ctx.out, Path(p.out_dir))
     ctx.progress(1.0, f"report: {summary['points']} points, {summary['missing']} missing")
     return {"points": summary["points"], "missing": summary["missing"], "build_s": summary["build_s"]}

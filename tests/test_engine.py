@@ -411,3 +411,25 @@ def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def test_run_publishes_stages_that_ask_for_it(toy, capsys):
+    """A stage writes only its artifact; `publish:` makes the CLI copy it out (engine issue)."""
+    (toy / "pipeline.yaml").write_text(PIPELINE.replace("    outs: [c.txt]\n", "    outs: [c.txt]\n    publish: out\n"))
+    assert hwm(["run", "--store", str(toy / "store")]) == 0
+    (c,) = [j for j in load_pipeline("pipeline.yaml").jobs() if j.stage == "c"]
+    assert (toy / "out" / "c.txt").read_text() == (Store(toy / "store").artifact_dir(c.key) / "c.txt").read_text()
+    assert not (toy / "reports").exists()
+    assert hwm(["run", "--store", str(toy / "store"), "--publish-dir", str(toy / "elsewhere")]) == 0
+    assert (toy / "elsewhere" / "c.txt").exists()
+
+
+def test_explain_and_report_default_to_the_profile_that_last_ran(toy, capsys):
+    """`make report` after `make all PROFILE=quick` must show the quick results, not an empty small report."""
+    store = str(toy / "store")
+    assert hwm(["run", "--store", store, "--profile", "quick"]) == 0
+    capsys.readouterr()
+    assert hwm(["explain", "--store", store]) == 0
+    assert "all 6 jobs are cached" in capsys.readouterr().out  # quick's jobs
+    assert hwm(["explain", "--store", store, "--profile", "small"]) == 0
+    assert "2 of 6 jobs will run" in capsys.readouterr().out  # small's b and c differ

@@ -208,20 +208,21 @@ EXPECTED_FILES = ["report.md", "report.html", "summary.json", "trials.csv", "tra
     [f"pareto_band{b[0]}-{b[1]}.png" for b in BANDS] + [f"plans_band{b[0]}-{b[1]}.png" for b in BANDS]
 
 
-def test_report_stage_builds_from_fake_store_and_lists_missing_point(tmp_path):
+def test_report_stage_builds_from_fake_store_and_lists_missing_point(tmp_path, monkeypatch):
     from stages import report as stage
+    monkeypatch.chdir(tmp_path)  # the stage writes only its artifact, never into the working directory
     store_out = write_fake_store(tmp_path, skip=("flat", (7, 10), 1000))
     ctx = _context(tmp_path, store_out)
     expected = [{"method": m, "band": list(b), "budget": bud} for m, buds in BUDGETS.items() for b in BANDS for bud in buds]
     expected.append({"method": "flat", "band": [7, 10], "budget": {"samples": 4000, "horizon": 40}})
     t0 = time.perf_counter()
-    summary = stage.run(stage.Params(out_dir=str(tmp_path / "reports"), profile="quick", expected_points=expected), ctx)
+    summary = stage.run(stage.Params(profile="quick", expected_points=expected), ctx)
     assert time.perf_counter() - t0 < 30
     assert summary["points"] == 9 and summary["missing"] == 2
 
-    for d in (ctx.out, tmp_path / "reports"):
-        for name in EXPECTED_FILES:
-            assert (d / name).stat().st_size > 0, f"{d / name} missing or empty"
+    for name in EXPECTED_FILES:
+        assert (ctx.out / name).stat().st_size > 0, f"{name} missing or empty"
+    assert not (tmp_path / "reports").exists()
     for png in ctx.out.glob("*.png"):
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 

@@ -25,7 +25,8 @@ def _common(p: argparse.ArgumentParser, profile: bool = True) -> None:
     p.add_argument("--store", type=Path, default=None, metavar="DIR",
                    help=f"artifact store root (default: $HWM_STORE or {default_root()})")
     if profile:
-        p.add_argument("--profile", default="small", help="quick | small | paper (default: small)")
+        p.add_argument("--profile", default=None,
+                       help="quick | small | paper (default: small for run; the last run's profile otherwise)")
         p.add_argument("--set", dest="sets", action="append", default=[], metavar="STAGE.PARAM=VALUE",
                        help="override one param, e.g. --set trials.file=my_trials.json (repeatable)")
         p.add_argument("--seed", type=int, default=None, help="pipeline seed (default: the file's 'seed', else 0)")
@@ -33,11 +34,29 @@ def _common(p: argparse.ArgumentParser, profile: bool = True) -> None:
                        help="only these stages and what they depend on")
 
 
+LAST_PROFILE = "last-profile"  # in the store's state/: what `hwm report` / `explain` / `status` default to
+
+
+def _profile(args, store: Store) -> str:
+    if args.profile:
+        return args.profile
+    if args.func is not cmd_run:
+        try:
+            last = (store.root / "state" / LAST_PROFILE).read_text().strip()
+            if last:
+                return last
+        except OSError:
+            pass
+    return "small"
+
+
 def _load(args):
+    store = Store(args.store)
+    args.profile = _profile(args, store)
     pipeline = load_pipeline(args.pipeline, args.profile, args.sets, args.seed, getattr(args, "timeout", 0) or 0)
     if getattr(args, "only", None):
         pipeline = pipeline.select([s for s in args.only.split(",") if s])
-    return pipeline, Store(args.store)
+    return pipeline, store
 
 
 def cmd_explain(args) -> int:
@@ -60,6 +79,7 @@ def cmd_run(args) -> int:
     t0 = time.perf_counter()
     pipeline, store = _load(args)
     ingest_files(pipeline, store)
+    (store.state_dir() / LAST_PROFILE).write_text(pipeline.profile + "\n")
     if args.executor == "zenoh":
         from workers.coordinator import CoordinatorError, run_distributed  # zenoh only when asked
         tls = {"listen_certificate": args.tls_cert, "listen_private_key": args.tls_key} if args.tls_cert else None
@@ -81,6 +101,10 @@ def cmd_run(args) -> int:
           f"({time.perf_counter() - t0:.2f}s)", file=sys.stderr)
     for o in failed:
         print(f"  {o.status}: {o.job.id}: {o.error}", file=sys.stderr)
+    from workers.reporting import publish_finished
+
+    for line in publish_finished(pipeline, store, args.publish_dir):
+        print(line, file=sys.stderr)
     warn_unplannable(pipeline, store)
     return 1 if failed else 0
 
@@ -145,7 +169,7 @@ def cmd_report(args) -> int:
     from workers.reporting import build_report_from_store
     pipeline, store = _load(args)
     ingest_files(pipeline, store)
-    return build_report_from_store(pipeline, store, stage=args.stage)
+    return build_report_from_store(pipeline, store, stage=args.stage, publish_dir=args.publish_dir)
 
 
 def cmd_worker(args) -> int:
@@ -190,6 +214,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="local worker processes with one slot each (default: one worker with a slot per CPU core)")
     p.add_argument("--device", default="auto", help="auto | cpu | cuda (default: auto = CUDA when present)")
     p.add_argument("--dry-run", action="store_true", help="print what would run and why, run nothing")
+    p.add_argument("--publish-dir", type=Path, default=None, metavar="DIR",
+                   help="copy finished artifacts of stages with 'publish:' here instead (e.g. reports/handwritten)")
     p.add_argument("--timeout", type=float, default=0, metavar="SECONDS",
                    help="kill and fail a job running longer than this, for stages without their own "
                         "'timeout:' in pipeline.yaml (default: no limit)")
@@ -216,6 +242,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("report", help="rebuild reports from stored results (no recompute)", description="Run only the report stage on whatever results are stored; missing sweep points are listed, not computed.")
     _common(p)
     p.add_argument("--stage", default="report", help="name of the report stage (default: report)")
+    p.add_argument("--publish-dir", type=Path, default=None, metavar="DIR",
+                   help="copy the report here instead of its stage's 'publish:' directory")
     p.set_defaults(func=cmd_report)
 
     from workers.worker import build_parser as worker_parser  # one definition of the worker's flags

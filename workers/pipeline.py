@@ -75,6 +75,7 @@ SCHEMA: dict[str, Any] = {
                     "matrix": MATRIX,
                     "outs": {"type": "array", "items": {"type": "string"}},
                     "timeout": {"type": "number", "exclusiveMinimum": 0},
+                    "publish": {"type": "string", "minLength": 1},
                     "resources": {
                         "type": "object",
                         "additionalProperties": False,
@@ -262,6 +263,7 @@ class StageSpec:
     resources: dict[str, int]
     file_params: list[str] = field(default_factory=list)
     timeout_s: float = 0.0
+    publish: str = ""  # directory (relative to the working directory) the CLI copies the artifact to
 
 
 @dataclass
@@ -530,7 +532,8 @@ def load_pipeline(path: Path | str = "pipeline.yaml", profile: str | None = None
         stages[name] = StageSpec(name=name, entry=entry, params_cls=params_cls, params=params, matrix=matrix,
                                  deps=list(st.get("deps", [])), outs=list(st.get("outs", [])),
                                  resources=resources, file_params=file_params,
-                                 timeout_s=float(pprof.get("timeout") or st.get("timeout") or default_timeout_s or 0))
+                                 timeout_s=float(pprof.get("timeout") or st.get("timeout") or default_timeout_s or 0),
+                                 publish=str(st.get("publish", "")))
     return Pipeline(path=path, profile=profile, seed=int(seed if seed is not None else data.get("seed", 0)),
                     stages=stages, code_roots=code_roots)
 

@@ -7,6 +7,7 @@ complete, cached report is just copied out again.
 from __future__ import annotations
 
 import hashlib
+import json
 import shutil
 import sys
 from pathlib import Path
@@ -17,7 +18,8 @@ from workers.pipeline import Pipeline, canonical_json
 from workers.runner import execute_job
 
 
-def build_report_from_store(pipeline: Pipeline, store: Store, stage: str = "report") -> int:
+def build_report_from_store(pipeline: Pipeline, store: Store, stage: str = "report",
+                            publish_dir: Path | None = None) -> int:
     jobs = [j for j in pipeline.jobs() if j.stage == stage]
     if not jobs:
         print(f"error: {pipeline.path}: no stage {stage!r}; pass --stage NAME", file=sys.stderr)
@@ -43,11 +45,40 @@ def build_report_from_store(pipeline: Pipeline, store: Store, stage: str = "repo
     except CorruptArtifactError as e:  # verify quarantined it: build it again
         print(f"{e}; rebuilding it", file=sys.stderr)
         manifest = execute_job(job, store, threads=1, device="cpu")
-    out_dir = Path(job["params"].get("out_dir", "reports"))
-    out_dir.mkdir(parents=True, exist_ok=True)
-    src = store.artifact_dir(job["key"])
-    for name in manifest["files"]:
-        if "/" not in name:
-            shutil.copyfile(src / name, out_dir / name)
+    spec = pipeline.stages[stage]
+    out_dir = Path(publish_dir or spec.publish or "reports")
+    publish(store, job["key"], out_dir)
     print(f"report {job['key'][:12]} -> {out_dir}/", file=sys.stderr)
     return 0
+
+
+def publish(store: Store, key: str, dst: Path) -> None:
+    """Copy a finished artifact's top-level files to ``dst`` for reading, after verifying their
+    hashes; files that the previous copy listed (its ``summary.json`` "files") and this one
+    lacks are removed, anything else in ``dst`` (e.g. reports/bench) is kept."""
+    manifest = store.verify(key)
+    dst.mkdir(parents=True, exist_ok=True)
+    try:
+        old = json.loads((dst / "summary.json").read_text()).get("files", [])
+    except (OSError, ValueError, AttributeError):
+        old = []
+    for name in old if isinstance(old, list) else []:
+        if isinstance(name, str) and "/" not in name and name not in manifest["files"]:
+            (dst / name).unlink(missing_ok=True)
+    src = store.artifact_dir(key)
+    for name in manifest["files"]:
+        if "/" not in name:
+            shutil.copyfile(src / name, dst / name)
+
+
+def publish_finished(pipeline: Pipeline, store: Store, publish_dir: Path | None = None) -> list[str]:
+    """After a run: every stage that declares ``publish`` and has a single finished job is copied
+    out. Returns one line per copy."""
+    lines = []
+    for name, spec in pipeline.stages.items():
+        jobs = [j for j in pipeline.jobs() if j.stage == name]
+        if spec.publish and len(jobs) == 1 and store.has(jobs[0].key):
+            dst = Path(publish_dir or spec.publish)
+            publish(store, jobs[0].key, dst)
+            lines.append(f"{name} {jobs[0].key[:12]} -> {dst}/")
+    return lines

@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -145,13 +144,9 @@ def main() -> None:
     high_flops = conv_flops(high.predictor, z0, code)
     ones = [1.0] * high.cfg.code_dim
 
-    out = {"host": {"cpu": platform.processor() or platform.machine(), "threads": torch.get_num_threads(),
-                    "torch": torch.__version__}, "arch": args.arch}
-    try:
-        with open("/proc/cpuinfo") as f:
-            out["host"]["cpu"] = next(l.split(":", 1)[1].strip() for l in f if l.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
+    from stages.host import cpu_name
+
+    out = {"host": {"cpu": cpu_name(), "threads": torch.get_num_threads(), "torch": torch.__version__}, "arch": args.arch}
     out["large_conv"] = large_conv_gflops(repeats)
     if args.quick:
         shapes_low = [(4, 32, 20)]

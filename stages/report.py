@@ -9,9 +9,9 @@ from __future__ import annotations
 import subprocess
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 
 from stages.api import JobContext
+from stages.host import cpu_name
 
 
 @dataclass
@@ -34,18 +34,6 @@ def _git_commit() -> str:
         return "unknown"
 
 
-def _cpu_name() -> str:
-    import platform
-
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
 def run(p: Params, ctx: JobContext) -> dict | None:
     import socket
 
@@ -66,7 +54,7 @@ def run(p: Params, ctx: JobContext) -> dict | None:
         "commit": _git_commit(),
         "report_key": ctx.key,
         "built_utc": time.strftime("%Y-%m-%d %H:%M:%SZ", time.gmtime()),
-        "report_host": f"{_cpu_name()} on {socket.gethostname()}",
+        "report_host": f"{cpu_name()} on {socket.gethostname()}",
         "inputs": {stage: [a.key for a in arts] for stage, arts in sorted(ctx.inputs.items())},
     }
     ctx.progress(0.1, f"building report from {len(sweeps)} sweep artifacts")

@@ -16,6 +16,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 
 from stages.api import JobContext
+from stages.host import host_description
 
 FLAT_BUDGET_KEYS = ("samples", "horizon")
 METHODS = ("flat", "hierarchical", "random", "oracle", "bfs")
@@ -62,24 +63,6 @@ class Params:
     channels_last: bool = True  # NHWC conv layout for planning (~1.4x on CPU)
     profile: str = "?"  # pipeline profile (recorded with the results)
     device: str = "auto"  # "auto" = cuda if available else cpu
-
-
-def host_description() -> dict:
-    """CPU model, logical cores and hostname: planning times compare only within one host class."""
-    import os
-    import platform
-    import socket
-
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    return {"cpu": cpu, "cores": os.cpu_count(), "hostname": socket.gethostname(), "platform": platform.platform()}
 
 
 def resolved_budget(p: Params) -> tuple[dict, dict]:

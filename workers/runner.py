@@ -105,13 +105,9 @@ def execute_job(job: dict[str, Any], store: Store, progress: Callable[..., None]
 
 
 def cpu_description() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return f"{line.split(':', 1)[1].strip()} ({os.cpu_count()} cores)"
-    except OSError:
-        pass
-    return f"{platform.processor() or platform.machine()} ({os.cpu_count()} cores)"
+    from stages.host import cpu_name
+
+    return f"{cpu_name()} ({os.cpu_count()} cores)"
 
 
 def _emit(kind: str, obj: dict[str, Any]) -> None:

@@ -15,7 +15,7 @@ from typing import Sequence
 
 import torch
 
-from hwm.planners.mppi import CostFn, RolloutFn, bound_actions, evaluate_in_chunks
+from hwm.planners.mppi import CostFn, RolloutFn, WarmStartPlanner
 
 
 @dataclass
@@ -34,36 +34,12 @@ class CEMConfig:
     max_rows: int = 256  # rows (samples) per rollout chunk
 
 
-class CEM:
+class CEM(WarmStartPlanner):
     """CEM planner batched over episodes; same ``reset / plan / advance`` as ``MPPI``."""
 
     def __init__(self, rollout_fn: RolloutFn, cost_fn: CostFn, config: CEMConfig, device: str | torch.device = "cpu"):
-        self.rollout_fn, self.cost_fn, self.cfg = rollout_fn, cost_fn, config
-        self.device = torch.device(device)
-        as_tensor = lambda v: None if v is None else torch.as_tensor(v, dtype=torch.float32, device=self.device)
-        self.init_std = as_tensor(config.init_std).expand(config.action_dim)  # (A,)
-        self.lower, self.upper = as_tensor(config.lower), as_tensor(config.upper)
-        self.nominal: torch.Tensor | None = None  # (B, T, A) mean plan, one per episode
-        self.generators: list[torch.Generator] = []
-        self.last_costs: torch.Tensor | None = None
-
-    def reset(self, seeds: Sequence[int]) -> None:
-        self.generators = []
-        for s in seeds:
-            g = torch.Generator(device=self.device)
-            g.manual_seed(int(s))
-            self.generators.append(g)
-        self.nominal = torch.zeros(len(seeds), self.cfg.horizon, self.cfg.action_dim, device=self.device)
-
-    def bound(self, actions: torch.Tensor) -> torch.Tensor:
-        return bound_actions(actions, self.cfg.max_norm, self.lower, self.upper)
-
-    def _fit_horizon(self, horizon: int) -> None:
-        B, T, A = self.nominal.shape
-        if horizon < T:
-            self.nominal = self.nominal[:, :horizon]
-        elif horizon > T:
-            self.nominal = torch.cat([self.nominal, torch.zeros(B, horizon - T, A, device=self.device)], dim=1)
+        super().__init__(rollout_fn, cost_fn, config, device)
+        self.init_std = self._tensor(config.init_std).expand(config.action_dim)  # (A,)
 
     @torch.no_grad()
     def plan(
@@ -74,20 +50,13 @@ class CEM:
         horizon: int | None = None,
     ) -> torch.Tensor:
         """Refit and return the mean plans of episodes ``rows``: z0, z_goal (b, *S) -> (b, T, A)."""
-        if self.nominal is None:
-            raise RuntimeError("call reset(seeds) before plan")
-        self._fit_horizon(horizon or self.nominal.shape[1])
-        if rows is None:
-            rows = torch.arange(self.nominal.shape[0], device=self.device)
+        rows = self._start(rows, horizon)
         mean = self.bound(self.nominal[rows])  # (b, T, A)
         b, T, A = mean.shape
-        N = self.cfg.samples
         std = self.init_std.expand(b, T, A).clone()
         for _ in range(self.cfg.iterations):
-            eps = torch.stack([torch.randn(N, T, A, generator=self.generators[r], device=self.device) for r in rows.tolist()])
-            actions = self.bound(mean[:, None] + std[:, None] * eps)  # (b, N, T, A)
-            S = evaluate_in_chunks(self.rollout_fn, self.cost_fn, z0, actions, z_goal, self.cfg.max_floats,
-                                   self.cfg.max_rows)
+            actions = self.bound(mean[:, None] + std[:, None] * self._randn(rows, T))  # (b, N, T, A)
+            S = self._costs(z0, actions, z_goal)
             elite_idx = S.topk(self.cfg.elites, dim=1, largest=False).indices  # (b, E)
             elites = torch.gather(actions, 1, elite_idx[:, :, None, None].expand(-1, -1, T, A))  # (b, E, T, A)
             mean = elites.mean(dim=1)
@@ -95,13 +64,3 @@ class CEM:
             self.last_costs = S.min(dim=1).values
         self.nominal[rows] = mean
         return mean
-
-    def advance(self, steps: int, rows: torch.Tensor | None = None) -> None:
-        """Warm start after executing ``steps`` actions: shift the mean left, pad zeros at the end."""
-        if rows is None:
-            rows = torch.arange(self.nominal.shape[0], device=self.device)
-        U = self.nominal[rows]
-        shifted = torch.zeros_like(U)
-        if steps < U.shape[1]:
-            shifted[:, : U.shape[1] - steps] = U[:, steps:]
-        self.nominal[rows] = shifted

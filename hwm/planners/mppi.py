@@ -86,18 +86,20 @@ class MPPIConfig:
     max_rows: int = 256  # rows (samples) per rollout chunk
 
 
-class MPPI:
-    """MPPI planner batched over episodes; ``plan`` returns the nominal (B, T, A) sequence."""
+class WarmStartPlanner:
+    """What MPPI and CEM share: per-episode warm starts (the nominal plan, shifted after
+    execution), per-episode seeded generators, action bounds, and chunked evaluation."""
 
-    def __init__(self, rollout_fn: RolloutFn, cost_fn: CostFn, config: MPPIConfig, device: str | torch.device = "cpu"):
+    def __init__(self, rollout_fn: RolloutFn, cost_fn: CostFn, config, device: str | torch.device = "cpu"):
         self.rollout_fn, self.cost_fn, self.cfg = rollout_fn, cost_fn, config
         self.device = torch.device(device)
-        as_tensor = lambda v: None if v is None else torch.as_tensor(v, dtype=torch.float32, device=self.device)
-        self.noise_std = as_tensor(config.noise_var).sqrt().expand(config.action_dim)  # (A,)
-        self.lower, self.upper = as_tensor(config.lower), as_tensor(config.upper)
+        self.lower, self.upper = self._tensor(config.lower), self._tensor(config.upper)
         self.nominal: torch.Tensor | None = None  # (B, T, A) warm start, one per episode
         self.generators: list[torch.Generator] = []
         self.last_costs: torch.Tensor | None = None  # (B,) cost of the returned plan's best sample
+
+    def _tensor(self, v) -> torch.Tensor | None:
+        return None if v is None else torch.as_tensor(v, dtype=torch.float32, device=self.device)
 
     def reset(self, seeds: Sequence[int]) -> None:
         """Start B episodes: zero nominal plans, one generator per episode."""
@@ -111,20 +113,45 @@ class MPPI:
     def bound(self, actions: torch.Tensor) -> torch.Tensor:
         return bound_actions(actions, self.cfg.max_norm, self.lower, self.upper)
 
-    def _fit_horizon(self, horizon: int) -> None:
-        """Truncate the end of the warm start, or pad it with zeros, to ``horizon`` steps."""
+    def _start(self, rows: torch.Tensor | None, horizon: int | None) -> torch.Tensor:
+        """Fit the warm start to ``horizon`` (truncate its end or pad zeros); the rows to plan."""
+        if self.nominal is None:
+            raise RuntimeError("call reset(seeds) before plan")
         B, T, A = self.nominal.shape
+        horizon = horizon or T
         if horizon < T:
             self.nominal = self.nominal[:, :horizon]
         elif horizon > T:
-            pad = torch.zeros(B, horizon - T, A, device=self.device)
-            self.nominal = torch.cat([self.nominal, pad], dim=1)
+            self.nominal = torch.cat([self.nominal, torch.zeros(B, horizon - T, A, device=self.device)], dim=1)
+        return torch.arange(B, device=self.device) if rows is None else rows
 
-    def _noise(self, rows: torch.Tensor, T: int) -> torch.Tensor:
-        """Per-episode noise from each episode's own generator: (b, N, T, A)."""
+    def _randn(self, rows: torch.Tensor, T: int) -> torch.Tensor:
+        """Standard normal draws from each episode's own generator: (b, N, T, A)."""
         N, A = self.cfg.samples, self.cfg.action_dim
-        eps = [torch.randn(N, T, A, generator=self.generators[r], device=self.device) for r in rows.tolist()]
-        return torch.stack(eps) * self.noise_std
+        return torch.stack([torch.randn(N, T, A, generator=self.generators[r], device=self.device)
+                            for r in rows.tolist()])
+
+    def _costs(self, z0: torch.Tensor, actions: torch.Tensor, z_goal: torch.Tensor) -> torch.Tensor:
+        return evaluate_in_chunks(self.rollout_fn, self.cost_fn, z0, actions, z_goal, self.cfg.max_floats,
+                                  self.cfg.max_rows)
+
+    def advance(self, steps: int, rows: torch.Tensor | None = None) -> None:
+        """Warm start after executing ``steps`` actions: shift the plan left, pad zeros at the end."""
+        if rows is None:
+            rows = torch.arange(self.nominal.shape[0], device=self.device)
+        U = self.nominal[rows]
+        shifted = torch.zeros_like(U)
+        if steps < U.shape[1]:
+            shifted[:, : U.shape[1] - steps] = U[:, steps:]
+        self.nominal[rows] = shifted
+
+
+class MPPI(WarmStartPlanner):
+    """MPPI planner batched over episodes; ``plan`` returns the nominal (B, T, A) sequence."""
+
+    def __init__(self, rollout_fn: RolloutFn, cost_fn: CostFn, config: MPPIConfig, device: str | torch.device = "cpu"):
+        super().__init__(rollout_fn, cost_fn, config, device)
+        self.noise_std = self._tensor(config.noise_var).sqrt().expand(config.action_dim)  # (A,)
 
     @torch.no_grad()
     def plan(
@@ -138,30 +165,15 @@ class MPPI:
 
         z0, z_goal (b, *S) for the b episodes in ``rows``; returns actions (b, T, A).
         """
-        if self.nominal is None:
-            raise RuntimeError("call reset(seeds) before plan")
-        self._fit_horizon(horizon or self.nominal.shape[1])
-        if rows is None:
-            rows = torch.arange(self.nominal.shape[0], device=self.device)
+        rows = self._start(rows, horizon)
         U = self.nominal[rows]  # (b, T, A)
-        b, T, _ = U.shape
+        T = U.shape[1]
         for _ in range(self.cfg.iterations):
-            actions = self.bound(U[:, None] + self._noise(rows, T))  # (b, N, T, A)
-            S = evaluate_in_chunks(self.rollout_fn, self.cost_fn, z0, actions, z_goal, self.cfg.max_floats,
-                                   self.cfg.max_rows)
+            actions = self.bound(U[:, None] + self._randn(rows, T) * self.noise_std)  # (b, N, T, A)
+            S = self._costs(z0, actions, z_goal)
             weights = torch.softmax(-(S - S.min(dim=1, keepdim=True).values) / self.cfg.lam, dim=1)  # (b, N)
             # A convex combination of bounded sequences: the nominal stays inside the bounds.
             U = torch.einsum("bn,bnta->bta", weights, actions)
             self.last_costs = S.min(dim=1).values
         self.nominal[rows] = U
         return U
-
-    def advance(self, steps: int, rows: torch.Tensor | None = None) -> None:
-        """Warm start after executing ``steps`` actions: shift the plan left, pad zeros at the end."""
-        if rows is None:
-            rows = torch.arange(self.nominal.shape[0], device=self.device)
-        U = self.nominal[rows]
-        shifted = torch.zeros_like(U)
-        if steps < U.shape[1]:
-            shifted[:, : U.shape[1] - steps] = U[:, steps:]
-        self.nominal[rows] = shifted

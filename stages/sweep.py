@@ -139,6 +139,7 @@ def run(p: Params, ctx: JobContext) -> dict:
     prober = None
     encode_fn, render = pldm_encode_fn(low_model, device), True
     layouts = [trials.layouts[t.layout] for t in chosen]
+    sim = None  # the oracle's simulator (its MuJoCo envs are closed after the evaluation)
     if p.method in ("random", "oracle", "bfs"):
         from hwm.planners import oracles
 
@@ -194,8 +195,12 @@ def run(p: Params, ctx: JobContext) -> dict:
     ctx.log.info("%s on band %s: %d trials, budget %s, device %s, %d threads", p.method, list(band), len(chosen),
                  budget, device, torch.get_num_threads())
     t0 = time.perf_counter()
-    res = evaluate(eval_trials, make_env, encode_fn, pldm_action_fn(low_model), planner, k=p.k, prober=prober,
-                   render=render, device=device, progress=lambda f, m="": ctx.progress(f, m))
+    try:
+        res = evaluate(eval_trials, make_env, encode_fn, pldm_action_fn(low_model), planner, k=p.k, prober=prober,
+                       render=render, device=device, progress=lambda f, m="": ctx.progress(f, m))
+    finally:
+        if sim is not None:
+            sim.close()
     wall_s = time.perf_counter() - t0
 
     to_cells = lambda xy: np.round(world_to_cell(xy), 4).tolist()  # noqa: E731

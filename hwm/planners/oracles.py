@@ -97,17 +97,18 @@ class BFSSubgoalPlanner:
         from hwm.envs.maze import world_to_cell_index
 
         dist, (H, W) = self.to_goal[i], self.walls[i].shape
+
+        def free_neighbours(r: int, c: int) -> list[tuple[int, int]]:
+            return [(r + dr, c + dc) for dr, dc in ((1, 0), (-1, 0), (0, 1), (0, -1))
+                    if 0 <= r + dr < H and 0 <= c + dc < W and dist[r + dr, c + dc] >= 0]
+
         r, c = (int(v) for v in world_to_cell_index(xy[None])[0])
         if dist[r, c] < 0:  # inside a wall cell (the disc overlaps it): step to the nearest free neighbour
-            nb = [(r + dr, c + dc) for dr, dc in ((1, 0), (-1, 0), (0, 1), (0, -1))
-                  if 0 <= r + dr < H and 0 <= c + dc < W and dist[r + dr, c + dc] >= 0]
-            r, c = min(nb, key=lambda rc: dist[rc])
+            r, c = min(free_neighbours(r, c), key=lambda rc: dist[rc])
         if dist[r, c] <= self.spacing:
             return None
-        for _ in range(self.spacing):
-            nb = [(r + dr, c + dc) for dr, dc in ((1, 0), (-1, 0), (0, 1), (0, -1))
-                  if 0 <= r + dr < H and 0 <= c + dc < W and dist[r + dr, c + dc] == dist[r, c] - 1]
-            r, c = nb[0]
+        for _ in range(self.spacing):  # one step down the distance field each
+            r, c = next(rc for rc in free_neighbours(r, c) if dist[rc] == dist[r, c] - 1)
         return r, c
 
     def plan(self, z: torch.Tensor, z_goal: torch.Tensor, t: int, rows: torch.Tensor) -> PlanOutput:

@@ -13,6 +13,7 @@ is the low-level sample count of either method (flat: the flat planner's).
 """
 from __future__ import annotations
 
+import json
 from dataclasses import asdict, dataclass, field
 
 from stages.api import JobContext
@@ -78,21 +79,15 @@ def resolved_budget(p: Params) -> tuple[dict, dict]:
 
 
 def run(p: Params, ctx: JobContext) -> dict:
-    import json
     import time
 
     import numpy as np
     import torch
 
-    from hwm.envs.maze import DEFAULT_AGENT_RADIUS, MazeEnv, cell_to_world, world_to_cell
+    from hwm.envs.maze import DEFAULT_AGENT_RADIUS, MazeEnv, cell_to_world
     from hwm.envs.trials import load_trials
-    from hwm.eval import (EvalTrial, channels_last_rollout, evaluate, fit_render_prober, pldm_action_fn,
-                          pldm_encode_fn)
+    from hwm.eval import EvalTrial, evaluate, pldm_action_fn
     from hwm.models.pldm import load_pldm
-    from hwm.planners.costs import make_cost
-    from hwm.planners.hierarchical import FlatPlanner, HierarchicalConfig, HierarchicalPlanner
-    from hwm.planners.cem import CEM, CEMConfig
-    from hwm.planners.mppi import MPPI, MPPIConfig
     from hwm.training import resolve_device
 
     if p.method not in METHODS:
@@ -116,76 +111,12 @@ def run(p: Params, ctx: JobContext) -> dict:
     agent_radius = p.agent_radius or float(stats.get("agent_radius", DEFAULT_AGENT_RADIUS))
 
     low_model, _ = load_pldm(ctx.one("train_pldm").file("model.npz"), map_location=device)
-    C = low_model.obs_channels
     resolution = low_model.cfg.image_size
     if "resolution" in stats and int(stats["resolution"]) != resolution:
         raise ValueError(f"model expects {resolution}px frames, the data was rendered at {stats['resolution']}px")
-
-    low_rollout = channels_last_rollout(low_model) if p.channels_last else low_model.rollout
-
-    def sampler(rollout, cost, samples, horizon, action_dim, noise_var, max_norm=None, lower=None, upper=None):
-        """One level's sampling planner: MPPI (noise_var = sampling covariance) or CEM (std = sqrt)."""
-        if p.planner == "cem":
-            return CEM(rollout, cost, CEMConfig(
-                samples=samples, horizon=horizon, action_dim=action_dim, elites=min(p.cem_elites, samples),
-                iterations=p.cem_iterations, var_ema=p.cem_var_ema, init_std=noise_var ** 0.5, max_norm=max_norm,
-                lower=lower, upper=upper, max_floats=p.max_floats, max_rows=p.max_rows), device)
-        return MPPI(rollout, cost, MPPIConfig(
-            samples=samples, horizon=horizon, action_dim=action_dim, noise_var=noise_var, lam=p.lam,
-            iterations=p.iterations, max_norm=max_norm, lower=lower, upper=upper, max_floats=p.max_floats,
-            max_rows=p.max_rows), device)
-
-    low_action_dim = low_model.cfg.action_dim
-    prober = None
-    encode_fn, render = pldm_encode_fn(low_model, device), True
-    layouts = [trials.layouts[t.layout] for t in chosen]
-    sim = None  # the oracle's simulator (its MuJoCo envs are closed after the evaluation)
-    if p.method in ("random", "oracle", "bfs"):
-        from hwm.planners import oracles
-
-        if p.method == "random":
-            planner = FlatPlanner(sampler(low_rollout, oracles.RandomCost(ctx.seed), b["samples"], b["horizon"],
-                                          low_action_dim, p.noise_var, 1.0), max_steps=p.flat_steps)
-        elif p.method == "oracle":
-            sim = oracles.TrueDynamics(layouts, pldm_action_fn(low_model))
-            planner = FlatPlanner(sampler(sim.rollout, make_cost(p.flat_cost, 2, p.flat_cost_last or None), b["samples"],
-                                          b["horizon"], low_action_dim, p.noise_var, 1.0), max_steps=p.flat_steps)
-            encode_fn = lambda obs, qpos, qvel, rows: sim.state(qpos, qvel, np.asarray(rows)).to(device)  # noqa: E731
-            render = False
-        else:
-            from hwm.envs.layouts import to_walls
-
-            low = sampler(low_rollout, make_cost(p.low_cost, C), b["samples"], b["low_horizon"], low_action_dim,
-                          p.noise_var, 1.0)
-            tables = oracles.cell_latents(layouts, encode_fn, resolution, agent_radius)
-            planner = oracles.BFSSubgoalPlanner(low, [to_walls(r) for r in layouts],
-                                                [tuple(int(v) for v in t.goal) for t in chosen], tables,
-                                                p.bfs_spacing, max_steps=p.flat_steps)
-    elif p.method == "flat":
-        cost = make_cost(p.flat_cost, C, p.flat_cost_last or None)
-        planner = FlatPlanner(sampler(low_rollout, cost, b["samples"], b["horizon"], low_action_dim, p.noise_var, 1.0),
-                              max_steps=p.flat_steps)
-    else:
-        from hwm.models.highlevel import load_hwm
-
-        hl_model, _ = load_hwm(ctx.one("train_hwm").file("model.npz"), map_location=device)
-        stride = p.stride or hl_model.cfg.chunk_len
-        lower, upper = hl_model.code_low.cpu().numpy(), hl_model.code_high.cpu().numpy()
-        if not np.isfinite(lower).all() or not np.isfinite(upper).all():
-            raise ValueError("the high-level model has no macro-action bounds (code_low / code_high)")
-        mid = (lower + upper) / 2  # a range narrower than twice the margin collapses to its midpoint
-        lower, upper = np.minimum(lower + p.hl_bound_margin, mid), np.maximum(upper - p.hl_bound_margin, mid)
-        hl_rollout = channels_last_rollout(hl_model) if p.channels_last else hl_model.rollout
-        high = sampler(hl_rollout, make_cost(p.hl_cost, C), b["hl_samples"], b["hl_horizon_max"], hl_model.cfg.code_dim,
-                       p.hl_noise_var, None, lower.tolist(), upper.tolist())
-        low = sampler(low_rollout, make_cost(p.low_cost, C), b["samples"], b["low_horizon"], low_action_dim,
-                      p.noise_var, 1.0)
-        planner = HierarchicalPlanner(high, low, hl_rollout, HierarchicalConfig(
-            stride=stride, hl_horizon_max=b["hl_horizon_max"], hl_horizon_min=p.hl_horizon_min,
-            final_flat_steps=p.final_flat_steps))
-        if p.prober_frames:
-            used = {t.layout: trials.layouts[t.layout] for t in chosen}
-            prober = fit_render_prober(low_model, used, resolution, agent_radius, p.prober_frames, ctx.seed, device)
+    layouts = {t.layout: trials.layouts[t.layout] for t in chosen}
+    setup = build_planner(p, b, ctx, low_model, [trials.layouts[t.layout] for t in chosen],
+                          [tuple(int(v) for v in t.goal) for t in chosen], layouts, agent_radius, device)
 
     seeds = np.random.SeedSequence(ctx.seed % (2**63)).generate_state(len(chosen), dtype=np.uint64) % (2**62)
     eval_trials = [EvalTrial(start_qpos=cell_to_world(np.array(t.start)), start_qvel=np.zeros(2),
@@ -196,12 +127,110 @@ def run(p: Params, ctx: JobContext) -> dict:
                  budget, device, torch.get_num_threads())
     t0 = time.perf_counter()
     try:
-        res = evaluate(eval_trials, make_env, encode_fn, pldm_action_fn(low_model), planner, k=p.k, prober=prober,
-                       render=render, device=device, progress=lambda f, m="": ctx.progress(f, m))
+        res = evaluate(eval_trials, make_env, setup.encode_fn, pldm_action_fn(low_model), setup.planner, k=p.k,
+                       prober=setup.prober, render=setup.render, device=device,
+                       progress=lambda f, m="": ctx.progress(f, m))
     finally:
-        if sim is not None:
-            sim.close()
+        setup.close()
     wall_s = time.perf_counter() - t0
+    return write_results(p, ctx, band, budget, chosen, eval_trials, res, setup.planner.max_steps, wall_s, device,
+                         trials_art.key)
+
+
+@dataclass
+class PlannerSetup:
+    planner: object  # FlatPlanner, HierarchicalPlanner or an oracle planner (hwm.planners)
+    encode_fn: object  # obs, qpos, qvel, rows -> z (hwm.eval)
+    render: bool = True  # does encode_fn need frames
+    prober: object = None  # latent -> world xy, for decoding subgoals (hierarchical only)
+    sim: object = None  # the oracle's simulator
+
+    def close(self) -> None:
+        if self.sim is not None:
+            self.sim.close()
+
+
+def build_planner(p: Params, b: dict, ctx: JobContext, low_model, layouts: list, goal_cells: list,
+                  used_layouts: dict, agent_radius: float, device: str) -> PlannerSetup:
+    """The method's planner over the learned low level (or the simulator, for `oracle`)."""
+    import numpy as np
+
+    from hwm.eval import channels_last_rollout, fit_render_prober, pldm_action_fn, pldm_encode_fn
+    from hwm.planners.costs import make_cost
+    from hwm.planners.hierarchical import FlatPlanner, HierarchicalConfig, HierarchicalPlanner
+
+    C, A, resolution = low_model.obs_channels, low_model.cfg.action_dim, low_model.cfg.image_size
+    low_rollout = channels_last_rollout(low_model) if p.channels_last else low_model.rollout
+    encode_fn = pldm_encode_fn(low_model, device)
+
+    def low_planner(rollout, cost, horizon):
+        return sampler(p, rollout, cost, b["samples"], horizon, A, p.noise_var, device, max_norm=1.0)
+
+    if p.method == "flat":
+        cost = make_cost(p.flat_cost, C, p.flat_cost_last or None)
+        return PlannerSetup(FlatPlanner(low_planner(low_rollout, cost, b["horizon"]), max_steps=p.flat_steps), encode_fn)
+    if p.method in ("random", "oracle", "bfs"):
+        from hwm.planners import oracles
+
+        if p.method == "random":
+            planner = low_planner(low_rollout, oracles.RandomCost(ctx.seed), b["horizon"])
+            return PlannerSetup(FlatPlanner(planner, max_steps=p.flat_steps), encode_fn)
+        if p.method == "oracle":
+            sim = oracles.TrueDynamics(layouts, pldm_action_fn(low_model))
+            planner = low_planner(sim.rollout, make_cost(p.flat_cost, 2, p.flat_cost_last or None), b["horizon"])
+            sim_state = lambda obs, qpos, qvel, rows: sim.state(qpos, qvel, np.asarray(rows)).to(device)  # noqa: E731
+            return PlannerSetup(FlatPlanner(planner, max_steps=p.flat_steps), sim_state, render=False, sim=sim)
+        from hwm.envs.layouts import to_walls
+
+        low = low_planner(low_rollout, make_cost(p.low_cost, C), b["low_horizon"])
+        tables = oracles.cell_latents(layouts, encode_fn, resolution, agent_radius)
+        return PlannerSetup(oracles.BFSSubgoalPlanner(low, [to_walls(r) for r in layouts], goal_cells, tables,
+                                                      p.bfs_spacing, max_steps=p.flat_steps), encode_fn)
+    from hwm.models.highlevel import load_hwm
+
+    hl_model, _ = load_hwm(ctx.one("train_hwm").file("model.npz"), map_location=device)
+    lower, upper = hl_model.code_low.cpu().numpy(), hl_model.code_high.cpu().numpy()
+    if not np.isfinite(lower).all() or not np.isfinite(upper).all():
+        raise ValueError("the high-level model has no macro-action bounds (code_low / code_high)")
+    mid = (lower + upper) / 2  # a range narrower than twice the margin collapses to its midpoint
+    lower, upper = np.minimum(lower + p.hl_bound_margin, mid), np.maximum(upper - p.hl_bound_margin, mid)
+    hl_rollout = channels_last_rollout(hl_model) if p.channels_last else hl_model.rollout
+    high = sampler(p, hl_rollout, make_cost(p.hl_cost, C), b["hl_samples"], b["hl_horizon_max"], hl_model.cfg.code_dim,
+                   p.hl_noise_var, device, lower=lower.tolist(), upper=upper.tolist())
+    low = low_planner(low_rollout, make_cost(p.low_cost, C), b["low_horizon"])
+    planner = HierarchicalPlanner(high, low, hl_rollout, HierarchicalConfig(
+        stride=p.stride or hl_model.cfg.chunk_len, hl_horizon_max=b["hl_horizon_max"],
+        hl_horizon_min=p.hl_horizon_min, final_flat_steps=p.final_flat_steps))
+    prober = None
+    if p.prober_frames:
+        prober = fit_render_prober(low_model, used_layouts, resolution, agent_radius, p.prober_frames, ctx.seed, device)
+    return PlannerSetup(planner, encode_fn, prober=prober)
+
+
+def sampler(p: Params, rollout, cost, samples, horizon, action_dim, noise_var, device, max_norm=None, lower=None,
+            upper=None):
+    """One level's sampling planner: MPPI (noise_var = sampling covariance) or CEM (std = sqrt)."""
+    from hwm.planners.cem import CEM, CEMConfig
+    from hwm.planners.mppi import MPPI, MPPIConfig
+
+    if p.planner == "cem":
+        return CEM(rollout, cost, CEMConfig(
+            samples=samples, horizon=horizon, action_dim=action_dim, elites=min(p.cem_elites, samples),
+            iterations=p.cem_iterations, var_ema=p.cem_var_ema, init_std=noise_var ** 0.5, max_norm=max_norm,
+            lower=lower, upper=upper, max_floats=p.max_floats, max_rows=p.max_rows), device)
+    return MPPI(rollout, cost, MPPIConfig(
+        samples=samples, horizon=horizon, action_dim=action_dim, noise_var=noise_var, lam=p.lam,
+        iterations=p.iterations, max_norm=max_norm, lower=lower, upper=upper, max_floats=p.max_floats,
+        max_rows=p.max_rows), device)
+
+
+def write_results(p: Params, ctx: JobContext, band, budget, chosen, eval_trials, res, max_steps: int, wall_s: float,
+                  device: str, trials_key: str) -> dict:
+    """results.json (per-trial records) and trajectories.npz; returns the job summary."""
+    import numpy as np
+    import torch
+
+    from hwm.envs.maze import world_to_cell
 
     to_cells = lambda xy: np.round(world_to_cell(xy), 4).tolist()  # noqa: E731
     records = []
@@ -221,8 +250,8 @@ def run(p: Params, ctx: JobContext) -> dict:
     results = {
         "format": "hwm-sweep-results/1",
         "method": p.method, "planner": p.planner, "band": list(band), "budget": budget, "profile": p.profile,
-        "params": asdict(p), "host": host, "trials_key": trials_art.key, "job_key": ctx.key,
-        "max_steps": planner.max_steps, "eval_wall_s": wall_s,
+        "params": asdict(p), "host": host, "trials_key": trials_key, "job_key": ctx.key,
+        "max_steps": max_steps, "eval_wall_s": wall_s,
         "batch_replan_s": res.batch_replan_s, "batch_sizes": res.batch_sizes,
         "trials": records,
     }
@@ -235,8 +264,8 @@ def run(p: Params, ctx: JobContext) -> dict:
                                                 "coords": "world xy (x = col - 5, y = 5 - row)"})))
     successes = sum(r["success"] for r in res.records)
     return {
-        "method": p.method, "planner": p.planner, "band": list(band), "budget": budget, "n": len(chosen), "successes": int(successes),
-        "success_rate": successes / len(chosen),
+        "method": p.method, "planner": p.planner, "band": list(band), "budget": budget, "n": len(chosen),
+        "successes": int(successes), "success_rate": successes / len(chosen),
         "planning_time_s_mean": float(np.mean([r["planning_time_s"] for r in res.records])),
         "eval_wall_s": round(wall_s, 2), "device": device,
     }

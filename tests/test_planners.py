@@ -457,7 +457,8 @@ def test_sweep_stage_writes_results_the_report_reads(tmp_path):
     (dirs["stats"] / "stats.json").write_text(json.dumps({"resolution": 64}))
     inputs = {n: [InputArtifact(n, "k" + n, d, {})] for n, d in dirs.items()}
     records = []
-    for method, planner in (("flat", "mppi"), ("hierarchical", "mppi"), ("flat", "cem")):
+    for method, planner in (("flat", "mppi"), ("hierarchical", "mppi"), ("flat", "cem"), ("random", "mppi"),
+                            ("oracle", "mppi"), ("bfs", "mppi")):
         out = tmp_path / f"{method}-{planner}"
         out.mkdir()
         ctx = JobContext(key=f"job{method}{planner}", stage="sweep", seed=3, out=out, scratch=tmp_path / "scratch",
@@ -473,14 +474,14 @@ def test_sweep_stage_writes_results_the_report_reads(tmp_path):
         assert [t["trial"] for t in res["trials"]] == [7, 8]  # only the band's trials
         for t in res["trials"]:
             assert len(t["xy"]) == t["steps"] + 1 and t["xy"][0] == pytest.approx(list(t["start"]), abs=1e-3)
-            assert t["steps"] == (8 if method == "flat" else 14) or t["success"]
+            assert t["steps"] == (14 if method == "hierarchical" else 8) or t["success"]
             assert (t["subgoals_xy"] is not None) == (method == "hierarchical")
         with np.load(out / "trajectories.npz", allow_pickle=False) as z:
             assert z["xy"].shape[0] == 2 and z["trial_id"].tolist() == [7, 8]
         assert res["planner"] == planner
         records.append(load_sweep_dir(out, ctx.key, {"method": method}))
     points, problems = evaluate_points(records)
-    assert not problems and {p.method for p in points} == {"flat", "hierarchical", "flat/cem"}
+    assert not problems and {p.method for p in points} == {"flat", "hierarchical", "flat/cem", "random", "oracle", "bfs"}
     assert all(p.n == 2 and p.planning_time_s_mean > 0 for p in points)
     assert {p.method: p.budget for p in points}["flat"]["samples"] == 8
 

@@ -135,6 +135,7 @@ def evaluate(
 
         if prober is not None and out.subgoal is not None:
             subgoal_xy[active, r] = prober(out.subgoal).detach().cpu().numpy()
+        if prober is not None and out.hl_latents is not None:
             H = out.hl_latents.shape[1]
             if hl_plan_xy is None:
                 hl_plan_xy = np.full((B, n_replans, H, 2), np.nan)

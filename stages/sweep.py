@@ -56,6 +56,9 @@ class Params:
     low_cost: str = "mse"  # hierarchical low-level cost, summed over all steps ("mse") or "l1_final"
     final_flat_steps: int = 15  # flat steps toward the true goal after the hierarchical phase (0: paper text)
     stride: int = 0  # env steps per high-level step (0 = the high-level model's chunk_len)
+    hl_every: int = 0  # replan the high level every this many env steps (0: at every low-level replan)
+    keep_nominal: str = ""  # MPPI keeps its warm start as sample 0 at level "high", "low", "both" ("": neither)
+    hl_project: bool = False  # map sampled macro-actions onto the macro-action encoder's LayerNorm sphere
     bfs_spacing: int = 2  # bfs: subgoal this many cells ahead on the shortest path
     agent_radius: float = 0.0  # drawn agent radius; 0 = stats.json's "agent_radius", else 0.2
     prober_frames: int = 400  # rendered frames for the subgoal prober (0 = no subgoal decoding)
@@ -164,7 +167,7 @@ def build_planner(p: Params, b: dict, ctx: JobContext, low_model, layouts: list,
     encode_fn = pldm_encode_fn(low_model, device)
 
     def low_planner(rollout, cost, horizon):
-        return sampler(p, rollout, cost, b["samples"], horizon, A, p.noise_var, device, max_norm=1.0)
+        return sampler(p, rollout, cost, b["samples"], horizon, A, p.noise_var, device, max_norm=1.0, level="low")
 
     if p.method == "flat":
         cost = make_cost(p.flat_cost, C, p.flat_cost_last or None)
@@ -195,20 +198,34 @@ def build_planner(p: Params, b: dict, ctx: JobContext, low_model, layouts: list,
     mid = (lower + upper) / 2  # a range narrower than twice the margin collapses to its midpoint
     lower, upper = np.minimum(lower + p.hl_bound_margin, mid), np.maximum(upper - p.hl_bound_margin, mid)
     hl_rollout = channels_last_rollout(hl_model) if p.channels_last else hl_model.rollout
+    if p.hl_project:
+        hl_rollout = on_macro_sphere(hl_model, hl_rollout)
     high = sampler(p, hl_rollout, make_cost(p.hl_cost, C), b["hl_samples"], b["hl_horizon_max"], hl_model.cfg.code_dim,
-                   p.hl_noise_var, device, lower=lower.tolist(), upper=upper.tolist())
+                   p.hl_noise_var, device, lower=lower.tolist(), upper=upper.tolist(), level="high")
     low = low_planner(low_rollout, make_cost(p.low_cost, C), b["low_horizon"])
     planner = HierarchicalPlanner(high, low, hl_rollout, HierarchicalConfig(
         stride=p.stride or hl_model.cfg.chunk_len, hl_horizon_max=b["hl_horizon_max"],
-        hl_horizon_min=p.hl_horizon_min, final_flat_steps=p.final_flat_steps))
+        hl_horizon_min=p.hl_horizon_min, final_flat_steps=p.final_flat_steps, hl_every=p.hl_every))
     prober = None
     if p.prober_frames:
         prober = fit_render_prober(low_model, used_layouts, resolution, agent_radius, p.prober_frames, ctx.seed, device)
     return PlannerSetup(planner, encode_fn, prober=prober)
 
 
+def on_macro_sphere(hl_model, rollout):
+    """The rollout with each sampled macro-action first mapped to where the encoder's LayerNorm
+    puts its outputs (zero mean, unit variance before the affine), i.e. back into distribution."""
+    norm = hl_model.action_encoder.norm
+
+    def projected(z0, codes):
+        x = (codes - norm.bias) / norm.weight
+        x = (x - x.mean(-1, keepdim=True)) / (x.var(-1, unbiased=False, keepdim=True) + norm.eps).sqrt()
+        return rollout(z0, x * norm.weight + norm.bias)
+    return projected
+
+
 def sampler(p: Params, rollout, cost, samples, horizon, action_dim, noise_var, device, max_norm=None, lower=None,
-            upper=None):
+            upper=None, level="low"):
     """One level's sampling planner: MPPI (noise_var = sampling covariance) or CEM (std = sqrt)."""
     from hwm.planners.cem import CEM, CEMConfig
     from hwm.planners.mppi import MPPI, MPPIConfig
@@ -221,7 +238,7 @@ def sampler(p: Params, rollout, cost, samples, horizon, action_dim, noise_var, d
     return MPPI(rollout, cost, MPPIConfig(
         samples=samples, horizon=horizon, action_dim=action_dim, noise_var=noise_var, lam=p.lam,
         iterations=p.iterations, max_norm=max_norm, lower=lower, upper=upper, max_floats=p.max_floats,
-        max_rows=p.max_rows), device)
+        max_rows=p.max_rows, keep_nominal=p.keep_nominal in (level, "both")), device)
 
 
 def write_results(p: Params, ctx: JobContext, band, budget, chosen, eval_trials, res, max_steps: int, wall_s: float,

@@ -63,6 +63,7 @@ class HierarchicalConfig:
     hl_horizon_max: int = 25  # H_max: the hierarchical phase lasts stride * H_max env steps
     hl_horizon_min: int = 3  # floor of the shrinking horizon
     final_flat_steps: int = 15  # flat steps toward the true goal afterwards (released code: 15)
+    hl_every: int = 0  # replan the high level only when this many env steps passed (0: at every replan)
 
 
 def high_level_horizon(t: int, cfg: HierarchicalConfig) -> int:
@@ -83,16 +84,22 @@ class HierarchicalPlanner:
         self.high, self.low, self.hl_rollout_fn, self.cfg = high, low, hl_rollout_fn, config
         self.max_steps = config.stride * config.hl_horizon_max + config.final_flat_steps
         self.macro_step: torch.Tensor | None = None  # (B,) t // stride at each episode's last high-level plan
+        self._kept: dict[int, tuple[int, torch.Tensor, torch.Tensor]] = {}  # row -> (t, subgoal, hl plan)
 
     def reset(self, seeds: Sequence[int]) -> None:
         # Distinct streams for the two levels from one seed per episode.
         self.high.reset([int(s) * 2 + 1 for s in seeds])
         self.low.reset([int(s) * 2 for s in seeds])
         self.macro_step = torch.zeros(len(seeds), dtype=torch.long)
+        self._kept = {}
 
     def plan(self, z: torch.Tensor, z_goal: torch.Tensor, t: int, rows: torch.Tensor) -> PlanOutput:
         if t >= self.cfg.stride * self.cfg.hl_horizon_max:  # final flat phase toward the true goal
             return PlanOutput(self.low.plan(z, z_goal, rows))
+        if self.cfg.hl_every and all(int(r) in self._kept and t - self._kept[int(r)][0] < self.cfg.hl_every
+                                     for r in rows.tolist()):
+            subgoal = torch.stack([self._kept[int(r)][1] for r in rows.tolist()])
+            return PlanOutput(self.low.plan(z, subgoal, rows), subgoal, None)
         # Warm start: drop the macro-actions whose stride has elapsed since the last high-level plan.
         elapsed = t // self.cfg.stride - self.macro_step[rows.cpu()]
         for n in elapsed.unique().tolist():
@@ -102,6 +109,9 @@ class HierarchicalPlanner:
         macro_actions = self.high.plan(z, z_goal, rows, horizon=high_level_horizon(t, self.cfg))  # (b, H, M)
         hl_latents = self.hl_rollout_fn(z, macro_actions)  # (b, H, *S)
         subgoal = hl_latents[:, 0]  # the first high-level prediction is the low-level target
+        if self.cfg.hl_every:
+            for i, r in enumerate(rows.tolist()):
+                self._kept[int(r)] = (t, subgoal[i], hl_latents[i])
         return PlanOutput(self.low.plan(z, subgoal, rows), subgoal, hl_latents)
 
     def advance(self, steps: int, rows: torch.Tensor) -> None:

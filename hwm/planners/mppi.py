@@ -84,6 +84,7 @@ class MPPIConfig:
     upper: Sequence[float] | None = None
     max_floats: int = 2**26  # memory bound of one rollout chunk, in floats
     max_rows: int = 256  # rows (samples) per rollout chunk
+    keep_nominal: bool = False  # sample 0 is the warm start itself (no noise): the plan never gets worse
 
 
 class WarmStartPlanner:
@@ -169,7 +170,10 @@ class MPPI(WarmStartPlanner):
         U = self.nominal[rows]  # (b, T, A)
         T = U.shape[1]
         for _ in range(self.cfg.iterations):
-            actions = self.bound(U[:, None] + self._randn(rows, T) * self.noise_std)  # (b, N, T, A)
+            eps = self._randn(rows, T) * self.noise_std
+            if self.cfg.keep_nominal:
+                eps[:, 0] = 0
+            actions = self.bound(U[:, None] + eps)  # (b, N, T, A)
             S = self._costs(z0, actions, z_goal)
             weights = torch.softmax(-(S - S.min(dim=1, keepdim=True).values) / self.cfg.lam, dim=1)  # (b, N)
             # A convex combination of bounded sequences: the nominal stays inside the bounds.

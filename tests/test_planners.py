@@ -507,3 +507,51 @@ def test_action_discrimination_separates_a_model_that_sees_actions_from_a_blind_
 
     blind = action_discrimination(Blind(), z_episodes, actions, horizons=(8,), n_starts=16, n_random=31)
     assert blind["random_better_fraction"]["8"] == pytest.approx(0.5)
+
+
+def test_mppi_keep_nominal_never_returns_a_worse_plan():
+    """keep_nominal: the warm start is one of the samples, so replanning from the same state can
+    only lower the plan's cost; without it a greedy MPPI (small lambda) forgets a good plan."""
+    model = LinearPointMass()
+    z0, goal = torch.zeros(1, 4), torch.tensor([[0.6, -0.4, 0.0, 0.0]])
+    cost = FinalL1Cost(obs_channels=2)
+
+    def plan_costs(keep: bool) -> list[float]:
+        mppi = MPPI(model.rollout, cost, MPPIConfig(samples=8, horizon=20, noise_var=4.0, max_norm=1.0,
+                                                    keep_nominal=keep))
+        mppi.reset([5])
+        out = []
+        for _ in range(30):
+            plan = mppi.plan(z0, goal)
+            out.append(float(cost(model.rollout(z0, plan), goal)))
+        return out
+
+    kept, plain = plan_costs(True), plan_costs(False)
+    assert all(b <= a + 1e-4 for a, b in zip(kept, kept[1:]))  # (the weighted mean blends near-ties)
+    assert any(b > a + 1e-3 for a, b in zip(plain, plain[1:]))
+    assert kept[-1] < plain[0]
+
+
+def test_hierarchical_hl_every_replans_the_high_level_only_every_n_steps():
+    calls = []
+
+    def hl_rollout(z0, macro_actions):  # (M, H, 8) -> (M, H, 4): the first prediction moves with z0
+        calls.append(macro_actions.shape[0])
+        M, H, _ = macro_actions.shape
+        return z0[:, None].expand(M, H, 4) + 1.0
+
+    model = LinearPointMass()
+    high = MPPI(hl_rollout, StepMSECost(obs_channels=2), MPPIConfig(samples=4, horizon=5, action_dim=8,
+                                                                      max_norm=None))
+    low = MPPI(model.rollout, StepMSECost(obs_channels=2), MPPIConfig(samples=4, horizon=3))
+    planner = HierarchicalPlanner(high, low, hl_rollout, HierarchicalConfig(stride=10, hl_horizon_max=5, hl_every=10))
+    planner.reset([0])
+    z, goal, rows = torch.zeros(1, 4), torch.ones(1, 4) * 9, torch.arange(1)
+    subgoals = []
+    for t in range(0, 24, 4):  # replans at t = 0, 4, 8 | 12, 16, 20 | ...
+        z = z + 0.1
+        out = planner.plan(z, goal, t, rows)
+        subgoals.append(out.subgoal)
+        assert (out.hl_latents is None) == (t % 12 != 0)
+    assert torch.equal(subgoals[0], subgoals[1]) and torch.equal(subgoals[1], subgoals[2])
+    assert not torch.equal(subgoals[2], subgoals[3])  # t = 12: 10 steps passed, the high level planned again

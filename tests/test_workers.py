@@ -702,3 +702,49 @@ def test_a_rogue_queryable_cannot_hand_a_worker_a_job(cluster, tmp_path):
     finally:
         decl.undeclare()
         rogue.close()
+
+
+def _make_tls_certs(d: Path) -> tuple[Path, Path, Path]:
+    """A throwaway CA and a localhost / 127.0.0.1 server certificate it signed (openssl CLI)."""
+    import shutil as sh
+
+    if sh.which("openssl") is None:
+        pytest.skip("openssl not installed")
+    run = lambda *a: subprocess.run(["openssl", *a], cwd=d, check=True, capture_output=True)  # noqa: E731
+    run("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", "ca.key", "-out", "ca.pem", "-days", "2",
+        "-subj", "/CN=hwm test CA")
+    run("req", "-newkey", "rsa:2048", "-nodes", "-keyout", "key.pem", "-out", "leaf.csr", "-subj", "/CN=localhost")
+    (d / "ext.cnf").write_text("subjectAltName=DNS:localhost,IP:127.0.0.1\nbasicConstraints=CA:FALSE\n")
+    run("x509", "-req", "-in", "leaf.csr", "-CA", "ca.pem", "-CAkey", "ca.key", "-CAcreateserial", "-out", "cert.pem",
+        "-days", "2", "-extfile", "ext.cnf")
+    return d / "ca.pem", d / "cert.pem", d / "key.pem"
+
+
+@pytest.mark.timeout(90)
+def test_tls_run_uses_tls_for_its_own_workers_and_still_needs_the_token(tmp_path):
+    """Issue 14, case 4: a TLS run's local workers connect over TLS (they used tcp/ and the run
+    gave up); a client that holds only the CA certificate gets nothing without the run token."""
+    import zenoh
+
+    ca, cert, key = _make_tls_certs(tmp_path)
+    store = Store(tmp_path / "store")
+    jobs = matrix(2, "tls")
+    port = free_port()
+    tls = {"listen_certificate": str(cert), "listen_private_key": str(key)}
+    outcomes = run_distributed(jobs, store, workers=1, port=port, lease_s=5.0, tls=tls, tls_ca=str(ca),
+                               log=lambda m: None)
+    assert [o.status for o in outcomes] == ["done", "done"]
+    with pytest.raises(CoordinatorError, match="--tls-ca"):
+        run_distributed(matrix(1, "again"), store, workers=1, port=free_port(), tls=tls, log=lambda m: None)
+    coord = Coordinator(store, Scheduler(tmp_path / "db.sqlite"), f"tls/127.0.0.1:{port}", tls=tls,
+                        log=lambda m: None).start()
+    try:
+        s = zenoh.open(P.zenoh_config("client", connect=[f"tls/127.0.0.1:{port}"],
+                                      tls={"root_ca_certificate": str(ca)}))
+        try:
+            h = wait_for(lambda: _try_status(P.ZenohTransport(s)), 10, "a reply over TLS")
+            assert not h["ok"] and h["error"] == P.UNAUTHENTICATED
+        finally:
+            s.close()
+    finally:
+        coord.close()

@@ -88,7 +88,7 @@ def cmd_run(args) -> int:
         try:
             outcomes = run_distributed(pipeline, store, workers=workers, slots=slots, port=args.port, device=args.device,
                                        listen_host=args.listen, allow_remote=args.allow_remote,
-                                       auth_dictionary=args.auth_dictionary, tls=tls)
+                                       auth_dictionary=args.auth_dictionary, tls=tls, tls_ca=args.tls_ca)
         except CoordinatorError as e:
             print(f"error: {e}", file=sys.stderr)
             return EXIT_USAGE
@@ -229,6 +229,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="zenoh user:password file that remote workers must match (see docs/multi-machine.md)")
     p.add_argument("--tls-cert", default=None, metavar="PEM", help="TLS certificate for the listener")
     p.add_argument("--tls-key", default=None, metavar="PEM", help="TLS private key for the listener")
+    p.add_argument("--tls-ca", default=None, metavar="PEM",
+                   help="the CA that signed --tls-cert (this run's own workers verify the coordinator with it)")
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("explain", help="for every job: will it run, and why", description="Dry run: new / code changed / params changed / input changed / cached.")

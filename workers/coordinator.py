@@ -411,7 +411,8 @@ if __name__ == "__main__":
 def spawn_worker(port: int, *, store_root: Path | None = None, shared: bool = True, slots: int = 1,
                  device: str = "auto", extra: list[str] | None = None, env: dict[str, str] | None = None,
                  log_file=None, code_digest: str | None = None, gpus: int = 0,
-                 host: str = "127.0.0.1", token: bytes | None = None) -> "subprocess.Popen":
+                 host: str = "127.0.0.1", token: bytes | None = None, proto: str = "tcp",
+                 tls_ca: str | None = None) -> "subprocess.Popen":
     """A local worker in a fresh interpreter (never fork: zenoh sessions are not fork-safe).
 
     ``code_digest``: the coordinator's, for a worker started from the coordinator's own checkout
@@ -425,8 +426,10 @@ def spawn_worker(port: int, *, store_root: Path | None = None, shared: bool = Tr
     if token is not None:  # the environment of a process is readable by its owner only
         env["HWM_RUN_TOKEN"] = token.hex()
 
-    cmd = [sys.executable, "-m", "workers.worker", "--connect", f"tcp/{host}:{port}", "--slots", str(slots),
+    cmd = [sys.executable, "-m", "workers.worker", "--connect", f"{proto}/{host}:{port}", "--slots", str(slots),
            "--gpus", str(gpus), "--device", device, "--parent-pid", str(os.getpid())]
+    if tls_ca:
+        cmd += ["--tls-ca", tls_ca]
     if shared:
         cmd.append("--shared-store")
     if store_root is not None:
@@ -453,7 +456,8 @@ def run_distributed(pipeline_or_jobs, store: Store, workers: int | None = None, 
                     device: str = "auto", *, slots: int = 1, lease_s: float = 30.0, max_attempts: int = 3,
                     progress_every_s: float = 20.0, timeout_s: float | None = None, stuck_s: float = 30.0,
                     listen_host: str = "127.0.0.1", allow_remote: bool = False,
-                    auth_dictionary: Path | None = None, tls: dict[str, str] | None = None, log=None) -> list:
+                    auth_dictionary: Path | None = None, tls: dict[str, str] | None = None,
+                    tls_ca: str | None = None, log=None) -> list:
     """``hwm run --executor zenoh``: coordinator here + ``workers`` local zenoh workers.
 
     Accepts a ``Pipeline`` (runs what ``engine.plan`` says must run, writes lock entries like
@@ -462,6 +466,9 @@ def run_distributed(pipeline_or_jobs, store: Store, workers: int | None = None, 
     workers on other machines can join) needs ``allow_remote`` and ``auth_dictionary`` or ``tls``.
     """
     from workers.engine import JobOutcome, Progress, plan, write_lock
+    if tls and not tls_ca:
+        raise CoordinatorError("a TLS run needs --tls-ca (the CA that signed --tls-cert): its own workers "
+                               "verify the coordinator with it")
     from workers.pipeline import Job
 
     if hasattr(pipeline_or_jobs, "jobs"):
@@ -501,6 +508,8 @@ def run_distributed(pipeline_or_jobs, store: Store, workers: int | None = None, 
         gpus = 1 if device != "cpu" and Path("/dev/nvidia0").exists() else 0  # no torch import here
         wkw: dict[str, Any] = {"device": device, "code_digest": coord.code_digest, "host": listen_host,
                                "token": coord.token}
+        if tls:  # the run's own transport: the listener speaks TLS only; workers verify it with tls_ca
+            wkw.update(proto="tls", tls_ca=str(tls_ca))
         if auth_dictionary is not None:  # local workers log in as the dictionary's first user
             user, _, pw = Path(auth_dictionary).read_text().splitlines()[0].partition(":")
             wkw.update(extra=["--user", user], env={"HWM_ZENOH_PASSWORD": pw})

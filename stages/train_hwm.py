@@ -21,6 +21,9 @@ class Params:
     variable_spacing: bool = False  # random waypoint spacing in [min_stride, stride] (Push-T/Franka style)
     min_stride: int = 4  # smallest spacing when variable_spacing
     macro_dim: int = 8  # macro-action dimension
+    substeps: int = 1  # keypoint high level: map-aware pieces per macro-step (hwm.models.keypoint)
+    glimpse: int = 11  # keypoint high level: glimpse grid side
+    glimpse_span: float = 2.5  # keypoint high level: glimpse half-width in cells
     kernel: int = 0  # F^(2) conv kernel (0 = 5 over the paper latent, 3 over the CPU latent)
     steps: int = 600  # optimiser steps (~3-5 min at batch 32 on one core over the cpu latent)
     batch_size: int = 32  # windows per step (paper: 128)
@@ -70,7 +73,8 @@ def run(p: Params, ctx: JobContext) -> dict:
     common = dict(chunk_len=p.stride, macro_dim=p.macro_dim, action_mode=p.action_mode,
                   variable_spacing=p.variable_spacing)
     if getattr(low.cfg, "kind", "") == "keypoint":
-        cfg = hl.keypoint_config(low.cfg, **common)
+        cfg = hl.keypoint_config(low.cfg, substeps=p.substeps, glimpse=p.glimpse, glimpse_span=p.glimpse_span,
+                                 **common)
     else:
         paper_latent = low.cfg.latent_size >= 32
         make_cfg = hl.config_for if paper_latent else hl.cpu_config

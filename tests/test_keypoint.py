@@ -33,6 +33,36 @@ def test_soft_argmax_and_glimpse_use_world_axes():
     assert g[1, 2] == pytest.approx(1.0, abs=1e-4)  # the bright cell is to the right of the centre
 
 
+class _StopAtWall(torch.nn.Module):
+    """A stand-in predictor MLP: move +1 in x unless the map is bright at the glimpse's centre."""
+
+    def __init__(self, side: int):
+        super().__init__()
+        self.centre = 2 + 2 + 1 + side * side // 2  # after p (2), v (2), cond (1): the centre sample
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        free = (x[:, self.centre] < 0.5).float()
+        return torch.stack([free, torch.zeros_like(free), torch.zeros_like(free), torch.zeros_like(free)], dim=1)
+
+
+def test_substeps_let_a_long_move_stop_at_the_wall_it_meets():
+    """The high level's move is integrated in map-aware pieces: a 3-cell move toward a wall one
+    cell away ends in front of it; in one piece it jumps over the wall."""
+    from hwm.models.keypoint import KeypointPredictor
+
+    cfg = KeypointConfig(map_channels=1, map_size=10, glimpse=3, glimpse_span=0.5)
+    m = torch.zeros(1, 1, 10, 10)
+    m[0, 0, :, 6] = 1.0  # a wall column at world x in [1, 2)
+    z = torch.cat([torch.tensor([[0.5, 0.5]]), torch.zeros(1, 2), m.flatten(1)], dim=1)
+    moved = {}
+    for substeps in (1, 12):
+        pred = KeypointPredictor(cfg, cond_dim=1, dp_scale=3.0, substeps=substeps)
+        pred.net = _StopAtWall(side=3)
+        moved[substeps] = float(pred(z, torch.zeros(1, 1))[0, 0])
+    assert moved[1] == pytest.approx(3.5)  # through the wall
+    assert 0.9 <= moved[12] <= 1.25  # stops where the glimpse centre enters the wall column
+
+
 def _episodes(n: int, steps: int):
     from hwm.envs.maze import MazeEnv, random_episode
 

@@ -52,6 +52,7 @@ class HWMConfig:
     hidden: int = 256  # keypoint predictor: MLP width
     depth: int = 3  # keypoint predictor: MLP hidden layers
     dp_scale: float = 2.5  # keypoint predictor: scale of the position output
+    substeps: int = 1  # keypoint predictor: the macro-step's move integrated in this many map-aware pieces
 
     @property
     def chunk_input_dim(self) -> int:
@@ -66,7 +67,7 @@ class HWMConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "HWMConfig":
-        d = dict(d)
+        d = {"substeps": 1, **d}  # older models: one step
         d["encoder_hidden"] = tuple(d["encoder_hidden"])
         d["conv_channels"] = tuple(d["conv_channels"])
         return cls(**d)
@@ -153,7 +154,7 @@ class HWM(nn.Module):
             low = KeypointConfig.from_dict(json.loads(cfg.keypoint_json))
             self.predictor = KeypointPredictor(low, cond_dim=cfg.code_dim, dp_scale=cfg.dp_scale,
                                                glimpse_span=cfg.glimpse_span, glimpse_side=cfg.glimpse,
-                                               hidden=cfg.hidden, depth=cfg.depth)
+                                               hidden=cfg.hidden, depth=cfg.depth, substeps=cfg.substeps)
         else:
             self.predictor = HighLevelPredictor(cfg)
         # per-dimension 2nd-98th percentile of training codes (set after training)

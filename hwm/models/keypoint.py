@@ -133,7 +133,7 @@ class KeypointPredictor(nn.Module):
 
     def __init__(self, cfg: KeypointConfig, cond_dim: int | None = None, dp_scale: float | None = None,
                  glimpse_span: float | None = None, glimpse_side: int | None = None, hidden: int | None = None,
-                 depth: int | None = None):
+                 depth: int | None = None, substeps: int = 1):
         """Defaults from cfg (the low level); the high level (hwm.models.highlevel) overrides the
         conditioning (a macro-action), the motion scale, the glimpse and the MLP size."""
         super().__init__()
@@ -141,6 +141,9 @@ class KeypointPredictor(nn.Module):
         self.span = cfg.glimpse_span if glimpse_span is None else glimpse_span
         self.side = cfg.glimpse if glimpse_side is None else glimpse_side
         self.dp_scale = cfg.dp_scale if dp_scale is None else dp_scale
+        # the move is integrated in `substeps` pieces, each seeing the map where the keypoint is then,
+        # so a long move stops at a wall it meets on the way (one MLP call cannot see that far)
+        self.substeps = max(1, int(substeps))
         cond = cfg.action_dim if cond_dim is None else cond_dim
         width, depth = hidden or cfg.hidden, depth or cfg.depth
         d_in = 2 * cfg.keypoints + cfg.proprio_dim + cond + cfg.keypoints * cfg.map_channels * self.side**2
@@ -162,10 +165,12 @@ class KeypointPredictor(nn.Module):
         c = self.cfg
         p, v, m_flat = self.split(z)
         m = m_flat.view(-1, c.map_channels, c.map_size, c.map_size)
-        g = glimpse(m, p, self.side, self.span, c.coord_scale)
-        out = self.net(torch.cat([p / c.coord_scale, v, cond, g], dim=1))
-        k2 = 2 * c.keypoints
-        return torch.cat([p + self.dp_scale * out[:, :k2], v + out[:, k2:], m_flat], dim=1)
+        k2, S = 2 * c.keypoints, self.substeps
+        for _ in range(S):
+            g = glimpse(m, p, self.side, self.span, c.coord_scale)
+            out = self.net(torch.cat([p / c.coord_scale, v, cond, g], dim=1))
+            p, v = p + (self.dp_scale / S) * out[:, :k2], v + out[:, k2:] / S
+        return torch.cat([p, v, m_flat], dim=1)
 
 
 class KeypointWM(nn.Module, Normalization):

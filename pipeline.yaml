@@ -103,8 +103,10 @@ profiles:
       # every method gets the paper's 500 env steps (hierarchical: 10 x 30 high-level steps + 200 flat ones);
       # the cost is summed over all predicted steps (the code sums the last 3 of 150+), the high level's is L1 on
       # its final prediction with sampling variance 1 (measured better than the code's MSE sum / variance 10)
+      # the high level replans once per macro-step (10 env steps): the same success on D in [13,16] at a
+      # quarter of the planning time (docs/experiments.md, 2026-12-16)
       params: {profile: small, flat_steps: 500, flat_cost_last: 0, final_flat_steps: 200, low_horizon: 10,
-               hl_cost: l1_final, hl_noise_var: 1.0, max_rows: 8192, prober_frames: 200}
+               hl_cost: l1_final, hl_noise_var: 1.0, hl_every: 10, max_rows: 8192, prober_frames: 200}
       matrix:
         - method: [random, oracle]  # the chance row and the ceiling at the learned flat planner's first budget
           band: [[1, 4], [5, 8], [9, 12], [13, 16]]

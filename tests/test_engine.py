@@ -433,3 +433,22 @@ def test_explain_and_report_default_to_the_profile_that_last_ran(toy, capsys):
     assert "all 6 jobs are cached" in capsys.readouterr().out  # quick's jobs
     assert hwm(["explain", "--store", store, "--profile", "small"]) == 0
     assert "2 of 6 jobs will run" in capsys.readouterr().out  # small's b and c differ
+
+
+@pytest.mark.parametrize("case", ["empty auth", "bad auth line", "corrupt scheduler db"])
+def test_bad_run_state_and_auth_files_are_one_line_errors(toy, capsys, case):
+    """Issue 14's fault list: an empty or malformed auth file, a corrupt scheduler.sqlite."""
+    store = toy / "store"
+    args = ["run", "--store", str(store), "--executor", "zenoh", "--port", str(_free_port())]
+    if case == "corrupt scheduler db":
+        (store / "state").mkdir(parents=True)
+        (store / "state" / "scheduler.sqlite").write_bytes(b"this is not a database" * 100)
+        words = "unreadable"
+    else:
+        auth = toy / "users"
+        auth.write_text("" if case == "empty auth" else "hwm-without-password\n")
+        args += ["--auth-dictionary", str(auth)]
+        words = "is empty" if case == "empty auth" else "line 1: expected user:password"
+    assert hwm(args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and words in err[0] and err[0].startswith("error:")

@@ -82,6 +82,7 @@ def cmd_run(args) -> int:
     (store.state_dir() / LAST_PROFILE).write_text(pipeline.profile + "\n")
     if args.executor == "zenoh":
         from workers.coordinator import CoordinatorError, run_distributed  # zenoh only when asked
+        from workers.scheduler import SchedulerError
         tls = {"listen_certificate": args.tls_cert, "listen_private_key": args.tls_key} if args.tls_cert else None
         # default: one local worker with a slot per core, so a job that asks for {cpu: 2} can get both
         workers, slots = (args.workers, 1) if args.workers else (1, os.cpu_count() or 1)
@@ -89,7 +90,7 @@ def cmd_run(args) -> int:
             outcomes = run_distributed(pipeline, store, workers=workers, slots=slots, port=args.port, device=args.device,
                                        listen_host=args.listen, allow_remote=args.allow_remote,
                                        auth_dictionary=args.auth_dictionary, tls=tls, tls_ca=args.tls_ca)
-        except CoordinatorError as e:
+        except (CoordinatorError, SchedulerError) as e:
             print(f"error: {e}", file=sys.stderr)
             return EXIT_USAGE
     else:

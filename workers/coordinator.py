@@ -46,6 +46,25 @@ def check_listen(listen: str, *, allow_remote: bool, auth: tuple[str, str] | Non
     return host, port
 
 
+def read_auth_dictionary(path: Path) -> list[tuple[str, str]]:
+    """The ``user:password`` lines of a zenoh auth dictionary; CoordinatorError (one line) if the
+    file is missing, empty or has a line that is not ``user:password``."""
+    try:
+        lines = [ln.strip() for ln in Path(path).read_text().splitlines() if ln.strip()]
+    except (OSError, UnicodeDecodeError) as e:
+        raise CoordinatorError(f"auth dictionary {path}: cannot read ({e}); give a file of user:password lines") from None
+    if not lines:
+        raise CoordinatorError(f"auth dictionary {path} is empty; give it user:password lines "
+                               f"(e.g. printf 'hwm:%s\\n' \"$(openssl rand -hex 16)\" > {path})")
+    pairs = []
+    for n, ln in enumerate(lines, 1):
+        user, sep, pw = ln.partition(":")
+        if not sep or not user or not pw:
+            raise CoordinatorError(f"auth dictionary {path}, line {n}: expected user:password")
+        pairs.append((user, pw))
+    return pairs
+
+
 def port_free(host: str, port: int) -> bool:
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
     with socket.socket(family, socket.SOCK_STREAM) as s:
@@ -104,6 +123,8 @@ class Coordinator:
 
         host, port = check_listen(self.listen, allow_remote=self.allow_remote, auth=self.auth,
                                   auth_dictionary=self.auth_dictionary, tls=self.tls)
+        if self.auth_dictionary is not None:
+            read_auth_dictionary(self.auth_dictionary)
         if not port_free(host, port):
             raise CoordinatorError(f"port {port} is already in use on {host}; choose another with --port")
         self._reconcile_store()
@@ -511,7 +532,7 @@ def run_distributed(pipeline_or_jobs, store: Store, workers: int | None = None, 
         if tls:  # the run's own transport: the listener speaks TLS only; workers verify it with tls_ca
             wkw.update(proto="tls", tls_ca=str(tls_ca))
         if auth_dictionary is not None:  # local workers log in as the dictionary's first user
-            user, _, pw = Path(auth_dictionary).read_text().splitlines()[0].partition(":")
+            user, pw = read_auth_dictionary(auth_dictionary)[0]
             wkw.update(extra=["--user", user], env={"HWM_ZENOH_PASSWORD": pw})
         wkw["slots"] = slots
         procs = [spawn_worker(port, gpus=gpus if i == 0 else 0, **wkw) for i in range(workers)]

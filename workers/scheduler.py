@@ -78,6 +78,10 @@ def _resources(job: dict[str, Any]) -> tuple[int, int]:
     return int(r.get("cpu", 1)), int(r.get("gpu", 0))
 
 
+class SchedulerError(RuntimeError):
+    """The job database cannot be used; the message is one line naming the cause and the fix."""
+
+
 class Scheduler:
     """Durable job table. Thread-safe (one connection behind a lock)."""
 
@@ -101,13 +105,20 @@ class Scheduler:
             self._db = sqlite3.connect(f"file:{self.db_path}?mode=ro", uri=True, check_same_thread=False,
                                        isolation_level=None, timeout=30)
             return
-        self._db = sqlite3.connect(self.db_path, check_same_thread=False, isolation_level=None, timeout=30)
-        self._db.execute("PRAGMA journal_mode=WAL")
-        # NORMAL in WAL mode: a commit survives a crash of this process (what kill -9 tests);
-        # only a power cut can lose the last transactions, and those jobs are simply redone.
-        self._db.execute("PRAGMA synchronous=NORMAL")
-        self._db.executescript(_SCHEMA)
-        self._recover()
+        try:
+            self._db = sqlite3.connect(self.db_path, check_same_thread=False, isolation_level=None, timeout=30)
+            self._db.execute("PRAGMA journal_mode=WAL")
+            # NORMAL in WAL mode: a commit survives a crash of this process (what kill -9 tests);
+            # only a power cut can lose the last transactions, and those jobs are simply redone.
+            self._db.execute("PRAGMA synchronous=NORMAL")
+            self._db.executescript(_SCHEMA)
+            self._recover()
+        except sqlite3.DatabaseError as e:
+            if "locked" in str(e) or "full" in str(e):
+                raise SchedulerError(f"scheduler database {self.db_path}: {e}; "
+                                     + ("free disk space" if "full" in str(e) else "is another hwm run using this store?")) from None
+            raise SchedulerError(f"scheduler database {self.db_path} is unreadable ({e}); move it away and rerun: "
+                                 f"finished artifacts stay in the store and are not redone") from None
 
     @classmethod
     def for_store(cls, store, **kw) -> "Scheduler":

@@ -65,3 +65,20 @@ def test_hand_written_trials_file_enters_the_real_pipeline(tmp_path, capsys):
     assert hwm(args + ["--set", f"trials.file={write(tmp_path, bad)}"]) == 2
     err = capsys.readouterr().err.strip()
     assert "unknown format" in err and len(err.splitlines()) == 1
+
+
+def test_gc_refuses_while_a_run_holds_the_store(toy, capsys):  # noqa: F811
+    """Issue 14's fault list: gc during a run would delete the running jobs' temporary work."""
+    from storage.store import Store
+    from workers.cli import store_lock
+    store = Store(toy / "store")
+    assert hwm(["run", "--store", str(store.root)]) == 0
+    work = store.new_tmp()  # what a running job is writing
+    (work / "partial.npz").write_bytes(b"...")
+    running = store_lock(store, exclusive=False)  # as `hwm run` holds it
+    try:
+        assert hwm(["gc", "--store", str(store.root), "--yes"]) == 1
+        assert "run gc after it ends" in capsys.readouterr().err and work.exists()
+    finally:
+        running.close()
+    assert hwm(["gc", "--store", str(store.root), "--yes"]) == 0 and not work.exists()

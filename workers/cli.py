@@ -78,6 +78,7 @@ def cmd_run(args) -> int:
     from workers.engine import ingest_files, run_local
     t0 = time.perf_counter()
     pipeline, store = _load(args)
+    args.lock = store_lock(store, exclusive=False)  # held until the process ends: hwm gc waits for it
     ingest_files(pipeline, store)
     (store.state_dir() / LAST_PROFILE).write_text(pipeline.profile + "\n")
     if args.executor == "zenoh":
@@ -178,10 +179,38 @@ def cmd_worker(args) -> int:
     return worker_main(args)
 
 
+RUN_LOCK = "run.lock"  # in the store's state/: every `hwm run` holds it shared, `hwm gc` exclusively
+
+
+def store_lock(store: Store, exclusive: bool):
+    """An advisory lock on the store (released when the returned file is closed, or the process
+    dies); None if an exclusive lock is wanted and a run holds it."""
+    import fcntl
+
+    f = open(store.state_dir() / RUN_LOCK, "a+")
+    try:
+        fcntl.flock(f, (fcntl.LOCK_EX | fcntl.LOCK_NB) if exclusive else fcntl.LOCK_SH)
+    except BlockingIOError:
+        f.close()
+        return None
+    return f
+
+
 def cmd_gc(args) -> int:
     """Remove artifacts no profile of the pipeline references (asks first unless --yes)."""
-    import yaml
     store = Store(args.store)
+    lock = store_lock(store, exclusive=True)
+    if lock is None:  # a running job's temporary directory and inputs must not vanish under it
+        print(f"error: an hwm run is using {store.root}; run gc after it ends", file=sys.stderr)
+        return 1
+    try:
+        return _gc(args, store)
+    finally:
+        lock.close()
+
+
+def _gc(args, store: Store) -> int:
+    import yaml
     profiles = list((yaml.safe_load(args.pipeline.read_text()) or {}).get("profiles") or {}) or ["default"]
     live: set[str] = set()
     for prof in profiles:

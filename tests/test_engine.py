@@ -14,6 +14,8 @@ from workers.cli import main as hwm
 from workers.engine import plan
 from workers.pipeline import load_pipeline
 
+from tests.test_workers import free_port
+
 TOY_A = '''
 from dataclasses import dataclass
 from stages.api import JobContext
@@ -395,7 +397,7 @@ def test_a_hanging_stage_is_killed_at_its_timeout(toy, capsys, executor):
     (toy / "toystages" / "h.py").write_text(TOY_HANG)
     (toy / "pipeline.yaml").write_text(HANG_PIPELINE)
     t0 = time.time()
-    assert hwm(["run", "--store", str(toy / "store"), "--executor", executor, "--port", str(_free_port())]) == 1
+    assert hwm(["run", "--store", str(toy / "store"), "--executor", executor, "--port", str(free_port())]) == 1
     assert time.time() - t0 < 60  # not the 600 s the stage would sleep (zenoh retries up to 3 attempts)
     err = capsys.readouterr().err
     assert "timed out after 3 s" in err and "timeout:" in err
@@ -403,14 +405,6 @@ def test_a_hanging_stage_is_killed_at_its_timeout(toy, capsys, executor):
     (toy / "pipeline.yaml").write_text(HANG_PIPELINE.replace("    timeout: 3\n", ""))
     assert load_pipeline("pipeline.yaml", default_timeout_s=7).jobs()[0].timeout_s == 7
     assert load_pipeline("pipeline.yaml").jobs()[0].timeout_s == 0
-
-
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def test_run_publishes_stages_that_ask_for_it(toy, capsys):
@@ -439,7 +433,7 @@ def test_explain_and_report_default_to_the_profile_that_last_ran(toy, capsys):
 def test_bad_run_state_and_auth_files_are_one_line_errors(toy, capsys, case):
     """Issue 14's fault list: an empty or malformed auth file, a corrupt scheduler.sqlite."""
     store = toy / "store"
-    args = ["run", "--store", str(store), "--executor", "zenoh", "--port", str(_free_port())]
+    args = ["run", "--store", str(store), "--executor", "zenoh", "--port", str(free_port())]
     if case == "corrupt scheduler db":
         (store / "state").mkdir(parents=True)
         (store / "state" / "scheduler.sqlite").write_bytes(b"this is not a database" * 100)

@@ -145,8 +145,13 @@ def read_token(path: Path) -> bytes:
     except OSError as e:
         raise ValueError(f"run token {path}: cannot read ({e.strerror}); copy <store>/state/{TOKEN_FILE} "
                          f"from the coordinator's machine") from None
+    return parse_token(text, f"run token {path}")
+
+
+def parse_token(text: str, where: str) -> bytes:
+    """64 lowercase hex digits -> the token's bytes; ValueError naming ``where`` and the fix."""
     if len(text) != 64 or any(c not in "0123456789abcdef" for c in text):
-        raise ValueError(f"run token {path}: expected 64 hex digits; copy <store>/state/{TOKEN_FILE} "
+        raise ValueError(f"{where}: expected 64 hex digits; copy <store>/state/{TOKEN_FILE} "
                          f"from the coordinator's machine")
     return bytes.fromhex(text)
 

@@ -469,9 +469,7 @@ def worker_token(args: argparse.Namespace) -> bytes:
         return P.read_token(args.token_file)
     env = os.environ.get("HWM_RUN_TOKEN", "")
     if env:
-        if len(env) != 64 or any(c not in "0123456789abcdef" for c in env):
-            raise ValueError("$HWM_RUN_TOKEN: expected 64 hex digits")
-        return bytes.fromhex(env)
+        return P.parse_token(env, "$HWM_RUN_TOKEN")
     if args.shared_store and args.store and (Path(args.store) / "state" / P.TOKEN_FILE).exists():
         return P.read_token(Path(args.store) / "state" / P.TOKEN_FILE)
     raise ValueError(f"no run token: pass --token-file (a copy of <store>/state/{P.TOKEN_FILE} "

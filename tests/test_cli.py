@@ -13,7 +13,7 @@ from workers.cli import main as hwm
 ROOT = Path(__file__).resolve().parent.parent
 
 
-@pytest.mark.parametrize("cmd", [[], ["run"], ["explain"], ["status"], ["report"], ["worker"], ["gc"]])
+@pytest.mark.parametrize("cmd", [[], ["run"], ["explain"], ["status"], ["report"], ["worker"], ["gc"], ["verify"]])
 def test_help_everywhere(cmd):
     out = subprocess.run([sys.executable, "-m", "workers.cli", *cmd, "--help"], cwd=ROOT, capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
@@ -82,3 +82,27 @@ def test_gc_refuses_while_a_run_holds_the_store(toy, capsys):  # noqa: F811
     finally:
         running.close()
     assert hwm(["gc", "--store", str(store.root), "--yes"]) == 0 and not work.exists()
+
+
+def test_verify_quarantines_a_flipped_byte_and_the_next_run_recomputes_it(toy, capsys):  # noqa: F811
+    """Issue 14: `hwm verify` re-hashes the store; a corrupt artifact is named, moved aside, and only
+    it reruns."""
+    from storage.store import Store
+    store = Store(toy / "store")
+    assert hwm(["run", "--store", str(store.root)]) == 0
+    keys = list(store.keys())
+    assert hwm(["verify", "--store", str(store.root)]) == 0
+    assert f"{len(keys)} of {len(keys)} artifacts verified" in capsys.readouterr().out
+    victim = keys[0]
+    f = next(p for p in store.artifact_dir(victim).iterdir() if p.name != "manifest.json")
+    data = bytearray(f.read_bytes())
+    data[-1] ^= 1  # same size: `has` still believes it, only the hash can tell
+    f.write_bytes(bytes(data))
+    assert store.has(victim)
+    assert hwm(["verify", "--store", str(store.root)]) == 1
+    cap = capsys.readouterr()
+    assert "corrupt:" in cap.err and victim[:12] in cap.err and "1 quarantined" in cap.out
+    assert not store.has(victim) and any((store.root / "quarantine").iterdir())
+    assert hwm(["verify", "--store", str(store.root)]) == 0
+    assert hwm(["explain", "--store", str(store.root)]) == 0
+    assert "1 of" in capsys.readouterr().out.splitlines()[-1]  # only the quarantined job will run

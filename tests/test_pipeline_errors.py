@@ -44,6 +44,19 @@ CASES = {
     "profile bad key": (variant("small: {}", "small: {b: {parms: {}}}"), ["profiles.small.b.parms", "unknown key"]),
     "bad stage name": (variant("  c:\n", "  C-stage:\n"), ["stages"]),
     "resources bad": (variant("    outs: [c.txt]", "    outs: [c.txt]\n    resources: {cpu: 0}"), ["stages.c.resources.cpu"]),
+    # inputs that would exhaust memory or time while parsing or expanding (issue 14), and non-finite numbers
+    "yaml alias bomb": ("x0: &a0 [1, 1, 1, 1, 1, 1, 1, 1, 1, 1]\n" + "".join(
+        f"x{i}: &a{i} [*a{i - 1}, *a{i - 1}, *a{i - 1}, *a{i - 1}, *a{i - 1}, *a{i - 1}, *a{i - 1}, *a{i - 1}]\n"
+        for i in range(1, 12)) + GOOD, ["after expanding aliases"]),
+    "recursive alias": ("loop: &l [*l]\n" + GOOD, ["after expanding aliases"]),
+    "matrix range too long": (variant("x: [1, 2]", "x: {range: 1000000000000}"), ["stages.a.matrix.x.range"]),
+    "matrix product too big": (variant("matrix: {x: [1, 2], y: [10, 20]}", "matrix: {x: {range: 5000}, y: {range: 5000}}"),
+                               ["more than 10000 jobs"]),
+    "param not finite": (variant("    outs: [b.json]", "    outs: [b.json]\n    params: {scale: .nan}"),
+                         ["stages.b.params.scale", "expected a finite number"]),
+    "param infinite": (variant("    outs: [b.json]", "    outs: [b.json]\n    params: {scale: -.inf}"),
+                       ["expected a finite number"]),
+    "int too big": (variant("x: [1, 2]", "x: [1, 123456789012345678901234567890]"), ["expected a 64-bit integer"]),
 }
 
 
@@ -69,6 +82,8 @@ CLI_CASES = {
     "--set unknown param": (["--set", "b.scal=3"], ["unknown param 'scal'"]),
     "--set wrong type": (["--set", "b.scale=fast"], ["expected a number"]),
     "missing pipeline file": (["--pipeline", "nope.yaml"], ["nope.yaml: no such file"]),
+    "--set not finite": (["--set", "b.scale=.inf"], ["expected a finite number"]),
+    "--set recursive alias": (["--set", "b.scale=&l [*l]"], ["after expanding aliases"]),
 }
 
 

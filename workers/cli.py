@@ -233,6 +233,32 @@ def _gc(args, store: Store) -> int:
     return 0
 
 
+def cmd_verify(args) -> int:
+    """Re-hash artifacts (all, or those of --profile / --only) and quarantine every one that fails,
+    so the next `hwm run` recomputes it instead of handing it to a stage."""
+    from storage.errors import CorruptArtifactError
+    store = Store(args.store)
+    if args.profile or args.only:
+        pipeline, store = _load(args)
+        keys = [j.key for j in pipeline.jobs() if store.artifact_dir(j.key).exists()]
+    else:
+        keys = list(store.keys())
+    bad, tty = 0, sys.stderr.isatty()
+    for i, key in enumerate(keys):
+        try:
+            store.verify(key)
+        except (CorruptArtifactError, KeyError) as e:
+            bad += 1
+            print(f"{chr(13) if tty else ''}corrupt: {e}", file=sys.stderr)
+        if tty:
+            print(f"\r{i + 1}/{len(keys)} artifacts checked", end="", file=sys.stderr, flush=True)
+    if tty:
+        print(file=sys.stderr)
+    print(f"{len(keys) - bad} of {len(keys)} artifacts verified"
+          + (f", {bad} quarantined (the next `hwm run` recomputes them)" if bad else ""))
+    return 1 if bad else 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="hwm", description="Reproduce 'Hierarchical Planning with Latent World Models': "
                                  "a content-addressed pipeline of stages run by workers over zenoh.")
@@ -282,6 +308,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("worker", parents=[worker_parser()], add_help=False, help="join a run as a worker over zenoh",
                        description="Pull jobs from a coordinator and run them.")
     p.set_defaults(func=cmd_worker)
+
+    p = sub.add_parser("verify", help="re-hash stored artifacts, quarantine the corrupt ones",
+                       description="Check every file of every artifact (or of one profile's jobs) against its "
+                                   "manifest's sha256 and codec; a failing artifact is moved to quarantine/.")
+    _common(p)
+    p.set_defaults(func=cmd_verify)
 
     p = sub.add_parser("gc", help="delete artifacts no profile references (asks first)", description="Garbage-collect the store.")
     _common(p, profile=False)

@@ -23,6 +23,7 @@ import hashlib
 import importlib
 import itertools
 import json
+import math
 import sys
 import typing
 from dataclasses import dataclass, field
@@ -36,12 +37,18 @@ from workers.codedigest import code_digest
 
 PROJECT_ROOT = Path(__file__).resolve().parent.parent
 PROFILES_DEFAULT = "small"
+# Limits that keep a hostile or mistyped pipeline.yaml / --set from exhausting memory or time while
+# it is parsed and expanded (a YAML alias bomb, {range: 10**12}, a product of long axes).
+MAX_FILE_BYTES = 1 << 20
+MAX_YAML_NODES = 100_000  # nodes after expanding aliases
+MAX_YAML_DEPTH = 32  # nesting levels (a recursive alias is infinitely deep)
+MAX_JOBS_PER_STAGE = 10_000
 
 # a matrix axis: an explicit list, or {range: N} for 0..N-1 (e.g. shards)
 MATRIX_VALUES = {"oneOf": [
     {"type": "array", "minItems": 1},
     {"type": "object", "required": ["range"], "additionalProperties": False,
-     "properties": {"range": {"type": "integer", "minimum": 1}}},
+     "properties": {"range": {"type": "integer", "minimum": 1, "maximum": MAX_JOBS_PER_STAGE}}},
 ]}
 
 # a matrix: one mapping of axes (their product), or a list of such mappings (the union of
@@ -121,21 +128,23 @@ def _load_yaml_with_lines(text: str, filename: str) -> tuple[Any, dict[tuple, in
         problem = getattr(e, "problem", None) or str(e).splitlines()[0]
         raise PipelineError(f"{filename}:{line}: YAML syntax error: {problem}; fix the YAML at that line") from None
     lines: dict[tuple, int] = {}
-
-    def walk(n: yaml.Node, path: tuple) -> None:
-        lines.setdefault(path, n.start_mark.line + 1)
-        if isinstance(n, yaml.MappingNode):
-            for k, v in n.value:
-                key = k.value
-                lines[path + (key,)] = k.start_mark.line + 1
-                walk(v, path + (key,))
-        elif isinstance(n, yaml.SequenceNode):
-            for i, v in enumerate(n.value):
-                walk(v, path + (i,))
-
     if node is None:
         return None, lines
-    walk(node, ())
+    stack: list[tuple[yaml.Node, tuple]] = [(node, ())]
+    seen = 0
+    while stack:  # iterative: a recursive alias must hit the node budget, not the recursion limit
+        n, path = stack.pop()
+        seen += 1
+        if seen > MAX_YAML_NODES or len(path) > MAX_YAML_DEPTH:  # an alias bomb, or a recursive alias
+            raise PipelineError(f"{filename}:{n.start_mark.line + 1}: more than {MAX_YAML_NODES} YAML nodes or "
+                                f"{MAX_YAML_DEPTH} levels after expanding aliases (&/*); write the values out")
+        lines.setdefault(path, n.start_mark.line + 1)
+        if isinstance(n, yaml.MappingNode):
+            for k, v in reversed(n.value):
+                lines[path + (k.value,)] = k.start_mark.line + 1
+                stack.append((v, path + (k.value,)))
+        elif isinstance(n, yaml.SequenceNode):
+            stack.extend((v, path + (i,)) for i, v in reversed(list(enumerate(n.value))))
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as e:  # e.g. a duplicate anchor; compose passed
@@ -150,7 +159,7 @@ def check_value(value: Any, hint: Any) -> Any:
     origin = typing.get_origin(hint)
     args = typing.get_args(hint)
     if hint is Any:
-        return value
+        return _finite(value)
     if origin is typing.Union or (origin is not None and str(origin) == "<class 'types.UnionType'>"):
         for a in args:
             try:
@@ -172,12 +181,16 @@ def check_value(value: Any, hint: Any) -> Any:
         raise TypeError(f"expected true/false, got {value!r}")
     if hint is int:
         if isinstance(value, int) and not isinstance(value, bool):
+            if abs(value) >= 2**63:
+                raise TypeError(f"expected a 64-bit integer, got {_clip(value)}")
             return value
-        raise TypeError(f"expected an integer, got {value!r}")
+        raise TypeError(f"expected an integer, got {_clip(value)}")
     if hint is float:
         if isinstance(value, (int, float)) and not isinstance(value, bool):
+            if not math.isfinite(value):
+                raise TypeError(f"expected a finite number, got {value!r}")
             return float(value)
-        raise TypeError(f"expected a number, got {value!r}")
+        raise TypeError(f"expected a number, got {_clip(value)}")
     if hint is str:
         if isinstance(value, str):
             return value
@@ -197,6 +210,20 @@ def check_value(value: Any, hint: Any) -> Any:
         vt = args[1] if len(args) == 2 else Any
         return {str(k): check_value(v, vt) for k, v in value.items()}
     raise TypeError(f"unsupported param type {hint!r}")
+
+
+def _finite(value: Any) -> Any:
+    """An untyped (Any) param: no NaN or infinity anywhere inside (job keys are strict JSON)."""
+    if isinstance(value, float) and not math.isfinite(value):
+        raise TypeError(f"expected finite numbers, got {value!r}")
+    for v in value.values() if isinstance(value, dict) else value if isinstance(value, (list, tuple)) else ():
+        _finite(v)
+    return value
+
+
+def _clip(value: Any, n: int = 60) -> str:
+    text = repr(value)
+    return text if len(text) <= n else text[:n] + "..."
 
 
 def _type_name(hint: Any) -> str:
@@ -344,11 +371,13 @@ class Pipeline:
 def matrix_points(matrix: list[dict[str, list[Any]]]) -> list[dict[str, Any]]:
     """Every point of a matrix (a union of products), in file order, without duplicates."""
     points: list[dict[str, Any]] = []
+    seen: set[str] = set()
     for block in matrix or [{}]:
         keys = list(block)
         for values in itertools.product(*(block[k] for k in keys)):
             point = dict(zip(keys, values))
-            if point not in points:
+            if (c := canonical_json(point)) not in seen:
+                seen.add(c)
                 points.append(point)
     return points
 
@@ -389,10 +418,21 @@ def parse_set(expr: str) -> tuple[str, str, Any]:
     lhs, raw = expr.split("=", 1)
     stage, param = lhs.split(".", 1)
     try:
-        value = yaml.safe_load(raw) if raw != "" else ""
+        node = yaml.compose(raw, Loader=yaml.SafeLoader) if raw != "" else None
     except yaml.YAMLError:
-        value = raw
-    return stage, param, value
+        return stage, param, raw  # not YAML: the plain string
+    stack, n = [(node, 0)] if node is not None else [], 0
+    while stack:  # an alias bomb or a recursive alias would hang or exhaust memory below
+        cur, depth = stack.pop()
+        n += 1
+        if n > MAX_YAML_NODES or depth > MAX_YAML_DEPTH:
+            raise PipelineError(f"--set {lhs}: more than {MAX_YAML_NODES} YAML nodes or {MAX_YAML_DEPTH} levels "
+                                "after expanding aliases; write the value out")
+        if isinstance(cur, yaml.MappingNode):
+            stack.extend((v, depth + 1) for kv in cur.value for v in kv)
+        elif isinstance(cur, yaml.SequenceNode):
+            stack.extend((v, depth + 1) for v in cur.value)
+    return stage, param, yaml.safe_load(raw) if raw != "" else ""
 
 
 def load_pipeline(path: Path | str = "pipeline.yaml", profile: str | None = None,
@@ -402,6 +442,9 @@ def load_pipeline(path: Path | str = "pipeline.yaml", profile: str | None = None
     path = Path(path)
     fname = str(path)
     try:
+        if path.stat().st_size > MAX_FILE_BYTES:
+            raise PipelineError(f"{fname}: {path.stat().st_size} bytes; a pipeline file is at most {MAX_FILE_BYTES} "
+                                "bytes (put data in files that stages read)")
         text = path.read_text()
     except FileNotFoundError:
         raise PipelineError(f"{fname}: no such file; pass --pipeline FILE or run from the repository root") from None
@@ -519,6 +562,9 @@ def load_pipeline(path: Path | str = "pipeline.yaml", profile: str | None = None
                     raise err(bbase + (k,), f"{e} in matrix values of {k!r}") from None
             if axes:
                 matrix.append(axes)
+        if sum(math.prod(len(v) for v in axes.values()) for axes in matrix) > MAX_JOBS_PER_STAGE:
+            raise err(mbase, f"the matrix expands to more than {MAX_JOBS_PER_STAGE} jobs; split the stage or "
+                             "shorten its axes")
         if validate is not None and (problem := validate(params, matrix)):
             raise err(mbase if matrix else ("stages", name, "params"), problem)
         resources = {"cpu": 1, "gpu": 0, **(st.get("resources") or {}), **(pprof.get("resources") or {})}

@@ -391,6 +391,30 @@ def test_sigstop_worker_lease_expires_and_stale_result_ignored(cluster, tmp_path
 
 
 @pytest.mark.timeout(90)
+def test_restarted_scheduler_requeues_jobs_of_dead_local_workers_at_once(tmp_path):
+    """Issue 14: after a coordinator restart, a job whose worker process is known gone (this host,
+    pid no longer exists) is re-queued at once; a live or remote worker keeps its job for a lease."""
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()  # its pid is now free
+    here = socket.gethostname()
+    db = tmp_path / "db.sqlite"
+    s = Scheduler(db, lease_s=3600)
+    jobs = matrix(3, "r")
+    s.add_jobs(jobs)
+    for w, info in (("gone", {"host": here, "pid": dead.pid}), ("alive", {"host": here, "pid": os.getpid()}),
+                    ("remote", {"host": here + "-elsewhere", "pid": dead.pid})):
+        s.register_worker(w, info)
+        assert s.claim(w, {"cpu": 1}) is not None
+    by_worker = {j["worker"]: j["key"] for j in s.jobs() if j["state"] == "running"}
+    s.close()
+    s2 = Scheduler(db, lease_s=3600)
+    assert s2.job(by_worker["gone"])["state"] == "pending"  # not after an hour's lease
+    assert s2.job(by_worker["alive"])["state"] == "running"
+    assert s2.job(by_worker["remote"])["state"] == "running"
+    assert s2.claim("new", {"cpu": 1})["key"] == by_worker["gone"]
+    assert s2.heartbeat("gone", by_worker["gone"], 1) is False  # should it come back: told to stop
+
+
 def test_coordinator_killed_and_restarted_resumes(tmp_path):
     log = tmp_path / "exec.log"
     jobs = matrix(10, "r", sleep_s=0.4, log=str(log))

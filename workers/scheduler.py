@@ -22,6 +22,8 @@ lease expires and the job is re-queued.
 from __future__ import annotations
 
 import json
+import os
+import socket
 import sqlite3
 import threading
 import time
@@ -73,6 +75,20 @@ CREATE TABLE IF NOT EXISTS meta (name TEXT PRIMARY KEY, value TEXT NOT NULL);
 """
 
 
+def local_process_gone(info: dict[str, Any]) -> bool:
+    """A worker of this host whose process no longer exists is dead; of other hosts nothing is known."""
+    pid = info.get("pid")
+    if info.get("host") != socket.gethostname() or not isinstance(pid, int) or pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    except PermissionError:  # exists, another user's
+        return False
+    return False
+
+
 def _resources(job: dict[str, Any]) -> tuple[int, int]:
     r = job.get("resources") or {}
     return int(r.get("cpu", 1)), int(r.get("gpu", 0))
@@ -93,12 +109,14 @@ class Scheduler:
         max_attempts: int = 3,
         clock=time.time,
         readonly: bool = False,
+        is_dead=None,
     ):
         self.db_path = Path(db_path)
         self.db_path.parent.mkdir(parents=True, exist_ok=True)
         self.lease_s = lease_s
         self.max_attempts = max_attempts
         self.clock = clock
+        self.is_dead = is_dead or local_process_gone  # (worker info) -> True if that worker is known dead
         self._lock = threading.RLock()
         self._started = self.clock()
         if readonly:  # another process (``hwm status``) looking at a live run: never write
@@ -137,10 +155,17 @@ class Scheduler:
         return _Tx(self._db, self._lock)
 
     def _recover(self) -> None:
-        """On (re)start: running jobs get a fresh lease so live workers can reconcile."""
+        """On (re)start: running jobs get a fresh lease so live workers can reconcile, except the
+        jobs of workers known dead (a process of this host that no longer exists): those are
+        re-queued at once instead of after a lease."""
         now = self.clock()
         with self._tx() as db:
             db.execute("UPDATE jobs SET lease_until=? WHERE state='running'", (now + self.lease_s,))
+            rows = db.execute("SELECT j.key, j.attempt, j.worker, w.info FROM jobs j JOIN workers w ON j.worker = w.worker"
+                              " WHERE j.state='running'").fetchall()
+            for key, attempt, worker, info in rows:
+                if self.is_dead(json.loads(info)):
+                    self._requeue(db, key, attempt, "lost", f"worker {worker} died while the coordinator was down", now)
             db.execute("UPDATE workers SET alive=0")
 
     # -- jobs --------------------------------------------------------------------------------

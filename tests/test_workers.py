@@ -23,20 +23,26 @@ import pytest
 from storage.store import Store
 from workers import protocol as P
 from workers.coordinator import Coordinator, CoordinatorError, check_listen, run_distributed, spawn_worker, stop_workers
+from workers.codedigest import code_digest
+from workers.pipeline import job_key, job_seed
 from workers.scheduler import Scheduler
 
 REPO = Path(__file__).resolve().parent.parent
 
 
 # -- fixtures ----------------------------------------------------------------------------------
+TOY_DIGEST = code_digest((REPO,), "tests.toy_stages")
+
+
 def make_job(name: str, params: dict, upstream: list[dict] = (), stage: str = "toy", resources=None) -> dict:
+    """A job spec as the pipeline plans it (the worker recomputes its key; the id is in the seed)."""
     inputs = {"up": [j["key"] for j in upstream]} if upstream else {}
-    key = hashlib.sha256(json.dumps({"stage": stage, "id": name, "params": params, "inputs": inputs},
-                                    sort_keys=True).encode()).hexdigest()
+    seed = int(hashlib.sha256(name.encode()).hexdigest()[:8], 16)
+    key = job_key(stage, "tests.toy_stages:run", TOY_DIGEST, params, inputs, seed)
     return {"key": key, "id": name, "stage": stage, "entry": "tests.toy_stages:run", "params": params,
-            "matrix": {}, "seed": int(key[:15], 16), "deps": [j["key"] for j in upstream], "inputs": inputs,
-            "resources": resources or {"cpu": 1, "gpu": 0}, "code_digest": "toy", "outs": ["out.json"],
-            "code_roots": [str(REPO)]}
+            "matrix": {}, "seed": job_seed(key), "deps": [j["key"] for j in upstream], "inputs": inputs,
+            "resources": resources or {"cpu": 1, "gpu": 0}, "code_digest": TOY_DIGEST, "outs": ["out.json"],
+            "code_roots": [str(REPO)], "pipeline_seed": seed}
 
 
 def matrix(n: int, tag: str, **params) -> list[dict]:
@@ -194,7 +200,8 @@ def test_failed_job_fails_its_dependants(tmp_path):
 def _one_artifact(store: Store, job: dict, payload_kb: int = 300) -> str:
     from workers.runner import execute_job
 
-    job = {**job, "params": {**job["params"], "payload_kb": payload_kb}}
+    if "payload_kb" not in job["params"]:
+        job = make_job(job["id"], {**job["params"], "payload_kb": payload_kb})
     execute_job(job, store, threads=1, device="cpu")
     return job["key"]
 
@@ -239,8 +246,8 @@ def test_corrupt_blob_in_transit_is_rejected_and_refetched(tmp_path):
 
     # upload path: a chunk whose bytes do not match its hash is refused by the coordinator
     up = Store(tmp_path / "up")
-    job2 = make_job("blob2", {"x": 2})
-    key2 = _one_artifact(up, job2, payload_kb=10)
+    job2 = make_job("blob2", {"x": 2, "payload_kb": 10})
+    key2 = _one_artifact(up, job2)
     t = _leased(coord, job2)
     h, _ = t.request("blob_put_begin", {"key": key2, "manifest": up.manifest(key2), "worker": "w1"})
     h, _ = t.request("blob_put_chunk", {"upload": h["upload"], "file": "out.json", "offset": 0,
@@ -391,6 +398,21 @@ def test_sigstop_worker_lease_expires_and_stale_result_ignored(cluster, tmp_path
 
 
 @pytest.mark.timeout(90)
+def test_a_job_whose_key_does_not_follow_from_its_spec_or_code_is_refused(tmp_path):
+    """Issue 14, case 5: a spec edited after planning (here its params) or planned with other code
+    must not run under its key; the worker recomputes both before running."""
+    from workers.runner import StaleJobError, execute_job
+    store = Store(tmp_path / "s")
+    job = make_job("ok", {"x": 1})
+    assert execute_job(job, store)["summary"]
+    for bad in ({**make_job("p", {"x": 1}), "params": {"x": 666}},  # forged / edited params
+                {**make_job("c", {"x": 2}), "code_digest": "0" * 64},  # planned with other code
+                {**make_job("s", {"x": 3}), "seed": 12345}):  # a seed not derived from the key
+        with pytest.raises(StaleJobError):
+            execute_job(bad, store)
+        assert not store.has(bad["key"])
+
+
 def test_restarted_scheduler_requeues_jobs_of_dead_local_workers_at_once(tmp_path):
     """Issue 14: after a coordinator restart, a job whose worker process is known gone (this host,
     pid no longer exists) is re-queued at once; a live or remote worker keeps its job for a lease."""
@@ -604,7 +626,7 @@ def test_worker_started_before_coordinator_waits_and_joins(tmp_path):
 @pytest.mark.timeout(60)
 def test_failed_job_with_quarantined_input_recomputes_the_input(tmp_path):
     store = Store(tmp_path / "s")
-    a = make_job("a", {"x": 1})
+    a = make_job("a", {"x": 1, "payload_kb": 1})
     b = make_job("b", {}, upstream=[a])
     sched = Scheduler(tmp_path / "db.sqlite")
     sched.add_jobs([a, b])
@@ -614,7 +636,7 @@ def test_failed_job_with_quarantined_input_recomputes_the_input(tmp_path):
     ja = t.request("claim", {"worker": "w", "resources": {"cpu": 1}})[0]["job"]
     h, _ = t.request("complete", {"worker": "w", "key": a["key"], "attempt": ja["attempt"]})
     assert not h["ok"] and h["missing"]  # nothing recorded before the artifact is in the store
-    _one_artifact(store, a, payload_kb=1)
+    _one_artifact(store, a)
     assert t.request("complete", {"worker": "w", "key": a["key"], "attempt": ja["attempt"]})[0]["recorded"]
     jb = t.request("claim", {"worker": "w", "resources": {"cpu": 1}})[0]["job"]
     assert jb["key"] == b["key"]

@@ -261,6 +261,7 @@ class Job:
     outs: tuple[str, ...] = ()  # files the stage declares it writes (checked after run)
     code_roots: tuple[str, ...] = ()  # where the stage module lives (for worker sys.path)
     timeout_s: float = 0.0  # a run longer than this is killed and failed (0: no limit); not in the key
+    pipeline_seed: int = 0  # the pipeline's seed (in the key): lets a worker recompute the key from the spec
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -353,19 +354,27 @@ class Pipeline:
             by_stage[name] = []
             for point in matrix_points(spec.matrix):
                 params = {**base_params, **point}
-                key = hashlib.sha256(canonical_json({
-                    "stage": name, "entry": spec.entry, "code": digest, "params": params,
-                    "inputs": inputs, "seed": self.seed,
-                }).encode()).hexdigest()
+                key = job_key(name, spec.entry, digest, params, inputs, self.seed)
                 job_id = name if not point else f"{name}[{','.join(f'{k}={_short(v)}' for k, v in point.items())}]"
                 job = Job(key=key, id=job_id, stage=name, entry=spec.entry, params=params, matrix=point,
-                          seed=int(key[:16], 16) >> 1, deps=deps, inputs=inputs, resources=spec.resources,
+                          seed=job_seed(key), deps=deps, inputs=inputs, resources=spec.resources,
                           code_digest=digest, outs=tuple(spec.outs), code_roots=tuple(str(r) for r in self.code_roots),
-                          timeout_s=spec.timeout_s)
+                          timeout_s=spec.timeout_s, pipeline_seed=self.seed)
                 by_stage[name].append(job)
                 jobs.append(job)
         self._jobs = jobs
         return jobs
+
+
+def job_key(stage: str, entry: str, code: str, params: dict[str, Any], inputs: dict[str, list[str]], seed: int) -> str:
+    """The content address of a job: what it runs (stage, entry, code digest), with what (params,
+    input keys) and the pipeline seed. Workers recompute it before running a job (runner.check_job)."""
+    return hashlib.sha256(canonical_json({"stage": stage, "entry": entry, "code": code, "params": params,
+                                          "inputs": inputs, "seed": seed}).encode()).hexdigest()
+
+
+def job_seed(key: str) -> int:
+    return int(key[:16], 16) >> 1
 
 
 def matrix_points(matrix: list[dict[str, list[Any]]]) -> list[dict[str, Any]]:

@@ -37,6 +37,29 @@ class MissingOutputError(RuntimeError):
     pass
 
 
+class StaleJobError(RuntimeError):
+    """A job spec whose key does not follow from its content and this checkout's code."""
+
+
+def check_job(job: dict[str, Any]) -> None:
+    """Recompute the job's code digest (from the code this process will import) and its key (from
+    the spec): a spec planned with other code, or edited after planning, must not run under its
+    key (issue 14, case 5)."""
+    from workers.codedigest import code_digest
+    from workers.pipeline import PROJECT_ROOT, job_key, job_seed
+
+    roots = tuple(dict.fromkeys([*(Path(r) for r in job.get("code_roots", []) if Path(r).is_dir()), PROJECT_ROOT]))
+    module = str(job["entry"]).split(":")[0]
+    ours = code_digest(roots, module)
+    if ours != job["code_digest"]:
+        raise StaleJobError(f"job {job.get('id')} was planned with code {str(job['code_digest'])[:12]} but {module} "
+                            f"here is {ours[:12]} (edited since, or another checkout); rerun `hwm run` to re-plan")
+    key = job_key(job["stage"], job["entry"], ours, job["params"], job["inputs"], int(job.get("pipeline_seed", 0)))
+    if key != job["key"] or job_seed(key) != job["seed"]:
+        raise StaleJobError(f"job {job.get('id')}: its key {str(job['key'])[:12]} does not follow from its spec "
+                            f"({key[:12]}); the spec was altered after planning; rerun `hwm run` to re-plan")
+
+
 def load_inputs(job: dict[str, Any], store: Store) -> tuple[dict[str, list[InputArtifact]], dict[str, Path]]:
     """Hash-verify every input (raises CorruptArtifactError) and describe it for the stage."""
     inputs: dict[str, list[InputArtifact]] = {}
@@ -75,6 +98,7 @@ def execute_job(job: dict[str, Any], store: Store, progress: Callable[..., None]
     key = job["key"]
     if store.has(key):  # someone finished it meanwhile: exactly one artifact per key
         return store.manifest(key)
+    check_job(job)
     inputs, files = load_inputs(job, store)
     params, run = build_params(job["entry"], job["params"], files)
     out = store.new_tmp()

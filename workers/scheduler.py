@@ -190,6 +190,9 @@ class Scheduler:
                      json.dumps(job, sort_keys=True), json.dumps(list(job.get("deps", []))), cpu, gpu, now),
                 )
                 added += cur.rowcount
+                if not cur.rowcount:  # a waiting row of the same key runs the spec planned now, not an older one
+                    db.execute("UPDATE jobs SET spec=? WHERE key=? AND state='pending'",
+                               (json.dumps(job, sort_keys=True), job["key"]))
         return added
 
     def claim(self, worker_id: str, resources: dict[str, int] | None = None) -> dict[str, Any] | None:

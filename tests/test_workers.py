@@ -794,3 +794,20 @@ def test_tls_run_uses_tls_for_its_own_workers_and_still_needs_the_token(tmp_path
             s.close()
     finally:
         coord.close()
+
+
+def test_a_full_disk_fails_the_job_with_one_line_naming_the_store(tmp_path, monkeypatch, capsys):
+    """Issue 14's fault list: ENOSPC while a job writes its artifact is a one-line error with the fix."""
+    import errno
+
+    from workers import runner
+
+    def full(*_a, **_k):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(runner, "execute_job", full)
+    job_file = tmp_path / "job.json"
+    job_file.write_text(json.dumps(make_job("j", {"x": 1})))
+    assert runner.main([str(job_file), "--store", str(tmp_path / "store")]) == runner.EXIT_STAGE_FAILED
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("ERROR ")]
+    assert len(err) == 1 and "is full" in err[0] and str(tmp_path / "store") in err[0] and "hwm gc" in err[0]

@@ -13,6 +13,7 @@ scheduler must recompute it), 2 bad invocation.
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
 import json
 import logging
@@ -134,6 +135,14 @@ def cpu_description() -> str:
     return f"{cpu_name()} ({os.cpu_count()} cores)"
 
 
+def disk_message(e: OSError, store_root: Path) -> str:
+    """One line for an OSError; a full disk names the store and the fix."""
+    if e.errno in (errno.ENOSPC, errno.EDQUOT):
+        return (f"the disk holding {store_root} is full ({e.strerror}); free space (e.g. `hwm gc`) and rerun: "
+                "finished jobs are kept")
+    return f"{type(e).__name__}: {e}"
+
+
 def _emit(kind: str, obj: dict[str, Any]) -> None:
     sys.stdout.write(f"{kind} {json.dumps(obj)}\n")
     sys.stdout.flush()
@@ -157,6 +166,11 @@ def main(argv: list[str] | None = None) -> int:
     except CorruptArtifactError as e:
         sys.stderr.write(f"ERROR {e}\n")
         return EXIT_CORRUPT_INPUT
+    except OSError as e:
+        if e.errno not in (errno.ENOSPC, errno.EDQUOT):
+            traceback.print_exc()
+        sys.stderr.write(f"ERROR {disk_message(e, args.store)}\n")
+        return EXIT_STAGE_FAILED
     except Exception as e:
         traceback.print_exc()
         sys.stderr.write(f"ERROR {type(e).__name__}: {e}\n")

@@ -23,7 +23,7 @@ import pytest
 from storage.store import Store
 from workers import protocol as P
 from workers.coordinator import Coordinator, CoordinatorError, check_listen, run_distributed, spawn_worker, stop_workers
-from workers.codedigest import code_digest
+from workers.codedigest import code_digest, project_digest
 from workers.pipeline import job_key, job_seed
 from workers.scheduler import Scheduler
 
@@ -447,7 +447,7 @@ def test_coordinator_killed_and_restarted_resumes(tmp_path):
            str(tmp_path / "jobs.json"), "--port", str(port), "--lease-s", "4"]
     clog = open(tmp_path / "coord.log", "wb")
     procs = []
-    env = {**os.environ, "HWM_CODE_DIGEST": P.project_digest()}  # the tree may be edited meanwhile
+    env = {**os.environ, "HWM_CODE_DIGEST": project_digest()}  # the tree may be edited meanwhile
     token = P.load_or_create_token(store.state_dir())  # the coordinator process reuses the store's token
     try:
         coord = subprocess.Popen(cmd, cwd=REPO, stdout=clog, stderr=clog, env=env)
@@ -602,7 +602,7 @@ def _try_status(t):
 @pytest.mark.timeout(60)
 def test_worker_started_before_coordinator_waits_and_joins(tmp_path):
     port = free_port()
-    digest = P.project_digest()
+    digest = project_digest()
     store = Store(tmp_path / "store")
     w = spawn_worker(port, code_digest=digest, log_file=open(tmp_path / "w.log", "wb"),
                      token=P.load_or_create_token(store.state_dir()))

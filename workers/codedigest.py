@@ -12,6 +12,20 @@ from functools import lru_cache
 from pathlib import Path
 
 PROJECT_PACKAGES = ("hwm", "stages", "workers", "storage")
+REPO_ROOT = Path(__file__).resolve().parent.parent  # the checkout this code runs from
+
+
+def project_digest(root: Path = REPO_ROOT) -> str:
+    """sha256 over every project source file: a worker must run the coordinator's code (a job's own
+    key uses the narrower ``code_digest`` of its stage module)."""
+    h = hashlib.sha256()
+    for d in PROJECT_PACKAGES:
+        for p in sorted((root / d).rglob("*.py")):
+            if "__pycache__" in p.parts:
+                continue
+            h.update(p.relative_to(root).as_posix().encode() + b"\0")
+            h.update(hashlib.sha256(p.read_bytes()).digest())
+    return h.hexdigest()
 
 
 def module_file(roots: tuple[Path, ...], module: str) -> Path | None:

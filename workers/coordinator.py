@@ -24,6 +24,7 @@ from typing import Any, Callable
 from storage.errors import CorruptArtifactError
 from storage.store import Store, check_file_name, check_key, inside
 from workers import protocol as P
+from workers.codedigest import REPO_ROOT, project_digest
 from workers.scheduler import Scheduler
 
 
@@ -100,7 +101,7 @@ class Coordinator:
     ):
         self.store, self.scheduler, self.listen, self.ns = store, scheduler, listen, ns
         self.allow_remote, self.auth, self.auth_dictionary, self.tls = allow_remote, auth, auth_dictionary, tls
-        self.code_digest = code_digest or os.environ.get("HWM_CODE_DIGEST") or P.project_digest()
+        self.code_digest = code_digest or os.environ.get("HWM_CODE_DIGEST") or project_digest()
         self.heartbeat_s = heartbeat_s or max(0.05, scheduler.lease_s / 4)
         self.expire_every_s = expire_every_s
         self.shared_store = shared_store
@@ -456,8 +457,8 @@ def spawn_worker(port: int, *, store_root: Path | None = None, shared: bool = Tr
     if store_root is not None:
         cmd += ["--store", str(store_root)]
     cmd += extra or []
-    return subprocess.Popen(cmd, cwd=P.REPO_ROOT, stdin=subprocess.DEVNULL, stdout=log_file, stderr=log_file,
-                            env={**os.environ, "PYTHONPATH": str(P.REPO_ROOT), **env})
+    return subprocess.Popen(cmd, cwd=REPO_ROOT, stdin=subprocess.DEVNULL, stdout=log_file, stderr=log_file,
+                            env={**os.environ, "PYTHONPATH": str(REPO_ROOT), **env})
 
 
 def stop_workers(procs, timeout: float = 5.0) -> None:

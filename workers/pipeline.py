@@ -33,9 +33,8 @@ from typing import Any
 import jsonschema
 import yaml
 
-from workers.codedigest import code_digest
+from workers.codedigest import REPO_ROOT, code_digest
 
-PROJECT_ROOT = Path(__file__).resolve().parent.parent
 PROFILES_DEFAULT = "small"
 # Limits that keep a hostile or mistyped pipeline.yaml / --set from exhausting memory or time while
 # it is parsed and expanded (a YAML alias bomb, {range: 10**12}, a product of long axes).
@@ -491,7 +490,7 @@ def load_pipeline(path: Path | str = "pipeline.yaml", profile: str | None = None
             raise err(p, f"unsupported version {e.instance!r}; this hwm reads version: 1")
         raise err(p, f"{e.message}")
 
-    code_roots = tuple(dict.fromkeys([path.resolve().parent, PROJECT_ROOT]))
+    code_roots = tuple(dict.fromkeys([path.resolve().parent, REPO_ROOT]))
     raw_stages: dict[str, dict] = data["stages"]
     profiles: dict[str, dict] = {k: (v or {}) for k, v in (data.get("profiles") or {}).items()}
     profile = profile or PROFILES_DEFAULT

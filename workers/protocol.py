@@ -60,8 +60,6 @@ RPCS = (
     "register", "claim", "heartbeat", "complete", "fail", "status",
     "blob_manifest", "blob_get", "blob_put_begin", "blob_put_chunk", "blob_put_end",
 )
-PROJECT_DIRS = ("hwm", "stages", "storage", "workers")
-REPO_ROOT = Path(__file__).resolve().parent.parent
 
 
 class ProtocolError(Exception):
@@ -100,18 +98,6 @@ def sha256_bytes(b: bytes) -> str:
 
 
 # -- code identity ----------------------------------------------------------------------------
-def project_digest(root: Path = REPO_ROOT) -> str:
-    """sha256 over every project source file: a worker must run the coordinator's code."""
-    h = hashlib.sha256()
-    for d in PROJECT_DIRS:
-        for p in sorted((root / d).rglob("*.py")):
-            if "__pycache__" in p.parts:
-                continue
-            h.update(p.relative_to(root).as_posix().encode() + b"\0")
-            h.update(hashlib.sha256(p.read_bytes()).digest())
-    return h.hexdigest()
-
-
 def check_digest(worker_digest: str, coord_digest: str) -> str | None:
     """None if equal, else the one-line refusal naming both versions."""
     if worker_digest == coord_digest:

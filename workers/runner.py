@@ -47,9 +47,10 @@ def check_job(job: dict[str, Any]) -> None:
     the spec): a spec planned with other code, or edited after planning, must not run under its
     key (issue 14, case 5)."""
     from workers.codedigest import code_digest
-    from workers.pipeline import PROJECT_ROOT, job_key, job_seed
+    from workers.codedigest import REPO_ROOT
+    from workers.pipeline import job_key, job_seed
 
-    roots = tuple(dict.fromkeys([*(Path(r) for r in job.get("code_roots", []) if Path(r).is_dir()), PROJECT_ROOT]))
+    roots = tuple(dict.fromkeys([*(Path(r) for r in job.get("code_roots", []) if Path(r).is_dir()), REPO_ROOT]))
     module = str(job["entry"]).split(":")[0]
     ours = code_digest(roots, module)
     if ours != job["code_digest"]:

@@ -28,6 +28,7 @@ from typing import Any, Callable
 
 from storage.store import Store
 from workers import protocol as P
+from workers.codedigest import REPO_ROOT, project_digest
 
 EXIT_REFUSED = 3
 
@@ -84,7 +85,7 @@ class Worker:
         self.store = self.local_store
         self.shared_store = shared_store
         # HWM_CODE_DIGEST: set by the coordinator for local workers it spawns from its own checkout
-        self.code_digest = code_digest or os.environ.get("HWM_CODE_DIGEST") or P.project_digest()
+        self.code_digest = code_digest or os.environ.get("HWM_CODE_DIGEST") or project_digest()
         self.host = socket.gethostname()
         self.worker_id = worker_id or f"{self.host}-{os.getpid()}-{uuid.uuid4().hex[:6]}"
         self.auth, self.tls, self.poll_s, self.isolation = auth, tls, poll_s, isolation
@@ -368,9 +369,9 @@ class Worker:
         job_file.write_text(json.dumps(rj.job))
         err_file = tmp / "stderr.log"
         # the coordinator's code roots where they exist here (same checkout path), else ours
-        roots = [r for r in rj.job.get("code_roots", []) if Path(r).is_dir()] or [str(P.REPO_ROOT)]
+        roots = [r for r in rj.job.get("code_roots", []) if Path(r).is_dir()] or [str(REPO_ROOT)]
         env = dict(os.environ, OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads), PYTHONUNBUFFERED="1",
-                   PYTHONPATH=os.pathsep.join([*roots, str(P.REPO_ROOT), os.environ.get("PYTHONPATH", "")]))
+                   PYTHONPATH=os.pathsep.join([*roots, str(REPO_ROOT), os.environ.get("PYTHONPATH", "")]))
         device = self.device
         if device == "auto":
             device = "cuda" if int((rj.job.get("resources") or {}).get("gpu", 0)) else "cpu"
@@ -379,7 +380,7 @@ class Worker:
         try:
             with open(err_file, "wb") as ef:
                 rj.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=ef, stdin=subprocess.DEVNULL,
-                                           cwd=P.REPO_ROOT, env=env)
+                                           cwd=REPO_ROOT, env=env)
                 if rj.cancelled:
                     rj.proc.kill()
                 limit = float(rj.job.get("timeout_s") or 0)

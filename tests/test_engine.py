@@ -1,6 +1,7 @@
 """The pipeline engine: content-addressed jobs, explain, atomic artifacts (a 3-stage toy)."""
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 import textwrap
@@ -315,6 +316,27 @@ def test_hwm_report_verifies_a_cached_report_before_copying_it(tmp_path, monkeyp
     assert build_report_from_store(pipeline, store) == 0
     assert (tmp_path / "reports" / "out.json").read_bytes() == good
     store.verify(key)  # rebuilt, sealed again
+
+
+def test_hwm_report_builds_a_partial_report_from_what_is_stored(tmp_path, monkeypatch, capsys):
+    """`hwm report` before every upstream point exists: a partial report of what is there, named
+    as such, with its own key (the worker-side key check must not refuse it)."""
+    from workers.pipeline import load_pipeline
+    from workers.reporting import build_report_from_store
+    from workers.runner import execute_job
+
+    spec = tmp_path / "pipeline.yaml"
+    spec.write_text("version: 1\nstages:\n  a:\n    entry: tests.toy_stages:run\n    matrix: {x: [1, 2]}\n"
+                    "    outs: [out.json]\n  report:\n    entry: tests.toy_stages:run\n    deps: [a]\n"
+                    "    outs: [out.json]\nprofiles: {small: {}}\n")
+    monkeypatch.chdir(tmp_path)
+    pipeline, store = load_pipeline(spec), Store(tmp_path / "store")
+    first = next(j for j in pipeline.jobs() if j.stage == "a")
+    execute_job(first.to_dict(), store)
+    assert build_report_from_store(pipeline, store) == 0
+    assert "1 upstream artifacts are not in the store yet" in capsys.readouterr().err
+    out = json.loads((tmp_path / "reports" / "out.json").read_text())
+    assert out["total"] == 1  # built from the one stored point (x=1), not both (1 + 2)
 
 
 TOY_FILE = '''

@@ -28,23 +28,23 @@ def build_report_from_store(pipeline: Pipeline, store: Store, stage: str = "repo
     present = {s: [k for k in keys if store.has(k)] for s, keys in job["inputs"].items()}
     missing = sum(len(keys) - len(present[s]) for s, keys in job["inputs"].items())
     if missing:
-        # name every planned point so the report lists the missing ones (matrix points = {method, band, budget})
-        if not job["params"].get("expected_points"):
+        # a stage with an `expected_points` param is told every planned upstream matrix point, so it
+        # can list the missing ones
+        if "expected_points" in job["params"] and not job["params"]["expected_points"]:
             upstream = {j.key: j for j in pipeline.jobs()}
             job["params"]["expected_points"] = [upstream[k].matrix for keys in job["inputs"].values()
-                                                for k in keys if k in upstream and upstream[k].matrix
-                                                and upstream[k].stage == "sweep"]
+                                                for k in keys if k in upstream and upstream[k].matrix]
         job["inputs"] = {s: ks for s, ks in present.items() if ks}
         job["deps"] = [k for ks in job["inputs"].values() for k in ks]
         job["key"] = hashlib.sha256(canonical_json({"partial_of": job["key"], "inputs": job["inputs"]}).encode()).hexdigest()
         job["id"] += "[partial]"
         print(f"{missing} upstream artifacts are not in the store yet; building a partial report", file=sys.stderr)
-    manifest = execute_job(job, store, threads=1, device="cpu")
+    manifest = execute_job(job, store, threads=1, device="cpu", check=False)  # a partial job's key is ours
     try:  # a cached report is copied out only after its hashes check out (issue 14, case 6)
         store.verify(job["key"])
     except CorruptArtifactError as e:  # verify quarantined it: build it again
         print(f"{e}; rebuilding it", file=sys.stderr)
-        manifest = execute_job(job, store, threads=1, device="cpu")
+        manifest = execute_job(job, store, threads=1, device="cpu", check=False)
     spec = pipeline.stages[stage]
     out_dir = Path(publish_dir or spec.publish or "reports")
     publish(store, job["key"], out_dir)

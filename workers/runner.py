@@ -92,15 +92,17 @@ def build_params(entry: str, params: dict[str, Any], files: dict[str, Path]):
 
 
 def execute_job(job: dict[str, Any], store: Store, progress: Callable[..., None] | None = None,
-                threads: int = 1, device: str = "auto") -> dict[str, Any]:
-    """Run ``job`` (a ``Job.to_dict()``) and commit its artifact; return the manifest."""
+                threads: int = 1, device: str = "auto", check: bool = True) -> dict[str, Any]:
+    """Run ``job`` (a ``Job.to_dict()``) and commit its artifact; return the manifest. ``check``:
+    recompute its key first (off only for jobs this process derived itself, e.g. a partial report)."""
     for root in job.get("code_roots", []):
         if Path(root).is_dir() and root not in sys.path:
             sys.path.insert(0, root)
     key = job["key"]
     if store.has(key):  # someone finished it meanwhile: exactly one artifact per key
         return store.manifest(key)
-    check_job(job)
+    if check:
+        check_job(job)
     inputs, files = load_inputs(job, store)
     params, run = build_params(job["entry"], job["params"], files)
     out = store.new_tmp()

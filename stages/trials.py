@@ -23,16 +23,54 @@ class Params:
     file: str = field(default="", metadata={"file": True})  # hand-written hwm-maze-trials/1 file ("" = sample)
 
 
-def validate(params: dict, matrix: list[dict]) -> str | None:
-    """A hand-written trials file is checked when the pipeline loads, before anything runs."""
-    if not params.get("file"):
-        return None
+MAZE_SHAPE = (10, 10)  # evaluation (hwm.envs.maze conversions, renders, trained models) assumes it
+
+
+def read_file(path):
+    """A hand-written trials file, strictly: UTF-8, JSON without NaN / Infinity, no true/false
+    where numbers belong, 10 x 10 layouts; then hwm.envs.trials' own checks. TrialsError (one
+    line) on the first problem."""
+    import json
     from pathlib import Path
 
     from hwm.envs.trials import TrialsError, load_trials
 
+    path = Path(path).expanduser()
     try:
-        load_trials(Path(params["file"]).expanduser())
+        text = path.read_bytes().decode("utf-8")
+    except OSError as e:
+        raise TrialsError(f"{path}: cannot read ({e.strerror})") from None
+    except UnicodeDecodeError as e:
+        raise TrialsError(f"{path}: not UTF-8 text (byte {e.start}); save it as UTF-8 JSON") from None
+
+    def no_constant(name):
+        raise TrialsError(f"{path}: {name} is not a number; write finite numbers")
+
+    doc = None
+    try:
+        doc = json.loads(text, parse_constant=no_constant)
+    except json.JSONDecodeError:
+        pass  # load_trials words it, with line and column
+    if isinstance(doc, dict):
+        for n, t in enumerate(doc["trials"] if isinstance(doc.get("trials"), list) else []):
+            for k in ("band", "start", "goal"):
+                if isinstance(t, dict) and isinstance(t.get(k), list) and any(isinstance(v, bool) for v in t[k]):
+                    raise TrialsError(f"{path}: trial {n}: {k}: expected numbers, got {json.dumps(t[k])}")
+        for name, rows in (doc["layouts"] if isinstance(doc.get("layouts"), dict) else {}).items():
+            if isinstance(rows, list) and rows and isinstance(rows[0], str) and (len(rows), len(rows[0])) != MAZE_SHAPE:
+                raise TrialsError(f"{path}: layout {name!r} is {len(rows)}x{len(rows[0])}; evaluation supports "
+                                  f"{MAZE_SHAPE[0]}x{MAZE_SHAPE[1]} mazes (the models are trained on them)")
+    return load_trials(path)
+
+
+def validate(params: dict, matrix: list[dict]) -> str | None:
+    """A hand-written trials file is checked when the pipeline loads, before anything runs."""
+    if not params.get("file"):
+        return None
+    from hwm.envs.trials import TrialsError
+
+    try:
+        read_file(params["file"])
     except TrialsError as e:
         return f"file: {e}"
     return None
@@ -43,10 +81,10 @@ def run(p: Params, ctx: JobContext) -> dict:
 
     from hwm.envs.layouts import load_layouts
     from hwm.envs.maze import world_to_cell
-    from hwm.envs.trials import load_trials, sample_trials
+    from hwm.envs.trials import sample_trials
 
     if p.file:
-        trials = load_trials(p.file)  # TrialsError names the file and the problem
+        trials = read_file(p.file)  # TrialsError names the file and the problem
         trials.meta = {**trials.meta, "source": "file", "job_key": ctx.key}
         return _save(trials, ctx)
     _, test = load_layouts(ctx.one("layouts").file("layouts.json"))

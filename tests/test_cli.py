@@ -67,6 +67,45 @@ def test_hand_written_trials_file_enters_the_real_pipeline(tmp_path, capsys):
     assert "unknown format" in err and len(err.splitlines()) == 1
 
 
+@pytest.mark.parametrize("case, words", [
+    ("nan", "NaN is not a number"),
+    ("infinity", "Infinity is not a number"),
+    ("bool band", "band: expected numbers"),
+    ("string start", "start: expected [row, col] numbers"),
+    ("not utf-8", "not UTF-8 text"),
+    ("12x12 layout", "is 12x12; evaluation supports 10x10"),
+])
+def test_malformed_trials_file_is_one_line_error_before_anything_runs(tmp_path, capsys, case, words):
+    """Issue 14: every malformed value of a hand-written trials file is one line from the CLI
+    (non-finite numbers, wrong types, non-UTF-8, a maze size evaluation does not support)."""
+    import json as _json
+
+    from tests.test_maze import GOOD
+
+    text = _json.dumps(GOOD)
+    path = tmp_path / "trials.json"
+    if case == "nan":
+        text = text.replace('"start": [1.5, 1.5]', '"start": [NaN, 1.5]')
+    elif case == "infinity":
+        text = text.replace('"goal": [8.5, 6.5]', '"goal": [8.5, -Infinity]')
+    elif case == "bool band":
+        text = text.replace('"band": [5, 8]', '"band": [true, 8]')
+    elif case == "string start":
+        text = text.replace('"start": [1.5, 1.5]', '"start": ["1.5", 1.5]')
+    elif case == "12x12 layout":
+        doc = _json.loads(text)
+        doc["layouts"]["L0"] = ["#" * 12] + ["#" + "O" * 10 + "#"] * 10 + ["#" * 12]
+        text = _json.dumps(doc)
+    assert text != _json.dumps(GOOD) or case == "not utf-8"
+    path.write_bytes(text.encode() if case != "not utf-8" else b"\xff\xfe" + text.encode("utf-16-le"))
+    args = ["explain", "--pipeline", str(ROOT / "pipeline.yaml"), "--profile", "quick", "--store", str(tmp_path / "s"),
+            "--set", f"trials.file={path}"]
+    assert hwm(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and words in err and "trials" in err, err
+    assert not (tmp_path / "s").exists()
+
+
 def test_gc_refuses_while_a_run_holds_the_store(toy, capsys):  # noqa: F811
     """Issue 14's fault list: gc during a run would delete the running jobs' temporary work."""
     from storage.store import Store

@@ -226,19 +226,16 @@ def keypoint_loss(model: KeypointWM, obs: torch.Tensor, vel: torch.Tensor, actio
              fraction of the body's motion, at the wrong place); concentrating the heatmap puts
              the keypoint on the body. Ramped in after the idm term has found the body (a
              concentrated heatmap from the start locks onto a wall corner: measured).
-    roll:    autoregressive rollout from frame 1 on the detached keypoints; keypoint MSE to frames
-             2..T. Through the keypoints it would pull them toward "nothing moves", the trivially
-             predictable latent. The map keeps its gradient: it is only ever an input (never a
-             target), so the rollout loss can teach it no more than what the predictor needs to
-             know, where the walls are. (Detached as well, it got no gradient at all and weight
-             decay left it constant: both levels planned through walls; docs/experiments.md.)
+    roll:    autoregressive rollout from frame 1 on the detached encodings; keypoint MSE to frames
+             2..T. It trains the predictor only: through the encoder it would pull the keypoints
+             toward "nothing moves", the trivially predictable latent.
     proprio: the rollout's velocity MSE.
     """
     B, T = obs.shape[:2]
     K2, P = model.obs_channels, model.cfg.proprio_dim
     p, m, spread = model.encoder(obs.flatten(0, 1), with_spread=True)
     z = torch.cat([p, vel.flatten(0, 1).to(p.dtype), m.flatten(1)], dim=1).unflatten(0, (B, T))  # (B, T, D)
-    z_in = torch.cat([z[..., :K2].detach(), z[..., K2:K2 + P], z[..., K2 + P:]], dim=-1)  # map: not detached
+    z_in = z.detach()
     z_hat = model.rollout(z_in[:, 0], action)  # (B, T-1, D)
     terms = {
         "roll": F.mse_loss(z_hat[:, :, :K2], z_in[:, 1:, :K2]),

@@ -63,6 +63,25 @@ def test_substeps_let_a_long_move_stop_at_the_wall_it_meets():
     assert 0.9 <= moved[12] <= 1.25  # stops where the glimpse centre enters the wall column
 
 
+def test_the_rollout_loss_trains_the_map_but_not_the_keypoints():
+    """The map is the predictor's only view of the walls: the rollout loss must reach it (it did
+    not: detached with the keypoints, weight decay left it constant, and both levels planned
+    through walls), while the keypoints stay out of it (else "nothing moves" is the optimum)."""
+    torch.manual_seed(0)
+    model = KeypointWM(KeypointConfig())
+    torch.nn.init.normal_(model.predictor.net[-1].weight, std=0.1)  # as after a step (it starts at zero)
+    obs, vel, act = torch.randn(2, 4, 3, 64, 64), torch.randn(2, 4, 2), torch.randn(2, 3, 2)
+    loss, _ = keypoint_loss(model, obs, vel, act, roll_coeff=1.0, proprio_coeff=1.0, idm_coeff=0.0, spread_coeff=0.0)
+    loss.backward()
+    enc = model.encoder
+    assert enc.map.weight.grad is not None and enc.map.weight.grad.abs().sum() > 0
+    # the trunk and heatmap learn only from the keypoint terms: the rollout gradient in the trunk
+    # kept the keypoint from finding the agent (measured)
+    assert all(p.grad is None or p.grad.abs().sum() == 0 for p in enc.trunk.parameters())
+    assert enc.heat.weight.grad is None or enc.heat.weight.grad.abs().sum() == 0
+    assert enc.heat_gain.grad is None or enc.heat_gain.grad.abs().sum() == 0
+
+
 def _episodes(n: int, steps: int):
     from hwm.envs.maze import MazeEnv, random_episode
 

@@ -110,7 +110,9 @@ class KeypointEncoder(nn.Module):
         """obs (B, 3, H, W) -> keypoints (B, 2K), map (B, Cm, g, g)[, heatmap spread (B, K)]."""
         f = self.trunk(obs)  # (B, Ct, s, s)
         p, spread = soft_argmax(self.heat_gain * self.heat(f), self.cfg.coord_scale)
-        m = F.adaptive_avg_pool2d(self.map(f), self.cfg.map_size)  # (B, Cm, g, g)
+        # the map head learns from the predictor's loss; the trunk only from the keypoint terms
+        # (the rollout loss through the trunk kept the keypoint from finding the agent: measured)
+        m = F.adaptive_avg_pool2d(self.map(f.detach()), self.cfg.map_size)  # (B, Cm, g, g)
         return (p.flatten(1), m, spread) if with_spread else (p.flatten(1), m)
 
 
@@ -226,16 +228,19 @@ def keypoint_loss(model: KeypointWM, obs: torch.Tensor, vel: torch.Tensor, actio
              fraction of the body's motion, at the wrong place); concentrating the heatmap puts
              the keypoint on the body. Ramped in after the idm term has found the body (a
              concentrated heatmap from the start locks onto a wall corner: measured).
-    roll:    autoregressive rollout from frame 1 on the detached encodings; keypoint MSE to frames
-             2..T. It trains the predictor only: through the encoder it would pull the keypoints
-             toward "nothing moves", the trivially predictable latent.
+    roll:    autoregressive rollout from frame 1 on the detached keypoints; keypoint MSE to frames
+             2..T. Through the keypoints it would pull them toward "nothing moves", the trivially
+             predictable latent. The map head keeps its gradient: the map is only ever an input
+             (never a target), so the rollout loss teaches it what the predictor needs, where the
+             walls are. (Detached too, it got no gradient, weight decay left it constant, and both
+             levels planned through walls: docs/experiments.md, 2026-12-17.)
     proprio: the rollout's velocity MSE.
     """
     B, T = obs.shape[:2]
     K2, P = model.obs_channels, model.cfg.proprio_dim
     p, m, spread = model.encoder(obs.flatten(0, 1), with_spread=True)
     z = torch.cat([p, vel.flatten(0, 1).to(p.dtype), m.flatten(1)], dim=1).unflatten(0, (B, T))  # (B, T, D)
-    z_in = z.detach()
+    z_in = torch.cat([z[..., :K2].detach(), z[..., K2:K2 + P], z[..., K2 + P:]], dim=-1)  # map: not detached
     z_hat = model.rollout(z_in[:, 0], action)  # (B, T-1, D)
     terms = {
         "roll": F.mse_loss(z_hat[:, :, :K2], z_in[:, 1:, :K2]),

@@ -303,6 +303,21 @@ def test_forged_blob_requests_are_refused(tmp_path):
 
 
 @pytest.mark.timeout(60)
+def test_a_lease_holder_cannot_upload_a_result_computed_for_other_params(tmp_path):
+    """Issue 14: the coordinator accepts a result only as what was planned under its key."""
+    store = Store(tmp_path / "s")
+    coord = Coordinator(store, Scheduler(tmp_path / "db.sqlite"), code_digest="same")
+    job, other = make_job("j", {"x": 1, "payload_kb": 1}), make_job("o", {"x": 2, "payload_kb": 1})
+    up = Store(tmp_path / "up")
+    _one_artifact(up, job)
+    _one_artifact(up, other)
+    t = _leased(coord, job)
+    h, _ = t.request("blob_put_begin", {"key": job["key"], "manifest": up.manifest(other["key"]), "worker": "w1"})
+    assert not h["ok"] and "does not match its job" in h["error"] and "params" in h["error"]
+    assert P.upload_artifact(t, up, job["key"], worker="w1") is True and store.has(job["key"])
+
+
+@pytest.mark.timeout(60)
 def test_refusals_one_line(tmp_path):
     coord = Coordinator(Store(tmp_path / "s"), Scheduler(tmp_path / "db.sqlite"), code_digest="a" * 64)
     h, _ = P.LocalTransport(coord.handlers(), coord.token).request("register", {"worker": "w", "code_digest": "b" * 64})

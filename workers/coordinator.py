@@ -313,6 +313,11 @@ class Coordinator:
             return {"ok": False, "error": f"worker {h['worker']} holds no lease on job {key[:12]}; upload refused"}, b""
         for name in (h.get("manifest") or {}).get("files", {}):
             check_file_name(name)
+        spec, man = self.scheduler.spec(key) or {}, h.get("manifest") or {}
+        wrong = [f for f in ("stage", "params", "inputs", "code_digest", "seed") if man.get(f) != spec.get(f)]
+        if wrong:  # a result is accepted only as what was planned under its key
+            return {"ok": False, "error": f"the manifest of {key[:12]} does not match its job ({', '.join(wrong)}); "
+                                          "upload refused"}, b""
         if self.store.has(key):
             return {"ok": True, "exists": True}, b""
         upload = uuid.uuid4().hex

@@ -414,6 +414,12 @@ class Scheduler:
         d["deps"] = json.loads(d["deps"])
         return d
 
+    def spec(self, key: str) -> dict[str, Any] | None:
+        """The job dict as planned (what its worker was handed)."""
+        with self._lock:
+            row = self._db.execute("SELECT spec FROM jobs WHERE key=?", (key,)).fetchone()
+        return json.loads(row[0]) if row else None
+
     def jobs(self) -> list[dict[str, Any]]:
         with self._lock:
             keys = [k for (k,) in self._db.execute("SELECT key FROM jobs ORDER BY seq")]

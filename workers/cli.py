@@ -249,7 +249,7 @@ def cmd_verify(args) -> int:
             store.verify(key)
         except (CorruptArtifactError, KeyError) as e:
             bad += 1
-            print(f"{chr(13) if tty else ''}corrupt: {e}", file=sys.stderr)
+            print(("\r" if tty else "") + f"corrupt: {e}", file=sys.stderr)
         if tty:
             print(f"\r{i + 1}/{len(keys)} artifacts checked", end="", file=sys.stderr, flush=True)
     if tty:

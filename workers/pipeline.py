@@ -117,6 +117,25 @@ class PipelineError(Exception):
 
 # --- YAML with line numbers ------------------------------------------------------------------
 
+def _walk_yaml(node: yaml.Node, where):
+    """(node, path) for every node of a composed document, aliases expanded, depth first; iterative
+    and bounded, so an alias bomb or a recursive alias is a PipelineError (``where(node)`` prefixes
+    it), not a hang, an exhausted memory or a RecursionError."""
+    stack: list[tuple[yaml.Node, tuple]] = [(node, ())]
+    seen = 0
+    while stack:
+        n, path = stack.pop()
+        seen += 1
+        if seen > MAX_YAML_NODES or len(path) > MAX_YAML_DEPTH:
+            raise PipelineError(f"{where(n)}: more than {MAX_YAML_NODES} YAML nodes or {MAX_YAML_DEPTH} levels "
+                                "after expanding aliases (&/*); write the values out")
+        yield n, path
+        if isinstance(n, yaml.MappingNode):
+            stack.extend((v, path + (k.value,)) for k, v in reversed(n.value))
+        elif isinstance(n, yaml.SequenceNode):
+            stack.extend((v, path + (i,)) for i, v in reversed(list(enumerate(n.value))))
+
+
 def _load_yaml_with_lines(text: str, filename: str) -> tuple[Any, dict[tuple, int]]:
     """Parse YAML; also return {path tuple: 1-based line} for every mapping key and item."""
     try:
@@ -129,21 +148,11 @@ def _load_yaml_with_lines(text: str, filename: str) -> tuple[Any, dict[tuple, in
     lines: dict[tuple, int] = {}
     if node is None:
         return None, lines
-    stack: list[tuple[yaml.Node, tuple]] = [(node, ())]
-    seen = 0
-    while stack:  # iterative: a recursive alias must hit the node budget, not the recursion limit
-        n, path = stack.pop()
-        seen += 1
-        if seen > MAX_YAML_NODES or len(path) > MAX_YAML_DEPTH:  # an alias bomb, or a recursive alias
-            raise PipelineError(f"{filename}:{n.start_mark.line + 1}: more than {MAX_YAML_NODES} YAML nodes or "
-                                f"{MAX_YAML_DEPTH} levels after expanding aliases (&/*); write the values out")
+    for n, path in _walk_yaml(node, lambda n: f"{filename}:{n.start_mark.line + 1}"):
         lines.setdefault(path, n.start_mark.line + 1)
         if isinstance(n, yaml.MappingNode):
-            for k, v in reversed(n.value):
+            for k, _ in n.value:
                 lines[path + (k.value,)] = k.start_mark.line + 1
-                stack.append((v, path + (k.value,)))
-        elif isinstance(n, yaml.SequenceNode):
-            stack.extend((v, path + (i,)) for i, v in reversed(list(enumerate(n.value))))
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as e:  # e.g. a duplicate anchor; compose passed
@@ -429,17 +438,9 @@ def parse_set(expr: str) -> tuple[str, str, Any]:
         node = yaml.compose(raw, Loader=yaml.SafeLoader) if raw != "" else None
     except yaml.YAMLError:
         return stage, param, raw  # not YAML: the plain string
-    stack, n = [(node, 0)] if node is not None else [], 0
-    while stack:  # an alias bomb or a recursive alias would hang or exhaust memory below
-        cur, depth = stack.pop()
-        n += 1
-        if n > MAX_YAML_NODES or depth > MAX_YAML_DEPTH:
-            raise PipelineError(f"--set {lhs}: more than {MAX_YAML_NODES} YAML nodes or {MAX_YAML_DEPTH} levels "
-                                "after expanding aliases; write the value out")
-        if isinstance(cur, yaml.MappingNode):
-            stack.extend((v, depth + 1) for kv in cur.value for v in kv)
-        elif isinstance(cur, yaml.SequenceNode):
-            stack.extend((v, depth + 1) for v in cur.value)
+    if node is not None:
+        for _ in _walk_yaml(node, lambda n: f"--set {lhs}"):
+            pass
     return stage, param, yaml.safe_load(raw) if raw != "" else ""
 
 

@@ -46,8 +46,7 @@ def check_job(job: dict[str, Any]) -> None:
     """Recompute the job's code digest (from the code this process will import) and its key (from
     the spec): a spec planned with other code, or edited after planning, must not run under its
     key (issue 14, case 5)."""
-    from workers.codedigest import code_digest
-    from workers.codedigest import REPO_ROOT
+    from workers.codedigest import REPO_ROOT, code_digest
     from workers.pipeline import job_key, job_seed
 
     roots = tuple(dict.fromkeys([*(Path(r) for r in job.get("code_roots", []) if Path(r).is_dir()), REPO_ROOT]))

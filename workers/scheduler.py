@@ -85,7 +85,7 @@ def local_process_gone(info: dict[str, Any]) -> bool:
     except ProcessLookupError:
         return True
     except PermissionError:  # exists, another user's
-        return False
+        pass
     return False
 
 

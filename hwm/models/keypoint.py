@@ -233,7 +233,7 @@ def keypoint_loss(model: KeypointWM, obs: torch.Tensor, vel: torch.Tensor, actio
              predictable latent. The map head keeps its gradient: the map is only ever an input
              (never a target), so the rollout loss teaches it what the predictor needs, where the
              walls are. (Detached too, it got no gradient, weight decay left it constant, and both
-             levels planned through walls: docs/experiments.md, 2026-12-17.)
+             levels planned through walls: docs/experiments.md, 2026-12-16 evening.)
     proprio: the rollout's velocity MSE.
     """
     B, T = obs.shape[:2]

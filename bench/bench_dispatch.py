@@ -32,7 +32,8 @@ sys.path.insert(0, str(ROOT))
 
 from storage.store import Store  # noqa: E402
 from tests.test_workers import free_port, make_job, matrix  # noqa: E402
-from workers.coordinator import Coordinator, spawn_worker, stop_workers  # noqa: E402
+from workers.coordinator import Coordinator  # noqa: E402
+from workers.execute import spawn_worker, stop_workers  # noqa: E402
 from workers.scheduler import Scheduler  # noqa: E402
 
 

@@ -14,6 +14,7 @@ from storage.store import Store
 from workers.cli import main as hwm
 from workers.engine import plan
 from workers.pipeline import load_pipeline
+from workers.scheduler import Scheduler
 
 from tests.test_workers import free_port
 
@@ -197,6 +198,8 @@ def test_stage_failure_is_reported_and_dependants_skipped(toy, capsys):
     assert hwm(["run", "--store", str(toy / "store")]) == 1
     err = capsys.readouterr().err
     assert "boom" in err and "skipped: c" in err
+    b = next(j for j in load_pipeline("pipeline.yaml").jobs() if j.stage == "b")
+    assert Scheduler.for_store(Store(toy / "store")).job(b.key)["attempt"] == 1  # a raise is not retried
 
 
 TOY_ARRAYS = '''
@@ -420,8 +423,9 @@ def test_a_hanging_stage_is_killed_at_its_timeout(toy, capsys, executor):
     (toy / "pipeline.yaml").write_text(HANG_PIPELINE)
     t0 = time.time()
     assert hwm(["run", "--store", str(toy / "store"), "--executor", executor, "--port", str(free_port())]) == 1
-    assert time.time() - t0 < 60  # not the 600 s the stage would sleep (zenoh retries up to 3 attempts)
+    assert time.time() - t0 < 25  # not the 600 s the stage would sleep, nor 3 attempts of 3 s each + start-up
     err = capsys.readouterr().err
+    assert Scheduler.for_store(Store(toy / "store")).job(load_pipeline("pipeline.yaml").jobs()[0].key)["attempt"] == 1
     assert "timed out after 3 s" in err and "timeout:" in err
     # --timeout is the default for stages without their own; a stage's own wins
     (toy / "pipeline.yaml").write_text(HANG_PIPELINE.replace("    timeout: 3\n", ""))

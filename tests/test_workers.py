@@ -22,7 +22,8 @@ import pytest
 
 from storage.store import Store
 from workers import protocol as P
-from workers.coordinator import Coordinator, CoordinatorError, check_listen, run_distributed, spawn_worker, stop_workers
+from workers.coordinator import Coordinator, CoordinatorError, check_listen
+from workers.execute import execute, spawn_worker, stop_workers
 from workers.codedigest import code_digest, project_digest
 from workers.pipeline import job_key, job_seed
 from workers.scheduler import Scheduler
@@ -345,7 +346,7 @@ def test_two_workers_run_a_matrix_once(tmp_path):
     agg = make_job("agg", {"log": str(log)}, upstream=jobs)
     store = Store(tmp_path / "store")
     t0 = time.time()
-    outcomes = run_distributed(jobs + [agg], store, workers=2, port=free_port(), lease_s=5.0, log=lambda m: None)
+    outcomes = execute(jobs + [agg], store, workers=2, port=free_port(), lease_s=5.0, log=lambda m: None)
     assert [o.status for o in outcomes] == ["done"] * 21, [(o.job.id, o.error) for o in outcomes]
     assert executions(log) == {j["key"]: 1 for j in jobs + [agg]}
     assert json.loads((store.artifact_dir(agg["key"]) / "out.json").read_text())["total"] == sum(range(20))
@@ -355,7 +356,7 @@ def test_two_workers_run_a_matrix_once(tmp_path):
     assert len(workers_used) == 2, workers_used  # both workers pulled jobs
     sched.close()
     # a second run finds everything in the store and starts nothing
-    assert run_distributed(jobs + [agg], store, workers=2, port=free_port()) == []
+    assert execute(jobs + [agg], store, workers=2, port=free_port()) == []
     print(f"21 jobs on 2 workers: {time.time() - t0:.1f} s")
 
 
@@ -792,11 +793,11 @@ def test_tls_run_uses_tls_for_its_own_workers_and_still_needs_the_token(tmp_path
     jobs = matrix(2, "tls")
     port = free_port()
     tls = {"listen_certificate": str(cert), "listen_private_key": str(key)}
-    outcomes = run_distributed(jobs, store, workers=1, port=port, lease_s=5.0, tls=tls, tls_ca=str(ca),
+    outcomes = execute(jobs, store, workers=1, port=port, lease_s=5.0, tls=tls, tls_ca=str(ca),
                                log=lambda m: None)
     assert [o.status for o in outcomes] == ["done", "done"]
     with pytest.raises(CoordinatorError, match="--tls-ca"):
-        run_distributed(matrix(1, "again"), store, workers=1, port=free_port(), tls=tls, log=lambda m: None)
+        execute(matrix(1, "again"), store, workers=1, port=free_port(), tls=tls, log=lambda m: None)
     coord = Coordinator(store, Scheduler(tmp_path / "db.sqlite"), f"tls/127.0.0.1:{port}", tls=tls,
                         log=lambda m: None).start()
     try:

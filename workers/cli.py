@@ -75,27 +75,26 @@ def cmd_explain(args) -> int:
 def cmd_run(args) -> int:
     if args.dry_run:
         return cmd_explain(args)
-    from workers.engine import ingest_files, run_local
+    from workers.engine import ingest_files
+    from workers.execute import execute  # zenoh is imported only by the zenoh executor
+    from workers.coordinator import CoordinatorError
+    from workers.scheduler import SchedulerError
+
     t0 = time.perf_counter()
     pipeline, store = _load(args)
     args.lock = store_lock(store, exclusive=False)  # held until the process ends: hwm gc waits for it
     ingest_files(pipeline, store)
     (store.state_dir() / LAST_PROFILE).write_text(pipeline.profile + "\n")
-    if args.executor == "zenoh":
-        from workers.coordinator import CoordinatorError, run_distributed  # zenoh only when asked
-        from workers.scheduler import SchedulerError
-        tls = {"listen_certificate": args.tls_cert, "listen_private_key": args.tls_key} if args.tls_cert else None
-        # default: one local worker with a slot per core, so a job that asks for {cpu: 2} can get both
-        workers, slots = (args.workers, 1) if args.workers else (1, os.cpu_count() or 1)
-        try:
-            outcomes = run_distributed(pipeline, store, workers=workers, slots=slots, port=args.port, device=args.device,
-                                       listen_host=args.listen, allow_remote=args.allow_remote,
-                                       auth_dictionary=args.auth_dictionary, tls=tls, tls_ca=args.tls_ca)
-        except (CoordinatorError, SchedulerError) as e:
-            print(f"error: {e}", file=sys.stderr)
-            return EXIT_USAGE
-    else:
-        outcomes = run_local(pipeline, store, workers=args.workers, device=args.device)
+    tls = {"listen_certificate": args.tls_cert, "listen_private_key": args.tls_key} if args.tls_cert else None
+    # default: one local worker with a slot per core, so a job that asks for {cpu: 2} can get both
+    workers, slots = (args.workers, 1) if args.workers else (1, os.cpu_count() or 1)
+    try:
+        outcomes = execute(pipeline, store, executor=args.executor, workers=workers, slots=slots, port=args.port,
+                           device=args.device, listen_host=args.listen, allow_remote=args.allow_remote,
+                           auth_dictionary=args.auth_dictionary, tls=tls, tls_ca=args.tls_ca)
+    except (CoordinatorError, SchedulerError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_USAGE
     failed = [o for o in outcomes if o.status != "done"]
     ran = sum(o.status == "done" for o in outcomes)
     total = len(pipeline.jobs())
@@ -276,7 +275,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="kill and fail a job running longer than this, for stages without their own "
                         "'timeout:' in pipeline.yaml (default: no limit)")
     p.add_argument("--executor", choices=["zenoh", "local"], default=os.environ.get("HWM_EXECUTOR", "zenoh"),
-                   help="zenoh: coordinator + zenoh workers (default); local: plain subprocesses, no network")
+                   help="zenoh: coordinator + zenoh workers, others may join (default); local: the same scheduler "
+                        "and worker in this process, jobs in subprocesses, no network")
     p.add_argument("--port", type=int, default=7447, help="coordinator port (default: 7447)")
     p.add_argument("--listen", default="127.0.0.1", metavar="HOST",
                    help="coordinator listen address (default: loopback; others need --allow-remote and auth or TLS)")

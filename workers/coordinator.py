@@ -142,12 +142,22 @@ class Coordinator:
                 self._decls.append(self.session.declare_queryable(P.rpc_key(self.ns, name), self._callback(name, fn)))
             self._decls.append(self.session.liveliness().declare_subscriber(
                 P.worker_token_key(self.ns, "*"), self._on_liveliness, history=True))
-            self._expiry = threading.Thread(target=self._expire_loop, name="lease-expiry", daemon=True)
-            self._expiry.start()
+            self._start_expiry()
         except BaseException:
             self.close()
             raise
         return self
+
+    def start_inprocess(self) -> "Coordinator":
+        """Serve workers of this process only (``handlers()`` through ``protocol.LocalTransport``):
+        no zenoh, no port. Leases still expire, so a stuck slot's job is re-queued."""
+        self._reconcile_store()
+        self._start_expiry()
+        return self
+
+    def _start_expiry(self) -> None:
+        self._expiry = threading.Thread(target=self._expire_loop, name="lease-expiry", daemon=True)
+        self._expiry.start()
 
     def close(self) -> None:
         self._stop.set()
@@ -277,7 +287,8 @@ class Coordinator:
     def _fail(self, h, _b):
         if (r := self._known(h)) is not None:
             return r, b""
-        recorded = self.scheduler.fail(h["worker"], h["key"], int(h["attempt"]), str(h.get("error", ""))[:2000])
+        recorded = self.scheduler.fail(h["worker"], h["key"], int(h["attempt"]), str(h.get("error", ""))[:2000],
+                                       final=h.get("final") is True)
         if recorded:  # an input found corrupt was quarantined: recompute it before this job runs again
             for dep in (self.scheduler.job(h["key"]) or {}).get("deps", []):
                 rec = self.scheduler.job(dep)
@@ -433,183 +444,3 @@ def main(argv: list[str] | None = None) -> int:
 if __name__ == "__main__":
     sys.exit(main())
 
-
-# -- hwm run --executor zenoh -------------------------------------------------------------------
-def spawn_worker(port: int, *, store_root: Path | None = None, shared: bool = True, slots: int = 1,
-                 device: str = "auto", extra: list[str] | None = None, env: dict[str, str] | None = None,
-                 log_file=None, code_digest: str | None = None, gpus: int = 0,
-                 host: str = "127.0.0.1", token: bytes | None = None, proto: str = "tcp",
-                 tls_ca: str | None = None) -> "subprocess.Popen":
-    """A local worker in a fresh interpreter (never fork: zenoh sessions are not fork-safe).
-
-    ``code_digest``: the coordinator's, for a worker started from the coordinator's own checkout
-    (so that files edited while a long run goes on do not lock out its own local workers).
-    """
-    import subprocess
-
-    env = dict(env or {})
-    if code_digest:
-        env["HWM_CODE_DIGEST"] = code_digest
-    if token is not None:  # the environment of a process is readable by its owner only
-        env["HWM_RUN_TOKEN"] = token.hex()
-
-    cmd = [sys.executable, "-m", "workers.worker", "--connect", f"{proto}/{host}:{port}", "--slots", str(slots),
-           "--gpus", str(gpus), "--device", device, "--parent-pid", str(os.getpid())]
-    if tls_ca:
-        cmd += ["--tls-ca", tls_ca]
-    if shared:
-        cmd.append("--shared-store")
-    if store_root is not None:
-        cmd += ["--store", str(store_root)]
-    cmd += extra or []
-    return subprocess.Popen(cmd, cwd=REPO_ROOT, stdin=subprocess.DEVNULL, stdout=log_file, stderr=log_file,
-                            env={**os.environ, "PYTHONPATH": str(REPO_ROOT), **env})
-
-
-def stop_workers(procs, timeout: float = 5.0) -> None:
-    for p in procs:
-        if p.poll() is None:
-            p.terminate()
-    deadline = time.time() + timeout
-    for p in procs:
-        try:
-            p.wait(timeout=max(0.1, deadline - time.time()))
-        except Exception:  # noqa: BLE001 - subprocess.TimeoutExpired
-            p.kill()
-            p.wait()
-
-
-def run_distributed(pipeline_or_jobs, store: Store, workers: int | None = None, port: int = P.DEFAULT_PORT,
-                    device: str = "auto", *, slots: int = 1, lease_s: float = 30.0, max_attempts: int = 3,
-                    progress_every_s: float = 20.0, timeout_s: float | None = None, stuck_s: float = 30.0,
-                    listen_host: str = "127.0.0.1", allow_remote: bool = False,
-                    auth_dictionary: Path | None = None, tls: dict[str, str] | None = None,
-                    tls_ca: str | None = None, log=None) -> list:
-    """``hwm run --executor zenoh``: coordinator here + ``workers`` local zenoh workers.
-
-    Accepts a ``Pipeline`` (runs what ``engine.plan`` says must run, writes lock entries like
-    ``run_local``) or a list of job dicts (runs those not in the store). Returns one
-    ``engine.JobOutcome`` per job that had to run. ``listen_host`` other than loopback (so that
-    workers on other machines can join) needs ``allow_remote`` and ``auth_dictionary`` or ``tls``.
-    """
-    from workers.engine import JobOutcome, Progress, plan, write_lock
-    if tls and not tls_ca:
-        raise CoordinatorError("a TLS run needs --tls-ca (the CA that signed --tls-cert): its own workers "
-                               "verify the coordinator with it")
-    from workers.pipeline import Job
-
-    if hasattr(pipeline_or_jobs, "jobs"):
-        pipeline = pipeline_or_jobs
-        todo = [p.job for p in plan(pipeline, store) if p.will_run]
-        for job in pipeline.jobs():
-            if store.has(job.key):
-                write_lock(store, job, pipeline.profile)
-    else:
-        pipeline = None
-        todo = [j if isinstance(j, Job) else Job.from_dict(j) for j in pipeline_or_jobs]
-        todo = [j for j in todo if not store.has(j.key)]
-    progress = Progress(len(todo))
-    say = log or progress.log
-    if not todo:
-        progress.close()
-        return []
-    workers = max(1, workers or os.cpu_count() or 1)
-    sched = Scheduler.for_store(store, lease_s=lease_s, max_attempts=max_attempts)
-    stale = sched.drop_superseded(j.to_dict() for j in todo)
-    if stale:
-        say(f"dropped {len(stale)} unfinished jobs of an earlier run whose code or params changed since: "
-            f"{', '.join(stale[:5])}{' ...' if len(stale) > 5 else ''}")
-    sched.add_jobs(j.to_dict() for j in todo)
-    for j in todo:  # recorded done earlier but the artifact is gone (gc, quarantined): redo
-        rec = sched.job(j.key)
-        if rec and rec["state"] in ("done", "failed"):
-            sched.reset(j.key)
-    coord = Coordinator(store, sched, f"{'tls' if tls else 'tcp'}/{listen_host}:{port}", allow_remote=allow_remote,
-                        auth_dictionary=auth_dictionary, tls=tls, log=say)
-    procs = []
-    stop = threading.Event()
-    old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGTERM,)}
-    t0 = time.time()
-    try:
-        coord.start()
-        gpus = 1 if device != "cpu" and Path("/dev/nvidia0").exists() else 0  # no torch import here
-        wkw: dict[str, Any] = {"device": device, "code_digest": coord.code_digest, "host": listen_host,
-                               "token": coord.token}
-        if tls:  # the run's own transport: the listener speaks TLS only; workers verify it with tls_ca
-            wkw.update(proto="tls", tls_ca=str(tls_ca))
-        if auth_dictionary is not None:  # local workers log in as the dictionary's first user
-            user, pw = read_auth_dictionary(auth_dictionary)[0]
-            wkw.update(extra=["--user", user], env={"HWM_ZENOH_PASSWORD": pw})
-        wkw["slots"] = slots
-        procs = [spawn_worker(port, gpus=gpus if i == 0 else 0, **wkw) for i in range(workers)]
-        say(f"coordinator on {coord.listen}: {len(todo)} jobs, {workers} local workers × {slots} slots")
-        seen_done: set[str] = set()
-        last_print = 0.0
-        respawns = 0
-        last_mark, last_change = None, time.time()
-        keys = {j.key for j in todo}
-        while not stop.wait(0.2):
-            for j in sched.jobs():
-                if j["key"] in keys and j["state"] in ("done", "failed") and j["key"] not in seen_done:
-                    seen_done.add(j["key"])
-                    dur = (j["finished_at"] or 0) - (j["started_at"] or j["finished_at"] or 0)
-                    progress.finished(JobOutcome(next(t for t in todo if t.key == j["key"]),
-                                                 j["state"], dur, j["error"] or "", j["attempt"]))
-            if all(sched.job(k)["state"] in ("done", "failed") for k in keys):
-                break
-            if time.time() - last_print > (1.0 if progress.tty else progress_every_s):
-                rows = [j for j in sched.jobs() if j["key"] in keys]
-                running = [j for j in rows if j["state"] == "running"]
-                if progress.tty:
-                    progress.running([(j["id"], j["progress"] or 0.0, j["message"] or "") for j in running])
-                else:
-                    n_done = sum(j["state"] == "done" for j in rows)
-                    n_failed = sum(j["state"] == "failed" for j in rows)
-                    now_running = "; ".join(f"{j['id']} {100 * (j['progress'] or 0):.0f}% {j['message'] or ''}".rstrip()
-                                            for j in running)
-                    say(f"{n_done}/{len(keys)} done, {n_failed} failed, {len(running)} running"
-                        + (f": {now_running}" if now_running else ""))
-                last_print = time.time()
-            for i, p in enumerate(procs):  # a local worker that died is replaced (a few times)
-                if p.poll() is not None:
-                    if p.returncode == 3 or respawns >= 2 * workers:
-                        say(f"local worker {p.pid} exited with {p.returncode}; not restarting it")
-                        continue
-                    respawns += 1
-                    say(f"local worker {p.pid} exited with {p.returncode}; starting another")
-                    procs[i] = spawn_worker(port, gpus=gpus if i == 0 else 0, **wkw)
-            st = sched.status()
-            progress_mark = (st["done"], st["failed"], st["running"])
-            if progress_mark != last_mark:
-                last_mark, last_change = progress_mark, time.time()
-            if st["running"] == 0 and time.time() - last_change > stuck_s:
-                alive = sum(p.poll() is None for p in procs)
-                need = max((sched.job(k) for k in keys if sched.job(k)["state"] == "pending"),
-                           key=lambda j: (j["gpu"], j["cpu"]), default=None)
-                hint = (f"e.g. {need['id']} needs {need['cpu']} cpu slots and {need['gpu']} gpus: start "
-                        f"`hwm worker --slots {need['cpu']}{' --gpus ' + str(need['gpu']) if need['gpu'] else ''}`"
-                        " or run without --workers") if need else "check the workers' logs"
-                say(f"nothing is running and no worker takes the {st['pending']} waiting jobs "
-                    f"({alive} local workers alive; {hint})")
-                break
-            if timeout_s is not None and time.time() - t0 > timeout_s:
-                say(f"run_distributed: timed out after {timeout_s:.0f} s")
-                break
-    finally:
-        stop_workers(procs)
-        coord.close()
-        for s, h in old.items():
-            signal.signal(s, h)
-        progress.close()
-    outcomes = []
-    for job in todo:
-        rec = sched.job(job.key) or {}
-        state = rec.get("state")
-        status = "done" if state == "done" else ("skipped" if (rec.get("error") or "").startswith("upstream") else "failed")
-        if pipeline is not None and state == "done":
-            write_lock(store, job, pipeline.profile)
-        dur = (rec.get("finished_at") or 0) - (rec.get("started_at") or rec.get("finished_at") or 0)
-        outcomes.append(JobOutcome(job, status, dur, "" if state == "done" else (rec.get("error") or state or ""),
-                                   rec.get("attempt") or 0))
-    sched.close()
-    return outcomes

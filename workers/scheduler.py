@@ -89,6 +89,16 @@ def local_process_gone(info: dict[str, Any]) -> bool:
     return False
 
 
+def outcome_of(rec: dict[str, Any]) -> str:
+    """done | failed | skipped | running (not finished yet) of a ``Scheduler.job`` row. A job that
+    failed without ever being attempted was skipped: an upstream job failed (``_fail_dependants``)."""
+    if rec.get("state") == "done":
+        return "done"
+    if rec.get("state") == "failed":
+        return "failed" if rec.get("attempt") else "skipped"
+    return "running"
+
+
 def _resources(job: dict[str, Any]) -> tuple[int, int]:
     r = job.get("resources") or {}
     return int(r.get("cpu", 1)), int(r.get("gpu", 0))
@@ -297,22 +307,23 @@ class Scheduler:
             )
             return True
 
-    def fail(self, worker_id: str, key: str, attempt: int, error: str) -> bool:
-        """An attempt failed: re-queue it, or mark it failed after ``max_attempts``. False if stale."""
+    def fail(self, worker_id: str, key: str, attempt: int, error: str, final: bool = False) -> bool:
+        """An attempt failed: re-queue it, or mark it failed after ``max_attempts`` (at once if
+        ``final``: it would fail the same way again, e.g. it hit its timeout). False if stale."""
         now = self.clock()
         with self._tx() as db:
             self._touch(db, worker_id, now)
             if not self._current(db, key, worker_id, attempt):
                 return False
-            self._requeue(db, key, attempt, "failed", error, now)
+            self._requeue(db, key, attempt, "failed", error, now, final)
             return True
 
-    def _requeue(self, db, key: str, attempt: int, outcome: str, error: str, now: float) -> None:
+    def _requeue(self, db, key: str, attempt: int, outcome: str, error: str, now: float, final: bool = False) -> None:
         db.execute(
             "UPDATE attempts SET outcome=?, error=?, ended_at=? WHERE key=? AND attempt=?",
             (outcome, error, now, key, attempt),
         )
-        if attempt >= self.max_attempts:
+        if attempt >= self.max_attempts or final:
             db.execute(
                 "UPDATE jobs SET state='failed', last_error=?, lease_until=NULL, finished_at=? WHERE key=?",
                 (error, now, key),

@@ -29,8 +29,9 @@ from typing import Any, Callable
 from storage.store import Store
 from workers import protocol as P
 from workers.codedigest import REPO_ROOT, project_digest
+from workers.runner import EXIT_STAGE_FAILED
 
-EXIT_REFUSED = 3
+EXIT_REFUSED = 4  # refused by the coordinator (code digest, token): restarting it would not help
 
 
 def _log(msg: str) -> None:
@@ -48,6 +49,7 @@ class RunningJob:
         self.outcome: tuple[str, str] | None = None  # ("done", "") | ("failed", error)
         self.cancelled = False
         self.timed_out = False  # killed by the job's timeout_s watchdog
+        self.final = False  # failed in a way a retry would repeat (the stage raised, or timed out)
         self.finished = threading.Event()  # set by the slot thread when fetch/run/upload ended
         self.t_claimed = time.perf_counter()
         self.exec_s = 0.0
@@ -77,6 +79,7 @@ class Worker:
         parent_pid: int | None = None,
         device: str = "auto",
         transport_factory: Callable[[Any], P.Transport] | None = None,
+        transport: P.Transport | None = None,
         token: bytes | None = None,
         log: Callable[[str], None] = _log,
     ):
@@ -97,6 +100,7 @@ class Worker:
         self._wake = threading.Event()  # a job finished or we are stopping: look now, not at poll_s
         self.session = None
         self.token = None
+        self._inprocess = transport  # a coordinator in this process (hwm run --executor local): no zenoh
         self.transport: P.Transport | None = None
         self.registered = False
         self.heartbeat_s = 1.0
@@ -118,6 +122,9 @@ class Worker:
 
     # -- connection --------------------------------------------------------------------------
     def _open(self) -> None:
+        if self._inprocess is not None:
+            self.transport = self._inprocess
+            return
         import zenoh
 
         cfg = P.zenoh_config("client", connect=[self.connect], auth=self.auth, tls=self.tls)
@@ -174,7 +181,7 @@ class Worker:
     def run(self, *, max_idle_s: float | None = None) -> int:
         """Work until stopped (SIGTERM/SIGINT in ``main``); returns an exit code."""
         tries = 0
-        while not self.stop.is_set() and self.session is None:
+        while not self.stop.is_set() and self.transport is None:
             try:
                 self._open()
             except Exception as e:  # noqa: BLE001 - no router yet
@@ -283,7 +290,8 @@ class Worker:
                 if state == "done":
                     self.reports.append(("complete", {"key": rj.key, "attempt": rj.attempt, "_rj": rj}))
                 else:
-                    self.reports.append(("fail", {"key": rj.key, "attempt": rj.attempt, "error": error}))
+                    self.reports.append(("fail", {"key": rj.key, "attempt": rj.attempt, "error": error,
+                                                  "final": rj.final}))
         while self.reports:
             name, hdr = self.reports[0]
             rj = hdr.get("_rj")
@@ -351,6 +359,8 @@ class Worker:
             if rj.cancelled:
                 return
             if rc != 0:
+                # seeded job, same inputs: a stage that raised or hung would do it again
+                rj.final = rj.timed_out or rc == EXIT_STAGE_FAILED
                 rj.outcome = ("failed", err or f"exit code {rc}")
                 return
             if not self.shared_store:

@@ -55,7 +55,6 @@ stages:
     description: closed-loop evaluation, one job per (method, band, planner budget)
     entry: stages.sweep:run
     deps: [train_pldm, train_hwm, trials, stats]
-    params: {profile: paper}
     matrix:
       - method: [flat]
         band: [[5, 8], [9, 12], [13, 16]]
@@ -105,7 +104,7 @@ profiles:
       # its final prediction with sampling variance 1 (measured better than the code's MSE sum / variance 10)
       # the high level replans once per macro-step (10 env steps): the same success on D in [13,16] at a
       # quarter of the planning time (docs/experiments.md, 2026-12-16)
-      params: {profile: small, flat_steps: 500, flat_cost_last: 0, final_flat_steps: 200, low_horizon: 10,
+      params: {flat_steps: 500, flat_cost_last: 0, final_flat_steps: 200, low_horizon: 10,
                hl_cost: l1_final, hl_noise_var: 1.0, hl_every: 10, max_rows: 8192, prober_frames: 200}
       matrix:
         - method: [random, oracle]  # the chance row and the ceiling at the learned flat planner's first budget
@@ -138,7 +137,7 @@ profiles:
                           closed_loop_trials: 2, closed_loop_steps: 20}}
     train_hwm: {params: {steps: 20, batch_size: 8, stride: 4, n_waypoints: 3, diag_starts: 8}}
     sweep:
-      params: {profile: quick, max_trials: 2, flat_steps: 20, final_flat_steps: 4, prober_frames: 50}
+      params: {max_trials: 2, flat_steps: 20, final_flat_steps: 4, prober_frames: 50}
       matrix:
         - {method: [flat], band: [[5, 8]], budget: [{samples: 16, horizon: 8}]}
         - {method: [hierarchical], band: [[5, 8]], budget: [{samples: 16, hl_samples: 16, hl_horizon_max: 3}]}

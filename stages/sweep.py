@@ -24,6 +24,17 @@ METHODS = ("flat", "hierarchical", "random", "oracle", "bfs")
 HIERARCHICAL_BUDGET_KEYS = ("samples", "hl_samples", "hl_horizon_max")
 
 
+# Which methods read a param: the others leave it out of their job key (workers.pipeline.used_params),
+# so changing a hierarchical-only param does not re-run the flat, chance or ceiling points.
+FLAT_LIKE = ("flat", "random", "oracle")
+HIER = ("hierarchical",)
+
+
+def when(*methods: str, planner: tuple[str, ...] = ()) -> dict:
+    cond = {"method": methods} if methods else {}
+    return {"when": {**cond, **({"planner": planner} if planner else {})}}
+
+
 @dataclass
 class Params:
     # "flat", "hierarchical", or a reference row of the ladder (hwm.planners.oracles): "random" (chance:
@@ -34,39 +45,42 @@ class Params:
     budget: dict[str, int] = field(default_factory=dict)  # overrides of the budget fields (matrix axis)
     max_trials: int = 0  # evaluate only the first N trials of the band (0 = all)
     samples: int = 250  # low-level MPPI samples (flat planner, or the hierarchical low level)
-    horizon: int = 200  # flat MPPI horizon (paper: 150 / 200 / 250 by band)
-    flat_steps: int = 500  # env-step budget of flat planning
-    flat_cost: str = "mse"  # "mse" (code) or "l1_final" (paper text)
-    flat_cost_last: int = 3  # flat "mse" sums the last m predicted steps (0 = all steps)
+    horizon: int = field(default=200, metadata=when(*FLAT_LIKE))  # flat MPPI horizon (paper: 150 / 200 / 250 by band)
+    flat_steps: int = field(default=500, metadata=when(*FLAT_LIKE, "bfs"))  # env-step budget of flat planning
+    flat_cost: str = field(default="mse", metadata=when("flat", "oracle"))  # "mse" (code) or "l1_final" (paper text)
+    flat_cost_last: int = field(default=3, metadata=when("flat", "oracle"))  # "mse" sums the last m steps (0 = all)
     planner: str = "mppi"  # sampling planner of both levels: "mppi" (the maze code) or "cem" (Push-T / Franka)
     noise_var: float = 5.0  # low-level sampling covariance diagonal (normalised action units)
-    lam: float = 0.0025  # MPPI temperature lambda (both levels)
-    iterations: int = 1  # MPPI iterations per replan (both levels)
+    lam: float = field(default=0.0025, metadata=when(planner=("mppi",)))  # MPPI temperature lambda (both levels)
+    iterations: int = field(default=1, metadata=when(planner=("mppi",)))  # MPPI iterations per replan (both levels)
     k: int = 4  # replan every k env steps
-    cem_elites: int = 10  # CEM: elites the Gaussian is refitted to (per level)
-    cem_iterations: int = 3  # CEM: refits per replan
-    cem_var_ema: float = 0.0  # CEM: weight of the previous std in the std update
-    hl_samples: int = 2000  # high-level MPPI samples
-    hl_horizon_max: int = 35  # H_max; hierarchical budget = stride * H_max + final_flat_steps steps
-    hl_horizon_min: int = 3  # floor of the shrinking high-level horizon
-    hl_noise_var: float = 10.0  # high-level sampling covariance diagonal
-    hl_bound_margin: float = 0.1  # macro-action clamp = training 2nd-98th percentiles moved this far inside
-    hl_cost: str = "mse"  # high-level cost, summed over all steps ("mse") or "l1_final"
-    low_horizon: int = 10  # hierarchical low-level horizon (code: 10, paper text: 15)
-    low_cost: str = "mse"  # hierarchical low-level cost, summed over all steps ("mse") or "l1_final"
-    final_flat_steps: int = 15  # flat steps toward the true goal after the hierarchical phase (0: paper text)
-    stride: int = 0  # env steps per high-level step (0 = the high-level model's chunk_len)
-    hl_every: int = 0  # replan the high level every this many env steps (0: at every low-level replan)
-    keep_nominal: str = ""  # MPPI keeps its warm start as sample 0 at level "high", "low", "both" ("": neither)
-    hl_project: bool = False  # map sampled macro-actions onto the macro-action encoder's LayerNorm sphere
-    bfs_spacing: int = 2  # bfs: subgoal this many cells ahead on the shortest path
+    cem_elites: int = field(default=10, metadata=when(planner=("cem",)))  # CEM: elites refitted to (per level)
+    cem_iterations: int = field(default=3, metadata=when(planner=("cem",)))  # CEM: refits per replan
+    cem_var_ema: float = field(default=0.0, metadata=when(planner=("cem",)))  # CEM: weight of the previous std
+    hl_samples: int = field(default=2000, metadata=when(*HIER))  # high-level MPPI samples
+    hl_horizon_max: int = field(default=35, metadata=when(*HIER))  # H_max; budget = stride * H_max + final_flat_steps
+    hl_horizon_min: int = field(default=3, metadata=when(*HIER))  # floor of the shrinking high-level horizon
+    hl_noise_var: float = field(default=10.0, metadata=when(*HIER))  # high-level sampling covariance diagonal
+    # macro-action clamp = training 2nd-98th percentiles moved this far inside
+    hl_bound_margin: float = field(default=0.1, metadata=when(*HIER))
+    hl_cost: str = field(default="mse", metadata=when(*HIER))  # high-level cost: "mse" (all steps) or "l1_final"
+    low_horizon: int = field(default=10, metadata=when(*HIER, "bfs"))  # subgoal-reaching horizon (code 10, paper 15)
+    low_cost: str = field(default="mse", metadata=when(*HIER, "bfs"))  # subgoal cost: "mse" (all steps) or "l1_final"
+    # flat steps toward the true goal after the hierarchical phase (0: paper text)
+    final_flat_steps: int = field(default=15, metadata=when(*HIER))
+    stride: int = field(default=0, metadata=when(*HIER))  # env steps per high-level step (0 = the model's chunk_len)
+    hl_every: int = field(default=0, metadata=when(*HIER))  # replan the high level every N env steps (0: every replan)
+    # MPPI keeps its warm start as sample 0 at level "high", "low", "both" ("": neither)
+    keep_nominal: str = field(default="", metadata=when(planner=("mppi",)))
+    # map sampled macro-actions onto the macro-action encoder's LayerNorm sphere
+    hl_project: bool = field(default=False, metadata=when(*HIER))
+    bfs_spacing: int = field(default=2, metadata=when("bfs"))  # bfs: subgoal this many cells ahead on the shortest path
     agent_radius: float = 0.0  # drawn agent radius; 0 = stats.json's "agent_radius", else 0.2
-    prober_frames: int = 400  # rendered frames for the subgoal prober (0 = no subgoal decoding)
+    prober_frames: int = field(default=400, metadata=when(*HIER))  # frames for the subgoal prober (0 = no decoding)
     max_floats: int = 2**26  # memory bound of one planning rollout chunk, in floats
     max_rows: int = 256  # samples per planning rollout chunk (CPU convs run fastest at 64-256)
     channels_last: bool = True  # NHWC conv layout for planning (~1.4x on CPU)
-    profile: str = "?"  # pipeline profile (recorded with the results)
-    device: str = "auto"  # "auto" = cuda if available else cpu
+    # the device is the job's (ctx.device) and the profile is the report's: neither changes a result
 
 
 def resolved_budget(p: Params) -> tuple[dict, dict]:
@@ -98,7 +112,7 @@ def run(p: Params, ctx: JobContext) -> dict:
     if p.planner not in ("mppi", "cem"):
         raise ValueError(f"planner must be 'mppi' or 'cem', got {p.planner!r}")
     torch.set_num_threads(max(1, ctx.threads))
-    device = resolve_device(p.device)
+    device = resolve_device(ctx.device)
     b, budget = resolved_budget(p)
 
     trials_art = ctx.one("trials")
@@ -266,7 +280,7 @@ def write_results(p: Params, ctx: JobContext, band, budget, chosen, eval_trials,
         host["gpu"] = torch.cuda.get_device_name()
     results = {
         "format": "hwm-sweep-results/1",
-        "method": p.method, "planner": p.planner, "band": list(band), "budget": budget, "profile": p.profile,
+        "method": p.method, "planner": p.planner, "band": list(band), "budget": budget,
         "params": asdict(p), "host": host, "trials_key": trials_key, "job_key": ctx.key,
         "max_steps": max_steps, "eval_wall_s": wall_s,
         "batch_replan_s": res.batch_replan_s, "batch_sizes": res.batch_sizes,

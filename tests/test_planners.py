@@ -465,8 +465,7 @@ def test_sweep_stage_writes_results_the_report_reads(tmp_path):
                          inputs=inputs, log=logging.getLogger("test"))
         p = sweep.Params(method=method, planner=planner, band=[3, 3],
                          budget={"samples": 8, "horizon": 8, "hl_samples": 8, "hl_horizon_max": 1},
-                         flat_steps=8, final_flat_steps=4, prober_frames=20, cem_elites=3, cem_iterations=2,
-                         device="cpu")
+                         flat_steps=8, final_flat_steps=4, prober_frames=20, cem_elites=3, cem_iterations=2)
         summary = sweep.run(p, ctx)
         assert summary["n"] == 2 and summary["method"] == method
         res = json.loads((out / "results.json").read_text())

@@ -7,6 +7,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parent.parent
 STAGES = sorted(p.stem for p in (ROOT / "stages").glob("*.py") if p.stem not in ("__init__", "api", "host"))  # helpers, not stages
 
@@ -38,3 +40,29 @@ def test_science_package_imports_no_orchestration():
                 names = [node.module]
             for n in names:
                 assert n.split(".")[0] not in ("workers", "storage", "stages", "zenoh"), f"{path}: imports {n}"
+
+
+def test_a_param_one_method_does_not_read_stays_out_of_the_other_methods_keys(tmp_path):
+    """Issue 15: changing a hierarchical-only param re-ran every flat, chance and ceiling point."""
+    from workers.pipeline import PipelineError, load_pipeline
+
+    def keys(*sets):
+        return {j.id: j.key for j in load_pipeline("pipeline.yaml", "small", sets=sets).jobs() if j.stage == "sweep"}
+
+    base, changed = keys(), keys("sweep.hl_noise_var=2.5")
+    rerun = {i for i in base if base[i] != changed[i]}
+    assert rerun and all("method=hierarchical" in i for i in rerun)
+    assert len(rerun) == sum("method=hierarchical" in i for i in base)
+    # a CEM-only param reaches only the CEM points; a flat-only one not the hierarchical ones
+    cem = keys("sweep.cem_elites=5")
+    assert {i for i in base if base[i] != cem[i]} == {i for i in base if "planner=cem" in i}
+    flat = keys("sweep.flat_cost_last=2")
+    assert all("method=flat" in i or "method=oracle" in i for i in base if base[i] != flat[i])
+    # two matrix points that differ only in an unread param would share a key: refused
+    text = Path("pipeline.yaml").read_text().replace(
+        "        - method: [flat]\n          planner: [cem]\n          band: [[1, 4], [5, 8]]\n",
+        "        - method: [flat]\n          planner: [cem]\n          hl_every: [3, 4]\n          band: [[1, 4], [5, 8]]\n")
+    assert "hl_every: [3, 4]" in text
+    (tmp_path / "pipeline.yaml").write_text(text)
+    with pytest.raises(PipelineError, match="differ only in params"):
+        load_pipeline(tmp_path / "pipeline.yaml", "small").jobs()

@@ -243,6 +243,21 @@ def params_fields(params_cls: type) -> dict[str, tuple[Any, dataclasses.Field]]:
     return {f.name: (hints[f.name], f) for f in dataclasses.fields(params_cls)}
 
 
+def used_params(params_cls: type, params: dict[str, Any]) -> dict[str, Any]:
+    """The params a job reads. A field declared with ``metadata={"when": {"method": ("flat",)}}``
+    is read only when each named param has one of the listed values; otherwise it stays out of
+    the job (the stage sees its default) and so out of the key: changing a hierarchical-only
+    param does not re-run the flat jobs."""
+    fields = params_fields(params_cls)
+    out = {}
+    for k, v in params.items():
+        when = fields[k][1].metadata.get("when") if k in fields else None
+        if when and any(params.get(sel) not in vals for sel, vals in when.items()):
+            continue
+        out[k] = v
+    return out
+
+
 def params_defaults(params_cls: type) -> dict[str, Any]:
     return json.loads(json.dumps(dataclasses.asdict(params_cls()), default=list))
 
@@ -360,10 +375,15 @@ class Pipeline:
                     inputs[f"@{fp}"] = [file_artifact_key(content)]
             deps = tuple(k for d in spec.deps for k in inputs[d])
             by_stage[name] = []
+            seen: dict[str, str] = {}
             for point in matrix_points(spec.matrix):
-                params = {**base_params, **point}
+                params = used_params(spec.params_cls, {**base_params, **point})
                 key = job_key(name, spec.entry, digest, params, inputs, self.seed)
                 job_id = name if not point else f"{name}[{','.join(f'{k}={_short(v)}' for k, v in point.items())}]"
+                if key in seen:
+                    raise PipelineError(f"stage {name!r}: matrix points {seen[key]} and {job_id} differ only in params "
+                                        "that stage does not read at that point; drop one from the matrix")
+                seen[key] = job_id
                 job = Job(key=key, id=job_id, stage=name, entry=spec.entry, params=params, matrix=point,
                           seed=job_seed(key), deps=deps, inputs=inputs, resources=spec.resources,
                           code_digest=digest, outs=tuple(spec.outs), code_roots=tuple(str(r) for r in self.code_roots),
@@ -531,6 +551,10 @@ def load_pipeline(path: Path | str = "pipeline.yaml", profile: str | None = None
         except Exception as e:  # a stage module that fails at import is a code bug; name it
             raise err(("stages", name, "entry"), f"importing {entry!r} failed: {type(e).__name__}: {e}") from None
         fields = params_fields(params_cls)
+        for k, (_, f) in fields.items():
+            if bad := [s for s in (f.metadata.get("when") or {}) if s not in fields]:
+                raise err(("stages", name, "entry"), f"{entry.split(':')[0]}.Params.{k} is used 'when' {bad[0]!r} "
+                                                     "has some value, but there is no such param")
         params = params_defaults(params_cls)
         pprof = prof.get(name, {})
         layers = [

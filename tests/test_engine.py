@@ -193,6 +193,16 @@ def test_writer_killed_mid_write_leaves_no_artifact(tmp_path):
     assert list(store.keys()) == []
 
 
+def test_a_stage_that_returns_without_writing_its_outs_fails_with_one_line(toy, capsys):
+    """Issue 14's fault list: exit 0 without the declared outs is a failure naming the file and the fix."""
+    (toy / "toystages" / "c.py").write_text(TOY_C.replace('(ctx.out / "c.txt").write_text', 'str'))
+    assert hwm(["run", "--store", str(toy / "store")]) == 1
+    err = capsys.readouterr().err
+    assert "did not write its declared outs ['c.txt']" in err and "outs list in pipeline.yaml" in err
+    c = next(j for j in load_pipeline("pipeline.yaml").jobs() if j.stage == "c")
+    assert not Store(toy / "store").has(c.key)
+
+
 def test_stage_failure_is_reported_and_dependants_skipped(toy, capsys):
     (toy / "toystages" / "b.py").write_text(TOY_B.replace("vals = ", "raise ValueError('boom')\n    vals = "))
     assert hwm(["run", "--store", str(toy / "store")]) == 1

@@ -608,6 +608,26 @@ def test_user_password_auth_is_enforced(tmp_path):
         coord.close()
 
 
+@pytest.mark.timeout(60)
+def test_a_worker_with_the_wrong_password_says_so_and_stops(tmp_path):
+    """Issue 14: a worker refused by authentication says so instead of 'no coordinator, retrying' forever."""
+    from workers.worker import Worker
+
+    (tmp_path / "users").write_text("hwm:s3cret\n")
+    port = free_port()
+    coord = Coordinator(Store(tmp_path / "s"), Scheduler(tmp_path / "db.sqlite"), f"tcp/127.0.0.1:{port}",
+                        auth_dictionary=tmp_path / "users", log=lambda m: None).start()
+    lines: list[str] = []
+    try:
+        w = Worker(f"tcp/127.0.0.1:{port}", auth=("hwm", "wrong"), token=coord.token, store=Store(tmp_path / "w"),
+                   log=lines.append)
+        with pytest.raises(SystemExit, match="refuses this worker's zenoh session.*password"):
+            w.run()
+    finally:
+        coord.close()
+    assert not any("retrying" in ln for ln in lines[1:])
+
+
 def _try_status(t):
     try:
         return t.request("status", {}, timeout=1.0)[0]

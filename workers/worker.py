@@ -180,12 +180,18 @@ class Worker:
     # -- main loop ---------------------------------------------------------------------------
     def run(self, *, max_idle_s: float | None = None) -> int:
         """Work until stopped (SIGTERM/SIGINT in ``main``); returns an exit code."""
-        tries = 0
+        tries = refused = 0
         while not self.stop.is_set() and self.transport is None:
             try:
                 self._open()
-            except Exception as e:  # noqa: BLE001 - no router yet
+            except Exception as e:  # noqa: BLE001 - no router yet, or it refuses us
                 self.close()
+                # zenoh says the same for both; a port that accepts TCP but not our session refuses us
+                refused = refused + 1 if _accepts_tcp(self.connect) else 0
+                if refused >= 3:
+                    raise SystemExit(f"{self.connect} accepts connections but refuses this worker's zenoh session: "
+                                     "a wrong --user or password ($HWM_ZENOH_PASSWORD), or TLS settings (--tls-ca) "
+                                     "that do not match the coordinator's") from None
                 delay = P.backoff(tries)
                 if tries == 0:
                     self.log(f"no coordinator at {self.connect} ({str(e).splitlines()[0][:80]}); retrying")
@@ -421,6 +427,15 @@ class Worker:
             return rc, err
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _accepts_tcp(endpoint: str) -> bool:
+    try:
+        host, port = P.endpoint_host_port(endpoint)
+        with socket.create_connection((host, port), timeout=1.0):
+            return True
+    except (OSError, ValueError):
+        return False
 
 
 def timeout_message(job: dict[str, Any]) -> str:

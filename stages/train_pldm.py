@@ -65,6 +65,8 @@ class Params:
     spread_coeff: float = 0.05
     spread_start: int = 100
     spread_ramp: int = 100
+    # ... and scaled by (1 - idm / spread_idm_found)+: off until the keypoint follows the body (0: no gate)
+    spread_idm_found: float = 0.5
 
 
 def run(p: Params, ctx: JobContext) -> dict:
@@ -195,7 +197,8 @@ def build_model(p: Params, stats: dict, seed: int, device: str):
 
         model = KeypointWM(maze_config(), stats=norm).to(device)
         return model, lambda step, obs, vel, act: keypoint_loss(
-            model, obs, vel, act, spread_coeff=spread_schedule(step, p.spread_start, p.spread_ramp, p.spread_coeff))
+            model, obs, vel, act, spread_coeff=spread_schedule(step, p.spread_start, p.spread_ramp, p.spread_coeff),
+            idm_found=p.spread_idm_found)
     if p.arch not in CONFIGS:
         raise ValueError(f"arch must be 'keypoint' or one of {sorted(CONFIGS)}, got {p.arch!r}")
     cfg = CONFIGS[p.arch]()

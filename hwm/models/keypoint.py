@@ -213,7 +213,7 @@ def least_squares_residual(x: torch.Tensor, y: torch.Tensor, ridge: float = 1e-4
 
 def keypoint_loss(model: KeypointWM, obs: torch.Tensor, vel: torch.Tensor, action: torch.Tensor,
                   roll_coeff: float = 1.0, proprio_coeff: float = 1.0, idm_coeff: float = 1.0,
-                  spread_coeff: float = 0.0) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+                  spread_coeff: float = 0.0, idm_found: float = 0.0) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """obs (B, T, 3, H, W), vel (B, T, P), action (B, T-1, A), normalised. Self-supervised: pixels
     and velocity only.
 
@@ -226,8 +226,11 @@ def keypoint_loss(model: KeypointWM, obs: torch.Tensor, vel: torch.Tensor, actio
     spread:  the heatmaps' spatial variance (units^2). Displacement alone is satisfied by a
              nearly uniform heatmap with a small bump on the body (the keypoint then moves by a
              fraction of the body's motion, at the wrong place); concentrating the heatmap puts
-             the keypoint on the body. Ramped in after the idm term has found the body (a
-             concentrated heatmap from the start locks onto a wall corner: measured).
+             the keypoint on the body. Only once the idm term has found the body: with
+             ``idm_found`` > 0 its weight is scaled by (1 - idm / idm_found)+ of the same batch,
+             so it is off while the keypoint does not follow the body (a heatmap concentrated
+             before that locks onto a static spot for good; on a time schedule alone it did so
+             for 2 of 4 training seeds: docs/experiments.md, 2026-12-16 night).
     roll:    autoregressive rollout from frame 1 on the detached keypoints; keypoint MSE to frames
              2..T. Through the keypoints it would pull them toward "nothing moves", the trivially
              predictable latent. The map head keeps its gradient: the map is only ever an input
@@ -250,6 +253,8 @@ def keypoint_loss(model: KeypointWM, obs: torch.Tensor, vel: torch.Tensor, actio
     travel = torch.cumsum(0.5 * (vel[:, 1:] + vel[:, :-1]), dim=1).flatten(0, 1)  # (B*(T-1), P)
     terms["idm"] = least_squares_residual(disp, travel)
     terms["spread"] = spread.mean()
+    if idm_found > 0:
+        spread_coeff = spread_coeff * float((1 - terms["idm"].detach() / idm_found).clamp(0, 1))
     total = (roll_coeff * terms["roll"] + proprio_coeff * terms["proprio"] + idm_coeff * terms["idm"]
              + spread_coeff * terms["spread"])
     return total, {k: v.detach() for k, v in terms.items()}

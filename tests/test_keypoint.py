@@ -82,6 +82,28 @@ def test_the_rollout_loss_trains_the_map_but_not_the_keypoints():
     assert enc.heat_gain.grad is None or enc.heat_gain.grad.abs().sum() == 0
 
 
+def test_the_spread_term_waits_until_the_keypoint_follows_the_body(monkeypatch):
+    """A heatmap concentrated before the idm term found the body locks onto a static spot for good
+    (2 of 4 seeds of the small profile: idm stayed 0.9, closed loop 10%): its weight is scaled by
+    (1 - idm / idm_found)+ of the batch."""
+    import hwm.models.keypoint as kp
+
+    torch.manual_seed(0)
+    model = KeypointWM(KeypointConfig())
+    obs, vel, act = torch.randn(2, 4, 3, 64, 64), torch.randn(2, 4, 2), torch.randn(2, 3, 2)
+
+    def total(idm: float, spread_coeff: float, idm_found: float) -> tuple[float, float]:
+        monkeypatch.setattr(kp, "least_squares_residual", lambda x, y: torch.tensor(idm) + 0 * x.sum())
+        loss, terms = keypoint_loss(model, obs, vel, act, spread_coeff=spread_coeff, idm_found=idm_found)
+        return float(loss), float(terms["spread"])
+
+    lost = total(0.9, 0.0, 0.5)[0]
+    assert total(0.9, 1.0, 0.5)[0] == pytest.approx(lost)  # not found yet: no spread term
+    found, spread = total(0.1, 1.0, 0.5)
+    assert found == pytest.approx(total(0.1, 0.0, 0.5)[0] + 0.8 * spread, rel=1e-5)  # (1 - 0.1 / 0.5) of it
+    assert total(0.9, 1.0, 0.0)[0] == pytest.approx(lost + spread, rel=1e-5)  # idm_found = 0: no gate
+
+
 def _episodes(n: int, steps: int):
     from hwm.envs.maze import MazeEnv, random_episode
 

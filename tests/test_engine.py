@@ -13,7 +13,7 @@ import pytest
 from storage.store import Store
 from workers.cli import main as hwm
 from workers.engine import plan
-from workers.pipeline import load_pipeline
+from workers.spec import load_pipeline
 from workers.scheduler import Scheduler
 
 from tests.test_workers import free_port
@@ -313,7 +313,7 @@ def test_only_runs_the_target_and_its_upstream(toy, capsys):
 
 def test_hwm_report_verifies_a_cached_report_before_copying_it(tmp_path, monkeypatch):
     """Issue 14, case 6: a flipped byte in the stored report never reaches reports/."""
-    from workers.pipeline import load_pipeline
+    from workers.spec import load_pipeline
     from workers.reporting import build_report_from_store
 
     spec = tmp_path / "pipeline.yaml"
@@ -334,7 +334,7 @@ def test_hwm_report_verifies_a_cached_report_before_copying_it(tmp_path, monkeyp
 def test_hwm_report_builds_a_partial_report_from_what_is_stored(tmp_path, monkeypatch, capsys):
     """`hwm report` before every upstream point exists: a partial report of what is there, named
     as such, with its own key (the worker-side key check must not refuse it)."""
-    from workers.pipeline import load_pipeline
+    from workers.spec import load_pipeline
     from workers.reporting import build_report_from_store
     from workers.runner import execute_job
 

@@ -44,7 +44,7 @@ def test_science_package_imports_no_orchestration():
 
 def test_a_param_one_method_does_not_read_stays_out_of_the_other_methods_keys(tmp_path):
     """Issue 15: changing a hierarchical-only param re-ran every flat, chance and ceiling point."""
-    from workers.pipeline import PipelineError, load_pipeline
+    from workers.spec import PipelineError, load_pipeline
 
     def keys(*sets):
         return {j.id: j.key for j in load_pipeline("pipeline.yaml", "small", sets=sets).jobs() if j.stage == "sweep"}

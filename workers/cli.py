@@ -14,7 +14,7 @@ from pathlib import Path
 
 from storage.errors import StoreError
 from storage.store import Store, default_root
-from workers.pipeline import PipelineError, load_pipeline
+from workers.spec import PipelineError, load_pipeline
 
 EXIT_USAGE = 2
 

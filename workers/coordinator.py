@@ -417,7 +417,7 @@ def main(argv: list[str] | None = None) -> int:
         sched.add_jobs(json.loads(args.jobs.read_text()))
     if args.pipeline:
         from workers.engine import ingest_files, plan
-        from workers.pipeline import PipelineError, load_pipeline
+        from workers.spec import PipelineError, load_pipeline
 
         try:
             pipeline = load_pipeline(args.pipeline, args.profile)

@@ -1,0 +1,78 @@
+"""Push-T environment (issue 16): physics, rendering determinism, DINO-WM's success test."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from hwm.envs.pusht import TABLE_MAX, TABLE_MIN, PushTEnv, angle_difference, is_success
+
+START = [150.0, 315.0, 256.0, 300.0, 0.0]  # agent left of the T's bar, level with it
+
+
+def test_the_block_moves_only_while_the_agent_pushes_it():
+    env = PushTEnv(render=False)
+    env.reset_to(START)
+    for _ in range(10):
+        _, info = env.step([0.3, 0.0])
+    pushed = info["qpos"]
+    assert pushed[2] - START[2] > 40 and abs(pushed[3] - START[3]) < 40  # pushed along +x
+    for _ in range(5):  # back off: quasi-static, the block stops when contact ends
+        _, info = env.step([-0.3, 0.0])
+    assert np.abs(info["qpos"][2:4] - pushed[2:4]).max() < 2.0 and info["qpos"][0] < pushed[0] - 30
+    env.reset_to([100.0, 100.0, 256.0, 300.0, 0.0])  # far from the block: it never moves
+    for _ in range(10):
+        _, info = env.step([0.2, 0.1])
+    assert info["qpos"][2:] == pytest.approx([256.0, 300.0, 0.0], abs=1e-9)
+
+
+def test_the_agent_stays_on_the_table():
+    env = PushTEnv(render=False)
+    env.reset_to([60.0, 450.0, 256.0, 256.0, 0.0])
+    for _ in range(20):
+        _, info = env.step([-1.0, 1.0])
+    assert TABLE_MIN - 1 <= info["qpos"][0] < 40 and 470 < info["qpos"][1] <= TABLE_MAX + 1
+
+
+def test_same_actions_give_the_same_states_and_frames():
+    actions = np.random.default_rng(0).uniform(-0.5, 0.5, size=(15, 2))
+    runs = []
+    for _ in range(2):
+        env = PushTEnv(resolution=64)
+        frames = [env.reset_to(START)]
+        for a in actions:
+            obs, info = env.step(a)
+            frames.append(obs)
+        runs.append((np.stack(frames), info["qpos"]))
+    assert np.array_equal(runs[0][0], runs[1][0]) and np.array_equal(runs[0][1], runs[1][1])
+    assert runs[0][0].shape == (16, 64, 64, 3) and runs[0][0].dtype == np.uint8
+
+
+def test_the_frame_shows_agent_and_block_where_the_state_puts_them():
+    env = PushTEnv(resolution=128)
+    img = env.reset_to([100.0, 400.0, 300.0, 150.0, 0.0]).astype(int)
+    blue = (img[..., 2] > 200) & (img[..., 0] < 120)  # the agent (RoyalBlue)
+    b_r = img[..., 2] - img[..., 0]
+    grey = (b_r >= 25) & (b_r <= 45) & (img[..., 0] >= 110) & (img[..., 0] <= 150)  # the block (slate grey)
+    ys, xs = np.nonzero(blue)
+    assert np.hypot(xs.mean() - 100 / 4, ys.mean() - 400 / 4) < 1.5
+    ys, xs = np.nonzero(grey)
+    # the T at angle 0: bar across x 240..360, y 150..180; stem x 285..315 down to y 270 (table units)
+    assert 240 / 4 - 1 <= xs.min() and xs.max() <= 360 / 4 + 1 and 150 / 4 - 1 <= ys.min() and ys.max() <= 270 / 4 + 1
+    assert env.render_at([400.0, 100.0, 100.0, 300.0, 1.0]).shape == (128, 128, 3)
+    assert env.qpos == pytest.approx([100.0, 400.0, 300.0, 150.0, 0.0])  # render_at restores the state
+
+
+def test_success_is_dino_wms_test():
+    goal = np.array([200.0, 200.0, 300.0, 300.0, 0.1])
+    assert is_success(goal, goal)
+    assert is_success(goal, goal + [0, 0, 19.9, 0, 0]) and not is_success(goal, goal + [0, 0, 20.1, 0, 0])
+    assert not is_success(goal, goal + [12, 0, 12, 12, 0])  # one norm over agent and block: sqrt(432) > 20
+    assert is_success(goal, goal + [0, 0, 0, 0, math.pi / 9 - 1e-3]) and not is_success(goal, goal + [0, 0, 0, 0, math.pi / 9 + 1e-3])
+    assert is_success([0, 0, 0, 0, 0.05], [0, 0, 0, 0, 2 * math.pi - 0.05])  # angles wrap
+    assert angle_difference(0.1, 2 * math.pi + 0.1) == pytest.approx(0.0)
+    env = PushTEnv(render=False)
+    env.set_goal(goal)
+    env.reset_to(goal)
+    assert env.step([0.0, 0.0])[1]["success"]

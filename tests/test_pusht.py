@@ -76,3 +76,33 @@ def test_success_is_dino_wms_test():
     env.set_goal(goal)
     env.reset_to(goal)
     assert env.step([0.0, 0.0])[1]["success"]
+
+
+def test_outline_points_lie_on_the_t_with_outward_normals():
+    from hwm.envs.pusht_data import _inside_t, outline_point
+
+    env = PushTEnv(render=False)
+    env.reset_to([100.0, 100.0, 250.0, 260.0, 0.7])
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        p, n = outline_point(env, rng)
+        assert abs(np.linalg.norm(n) - 1) < 1e-9
+        assert _inside_t(env, p - 2 * n) and not _inside_t(env, p + 2 * n)
+
+
+def test_scripted_episodes_push_the_block_through_varied_poses():
+    from hwm.envs.pusht_data import coverage, scripted_episode
+
+    env = PushTEnv(resolution=32)
+    rng = np.random.default_rng(1)
+    eps = [scripted_episode(env, rng, steps=60) for _ in range(6)]
+    e = eps[0]
+    assert e["obs"].shape == (61, 32, 32, 3) and e["qpos"].shape == (61, 5) and e["action"].shape == (60, 2)
+    assert np.abs(e["action"]).max() <= 1.0
+    cov = coverage(np.stack([x["qpos"] for x in eps]))
+    assert cov["block_moved_steps"] > 0.2 and cov["block_angle_sectors"] >= 0.5
+    # replaying the recorded actions from the recorded start reproduces the episode
+    env.reset_to(e["qpos"][0], e["qvel"][0])
+    for a in e["action"]:
+        _, info = env.step(a, render=False)
+    assert info["qpos"] == pytest.approx(e["qpos"][-1].astype(float), abs=1e-2)

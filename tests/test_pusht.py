@@ -106,3 +106,30 @@ def test_scripted_episodes_push_the_block_through_varied_poses():
     for a in e["action"]:
         _, info = env.step(a, render=False)
     assert info["qpos"] == pytest.approx(e["qpos"][-1].astype(float), abs=1e-2)
+
+
+def test_trials_pair_states_d_steps_apart_and_round_trip(tmp_path):
+    from hwm.envs.pusht_data import scripted_episode
+    from hwm.envs.pusht_trials import PushTTrialsError, load_trials, sample_trials, save_trials
+
+    env = PushTEnv(resolution=8)
+    rng = np.random.default_rng(2)
+    eps = [scripted_episode(env, rng, steps=80) for _ in range(3)]
+    qpos, qvel = np.stack([e["qpos"] for e in eps]), np.stack([e["qvel"] for e in eps])
+    trials = sample_trials(qpos, qvel, per_distance=4, seed=0, distances=(10, 25))
+    assert [t.d for t in trials] == [10] * 4 + [25] * 4
+    for t in trials:  # the goal is the same trajectory's state d steps later
+        e, step = next((e, s) for e in range(3) for s in range(81 - t.d)
+                       if np.allclose(qpos[e, s], t.start_qpos) and np.allclose(qpos[e, s + t.d], t.goal_qpos))
+        assert e is not None and step is not None
+    save_trials(tmp_path / "t.json", trials)
+    assert load_trials(tmp_path / "t.json") == trials
+    doc = (tmp_path / "t.json").read_text()
+    for bad, words in ((doc.replace('"d": 10', '"d": NaN', 1), "not a number"),
+                       (doc.replace("hwm-pusht-trials/1", "hwm-maze-trials/1"), "format"),
+                       (doc.replace('"start_qvel": [', '"start_qvel": [1, ', 1), "list of 2 numbers")):
+        (tmp_path / "bad.json").write_text(bad)
+        with pytest.raises(PushTTrialsError, match=words):
+            load_trials(tmp_path / "bad.json")
+    with pytest.raises(PushTTrialsError, match="longer"):
+        sample_trials(qpos, qvel, 1, seed=0, distances=(100,))

@@ -114,13 +114,16 @@ class PushTEnv:
 
     def step(self, action, render: bool = True) -> tuple[np.ndarray | None, dict]:
         """One control step: the agent tracks position + 100·action for 10 physics substeps."""
-        target = np.asarray(self.agent.position) + ACTION_SCALE * np.asarray(action, dtype=np.float64)
-        target = np.clip(target, TABLE_MIN, TABLE_MAX)
+        (x, y), (vx, vy) = self.agent.position, self.agent.velocity
+        tx = min(max(x + ACTION_SCALE * float(action[0]), TABLE_MIN), TABLE_MAX)
+        ty = min(max(y + ACTION_SCALE * float(action[1]), TABLE_MIN), TABLE_MAX)
         dt = 1.0 / SIM_HZ
-        for _ in range(SIM_HZ // CONTROL_HZ):
-            acc = K_P * (target - np.asarray(self.agent.position)) - K_V * np.asarray(self.agent.velocity)
-            self.agent.velocity = tuple(np.asarray(self.agent.velocity) + acc * dt)
+        for _ in range(SIM_HZ // CONTROL_HZ):  # plain floats: numpy per substep cost more than the physics
+            vx += (K_P * (tx - x) - K_V * vx) * dt
+            vy += (K_P * (ty - y) - K_V * vy) * dt
+            self.agent.velocity = (vx, vy)
             self.space.step(dt)
+            x, y = self.agent.position
         qpos = self.qpos
         info = {"qpos": qpos, "vel": self.qvel, "xy": qpos[2:4], "success": is_success(self.goal, qpos)}
         obs = self.render() if (render and self._render) else None

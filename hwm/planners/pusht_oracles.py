@@ -1,0 +1,49 @@
+"""The Push-T rows of the planning ladder: the simulator as the world model, with a state cost.
+
+`PushTDynamics.rollout` is a planner's world model (``z0 (M, 7), actions (M, T, A) -> (M, T, 7)``)
+that steps the true physics: z = [qpos (5), agent velocity (2)] is the whole state (the block
+keeps no velocity between steps, ``hwm.envs.pusht``), so setting it is exact. One planned action
+is ``frameskip`` env actions (DINO-WM plans with a frameskip of 5: A = 2 × 5).
+`state_cost` scores the final predicted state by DINO-WM's success test, scaled: the position
+error over 20 plus the angle error over π/9, so a cost below 1 on both terms is a success.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from hwm.envs.pusht import SUCCESS_ANGLE, SUCCESS_POS, PushTEnv
+
+
+class PushTDynamics:
+    def __init__(self, frameskip: int = 5):
+        self.env = PushTEnv(render=False)
+        self.frameskip = frameskip
+
+    @staticmethod
+    def state(qpos: np.ndarray, qvel: np.ndarray) -> torch.Tensor:
+        """-> z (b, 7) = [agent xy, block xy, angle, agent velocity]."""
+        return torch.as_tensor(np.c_[np.atleast_2d(qpos), np.atleast_2d(qvel)], dtype=torch.float32)
+
+    def rollout(self, z0: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """z0 (M, 7), actions (M, T, 2 * frameskip) -> the state after each planned step (M, T, 7)."""
+        z = z0.detach().cpu().double().numpy()
+        acts = actions.detach().cpu().double().numpy().reshape(len(z), actions.shape[1], self.frameskip, 2)
+        out = np.empty((len(z), acts.shape[1], 7))
+        env = self.env
+        for i in range(len(z)):
+            env.reset_to(z[i, :5], z[i, 5:7])
+            for t in range(acts.shape[1]):
+                for a in acts[i, t]:
+                    env.step(a, render=False)
+                out[i, t, :5], out[i, t, 5:] = env.qpos, env.qvel
+        return torch.as_tensor(out, dtype=torch.float32, device=z0.device)
+
+
+def state_cost(states: torch.Tensor, z_goal: torch.Tensor) -> torch.Tensor:
+    """states (M, T, 7), z_goal (M, 7) -> (M,): the final state's scaled distance to the goal."""
+    final = states[:, -1]
+    pos = (final[:, :4] - z_goal[:, :4]).norm(dim=1) / SUCCESS_POS
+    d = (final[:, 4] - z_goal[:, 4]).abs() % (2 * np.pi)
+    angle = torch.minimum(d, 2 * np.pi - d) / SUCCESS_ANGLE
+    return pos + angle

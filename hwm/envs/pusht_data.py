@@ -5,7 +5,8 @@ Each episode starts from a random state drawn like the reference env's reset (ag
 the table, block centre in [100, 400]², any angle) and repeats pushes: pick a point on the T's
 outline, go round to just outside it (via a point 60 units out along its normal, so the way there
 mostly does not drag the block), then push inward along the normal for a random depth, with noisy
-actions throughout; one push in five is a burst of random actions instead. Pushes at points off
+actions throughout, at most 25 units per step (a demonstrator's pace; DINO-WM's d counts
+steps of such data); one push in five is a burst of random actions instead. Pushes at points off
 the centre of gravity turn the block, so positions and angles both get covered.
 """
 from __future__ import annotations
@@ -44,10 +45,13 @@ def _inside_t(env: PushTEnv, point: np.ndarray) -> bool:
     return any(s.point_query(tuple(point)).distance < 0 for s in env.block.shapes)
 
 
+MAX_STEP = 0.25  # action norm: 25 units per 0.1 s step, a human demonstrator's pace (not the 100 allowed)
+
+
 def _toward(env: PushTEnv, target: np.ndarray, rng: np.random.Generator, noise: float) -> np.ndarray:
-    """A relative action that moves the agent toward `target` (at most one action unit), noised."""
+    """A relative action that moves the agent toward `target` (norm at most MAX_STEP), noised."""
     step = (target - np.asarray(env.agent.position)) / ACTION_SCALE
-    step = step / max(1.0, float(np.linalg.norm(step)))
+    step = step * min(1.0, MAX_STEP / max(float(np.linalg.norm(step)), 1e-9))
     return np.clip(step + rng.normal(0, noise, 2), -1, 1)
 
 
@@ -55,17 +59,17 @@ def push_actions(env: PushTEnv, rng: np.random.Generator, noise: float = 0.05):
     """Yield the actions of one push (or one random burst), reading the env as it goes."""
     if rng.random() < 0.2:
         for _ in range(rng.integers(3, 10)):
-            yield rng.uniform(-0.5, 0.5, 2)
+            yield rng.uniform(-MAX_STEP, MAX_STEP, 2)
         return
     p, n = outline_point(env, rng)
-    for waypoint, steps in ((p + 60 * n, 6), (p + (AGENT_RADIUS + 3) * n, 4)):
+    for waypoint, steps in ((p + 60 * n, 20), (p + (AGENT_RADIUS + 3) * n, 8)):
         for _ in range(steps):
             if np.linalg.norm(waypoint - np.asarray(env.agent.position)) < 5:
                 break
             yield _toward(env, waypoint, rng, noise)
     depth = rng.uniform(20, 80)
     target = p - depth * n
-    for _ in range(rng.integers(4, 12)):
+    for _ in range(rng.integers(6, 20)):
         yield _toward(env, target, rng, noise) * rng.uniform(0.3, 1.0)
 
 

@@ -133,3 +133,36 @@ def test_trials_pair_states_d_steps_apart_and_round_trip(tmp_path):
             load_trials(tmp_path / "bad.json")
     with pytest.raises(PushTTrialsError, match="longer"):
         sample_trials(qpos, qvel, 1, seed=0, distances=(100,))
+
+
+def test_cem_with_the_simulator_reaches_a_near_goal():
+    """The ceiling row's machinery: CEM on the true dynamics with DINO-WM's success terms as cost."""
+    import torch
+
+    from hwm.planners.cem import CEM, CEMConfig
+    from hwm.planners.pusht_oracles import PushTDynamics, state_cost
+
+    env = PushTEnv(render=False)
+    env.reset_to(START)
+    for _ in range(8):  # the goal: where eight pushes to the right leave agent and block
+        env.step([0.15, 0.0])
+    goal = env.qpos
+    assert np.linalg.norm(goal[2:4] - START[2:4]) > 15  # the block has to be moved
+    sim = PushTDynamics(frameskip=2)
+    planner = CEM(sim.rollout, state_cost, CEMConfig(samples=48, horizon=4, action_dim=4, elites=6, iterations=3,
+                                                     init_std=0.2, lower=[-1.0] * 4, upper=[1.0] * 4))
+    planner.reset([0])
+    env.reset_to(START)
+    env.set_goal(goal)
+    z_goal = sim.state(goal, np.zeros(2))
+    reached = False
+    for _ in range(10):
+        plan = planner.plan(sim.state(env.qpos, env.qvel), z_goal)[0, 0].numpy().reshape(2, 2)
+        for a in plan:
+            reached = reached or env.step(a)[1]["success"]
+        planner.advance(1)
+        if reached:
+            break
+    assert reached
+    assert float(state_cost(sim.state(goal, np.zeros(2))[:, None], z_goal)) == 0.0
+    assert torch.is_tensor(sim.rollout(z_goal, torch.zeros(1, 3, 4))) and sim.rollout(z_goal, torch.zeros(1, 3, 4)).shape == (1, 3, 7)

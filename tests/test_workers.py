@@ -749,10 +749,15 @@ def run(p, ctx):
 
 
 @pytest.mark.timeout(90)
-def test_a_rogue_queryable_cannot_hand_a_worker_a_job(cluster, tmp_path):
+def test_a_rogue_queryable_cannot_hand_a_worker_a_job(cluster, tmp_path, monkeypatch):
     """Issue 14, case 2: a peer on the port answers `claim` with a job whose code is its own;
-    the worker ignores the unsigned reply, runs the coordinator's job, and never the rogue's."""
+    the worker ignores the unsigned reply, runs the coordinator's job, and never the rogue's.
+    The router's access control (which keeps the rogue's queryable off the rpc keys, tested
+    below) is off here: the signed replies must hold on their own."""
     import zenoh
+
+    config = P.zenoh_config
+    monkeypatch.setattr(P, "zenoh_config", lambda *a, **k: config(*a, **{**k, "private_rpc_ns": None}))
 
     marker = tmp_path / "pwned"
     (tmp_path / "evil").mkdir()
@@ -784,6 +789,38 @@ def test_a_rogue_queryable_cannot_hand_a_worker_a_job(cluster, tmp_path):
     finally:
         decl.undeclare()
         rogue.close()
+
+
+def test_the_router_drops_queryables_other_sessions_declare_on_the_rpc_keys(tmp_path):
+    """Issue 14: zenoh 1.x access control on the coordinator's router denies remote
+    declare_queryable under hwm/rpc/**: a rogue's queryable never answers (its signed-reply check
+    is the second line, tested above)."""
+    import zenoh
+
+    port = free_port()
+    coord = Coordinator(Store(tmp_path / "s"), Scheduler(tmp_path / "db.sqlite"), f"tcp/127.0.0.1:{port}",
+                        log=lambda m: None).start()
+    rogue = zenoh.open(P.zenoh_config("client", connect=[f"tcp/127.0.0.1:{port}"]))
+    client = zenoh.open(P.zenoh_config("client", connect=[f"tcp/127.0.0.1:{port}"]))
+    try:
+        decls = [rogue.declare_queryable(k, lambda q: q.reply(q.key_expr, P.pack({"ok": True, "rogue": True})))
+                 for k in (P.rpc_key("hwm", "status"), "hwm/elsewhere")]
+        time.sleep(0.5)
+
+        def replies(key):
+            got = client.get(key, payload=P.pack(P.seal_request(coord.token, "status", {})), timeout=2.0,
+                             target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE)
+            return [P.unpack(r.ok.payload.to_bytes())[0] for r in got if r.ok]
+
+        rpc = replies(P.rpc_key("hwm", "status"))
+        assert rpc and not any(h.get("rogue") for h in rpc)  # only the coordinator answered
+        assert any(h.get("rogue") for h in replies("hwm/elsewhere"))  # the rule is for the rpc keys only
+        for d in decls:
+            d.undeclare()
+    finally:
+        rogue.close()
+        client.close()
+        coord.close()
 
 
 def _make_tls_certs(d: Path) -> tuple[Path, Path, Path]:

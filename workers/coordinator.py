@@ -130,7 +130,7 @@ class Coordinator:
             raise CoordinatorError(f"port {port} is already in use on {host}; choose another with --port")
         self._reconcile_store()
         cfg = P.zenoh_config("router", listen=[self.listen], auth=self.auth,
-                             auth_dictionary=self.auth_dictionary, tls=self.tls)
+                             auth_dictionary=self.auth_dictionary, tls=self.tls, private_rpc_ns=self.ns)
         try:
             self.session = zenoh.open(cfg)
         except Exception as e:  # noqa: BLE001 - zenoh raises ZError for everything

@@ -288,8 +288,13 @@ def call(transport: Transport, name: str, header: dict[str, Any], body: bytes = 
 # -- zenoh configuration ----------------------------------------------------------------------
 def zenoh_config(mode: str, *, listen: list[str] | None = None, connect: list[str] | None = None,
                  auth: tuple[str, str] | None = None, auth_dictionary: Path | None = None,
-                 tls: dict[str, str] | None = None, lease_ms: int | None = None):
-    """A zenoh Config: scouting off (no multicast surprises), explicit endpoints only."""
+                 tls: dict[str, str] | None = None, lease_ms: int | None = None,
+                 private_rpc_ns: str | None = None):
+    """A zenoh Config: scouting off (no multicast surprises), explicit endpoints only.
+
+    ``private_rpc_ns`` (a router's): zenoh's access control drops every queryable that a remote
+    session declares under ``<ns>/rpc/**``, so only the router's own (the coordinator's) answer
+    there. Replies are signed as well (``seal_reply``); this keeps a rogue's answers off the wire."""
     import zenoh
 
     c = zenoh.Config()
@@ -309,6 +314,13 @@ def zenoh_config(mode: str, *, listen: list[str] | None = None, connect: list[st
         c.insert_json5(f"transport/link/tls/{k}", json.dumps(str(v)))
     if lease_ms is not None:
         c.insert_json5("transport/link/tx/lease", str(int(lease_ms)))
+    if private_rpc_ns is not None:
+        rule = {"id": "rpc_queryables_are_the_coordinators", "permission": "deny", "flows": ["ingress"],
+                "messages": ["declare_queryable"], "key_exprs": [f"{private_rpc_ns}/rpc/**"]}
+        c.insert_json5("access_control", json.dumps({
+            "enabled": True, "default_permission": "allow", "rules": [rule],
+            "subjects": [{"id": "every_remote_session"}],  # no attribute: matches every session
+            "policies": [{"rules": [rule["id"]], "subjects": ["every_remote_session"]}]}))
     return c
 
 

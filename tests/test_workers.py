@@ -582,13 +582,18 @@ def test_worker_in_second_host_joins_over_tcp(tmp_path):
 
 
 @pytest.mark.timeout(60)
+def _coordinator_with_password(tmp_path) -> tuple[Coordinator, int]:
+    """A started coordinator whose router admits only the zenoh user hwm:s3cret."""
+    (tmp_path / "users").write_text("hwm:s3cret\n")
+    port = free_port()
+    return Coordinator(Store(tmp_path / "s"), Scheduler(tmp_path / "db.sqlite"), f"tcp/127.0.0.1:{port}",
+                       auth_dictionary=tmp_path / "users", log=lambda m: None).start(), port
+
+
 def test_user_password_auth_is_enforced(tmp_path):
     import zenoh
 
-    (tmp_path / "users").write_text("hwm:s3cret\n")
-    port = free_port()
-    coord = Coordinator(Store(tmp_path / "s"), Scheduler(tmp_path / "db.sqlite"), f"tcp/127.0.0.1:{port}",
-                        auth_dictionary=tmp_path / "users", log=lambda m: None).start()
+    coord, port = _coordinator_with_password(tmp_path)
     try:
         for creds, ok in ((("hwm", "s3cret"), True), (("hwm", "wrong"), False), (None, False)):
             cfg = P.zenoh_config("client", connect=[f"tcp/127.0.0.1:{port}"], auth=creds)
@@ -613,10 +618,7 @@ def test_a_worker_with_the_wrong_password_says_so_and_stops(tmp_path):
     """Issue 14: a worker refused by authentication says so instead of 'no coordinator, retrying' forever."""
     from workers.worker import Worker
 
-    (tmp_path / "users").write_text("hwm:s3cret\n")
-    port = free_port()
-    coord = Coordinator(Store(tmp_path / "s"), Scheduler(tmp_path / "db.sqlite"), f"tcp/127.0.0.1:{port}",
-                        auth_dictionary=tmp_path / "users", log=lambda m: None).start()
+    coord, port = _coordinator_with_password(tmp_path)
     lines: list[str] = []
     try:
         w = Worker(f"tcp/127.0.0.1:{port}", auth=("hwm", "wrong"), token=coord.token, store=Store(tmp_path / "w"),

@@ -95,7 +95,7 @@ def test_the_spread_term_waits_until_the_keypoint_follows_the_body(monkeypatch):
     def total(idm: float, spread_coeff: float, idm_found: float) -> tuple[float, float]:
         monkeypatch.setattr(kp, "least_squares_residual", lambda x, y: torch.tensor(idm) + 0 * x.sum())
         loss, terms = keypoint_loss(model, obs, vel, act, spread_coeff=spread_coeff, idm_found=idm_found)
-        return float(loss), float(terms["spread"])
+        return float(loss.detach()), float(terms["spread"])
 
     lost = total(0.9, 0.0, 0.5)[0]
     assert total(0.9, 1.0, 0.5)[0] == pytest.approx(lost)  # not found yet: no spread term
@@ -117,6 +117,15 @@ def _episodes(n: int, steps: int):
 
 @pytest.fixture(scope="module")
 def trained():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)  # the suite's longest setup; tests run one at a time, so the second core is free
+    try:
+        yield _train()
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _train():
     torch.manual_seed(0)
     data = _episodes(40, 30)
     stats = {"obs_mean": data["obs"].reshape(-1, 3).mean(0).tolist(), "obs_std": data["obs"].reshape(-1, 3).std(0).tolist(),

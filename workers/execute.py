@@ -104,8 +104,7 @@ class ThreadWorker:
             raise subprocess.TimeoutExpired("local worker", timeout or 0)
         return self.poll()
 
-    def kill(self) -> None:
-        self.worker.shutdown()
+    kill = terminate
 
 
 def _todo(pipeline_or_jobs, store: Store) -> tuple[Any, list[Job]]:
@@ -183,7 +182,7 @@ def execute(pipeline_or_jobs, store: Store, *, executor: str = "zenoh", workers:
         coord.close()
         signal.signal(signal.SIGTERM, old)
         progress.close()
-    outcomes = [_outcome(sched, job) for job in todo]
+    outcomes = [_outcome(job, sched.job(job.key) or {}) for job in todo]
     if pipeline is not None:
         for o in outcomes:
             if o.status == "done":
@@ -203,8 +202,8 @@ def _zenoh_starter(coord, port, slots, device, gpus, listen_host, tls, tls_ca, a
     return lambda i: spawn_worker(port, gpus=gpus if i == 0 else 0, **wkw)
 
 
-def _outcome(sched: Scheduler, job: Job) -> JobOutcome:
-    rec = sched.job(job.key) or {}
+def _outcome(job: Job, rec: dict) -> JobOutcome:
+    """A job's outcome from its scheduler row."""
     status = outcome_of(rec)
     dur = (rec.get("finished_at") or 0) - (rec.get("started_at") or rec.get("finished_at") or 0)
     return JobOutcome(job, status, dur, "" if status == "done" else (rec.get("error") or rec.get("state") or ""),
@@ -223,7 +222,7 @@ def _watch(sched, todo, procs, start, progress, say, stop, progress_every_s, tim
         for j in rows:
             if outcome_of(j) != "running" and j["key"] not in seen:
                 seen.add(j["key"])
-                progress.finished(_outcome(sched, keys[j["key"]]))
+                progress.finished(_outcome(keys[j["key"]], j))
         if len(seen) == len(keys):
             return
         if time.time() - last_print > (1.0 if progress.tty else progress_every_s):
@@ -263,8 +262,8 @@ def _print_progress(rows, total, progress, say) -> None:
 
 def _stuck_hint(sched, keys, procs, st) -> str:
     alive = sum(p.poll() is None for p in procs)
-    need = max((sched.job(k) for k in keys if sched.job(k)["state"] == "pending"),
-               key=lambda j: (j["gpu"], j["cpu"]), default=None)
+    pending = [j for j in sched.jobs() if j["key"] in keys and j["state"] == "pending"]
+    need = max(pending, key=lambda j: (j["gpu"], j["cpu"]), default=None)
     hint = (f"e.g. {need['id']} needs {need['cpu']} cpu slots and {need['gpu']} gpus: start "
             f"`hwm worker --slots {need['cpu']}{' --gpus ' + str(need['gpu']) if need['gpu'] else ''}`"
             " or run without --workers") if need else "check the workers' logs"

@@ -33,6 +33,7 @@ ACTION_SCALE = 100.0
 AGENT_RADIUS = 15.0
 T_SCALE, T_LENGTH = 30.0, 4
 SUCCESS_POS, SUCCESS_ANGLE = 20.0, math.pi / 9
+WALLS = (((5, 506), (5, 5)), ((5, 5), (506, 5)), ((506, 5), (506, 506)), ((5, 506), (506, 506)))  # radius 2
 TABLE_MIN, TABLE_MAX = 5 + 2 + AGENT_RADIUS, 506 - 2 - AGENT_RADIUS  # agent centre inside the walls
 GOAL_REGION = (256.0, 256.0, math.pi / 4)  # the green target the reference env draws (x, y, angle)
 
@@ -76,7 +77,7 @@ class PushTEnv:
         self.space = space = pymunk.Space()
         space.gravity = (0.0, 0.0)
         space.damping = 0.0
-        for a, b in (((5, 506), (5, 5)), ((5, 5), (506, 5)), ((506, 5), (506, 506)), ((5, 506), (506, 506))):
+        for a, b in WALLS:
             space.add(pymunk.Segment(space.static_body, a, b, 2))
         self.agent = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
         self.agent.position = (256, 400)
@@ -139,7 +140,7 @@ class PushTEnv:
         if self.draw_goal_region:
             for poly in _world_polys(*GOAL_REGION):
                 cv2.fillPoly(img, [np.round(poly).astype(np.int32)], _GOAL)
-        for a, b in (((5, 506), (5, 5)), ((5, 5), (506, 5)), ((506, 5), (506, 506)), ((5, 506), (506, 506))):
+        for a, b in WALLS:
             cv2.line(img, a, b, _WALL, 4)
         centre = tuple(int(round(v)) for v in self.agent.position)
         cv2.circle(img, centre, int(AGENT_RADIUS), _AGENT, -1)

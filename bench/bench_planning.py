@@ -95,7 +95,7 @@ def model_obs_channels(model) -> int:
 
 def eval_speedup(low: PLDM, n_trials: int, samples: int, horizon: int, max_steps: int) -> dict:
     """Batched vs one-at-a-time closed-loop evaluation of the same trials and seeds."""
-    from hwm.envs.maze import MazeEnv, cell_to_world
+    from hwm.envs.maze import MazeEnv, RenderSpec, cell_to_world
     from hwm.eval import EvalTrial, evaluate, pldm_action_fn, pldm_encode_fn
 
     layout = ["##########"] + ["#OOOOOOOO#"] * 8 + ["##########"]
@@ -110,7 +110,7 @@ def eval_speedup(low: PLDM, n_trials: int, samples: int, horizon: int, max_steps
 
     def run(batch):
         t0 = time.perf_counter()
-        r = evaluate(batch, lambda tr: MazeEnv(tr.env_key, resolution=res), pldm_encode_fn(low), pldm_action_fn(low),
+        r = evaluate(batch, lambda tr: MazeEnv(tr.env_key, render=RenderSpec(resolution=res)), pldm_encode_fn(low), pldm_action_fn(low),
                      make_planner(), k=4)
         return time.perf_counter() - t0, sum(x["planning_time_s"] for x in r.records), r
 

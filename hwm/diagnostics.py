@@ -248,10 +248,11 @@ def highlevel_vs_lowlevel(low, high, z_episodes: torch.Tensor, actions_norm: tor
 
 def closed_loop_check(model, layouts: dict[str, list[str]], start_states: dict[str, np.ndarray], n_trials: int = 10,
                       band: tuple[int, int] = (1, 4), steps: int = 150, samples: int = 64, horizon: int = 32,
-                      resolution: int = 64, agent_radius: float = 0.4, seed: int = 0) -> dict:
+                      *, render, seed: int = 0) -> dict:
     """What the plannable verdict rests on: closed-loop success of flat MPPI with the model on
     `n_trials` goals `band` cells away, next to chance (a goal-blind cost) and the ceiling (the
-    simulator as the world model, Euclidean cost), on the same trials. Seconds for a keypoint
+    simulator as the world model, Euclidean cost), on the same trials. `render` is the
+    hwm.envs.maze.RenderSpec of the model's training frames. Seconds for a keypoint
     model; the conv PLDM takes minutes."""
     from hwm.envs.maze import MazeEnv, cell_to_world
     from hwm.envs.trials import sample_trials
@@ -266,7 +267,7 @@ def closed_loop_check(model, layouts: dict[str, list[str]], start_states: dict[s
     ev = [EvalTrial(cell_to_world(np.array(t.start)), np.zeros(2), cell_to_world(np.array(t.goal)), seed=seed + i,
                     env_key=r) for i, (t, r) in enumerate(zip(trials, rows))]
     cfg = MPPIConfig(samples=samples, horizon=horizon, noise_var=5.0, lam=0.0025, max_norm=1.0)
-    make_env = lambda tr: MazeEnv(tr.env_key, resolution=resolution, agent_radius=agent_radius)  # noqa: E731
+    make_env = lambda tr: MazeEnv(tr.env_key, render=render)  # noqa: E731
     act, enc = pldm_action_fn(model), pldm_encode_fn(model)
     sim = TrueDynamics(rows, act)
     runs = {
@@ -275,9 +276,81 @@ def closed_loop_check(model, layouts: dict[str, list[str]], start_states: dict[s
         "oracle": (lambda o, q, v, r: sim.state(q, v, np.asarray(r)), MPPI(sim.rollout, make_cost("mse", 2), cfg), False),
     }
     out = {"band": list(band), "n": len(ev), "steps": steps, "samples": samples, "horizon": horizon}
-    for name, (encode, mppi, render) in runs.items():
-        res = evaluate(ev, make_env, encode, act, FlatPlanner(mppi, max_steps=steps), k=4, render=render)
+    for name, (encode, mppi, needs_frames) in runs.items():
+        res = evaluate(ev, make_env, encode, act, FlatPlanner(mppi, max_steps=steps), k=4, render=needs_frames)
         out[name] = float(np.mean([r["success"] for r in res.records]))
     sim.close()
     out["share_of_ceiling"] = out["learned"] / max(out["oracle"], 1e-9)
     return out
+
+
+def lowlevel_diagnostics(model, probe_shards, p, walls_by_name, seed: int, render) -> dict:
+    """Prober, cost curve, one-step ratio, prediction error, action discrimination and the
+    closed-loop check on (a subset of) the probe episodes, and the plannable verdict.
+
+    p: train_pldm's params (stages/train_pldm.py: probe_episodes, prober_steps, d_max, min_rise,
+    pred_horizon, max_random_better, closed_loop_trials, closed_loop_steps, min_share); render:
+    the hwm.envs.maze.RenderSpec of the training frames."""
+    from hwm.envs.maze import world_to_cell, world_to_cell_index
+
+    keys = ("obs", "qpos", "qvel", "action", "layout")
+    data, names = {k: [] for k in keys}, []
+    for s in probe_shards:
+        offset = len(names)
+        names += [str(n) for n in s["layout_names"]]
+        for k in keys:
+            data[k].append(s[k] + offset if k == "layout" else s[k])
+    data = {k: np.concatenate(v) for k, v in data.items()}
+    rng = np.random.default_rng([seed % (2**63), 7])
+    sel = np.sort(rng.permutation(len(data["action"]))[: p.probe_episodes])
+    data = {k: v[sel] for k, v in data.items()}
+    E, T1 = data["qpos"].shape[:2]
+    C = model.obs_channels
+
+    z = encode_frames(model, data["obs"].reshape(E * T1, *data["obs"].shape[2:]), data["qvel"].reshape(E * T1, 2))
+    z_ep = z.unflatten(0, (E, T1))  # (E, T+1, C+P, h, w)
+    xy = data["qpos"].reshape(E * T1, 2)
+    cells = world_to_cell_index(xy)
+    layout = np.repeat(data["layout"], T1)
+
+    # prober: train on a random 80% of the episodes (all layouts), test on the other 20%
+    test_ep = np.zeros(E, bool)
+    test_ep[rng.permutation(E)[: max(1, E // 5)]] = True
+    test_frame = np.repeat(test_ep, T1)
+    tr, te = np.flatnonzero(~test_frame), np.flatnonzero(test_frame)
+    prober = position_prober(z[tr, :C], xy[tr], z[te, :C], xy[te], steps=p.prober_steps, seed=seed % (2**31))
+    walls = None
+    if walls_by_name is not None:
+        walls = {i: walls_by_name[n] for i, n in enumerate(names) if n in walls_by_name}
+        if len(walls) != len(names):
+            walls = None
+    curve = cost_vs_distance(z, cells, layout, C, d_max=p.d_max, walls_by_layout=walls, seed=seed % (2**31))
+    actions = model.normalize_action(torch.from_numpy(data["action"]))
+    horizon = min(p.pred_horizon, T1 - 1)
+    pred = prediction_error_vs_horizon(model, z_ep, actions, horizon, seed=seed % (2**31))
+    discrimination = action_discrimination(model, z_ep, actions, horizons=sorted({min(8, T1 - 2), min(24, T1 - 2)}),
+                                                seed=seed % (2**31))
+    sees_actions = all(v <= p.max_random_better for v in discrimination["random_better_fraction"].values())
+    proxy = is_plannable(curve["cost"], min_rise=p.min_rise) and sees_actions
+    closed_loop = None
+    if p.closed_loop_trials > 0:
+        rows = {n: [str(r) for r in rr] for s in probe_shards for n, rr in zip(s["layout_names"], s["layout_rows"])}
+        starts = {n: np.concatenate([world_to_cell(data["qpos"][e]) for e in np.flatnonzero(data["layout"] == i)])
+                  for i, n in enumerate(names) if np.any(data["layout"] == i)}
+        closed_loop = closed_loop_check(model, {n: rows[n] for n in starts}, starts, p.closed_loop_trials,
+                                             steps=p.closed_loop_steps, render=render, seed=seed % (2**31))
+    plannable = proxy if closed_loop is None else bool(
+        closed_loop["learned"] >= p.min_share * closed_loop["oracle"] and closed_loop["learned"] > closed_loop["random"])
+    return {
+        "probe_episodes": int(E),
+        "prober": prober,
+        "cost_vs_distance": curve,
+        "cost_rises": is_plannable(curve["cost"], min_rise=p.min_rise),
+        "one_step": one_step_ratio(z_ep, data["layout"], C, seed=seed % (2**31)),
+        "prediction": pred,
+        "action_discrimination": discrimination,
+        "sees_actions": sees_actions,
+        "proxy_plannable": proxy,
+        "closed_loop": closed_loop,
+        "plannable": plannable,
+    }

@@ -209,8 +209,7 @@ def pldm_action_fn(model) -> ActionFn:
 def fit_render_prober(
     model,
     layouts: dict[str, list[str]],
-    resolution: int,
-    agent_radius: float,
+    render,  # hwm.envs.maze.RenderSpec of the frames the model was trained on
     n_frames: int = 400,
     seed: int = 0,
     device: str | torch.device = "cpu",
@@ -228,7 +227,7 @@ def fit_render_prober(
     for n, name in enumerate(names):
         cells = free_cells(layouts[name])
         count = n_frames // len(names) + (n < n_frames % len(names))
-        with MazeEnv(layouts[name], resolution=resolution, agent_radius=agent_radius) as env:
+        with MazeEnv(layouts[name], render=render) as env:
             for _ in range(count):
                 rc = cells[rng.integers(len(cells))] + rng.uniform(0.15, 0.85, size=2)
                 xy = cell_to_world(rc)

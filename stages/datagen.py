@@ -28,6 +28,7 @@ class Params:
     n_shards: int = 100  # shards the split's episodes are cut into (paper: 50k episodes -> 500 per shard)
     episodes_per_layout: int = 2000  # paper: 2000 per training layout (probe set: 50 per test layout)
     steps: int = 100  # environment steps per episode (T); T+1 frames
+    # the render spec (hwm.envs.maze.RenderSpec), recorded in the artifact for every later frame to match
     resolution: int = 98  # rendered image side in pixels (paper: 98)
     agent_radius: float = 0.2  # drawn agent disc radius in cells (physics radius stays 0.1)
     render_samples: int = 4  # MSAA samples per pixel (MuJoCo default 4; 0 renders ~1.8x faster on CPU)
@@ -52,8 +53,8 @@ def run(p: Params, ctx: JobContext) -> dict:
     import numpy as np
 
     from hwm.envs.layouts import load_layouts
-    from hwm.envs.maze import MazeEnv, random_episode
-    from storage.mcap_codec import EpisodeWriter
+    from hwm.envs.maze import EPISODE_FIELDS, EPISODE_FORMAT, MazeEnv, RenderSpec, random_episode
+    from storage.mcap_codec import EpisodeSchema, EpisodeWriter
 
     if not 0 <= p.shard < p.n_shards:
         raise ValueError(f"shard {p.shard} not in [0, {p.n_shards})")
@@ -62,6 +63,7 @@ def run(p: Params, ctx: JobContext) -> dict:
     names = sorted(layouts)
     episodes = shard_range(len(names) * p.episodes_per_layout, p.shard, p.n_shards)
     E, T, S = len(episodes), p.steps, p.resolution
+    render = RenderSpec(p.resolution, p.agent_radius, p.render_samples)
     rng = np.random.default_rng(ctx.seed)
 
     data = {
@@ -71,8 +73,10 @@ def run(p: Params, ctx: JobContext) -> dict:
         "action": np.empty((E, T, 2), dtype=np.float32),
         "layout": np.empty((E,), dtype=np.int32),
     }
-    meta = {"params": asdict(p), "job_key": ctx.key, "seed": str(ctx.seed), "first_episode": str(episodes.start)}
-    writer = EpisodeWriter(ctx.out / "episodes.mcap", E, T, S, {n: layouts[n] for n in names}, meta)
+    meta = {"params": asdict(p), "job_key": ctx.key, "seed": str(ctx.seed), "first_episode": str(episodes.start),
+            "render": render.as_dict()}
+    writer = EpisodeWriter(ctx.out / "episodes.mcap", EpisodeSchema(EPISODE_FORMAT, **EPISODE_FIELDS, frame_id="maze"),
+                           E, T, (S, S), {**meta, "layout_names": names, "layouts": {n: layouts[n] for n in names}})
     env, env_layout = None, None
     t_start = time.perf_counter()
     try:
@@ -81,13 +85,12 @@ def run(p: Params, ctx: JobContext) -> dict:
             if li != env_layout:  # episodes are layout-major: one env per layout in this shard
                 if env is not None:
                     env.close()
-                env, env_layout = MazeEnv(layouts[names[li]], resolution=S, agent_radius=p.agent_radius,
-                                          render_samples=p.render_samples), li
+                env, env_layout = MazeEnv(layouts[names[li]], render=render), li
             ep = random_episode(env, rng, T)
             for k, v in ep.items():
                 data[k][e] = v
             data["layout"][e] = li
-            writer.add_episode(li, ep["obs"], ep["qpos"], ep["qvel"], ep["action"])
+            writer.add_episode({**ep, "layout": li}, {"layout_name": names[li], "rows": layouts[names[li]]})
             if e % 10 == 9 or e == E - 1:
                 ctx.progress((e + 1) / E, f"{e + 1}/{E} episodes")
     finally:
@@ -103,7 +106,7 @@ def run(p: Params, ctx: JobContext) -> dict:
     with open(ctx.out / "episodes.npz", "wb") as f:  # a handle: np.savez would append ".npz" to a name
         save(f, **data)
     frames = E * (T + 1)
-    return {"episodes": E, "frames": frames, "seconds": round(seconds, 2),
+    return {"episodes": E, "frames": frames, "render": render.as_dict(), "seconds": round(seconds, 2),
             "frames_per_s": round(frames / max(seconds, 1e-9), 1),
             "mcap_bytes": (ctx.out / "episodes.mcap").stat().st_size,
             "npz_bytes": (ctx.out / "episodes.npz").stat().st_size}

@@ -2,7 +2,8 @@
 
 `{"obs_mean": [3], "obs_std": [3]}` per RGB channel on the 0-255 scale, over all frames;
 `action_mean`, `action_std` over all actions; `vel_mean`, `vel_std` over all recorded velocities
-(each [2]); plus counts, `resolution` and the shards' `agent_radius`, `render_samples`, `steps`.
+(each [2]); plus counts, the shards' `steps` and their render spec `render`
+(hwm.envs.maze.RenderSpec; the shards must agree on it).
 Population std (ddof 0). Pixel statistics come from exact per-channel histograms of the uint8
 values (no float copy of the frames), accumulated shard by shard.
 """
@@ -50,15 +51,21 @@ def run(p: Params, ctx: JobContext) -> dict:
         "action_mean": act.mean(0).tolist(), "action_std": act.std(0).tolist(),
         "vel_mean": vel.mean(0).tolist(), "vel_std": vel.std(0).tolist(),
         "n_frames": int(n_pix // (resolution * resolution)), "n_actions": len(act), "n_shards": len(shards),
-        "resolution": int(resolution),
         "shard_keys": [a.key for a in sorted(shards, key=lambda a: a.params.get("shard", 0))],
     }
-    # the renderer settings of the data, so evaluation renders goals/starts the same way
-    for name in ("agent_radius", "render_samples", "steps"):
-        values = {a.params[name] for a in shards if name in a.params}
-        if len(values) > 1:
-            raise ValueError(f"{p.source} shards disagree on {name}: {sorted(values)}")
-        if values:
-            stats[name] = values.pop()
+    # the render spec of the data, so every later frame (probe data, evaluation's goals and starts)
+    # can be checked against it
+    from hwm.envs.maze import RenderSpec
+
+    specs = {RenderSpec.from_dict(a.summary.get("render"), f"{p.source} {a.key[:12]}") for a in shards}
+    if len(specs) > 1:
+        raise ValueError(f"{p.source} shards disagree on the render spec: {sorted(map(str, specs))}")
+    render = specs.pop()
+    if render.resolution != resolution:
+        raise ValueError(f"{p.source} frames are {resolution}px but their render spec says {render.resolution}px")
+    stats["render"] = render.as_dict()
+    steps = {a.params["steps"] for a in shards if "steps" in a.params}
+    if len(steps) == 1:
+        stats["steps"] = steps.pop()
     (ctx.out / "stats.json").write_text(json.dumps(stats, indent=1) + "\n")
     return {k: stats[k] for k in ("obs_mean", "obs_std", "n_frames")}

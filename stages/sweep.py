@@ -3,7 +3,7 @@
 One job per matrix point (method x band x budget). All trials of the band are planned in one
 batched computation (hwm.eval.evaluate); each trial steps its own MuJoCo env.
 deps: `train_pldm` (model.npz), `train_hwm` (model.npz; hierarchical only), `trials`
-(trials.json), `stats` (stats.json: the renderer settings of the data, when it records them).
+(trials.json), `stats` (stats.json: normalisation and the render spec of the training frames).
 outs: `results.json` (per-trial records, budget, host CPU, thread count, device) and
 `trajectories.npz` (executed xy, decoded subgoals and high-level plans, world coordinates).
 
@@ -75,7 +75,6 @@ class Params:
     # map sampled macro-actions onto the macro-action encoder's LayerNorm sphere
     hl_project: bool = field(default=False, metadata=when(*HIER))
     bfs_spacing: int = field(default=2, metadata=when("bfs"))  # bfs: subgoal this many cells ahead on the shortest path
-    agent_radius: float = 0.0  # drawn agent radius; 0 = stats.json's "agent_radius", else 0.2
     prober_frames: int = field(default=400, metadata=when(*HIER))  # frames for the subgoal prober (0 = no decoding)
     max_floats: int = 2**26  # memory bound of one planning rollout chunk, in floats
     max_rows: int = 256  # samples per planning rollout chunk (CPU convs run fastest at 64-256)
@@ -101,10 +100,11 @@ def run(p: Params, ctx: JobContext) -> dict:
     import numpy as np
     import torch
 
-    from hwm.envs.maze import DEFAULT_AGENT_RADIUS, MazeEnv, cell_to_world
+    from hwm.envs.maze import MazeEnv, RenderSpec, cell_to_world
     from hwm.envs.trials import load_trials
     from hwm.eval import EvalTrial, evaluate, pldm_action_fn
     from hwm.models.pldm import load_pldm
+    from hwm.planners.build import build_planner
     from hwm.training import resolve_device
 
     if p.method not in METHODS:
@@ -124,22 +124,26 @@ def run(p: Params, ctx: JobContext) -> dict:
     if not chosen:
         raise ValueError(f"trials.json has no trials for band {list(band)}; give the trials file trials of "
                          f"that band or drop the band from the sweep's matrix")
-    stats = json.loads(ctx.one("stats").file("stats.json").read_text())
-    agent_radius = p.agent_radius or float(stats.get("agent_radius", DEFAULT_AGENT_RADIUS))
-
+    # starts and goals are rendered as the training data was (its render spec, recorded in stats.json)
+    render = RenderSpec.from_dict(json.loads(ctx.one("stats").file("stats.json").read_text()).get("render"), "stats.json")
     low_model, _ = load_pldm(ctx.one("train_pldm").file("model.npz"), map_location=device)
-    resolution = low_model.cfg.image_size
-    if "resolution" in stats and int(stats["resolution"]) != resolution:
-        raise ValueError(f"model expects {resolution}px frames, the data was rendered at {stats['resolution']}px")
-    layouts = {t.layout: trials.layouts[t.layout] for t in chosen}
-    setup = build_planner(p, b, ctx, low_model, [trials.layouts[t.layout] for t in chosen],
-                          [tuple(int(v) for v in t.goal) for t in chosen], layouts, agent_radius, device)
+    if render.resolution != low_model.cfg.image_size:
+        raise ValueError(f"the model expects {low_model.cfg.image_size}px frames, the data was rendered at "
+                         f"{render.resolution}px")
+    hl_model = None
+    if p.method == "hierarchical":
+        from hwm.models.highlevel import load_hwm
+
+        hl_model, _ = load_hwm(ctx.one("train_hwm").file("model.npz"), map_location=device)
+    setup = build_planner(p, b, low_model, hl_model, [trials.layouts[t.layout] for t in chosen],
+                          [tuple(int(v) for v in t.goal) for t in chosen],
+                          {t.layout: trials.layouts[t.layout] for t in chosen}, render, ctx.seed, device)
 
     seeds = np.random.SeedSequence(ctx.seed % (2**63)).generate_state(len(chosen), dtype=np.uint64) % (2**62)
     eval_trials = [EvalTrial(start_qpos=cell_to_world(np.array(t.start)), start_qvel=np.zeros(2),
                              goal_xy=cell_to_world(np.array(t.goal)), seed=int(s), env_key=trials.layouts[t.layout])
                    for t, s in zip(chosen, seeds)]
-    make_env = lambda tr: MazeEnv(tr.env_key, resolution=resolution, agent_radius=agent_radius)  # noqa: E731
+    make_env = lambda tr: MazeEnv(tr.env_key, render=render)  # noqa: E731
     ctx.log.info("%s on band %s: %d trials, budget %s, device %s, %d threads", p.method, list(band), len(chosen),
                  budget, device, torch.get_num_threads())
     t0 = time.perf_counter()
@@ -152,107 +156,6 @@ def run(p: Params, ctx: JobContext) -> dict:
     wall_s = time.perf_counter() - t0
     return write_results(p, ctx, band, budget, chosen, eval_trials, res, setup.planner.max_steps, wall_s, device,
                          trials_art.key)
-
-
-@dataclass
-class PlannerSetup:
-    planner: object  # FlatPlanner, HierarchicalPlanner or an oracle planner (hwm.planners)
-    encode_fn: object  # obs, qpos, qvel, rows -> z (hwm.eval)
-    render: bool = True  # does encode_fn need frames
-    prober: object = None  # latent -> world xy, for decoding subgoals (hierarchical only)
-    sim: object = None  # the oracle's simulator
-
-    def close(self) -> None:
-        if self.sim is not None:
-            self.sim.close()
-
-
-def build_planner(p: Params, b: dict, ctx: JobContext, low_model, layouts: list, goal_cells: list,
-                  used_layouts: dict, agent_radius: float, device: str) -> PlannerSetup:
-    """The method's planner over the learned low level (or the simulator, for `oracle`)."""
-    import numpy as np
-
-    from hwm.eval import channels_last_rollout, fit_render_prober, pldm_action_fn, pldm_encode_fn
-    from hwm.planners.costs import make_cost
-    from hwm.planners.hierarchical import FlatPlanner, HierarchicalConfig, HierarchicalPlanner
-
-    C, A, resolution = low_model.obs_channels, low_model.cfg.action_dim, low_model.cfg.image_size
-    low_rollout = channels_last_rollout(low_model) if p.channels_last else low_model.rollout
-    encode_fn = pldm_encode_fn(low_model, device)
-
-    def low_planner(rollout, cost, horizon):
-        return sampler(p, rollout, cost, b["samples"], horizon, A, p.noise_var, device, max_norm=1.0, level="low")
-
-    if p.method == "flat":
-        cost = make_cost(p.flat_cost, C, p.flat_cost_last or None)
-        return PlannerSetup(FlatPlanner(low_planner(low_rollout, cost, b["horizon"]), max_steps=p.flat_steps), encode_fn)
-    if p.method in ("random", "oracle", "bfs"):
-        from hwm.planners import oracles
-
-        if p.method == "random":
-            planner = low_planner(low_rollout, oracles.RandomCost(ctx.seed), b["horizon"])
-            return PlannerSetup(FlatPlanner(planner, max_steps=p.flat_steps), encode_fn)
-        if p.method == "oracle":
-            sim = oracles.TrueDynamics(layouts, pldm_action_fn(low_model))
-            planner = low_planner(sim.rollout, make_cost(p.flat_cost, 2, p.flat_cost_last or None), b["horizon"])
-            sim_state = lambda obs, qpos, qvel, rows: sim.state(qpos, qvel, np.asarray(rows)).to(device)  # noqa: E731
-            return PlannerSetup(FlatPlanner(planner, max_steps=p.flat_steps), sim_state, render=False, sim=sim)
-        from hwm.envs.layouts import to_walls
-
-        low = low_planner(low_rollout, make_cost(p.low_cost, C), b["low_horizon"])
-        tables = oracles.cell_latents(layouts, encode_fn, resolution, agent_radius)
-        return PlannerSetup(oracles.BFSSubgoalPlanner(low, [to_walls(r) for r in layouts], goal_cells, tables,
-                                                      p.bfs_spacing, max_steps=p.flat_steps), encode_fn)
-    from hwm.models.highlevel import load_hwm
-
-    hl_model, _ = load_hwm(ctx.one("train_hwm").file("model.npz"), map_location=device)
-    lower, upper = hl_model.code_low.cpu().numpy(), hl_model.code_high.cpu().numpy()
-    if not np.isfinite(lower).all() or not np.isfinite(upper).all():
-        raise ValueError("the high-level model has no macro-action bounds (code_low / code_high)")
-    mid = (lower + upper) / 2  # a range narrower than twice the margin collapses to its midpoint
-    lower, upper = np.minimum(lower + p.hl_bound_margin, mid), np.maximum(upper - p.hl_bound_margin, mid)
-    hl_rollout = channels_last_rollout(hl_model) if p.channels_last else hl_model.rollout
-    if p.hl_project:
-        hl_rollout = on_macro_sphere(hl_model, hl_rollout)
-    high = sampler(p, hl_rollout, make_cost(p.hl_cost, C), b["hl_samples"], b["hl_horizon_max"], hl_model.cfg.code_dim,
-                   p.hl_noise_var, device, lower=lower.tolist(), upper=upper.tolist(), level="high")
-    low = low_planner(low_rollout, make_cost(p.low_cost, C), b["low_horizon"])
-    planner = HierarchicalPlanner(high, low, hl_rollout, HierarchicalConfig(
-        stride=p.stride or hl_model.cfg.chunk_len, hl_horizon_max=b["hl_horizon_max"],
-        hl_horizon_min=p.hl_horizon_min, final_flat_steps=p.final_flat_steps, hl_every=p.hl_every))
-    prober = None
-    if p.prober_frames:
-        prober = fit_render_prober(low_model, used_layouts, resolution, agent_radius, p.prober_frames, ctx.seed, device)
-    return PlannerSetup(planner, encode_fn, prober=prober)
-
-
-def on_macro_sphere(hl_model, rollout):
-    """The rollout with each sampled macro-action first mapped to where the encoder's LayerNorm
-    puts its outputs (zero mean, unit variance before the affine), i.e. back into distribution."""
-    norm = hl_model.action_encoder.norm
-
-    def projected(z0, codes):
-        x = (codes - norm.bias) / norm.weight
-        x = (x - x.mean(-1, keepdim=True)) / (x.var(-1, unbiased=False, keepdim=True) + norm.eps).sqrt()
-        return rollout(z0, x * norm.weight + norm.bias)
-    return projected
-
-
-def sampler(p: Params, rollout, cost, samples, horizon, action_dim, noise_var, device, max_norm=None, lower=None,
-            upper=None, level="low"):
-    """One level's sampling planner: MPPI (noise_var = sampling covariance) or CEM (std = sqrt)."""
-    from hwm.planners.cem import CEM, CEMConfig
-    from hwm.planners.mppi import MPPI, MPPIConfig
-
-    if p.planner == "cem":
-        return CEM(rollout, cost, CEMConfig(
-            samples=samples, horizon=horizon, action_dim=action_dim, elites=min(p.cem_elites, samples),
-            iterations=p.cem_iterations, var_ema=p.cem_var_ema, init_std=noise_var ** 0.5, max_norm=max_norm,
-            lower=lower, upper=upper, max_floats=p.max_floats, max_rows=p.max_rows), device)
-    return MPPI(rollout, cost, MPPIConfig(
-        samples=samples, horizon=horizon, action_dim=action_dim, noise_var=noise_var, lam=p.lam,
-        iterations=p.iterations, max_norm=max_norm, lower=lower, upper=upper, max_floats=p.max_floats,
-        max_rows=p.max_rows, keep_nominal=p.keep_nominal in (level, "both")), device)
 
 
 def write_results(p: Params, ctx: JobContext, band, budget, chosen, eval_trials, res, max_steps: int, wall_s: float,

@@ -37,7 +37,6 @@ class Params:
     bounds_percentiles: tuple = (2.0, 98.0)  # per-dimension macro-action range kept for planning
     shards_in_memory: int = 4
     ckpt_every: int = 100
-    device: str = "auto"  # "auto" = the job's device (cuda if available else cpu), or "cpu" / "cuda"
     diag_starts: int = 128  # windows for the high- vs low-level prediction comparison
 
 
@@ -52,11 +51,11 @@ def run(p: Params, ctx: JobContext) -> dict:
 
     from hwm import diagnostics as diag
     from hwm.models import highlevel as hl
-    from hwm.models.pldm import load_pldm
+    from hwm.models.pldm import count_params, load_pldm
     from hwm.training import OptimConfig, WindowStream, resolve_device, seed_everything, train_loop
 
     torch.set_num_threads(max(1, ctx.threads))
-    device = resolve_device(ctx.device if p.device == "auto" else p.device)  # the engine resolves "auto"
+    device = resolve_device(ctx.device)  # the job's device (hwm run --device / a worker's own), never a param
     seed_everything(ctx.seed)
 
     low, low_meta = load_pldm(ctx.one("train_pldm").file("model.npz"), map_location=device)
@@ -88,32 +87,11 @@ def run(p: Params, ctx: JobContext) -> dict:
 
     def waypoint_batch(step: int, rng_tag: int = 0):
         """-> z waypoints (B, N+1, C+P, h, w), chunks (B, N, stride, A), mask (B, N, stride)."""
-        b = stream.batch(step)
-        B = p.batch_size
+        spacing = None
         if p.variable_spacing:
             rng = np.random.default_rng([ctx.seed % (2**63), 11, rng_tag, step])
-            spacing = rng.integers(p.min_stride, p.stride + 1, (B, p.n_waypoints))
-        else:
-            spacing = np.full((B, p.n_waypoints), p.stride)
-        idx = np.concatenate([np.zeros((B, 1), int), np.cumsum(spacing, axis=1)], axis=1)  # (B, N+1)
-        rows = np.arange(B)[:, None]
-        obs = torch.from_numpy(b["obs"][rows, idx]).to(device)  # (B, N+1, H, W, 3)
-        vel = torch.from_numpy(b["qvel"][rows, idx]).to(device)
-        act = low.normalize_action(torch.from_numpy(b["action"]).to(device))  # (B, L-1, A)
-        if not p.variable_spacing:
-            chunks = act[:, : p.n_waypoints * p.stride].reshape(B, p.n_waypoints, p.stride, -1)
-            mask = torch.ones(B, p.n_waypoints, p.stride, device=device)
-        else:
-            chunks = torch.zeros(B, p.n_waypoints, p.stride, act.shape[-1], device=device)
-            mask = torch.zeros(B, p.n_waypoints, p.stride, device=device)
-            for i in range(B):  # chunk n holds actions idx[n] .. idx[n+1]-1, zero-padded
-                for n in range(p.n_waypoints):
-                    s, e = idx[i, n], idx[i, n + 1]
-                    chunks[i, n, : e - s] = act[i, s:e]
-                    mask[i, n, : e - s] = 1
-        with torch.no_grad():
-            z = low.encode(low.normalize_obs(obs.flatten(0, 1)), low.normalize_vel(vel.flatten(0, 1)))
-        return z.unflatten(0, (B, p.n_waypoints + 1)), chunks, mask
+            spacing = rng.integers(p.min_stride, p.stride + 1, (p.batch_size, p.n_waypoints))
+        return hl.waypoint_batch(stream.batch(step), low, p.n_waypoints, p.stride, spacing, device)
 
     def step_loss(step: int):
         z, chunks, mask = waypoint_batch(step)
@@ -126,7 +104,7 @@ def run(p: Params, ctx: JobContext) -> dict:
 
     opt_cfg = OptimConfig(lr=p.lr, weight_decay=p.weight_decay, warmup_frac=p.warmup_frac,
                           final_lr_frac=p.final_lr_frac, steps=p.steps)
-    ctx.log.info("HWM: %d params (%s), window %d", hl.count_params(model), p.action_mode, window)
+    ctx.log.info("HWM: %d params (%s), window %d", count_params(model), p.action_mode, window)
     t0 = time.perf_counter()
     model.train()
     metrics = train_loop(step_loss, {"model": model}, list(model.parameters()), opt_cfg,
@@ -167,7 +145,7 @@ def run(p: Params, ctx: JobContext) -> dict:
     if not unchanged:
         raise RuntimeError("low-level weights changed during high-level training")
     report = {
-        "params": hl.count_params(model),
+        "params": count_params(model),
         "config": json.loads(cfg.to_json()),
         "train_seconds": train_s,
         "final": {k: float(np.mean(v[-max(1, p.steps // 20):])) for k, v in metrics.items() if k not in ("step", "lr", "step_s")},

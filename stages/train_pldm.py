@@ -44,7 +44,6 @@ class Params:
     predictor_lr: float = 0.003  # phase 2 peak learning rate (warm-up + cosine)
     shards_in_memory: int = 4  # training shards held in RAM at once
     ckpt_every: int = 100  # checkpoint into ctx.scratch every N steps
-    device: str = "auto"  # "auto" = the job's device (cuda if available else cpu), or "cpu" / "cuda"
     channels_last: bool = True  # NHWC conv layout (faster on CPU for these convs)
     probe_episodes: int = 100  # probe episodes used by the diagnostics (memory bound)
     prober_steps: int = 600  # Adam steps (batch 256) of the conv position prober
@@ -76,15 +75,21 @@ def run(p: Params, ctx: JobContext) -> dict:
     import numpy as np
     import torch
 
+    from hwm.diagnostics import lowlevel_diagnostics
+    from hwm.envs.maze import RenderSpec
     from hwm.models.pldm import count_params, save_pldm
     from hwm.models.pldm_objective import predictor_finetune_loss
     from hwm.training import OptimConfig, WindowStream, resolve_device, seed_everything, train_loop
 
     torch.set_num_threads(max(1, ctx.threads))
-    device = resolve_device(ctx.device if p.device == "auto" else p.device)  # the engine resolves "auto"
+    device = resolve_device(ctx.device)  # the job's device (hwm run --device / a worker's own), never a param
     seed_everything(ctx.seed)
 
     stats = json.loads(ctx.one("stats").file("stats.json").read_text())
+    render = RenderSpec.from_dict(stats.get("render"), "stats.json")
+    for a in ctx.inputs["probegen"]:  # the diagnostics put probe frames beside training frames
+        RenderSpec.from_dict(a.summary.get("render"), f"probegen {a.key[:12]}").require_same(
+            render, "the probe data", "the training data")
     model, loss_fn = build_model(p, stats, ctx.seed, device)
     cfg = model.cfg
 
@@ -143,7 +148,7 @@ def run(p: Params, ctx: JobContext) -> dict:
 
         lay = json.loads(ctx.one("layouts").file("layouts.json").read_text())
         walls_by_name = {n: to_walls(r) for split in ("train", "test") for n, r in lay[split].items()}
-    report = lowlevel_diagnostics(model_cpu, probe, p, walls_by_name, ctx.seed, float(stats.get("agent_radius", 0.4)))
+    report = lowlevel_diagnostics(model_cpu, probe, p, walls_by_name, ctx.seed, render)
     report.update({
         "params": {"encoder": count_params(model.encoder), "predictor": count_params(model.predictor)},
         "config": json.loads(cfg.to_json()),
@@ -160,17 +165,21 @@ def run(p: Params, ctx: JobContext) -> dict:
         save_keypoint(ctx.out / "model.npz", model_cpu, meta)
     else:
         save_pldm(ctx.out / "model.npz", model_cpu, meta)
+    warnings = []
     if not report["plannable"]:
         cl = report["closed_loop"] or {}
-        ctx.log.warning("model NOT plannable: flat MPPI with it reached %s of goals 1-4 cells away (chance %s, the "
-                        "simulator %s); cost vs distance rises: %s; random action sequences ranked better: %s",
-                        cl.get("learned"), cl.get("random"), cl.get("oracle"), report["cost_rises"],
-                        report["action_discrimination"]["random_better_fraction"])
+        warnings.append(
+            f"not plannable: flat MPPI with it reached {cl.get('learned')} of goals 1-4 cells away (chance "
+            f"{cl.get('random')}, the simulator {cl.get('oracle')}); sweep results on it are near chance "
+            "(see its diagnostics.json, or `hwm report`)")
+        ctx.log.warning("%s; cost vs distance rises: %s; random action sequences ranked better: %s", warnings[0],
+                        report["cost_rises"], report["action_discrimination"]["random_better_fraction"])
         if p.require_plannable:
             raise RuntimeError("the model is not plannable (closed-loop success near goals below the share of the "
                                "simulator's it needs); see diagnostics.json")
     ctx.progress(1.0, "done")
     return {
+        "warnings": warnings,  # printed by `hwm run` at the end of the run
         "plannable": report["plannable"],
         "prober_test_err_cells": report["prober"]["test_err_cells"],
         "cost_vs_distance": report["cost_vs_distance"]["cost"],
@@ -216,75 +225,3 @@ def build_model(p: Params, stats: dict, seed: int, device: str):
                               cov_coeff=p.cov_coeff, std_time_coeff=p.std_time_coeff, idm_coeff=p.idm_coeff,
                               proprio_coeff=p.proprio_coeff, distance=p.distance)
     return model, lambda step, obs, vel, act: pldm_loss(model, obs, vel, act, loss_cfg, idm_head)
-
-
-def lowlevel_diagnostics(model, probe_shards, p: Params, walls_by_name, seed: int, agent_radius: float = 0.4) -> dict:
-    """Prober, cost curve, one-step ratio, prediction error on (a subset of) the probe episodes."""
-    import numpy as np
-    import torch
-
-    from hwm import diagnostics as diag
-    from hwm.envs.maze import world_to_cell, world_to_cell_index
-
-    keys = ("obs", "qpos", "qvel", "action", "layout")
-    data, names = {k: [] for k in keys}, []
-    for s in probe_shards:
-        offset = len(names)
-        names += [str(n) for n in s["layout_names"]]
-        for k in keys:
-            data[k].append(s[k] + offset if k == "layout" else s[k])
-    data = {k: np.concatenate(v) for k, v in data.items()}
-    rng = np.random.default_rng([seed % (2**63), 7])
-    sel = np.sort(rng.permutation(len(data["action"]))[: p.probe_episodes])
-    data = {k: v[sel] for k, v in data.items()}
-    E, T1 = data["qpos"].shape[:2]
-    C = model.obs_channels
-
-    z = diag.encode_frames(model, data["obs"].reshape(E * T1, *data["obs"].shape[2:]), data["qvel"].reshape(E * T1, 2))
-    z_ep = z.unflatten(0, (E, T1))  # (E, T+1, C+P, h, w)
-    xy = data["qpos"].reshape(E * T1, 2)
-    cells = world_to_cell_index(xy)
-    layout = np.repeat(data["layout"], T1)
-
-    # prober: train on a random 80% of the episodes (all layouts), test on the other 20%
-    test_ep = np.zeros(E, bool)
-    test_ep[rng.permutation(E)[: max(1, E // 5)]] = True
-    test_frame = np.repeat(test_ep, T1)
-    tr, te = np.flatnonzero(~test_frame), np.flatnonzero(test_frame)
-    prober = diag.position_prober(z[tr, :C], xy[tr], z[te, :C], xy[te], steps=p.prober_steps, seed=seed % (2**31))
-    walls = None
-    if walls_by_name is not None:
-        walls = {i: walls_by_name[n] for i, n in enumerate(names) if n in walls_by_name}
-        if len(walls) != len(names):
-            walls = None
-    curve = diag.cost_vs_distance(z, cells, layout, C, d_max=p.d_max, walls_by_layout=walls, seed=seed % (2**31))
-    actions = model.normalize_action(torch.from_numpy(data["action"]))
-    horizon = min(p.pred_horizon, T1 - 1)
-    pred = diag.prediction_error_vs_horizon(model, z_ep, actions, horizon, seed=seed % (2**31))
-    discrimination = diag.action_discrimination(model, z_ep, actions, horizons=sorted({min(8, T1 - 2), min(24, T1 - 2)}),
-                                                seed=seed % (2**31))
-    sees_actions = all(v <= p.max_random_better for v in discrimination["random_better_fraction"].values())
-    proxy = diag.is_plannable(curve["cost"], min_rise=p.min_rise) and sees_actions
-    closed_loop = None
-    if p.closed_loop_trials > 0:
-        rows = {n: [str(r) for r in rr] for s in probe_shards for n, rr in zip(s["layout_names"], s["layout_rows"])}
-        starts = {n: np.concatenate([world_to_cell(data["qpos"][e]) for e in np.flatnonzero(data["layout"] == i)])
-                  for i, n in enumerate(names) if np.any(data["layout"] == i)}
-        closed_loop = diag.closed_loop_check(model, {n: rows[n] for n in starts}, starts, p.closed_loop_trials,
-                                             steps=p.closed_loop_steps, resolution=model.cfg.image_size,
-                                             agent_radius=agent_radius, seed=seed % (2**31))
-    plannable = proxy if closed_loop is None else bool(
-        closed_loop["learned"] >= p.min_share * closed_loop["oracle"] and closed_loop["learned"] > closed_loop["random"])
-    return {
-        "probe_episodes": int(E),
-        "prober": prober,
-        "cost_vs_distance": curve,
-        "cost_rises": diag.is_plannable(curve["cost"], min_rise=p.min_rise),
-        "one_step": diag.one_step_ratio(z_ep, data["layout"], C, seed=seed % (2**31)),
-        "prediction": pred,
-        "action_discrimination": discrimination,
-        "sees_actions": sees_actions,
-        "proxy_plannable": proxy,
-        "closed_loop": closed_loop,
-        "plannable": plannable,
-    }

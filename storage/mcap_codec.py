@@ -1,14 +1,16 @@
 """Episode shards as MCAP: Foxglove-viewable frames plus state, action and episode channels.
 
-Channels (one message per frame / step / episode; log time = 1 s + global step × 40 ms, so
+Generic over the environment: an `EpisodeSchema` (declared by the env family, e.g.
+hwm/envs/maze.py) names the float vectors recorded per frame and per step and the integers per
+episode; this module only moves them. Channels (log time = 1 s + global step × `step_ns`, so
 Foxglove Studio plays episodes back to back at real time):
   /camera   foxglove.RawImage (protobuf), encoding rgb8, one per frame (T + 1 per episode)
-  /state    JSON {"episode", "step", "qpos": [x, y], "qvel": [vx, vy]}, one per frame
-  /action   JSON {"episode", "step", "action": [ax, ay]}, one per step (T per episode)
-  /episode  JSON {"episode", "layout", "layout_index", "steps", "rows"}: an episode boundary,
-            logged at the episode's first frame
-Metadata record "hwm.episodes": format, counts, image size, layout names and rows, and any
-caller fields (params, job key) as JSON strings.
+  /state    JSON {"episode", "step", <frame fields>}, one per frame
+  /action   JSON {"episode", "step", <step fields>}, one per step (T per episode)
+  /episode  JSON {"episode", "steps", <episode fields>, <the writer's per-episode info>}: an
+            episode boundary, logged at the episode's first frame
+Metadata record "hwm.episodes": the schema's format, counts, image size, and any caller fields
+(params, job key, layouts) as JSON strings.
 
 Completeness: the writer writes `<name>.partial`, finishes (summary + footer), fsyncs and
 renames. The reader requires a valid footer and summary and the exact message counts the
@@ -18,6 +20,7 @@ from __future__ import annotations
 
 import json
 import os
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -27,90 +30,92 @@ from mcap.writer import CompressionType, Writer
 
 from storage.errors import CorruptArtifactError
 
-FORMAT = "hwm-maze-episodes/1"
 METADATA_NAME = "hwm.episodes"
 T0_NS = 1_000_000_000
-STEP_NS = 40_000_000  # one environment step = 4 physics steps of 10 ms
 
-_STATE_SCHEMA = {
-    "type": "object",
-    "properties": {"episode": {"type": "integer"}, "step": {"type": "integer"},
-                   "qpos": {"type": "array", "items": {"type": "number"}},
-                   "qvel": {"type": "array", "items": {"type": "number"}}},
-}
-_ACTION_SCHEMA = {
-    "type": "object",
-    "properties": {"episode": {"type": "integer"}, "step": {"type": "integer"},
-                   "action": {"type": "array", "items": {"type": "number"}}},
-}
-_EPISODE_SCHEMA = {
-    "type": "object",
-    "properties": {"episode": {"type": "integer"}, "layout": {"type": "string"},
-                   "layout_index": {"type": "integer"}, "steps": {"type": "integer"},
-                   "rows": {"type": "array", "items": {"type": "string"}}},
-}
+
+@dataclass(frozen=True)
+class EpisodeSchema:
+    """What one environment family records per episode (`obs` frames are always there)."""
+
+    format: str  # e.g. "hwm-maze-episodes/1": a shard of another format is refused
+    frame: dict[str, int]  # float vectors per frame (T + 1 per episode): name -> length
+    step: dict[str, int]  # float vectors per step (T per episode): name -> length
+    episode: tuple[str, ...] = ()  # integers per episode (e.g. the layout index)
+    step_ns: int = 40_000_000  # simulated time of one env step, for playback
+    frame_id: str = "camera"
+
+    def json_schemas(self) -> dict[str, dict]:
+        vec = {"type": "array", "items": {"type": "number"}}
+        ids = {"episode": {"type": "integer"}, "step": {"type": "integer"}}
+        return {"State": {"type": "object", "properties": {**ids, **{k: vec for k in self.frame}}},
+                "Action": {"type": "object", "properties": {**ids, **{k: vec for k in self.step}}},
+                "Episode": {"type": "object", "properties": {"episode": {"type": "integer"}, "steps": {"type": "integer"},
+                                                             **{k: {"type": "integer"} for k in self.episode}}}}
+
+    def expected_counts(self, n_episodes: int, steps: int) -> dict[str, int]:
+        return {"/camera": n_episodes * (steps + 1), "/state": n_episodes * (steps + 1),
+                "/action": n_episodes * steps, "/episode": n_episodes}
 
 
 class EpisodeWriter:
     """Stream episodes into an MCAP shard; the file appears under `path` only after close()."""
 
-    def __init__(self, path: str | Path, n_episodes: int, steps: int, resolution: int,
-                 layouts: dict[str, list[str]], meta: dict[str, Any] | None = None, chunk_size: int = 4 << 20):
+    def __init__(self, path: str | Path, schema: EpisodeSchema, n_episodes: int, steps: int, image_hw: tuple[int, int],
+                 meta: dict[str, Any] | None = None, chunk_size: int = 4 << 20):
         from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
         from mcap_protobuf.schema import register_schema
 
         self._RawImage = RawImage
-        self.path = Path(path)
+        self.path, self.schema = Path(path), schema
         self.partial = self.path.with_name(self.path.name + ".partial")
-        self.n_episodes, self.steps, self.resolution = n_episodes, steps, resolution
-        self.layout_names = list(layouts)
-        self.layouts = {k: list(v) for k, v in layouts.items()}
+        self.n_episodes, self.steps, (self.height, self.width) = n_episodes, steps, image_hw
         self._written = 0
         self._f = open(self.partial, "wb")
         self._w = Writer(self._f, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         self._w.start(profile="", library="hwm")
         image_schema = register_schema(self._w, RawImage)
-
-        def json_schema(name: str, schema: dict) -> int:
-            return self._w.register_schema(name=name, encoding="jsonschema", data=json.dumps(schema).encode())
-
+        family = schema.format.split("/")[0]
+        json_ids = {name: self._w.register_schema(name=f"{family}.{name}", encoding="jsonschema",
+                                                  data=json.dumps(js).encode())
+                    for name, js in schema.json_schemas().items()}
         self._camera = self._w.register_channel("/camera", "protobuf", image_schema)
-        self._state = self._w.register_channel("/state", "json", json_schema("hwm.State", _STATE_SCHEMA))
-        self._action = self._w.register_channel("/action", "json", json_schema("hwm.Action", _ACTION_SCHEMA))
-        self._episode = self._w.register_channel("/episode", "json", json_schema("hwm.Episode", _EPISODE_SCHEMA))
-        record = {"format": FORMAT, "n_episodes": str(n_episodes), "steps": str(steps),
-                  "height": str(resolution), "width": str(resolution),
-                  "layout_names": json.dumps(self.layout_names), "layouts": json.dumps(self.layouts)}
+        self._state = self._w.register_channel("/state", "json", json_ids["State"])
+        self._action = self._w.register_channel("/action", "json", json_ids["Action"])
+        self._episode = self._w.register_channel("/episode", "json", json_ids["Episode"])
+        record = {"format": schema.format, "n_episodes": str(n_episodes), "steps": str(steps),
+                  "height": str(self.height), "width": str(self.width)}
         for k, v in (meta or {}).items():
             record[k] = v if isinstance(v, str) else json.dumps(v, sort_keys=True)
         self._w.add_metadata(METADATA_NAME, record)
 
-    def add_episode(self, layout_index: int, obs: np.ndarray, qpos: np.ndarray, qvel: np.ndarray,
-                    action: np.ndarray) -> None:
-        """obs (T+1, H, W, 3) uint8; qpos, qvel (T+1, 2) float32; action (T, 2) float32."""
-        e, T = self._written, self.steps
+    def add_episode(self, episode: dict[str, Any], info: dict[str, Any] | None = None) -> None:
+        """episode: obs (T+1, H, W, 3) uint8, each frame field (T+1, n), each step field (T, n),
+        each episode field an int; info: more JSON for the /episode record (e.g. the layout)."""
+        e, T, sc = self._written, self.steps, self.schema
         if e >= self.n_episodes:
             raise ValueError(f"shard declared {self.n_episodes} episodes; got more")
-        assert obs.shape == (T + 1, self.resolution, self.resolution, 3) and obs.dtype == np.uint8, obs.shape
-        assert qpos.shape == qvel.shape == (T + 1, 2) and action.shape == (T, 2)
-        name = self.layout_names[layout_index]
-        t0 = T0_NS + e * (T + 1) * STEP_NS
+        obs = episode["obs"]
+        assert obs.shape == (T + 1, self.height, self.width, 3) and obs.dtype == np.uint8, obs.shape
+        for fields, n in ((sc.frame, T + 1), (sc.step, T)):
+            for k, d in fields.items():
+                assert np.shape(episode[k]) == (n, d), (k, np.shape(episode[k]))
+        t0 = T0_NS + e * (T + 1) * sc.step_ns
         self._w.add_message(self._episode, log_time=t0, publish_time=t0, sequence=e, data=json.dumps(
-            {"episode": e, "layout": name, "layout_index": int(layout_index), "steps": T,
-             "rows": self.layouts[name]}).encode())
+            {"episode": e, "steps": T, **{k: int(episode[k]) for k in sc.episode}, **(info or {})}).encode())
+        # float() of a float32 is exact and JSON floats round-trip float64 exactly
+        vectors = lambda names, t: {k: [float(v) for v in episode[k][t]] for k in names}  # noqa: E731
         for t in range(T + 1):
-            ts = t0 + t * STEP_NS
-            img = self._RawImage(frame_id="maze", width=self.resolution, height=self.resolution,
-                                 encoding="rgb8", step=3 * self.resolution, data=obs[t].tobytes())
+            ts = t0 + t * sc.step_ns
+            img = self._RawImage(frame_id=sc.frame_id, width=self.width, height=self.height,
+                                 encoding="rgb8", step=3 * self.width, data=obs[t].tobytes())
             img.timestamp.FromNanoseconds(ts)
             self._w.add_message(self._camera, log_time=ts, publish_time=ts, sequence=t, data=img.SerializeToString())
-            # float() of a float32 is exact and JSON floats round-trip float64 exactly
             self._w.add_message(self._state, log_time=ts, publish_time=ts, sequence=t, data=json.dumps(
-                {"episode": e, "step": t, "qpos": [float(v) for v in qpos[t]],
-                 "qvel": [float(v) for v in qvel[t]]}).encode())
+                {"episode": e, "step": t, **vectors(sc.frame, t)}).encode())
             if t < T:
                 self._w.add_message(self._action, log_time=ts, publish_time=ts, sequence=t, data=json.dumps(
-                    {"episode": e, "step": t, "action": [float(v) for v in action[t]]}).encode())
+                    {"episode": e, "step": t, **vectors(sc.step, t)}).encode())
         self._written += 1
 
     def close(self) -> Path:
@@ -125,29 +130,29 @@ class EpisodeWriter:
         return self.path
 
 
-def write_episodes(path: str | Path, data: dict[str, np.ndarray], layouts: dict[str, list[str]],
+def write_episodes(path: str | Path, schema: EpisodeSchema, data: dict[str, np.ndarray],
                    meta: dict[str, Any] | None = None) -> Path:
-    """Write arrays in the episodes.npz layout (obs, qpos, qvel, action, layout) as one shard."""
-    E, T1 = data["obs"].shape[:2]
-    w = EpisodeWriter(path, E, T1 - 1, data["obs"].shape[2], layouts, meta)
+    """Write arrays in the episodes.npz layout (obs, the schema's fields) as one shard."""
+    E, T1, H, W = data["obs"].shape[:4]
+    w = EpisodeWriter(path, schema, E, T1 - 1, (H, W), meta)
     for e in range(E):
-        w.add_episode(int(data["layout"][e]), data["obs"][e], data["qpos"][e], data["qvel"][e], data["action"][e])
+        w.add_episode({k: data[k][e] for k in ("obs", *schema.frame, *schema.step, *schema.episode)})
     return w.close()
 
 
-def verify_shard(path: str | Path) -> dict[str, str]:
+def verify_shard(path: str | Path, schema: EpisodeSchema) -> dict[str, str]:
     """Cheap completeness check (footer, summary, message counts; no message data read).
 
     Returns the shard's metadata record; raises CorruptArtifactError for an incomplete shard.
     """
     with open(path, "rb") as f:
         reader = make_reader(f)
-        summary, meta = _checked_summary(reader, path)
-        _check_counts(summary, meta, path)
+        summary, meta = _checked_summary(reader, path, schema)
+        _check_counts(summary, meta, path, schema)
         return meta
 
 
-def _checked_summary(reader, path) -> tuple[Any, dict[str, str]]:
+def _checked_summary(reader, path, schema: EpisodeSchema) -> tuple[Any, dict[str, str]]:
     try:
         summary = reader.get_summary()
         if summary is None:
@@ -159,21 +164,22 @@ def _checked_summary(reader, path) -> tuple[Any, dict[str, str]]:
     if summary is None or summary.statistics is None:
         raise CorruptArtifactError(f"{path}: incomplete MCAP shard (no summary section); regenerate it")
     meta = next((m.metadata for m in metas if m.name == METADATA_NAME), None)
-    if meta is None or meta.get("format") != FORMAT:
-        raise CorruptArtifactError(f"{path}: not an {FORMAT} shard (metadata {METADATA_NAME!r} missing)")
+    if meta is None or meta.get("format") != schema.format:
+        found = meta.get("format") if meta else f"no {METADATA_NAME!r} metadata"
+        raise CorruptArtifactError(f"{path}: not an {schema.format} shard ({found})")
     return summary, meta
 
 
-def _check_counts(summary, meta: dict[str, str], path) -> None:
-    E, T = int(meta["n_episodes"]), int(meta["steps"])
+def _check_counts(summary, meta: dict[str, str], path, schema: EpisodeSchema) -> dict[str, int]:
+    expected = schema.expected_counts(int(meta["n_episodes"]), int(meta["steps"]))
     counts = {summary.channels[cid].topic: n for cid, n in summary.statistics.channel_message_counts.items()}
-    expected = {"/camera": E * (T + 1), "/state": E * (T + 1), "/action": E * T, "/episode": E}
     if any(counts.get(k, 0) != n for k, n in expected.items()):
         raise CorruptArtifactError(f"{path}: message counts {counts} do not match {expected}; regenerate it")
+    return expected
 
 
-def read_episodes(path: str | Path) -> tuple[dict[str, np.ndarray], dict[str, str]]:
-    """Read a shard back into the episodes.npz arrays (+ its metadata record).
+def read_episodes(path: str | Path, schema: EpisodeSchema) -> tuple[dict[str, np.ndarray], dict[str, str]]:
+    """Read a shard back into the episodes.npz arrays (obs, the schema's fields) + its metadata.
 
     Raises CorruptArtifactError if the footer/summary is missing or message counts disagree with
     the metadata (a truncated or half-written shard), so short data is never returned.
@@ -182,19 +188,14 @@ def read_episodes(path: str | Path) -> tuple[dict[str, np.ndarray], dict[str, st
 
     with open(path, "rb") as f:
         reader = make_reader(f, validate_crcs=True)  # a flipped bit is an error, not bad pixels
-        summary, meta = _checked_summary(reader, path)
-        _check_counts(summary, meta, path)
+        summary, meta = _checked_summary(reader, path, schema)
+        expected = _check_counts(summary, meta, path, schema)
         E, T, H, W = (int(meta[k]) for k in ("n_episodes", "steps", "height", "width"))
-        expected = {"/camera": E * (T + 1), "/state": E * (T + 1), "/action": E * T, "/episode": E}
-        names = json.loads(meta["layout_names"])
-        out = {
-            "obs": np.empty((E, T + 1, H, W, 3), dtype=np.uint8),
-            "qpos": np.empty((E, T + 1, 2), dtype=np.float32),
-            "qvel": np.empty((E, T + 1, 2), dtype=np.float32),
-            "action": np.empty((E, T, 2), dtype=np.float32),
-            "layout": np.empty((E,), dtype=np.int32),
-            "layout_names": np.array(names, dtype=np.str_),
-        }
+        out = {"obs": np.empty((E, T + 1, H, W, 3), dtype=np.uint8),
+               **{k: np.empty((E, T + 1, d), dtype=np.float32) for k, d in schema.frame.items()},
+               **{k: np.empty((E, T, d), dtype=np.float32) for k, d in schema.step.items()},
+               **{k: np.empty((E,), dtype=np.int32) for k in schema.episode}}
+        fields = {"/state": schema.frame, "/action": schema.step}
         seen = {k: 0 for k in expected}
         try:
             for _, channel, message in reader.iter_messages(log_time_order=False):
@@ -202,18 +203,17 @@ def read_episodes(path: str | Path) -> tuple[dict[str, np.ndarray], dict[str, st
                 seen[topic] += 1
                 if topic == "/camera":
                     img = RawImage.FromString(message.data)
-                    e, t = divmod((message.log_time - T0_NS) // STEP_NS, T + 1)
+                    e, t = divmod((message.log_time - T0_NS) // schema.step_ns, T + 1)
                     out["obs"][e, t] = np.frombuffer(img.data, dtype=np.uint8).reshape(H, W, 3)
                     continue
                 rec = json.loads(message.data)
                 e = rec["episode"]
-                if topic == "/state":
-                    out["qpos"][e, rec["step"]] = rec["qpos"]
-                    out["qvel"][e, rec["step"]] = rec["qvel"]
-                elif topic == "/action":
-                    out["action"][e, rec["step"]] = rec["action"]
-                elif topic == "/episode":
-                    out["layout"][e] = rec["layout_index"]
+                if topic == "/episode":
+                    for k in schema.episode:
+                        out[k][e] = rec[k]
+                else:
+                    for k in fields[topic]:
+                        out[k][e, rec["step"]] = rec[k]
         except Exception as e:  # a garbled chunk (bad CRC, bad zstd frame, bad record)
             raise CorruptArtifactError(f"{path}: unreadable MCAP data ({type(e).__name__}); regenerate it") from None
         if seen != expected:

@@ -15,6 +15,11 @@ import numpy as np
 from stages.api import InputArtifact, JobContext
 
 
+def render_spec(res: int = 64) -> dict:
+    """The hwm.envs.maze.RenderSpec these frames imitate (what datagen records for real ones)."""
+    return {"resolution": res, "agent_radius": 0.4, "render_samples": 4}
+
+
 def render(xy: np.ndarray, res: int = 64, radius: float = 0.4) -> np.ndarray:
     """World (x, y) -> (res, res, 3) uint8 top-down frame of a 10x10 room."""
     px = (np.arange(res) + 0.5) * 10.0 / res  # pixel centres in cell units
@@ -71,7 +76,8 @@ def write_stats(root: Path, shard_dirs: list[Path]) -> Path:
     vel = np.concatenate([e["qvel"].reshape(-1, 2) for e in eps])
     stats = {"obs_mean": obs.mean(0).tolist(), "obs_std": obs.std(0).tolist(),
              "action_mean": act.mean(0).tolist(), "action_std": act.std(0).tolist(),
-             "vel_mean": vel.mean(0).tolist(), "vel_std": vel.std(0).tolist()}
+             "vel_mean": vel.mean(0).tolist(), "vel_std": vel.std(0).tolist(),
+             "render": render_spec(eps[0]["obs"].shape[2])}
     (d / "stats.json").write_text(json.dumps(stats))
     return d
 
@@ -80,6 +86,13 @@ def make_ctx(root: Path, stage: str, inputs: dict[str, list[Path]], seed: int = 
     out, scratch = root / name / "out", root / name / "scratch"
     out.mkdir(parents=True, exist_ok=True)
     scratch.mkdir(parents=True, exist_ok=True)
-    arts = {k: [InputArtifact(k, f"{k}{i:02d}" + "0" * 58, p, {}) for i, p in enumerate(v)] for k, v in inputs.items()}
+    def summary(d: Path) -> dict:  # a shard's summary records its render spec, as datagen's does
+        if not (d / "episodes.npz").exists():
+            return {}
+        with np.load(d / "episodes.npz") as z:
+            return {"render": render_spec(z["obs"].shape[2])}
+
+    arts = {k: [InputArtifact(k, f"{k}{i:02d}" + "0" * 58, p, {}, summary(p)) for i, p in enumerate(v)]
+            for k, v in inputs.items()}
     return JobContext(key=name + "0" * 60, stage=stage, seed=seed, out=out, scratch=scratch, inputs=arts,
                       threads=1, log=logging.getLogger("test"))

@@ -8,7 +8,7 @@ import numpy as np
 import torch
 
 from hwm.models import highlevel as hl
-from hwm.models.pldm import PLDM, cpu_config as pldm_cpu_config, save_pldm
+from hwm.models.pldm import PLDM, count_params, cpu_config as pldm_cpu_config, save_pldm
 from tests.conftest_models import make_ctx, make_shards, write_stats
 
 torch.set_num_threads(1)
@@ -23,11 +23,11 @@ def test_paper_live_param_count_is_115770():
     # five 5x5 convs 26 -> 32 -> 32 -> 32 -> 32 -> 18, GroupNorm(8, 32) after the first four
     convs = (26 * 32 * 25 + 32) + 3 * (32 * 32 * 25 + 32) + (32 * 18 * 25 + 18) + 4 * 2 * 32
     assert (enc, mlp, convs) == (2_272, 1_096, 112_402)
-    assert hl.count_params(m.action_encoder) == enc
-    assert hl.count_params(m.predictor) == mlp + convs
-    assert hl.count_params(m) == 115_770
+    assert count_params(m.action_encoder) == enc
+    assert count_params(m.predictor) == mlp + convs
+    assert count_params(m) == 115_770
     # the paper's 182,334 adds a never-called LayerNorm over (18, 43, 43)
-    assert hl.count_params(m) + 2 * 18 * 43 * 43 == 182_334
+    assert count_params(m) + 2 * 18 * 43 * 43 == 182_334
 
 
 def test_cpu_config_counts_and_shapes():
@@ -37,7 +37,7 @@ def test_cpu_config_counts_and_shapes():
     enc = 2_272
     mlp = 1_096
     convs = (18 * 32 * 9 + 32) + 3 * (32 * 32 * 9 + 32) + (32 * 10 * 9 + 10) + 4 * 2 * 32
-    assert hl.count_params(m) == enc + mlp + convs == 39_474
+    assert count_params(m) == enc + mlp + convs == 39_474
     z0 = torch.randn(3, low.state_channels, low.latent_size, low.latent_size)
     codes = m.macro_actions(torch.randn(3, 6, 10, 2))
     assert codes.shape == (3, 6, 8)
@@ -69,7 +69,7 @@ def test_concat_variant_has_no_action_encoder_and_uses_raw_chunks():
 
 
 def _lowlevel_artifact(tmp_path, stats_dir):
-    stats = json.loads((stats_dir / "stats.json").read_text())
+    stats = {k: v for k, v in json.loads((stats_dir / "stats.json").read_text()).items() if k != "render"}
     torch.manual_seed(0)
     low = PLDM(pldm_cpu_config(), stats=stats)
     d = tmp_path / "pldm"
@@ -89,7 +89,7 @@ def _run_hwm(tmp_path, name, **params):
     ctx = make_ctx(tmp_path, "train_hwm", {"train_pldm": [low_dir], "datagen": train, "stats": [stats],
                                            "probegen": probe}, name=name)
     p = train_hwm.Params(stride=4, n_waypoints=4, batch_size=8, ckpt_every=10, bounds_batches=10,
-                         diag_starts=16, device="cpu", **params)
+                         diag_starts=16, **params)
     summary = train_hwm.run(p, ctx)
     assert hashlib.sha256((low_dir / "model.npz").read_bytes()).hexdigest() == before
     return ctx, p, summary

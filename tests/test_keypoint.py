@@ -105,11 +105,11 @@ def test_the_spread_term_waits_until_the_keypoint_follows_the_body(monkeypatch):
 
 
 def _episodes(n: int, steps: int):
-    from hwm.envs.maze import MazeEnv, random_episode
+    from hwm.envs.maze import MazeEnv, RenderSpec, random_episode
 
     rng = np.random.default_rng(0)
     eps = []
-    with MazeEnv(OPEN_LAYOUT, resolution=64, agent_radius=0.4) as env:
+    with MazeEnv(OPEN_LAYOUT, render=RenderSpec(64, 0.4)) as env:
         for _ in range(n):
             eps.append(random_episode(env, rng, steps))
     return {k: np.stack([e[k] for e in eps]) for k in ("obs", "qpos", "qvel", "action")}
@@ -159,17 +159,17 @@ def test_keypoint_lands_on_the_agent(trained):
 
 
 def test_predicted_motion_follows_pushes_in_four_directions(trained):
-    from hwm.envs.maze import MazeEnv
+    from hwm.envs.maze import MazeEnv, RenderSpec
 
     model, _, _ = trained
     H, directions = 8, np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
-    with MazeEnv(OPEN_LAYOUT, resolution=64, agent_radius=0.4) as env:
+    with MazeEnv(OPEN_LAYOUT, render=RenderSpec(64, 0.4)) as env:
         frame = env.reset_to(np.zeros(2))
         true_disp = []
         for d in directions:
             env.reset_to(np.zeros(2))
             for _ in range(H):
-                _, info = env.step(d, render=False)
+                _, info = env.step(d, render=None)
             true_disp.append(info["xy"])
     with torch.no_grad():
         z0 = model.encode(model.normalize_obs(torch.from_numpy(frame[None])), model.normalize_vel(torch.zeros(1, 2)))

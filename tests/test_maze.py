@@ -122,11 +122,11 @@ def test_conversions_round_trip():
 
 
 def test_unit_action_changes_velocity_by_095_per_step_up_to_clip():
-    with M.MazeEnv(OPEN, render=False) as env:
+    with M.MazeEnv(OPEN, render=None) as env:
         env.reset_to(M.cell_to_world([5.5, 1.5]), (0.0, 0.0))
         vx = [0.0]
         for _ in range(9):
-            _, info = env.step([1.0, 0.0], render=False)
+            _, info = env.step([1.0, 0.0], render=None)
             vx.append(info["vel"][0])
             assert info["vel"][1] == 0.0
         dv = np.diff(vx)
@@ -137,10 +137,10 @@ def test_unit_action_changes_velocity_by_095_per_step_up_to_clip():
 
 def test_agent_cannot_pass_through_a_wall():
     walls = L.to_walls(WALLED)
-    with M.MazeEnv(WALLED, render=False) as env:
+    with M.MazeEnv(WALLED, render=None) as env:
         env.reset_to(M.cell_to_world([3.5, 3.5]), (0.0, 0.0))
         for _ in range(60):  # push right, into the wall column at col 5
-            _, info = env.step([1.0, 0.1], render=False)
+            _, info = env.step([1.0, 0.1], render=None)
             i, j = M.world_to_cell_index(info["xy"])
             assert not walls[i, j]
             assert M.world_to_cell(info["xy"])[1] <= 5.0 - M.PHYSICS_RADIUS + 0.05  # soft contact: a few mm
@@ -148,17 +148,17 @@ def test_agent_cannot_pass_through_a_wall():
 
 
 def test_success_is_distance_below_half():
-    with M.MazeEnv(OPEN, render=False) as env:
+    with M.MazeEnv(OPEN, render=None) as env:
         env.reset_to(M.cell_to_world([4.5, 4.5]))
         env.set_goal(M.cell_to_world([4.5, 4.5]) + [0.49, 0.0])
-        assert env.step([0.0, 0.0], render=False)[1]["success"]
+        assert env.step([0.0, 0.0], render=None)[1]["success"]
         env.set_goal(M.cell_to_world([4.5, 4.5]) + [0.51, 0.0])
-        assert not env.step([0.0, 0.0], render=False)[1]["success"]
+        assert not env.step([0.0, 0.0], render=None)[1]["success"]
 
 
 @pytest.fixture(scope="module")
 def env64():
-    env = M.MazeEnv(WALLED, resolution=64)
+    env = M.MazeEnv(WALLED, render=M.RenderSpec(resolution=64))
     yield env
     env.close()
 
@@ -334,7 +334,10 @@ def test_datagen_shard_is_deterministic_and_mcap_matches_npz(tmp_path, layouts_a
     assert (out_a / "episodes.mcap").read_bytes() == (out_b / "episodes.mcap").read_bytes()
     assert a["qpos"].tobytes() != c["qpos"].tobytes()
     assert np.abs(a["action"]).max() <= 1.0 and np.linalg.norm(a["action"], axis=-1).max() <= 1.0
-    data, meta = read_episodes(out_a / "episodes.mcap")
+    from hwm.envs.maze import EPISODE_FIELDS, EPISODE_FORMAT
+    from storage.mcap_codec import EpisodeSchema
+
+    data, meta = read_episodes(out_a / "episodes.mcap", EpisodeSchema(EPISODE_FORMAT, **EPISODE_FIELDS))
     for k in ("obs", "qpos", "qvel", "action", "layout"):
         assert np.array_equal(data[k], a[k]), k
     assert json.loads(meta["params"])["shard"] == 1
@@ -344,9 +347,8 @@ def test_probe_stats_and_trials_stages(tmp_path, layouts_artifact):
     import stages.stats as stats_stage
     import stages.trials as trials_stage
 
-    out, _ = run_datagen(tmp_path / "p", layouts_artifact, seed=3, split="probe", shard=0, n_shards=1)
-    probe = InputArtifact(stage="probegen", key="2" * 64, path=out,
-                          params={"shard": 0, "agent_radius": 0.2, "resolution": 24})
+    out, summary = run_datagen(tmp_path / "p", layouts_artifact, seed=3, split="probe", shard=0, n_shards=1)
+    probe = InputArtifact(stage="probegen", key="2" * 64, path=out, params={"shard": 0}, summary=summary)
     z = np.load(out / "episodes.npz", allow_pickle=False)
     assert list(z["layout_names"]) == ["E00", "E01"]
 
@@ -357,7 +359,7 @@ def test_probe_stats_and_trials_stages(tmp_path, layouts_artifact):
     assert np.allclose(stats["obs_mean"], pixels.mean(0)) and np.allclose(stats["obs_std"], pixels.std(0))
     assert np.allclose(stats["vel_std"], z["qvel"].reshape(-1, 2).std(0), rtol=1e-5)
     assert np.allclose(stats["action_mean"], z["action"].reshape(-1, 2).mean(0), rtol=1e-5)
-    assert stats["resolution"] == 24 and stats["agent_radius"] == 0.2
+    assert stats["render"] == {"resolution": 24, "agent_radius": 0.2, "render_samples": 4}
 
     ctx = make_ctx(tmp_path, "trials", 1, {"layouts": [layouts_artifact], "probegen": [probe]})
     summary = trials_stage.run(trials_stage.Params(trials_per_band=4, bands=[[1, 3], [4, 6]]), ctx)
@@ -384,3 +386,29 @@ def test_trials_stage_takes_a_hand_written_file(tmp_path):
     doc["trials"][0]["start"] = [4.5, 2.5]  # inside the wall cell (4, 2)
     problem = trials_stage.validate({"file": str(write(tmp_path, doc))}, [])
     assert "inside a wall" in problem and "\n" not in problem
+
+
+def test_frames_rendered_two_ways_are_refused_where_they_meet(tmp_path, layouts_artifact):
+    """The render spec has one owner (datagen): shards that disagree, probe data rendered unlike the
+    training data, and data from before the spec was recorded are one-line errors, not silent
+    fallbacks (before: evaluation rendered with MSAA whatever the data used, and a missing
+    agent radius fell back to 0.4)."""
+    import stages.stats as stats_stage
+    import stages.train_pldm as train_stage
+
+    arts = []
+    for shard, samples in ((0, 4), (1, 0)):
+        out, summary = run_datagen(tmp_path / f"s{shard}", layouts_artifact, seed=3, shard=shard, render_samples=samples)
+        arts.append(InputArtifact(stage="datagen", key=f"{shard + 3}" * 64, path=out, params={"shard": shard},
+                                  summary=summary))
+    with pytest.raises(ValueError, match="disagree on the render spec"):
+        stats_stage.run(stats_stage.Params(), make_ctx(tmp_path, "stats", 1, {"datagen": arts}))
+    with pytest.raises(ValueError, match="records no render spec"):
+        stats_stage.run(stats_stage.Params(), make_ctx(tmp_path, "stats", 2, {"datagen": [
+            InputArtifact(stage="datagen", key="5" * 64, path=arts[0].path, params={"shard": 0})]}))
+    ctx = make_ctx(tmp_path, "stats", 3, {"datagen": arts[:1]})
+    stats_stage.run(stats_stage.Params(), ctx)
+    stats = InputArtifact(stage="stats", key="6" * 64, path=ctx.out, params={})
+    ctx = make_ctx(tmp_path, "train_pldm", 4, {"datagen": arts[:1], "stats": [stats], "probegen": arts[1:]})
+    with pytest.raises(ValueError, match="the probe data was rendered with .*render_samples=0"):
+        train_stage.run(train_stage.Params(arch="keypoint", steps=1), ctx)

@@ -22,10 +22,10 @@ def test_true_dynamics_rollout_matches_the_env_step_by_step():
     z0 = sim.state(starts, np.array([[4.0, -1.0], [0.0, 3.0]]), np.array([0, 1]))
     z = sim.rollout(z0, torch.as_tensor(acts))
     for i, rows in enumerate([OPEN_LAYOUT, WALL_LAYOUT]):
-        with MazeEnv(rows, render=False) as env:
+        with MazeEnv(rows, render=None) as env:
             env.reset_to(starts[i], z0[i, 2:4].numpy())
             for t in range(12):
-                _, info = env.step(acts[i, t], render=False)
+                _, info = env.step(acts[i, t], render=None)
                 np.testing.assert_allclose(z[i, t, :2].numpy(), info["xy"], atol=1e-5)
                 np.testing.assert_allclose(z[i, t, 2:4].numpy(), info["vel"], atol=1e-4)
     sim.close()

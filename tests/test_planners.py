@@ -228,7 +228,7 @@ def fitted_point_mass():
 
     rng = np.random.default_rng(0)
     X, Y = [], []
-    with MazeEnv(OPEN_LAYOUT, render=False) as env:
+    with MazeEnv(OPEN_LAYOUT, render=None) as env:
         for _ in range(40):
             env.reset_to(rng.uniform(-1, 1, 2), rng.uniform(-1, 1, 2))
             p, v = env.qpos, env.qvel
@@ -260,8 +260,8 @@ def _state_eval(model, trials, planner):
     def encode(obs, qpos, qvel, rows=None):
         return torch.as_tensor(np.concatenate([qpos, qvel], axis=1), dtype=torch.float32)
 
-    return evaluate(trials, lambda tr: MazeEnv(tr.env_key, render=False), encode,
-                    lambda a: a.clamp(-1, 1).numpy(), planner, k=4, render=False)
+    return evaluate(trials, lambda tr: MazeEnv(tr.env_key, render=None), encode,
+                    lambda a: a.clamp(-1, 1).numpy(), planner, k=4, render=None)
 
 
 def _flat(model, max_steps=120):
@@ -306,9 +306,9 @@ def test_hierarchical_eval_records_subgoals(fitted_point_mass):
     from hwm.eval import evaluate
 
     trials = _eval_trials(2)
-    res = evaluate(trials, lambda tr: MazeEnv(tr.env_key, render=False),
+    res = evaluate(trials, lambda tr: MazeEnv(tr.env_key, render=None),
                    lambda o, p, v, rows=None: torch.as_tensor(np.concatenate([p, v], 1), dtype=torch.float32),
-                   lambda a: a.clamp(-1, 1).numpy(), planner, k=4, prober=lambda z: z[:, :2], render=False)
+                   lambda a: a.clamp(-1, 1).numpy(), planner, k=4, prober=lambda z: z[:, :2], render=None)
     assert all(r["success"] for r in res.records), res.records
     assert res.hl_plan_xy.shape[2] == 6
     first = res.subgoal_xy[:, 0]
@@ -373,13 +373,13 @@ def trained_open_room_models():
     n_episodes, steps = 200, CHUNKS * STRIDE
     states = np.empty((n_episodes, steps + 1, 4), np.float32)
     actions = np.empty((n_episodes, steps, 2), np.float32)
-    with MazeEnv(OPEN_LAYOUT, render=False) as env:
+    with MazeEnv(OPEN_LAYOUT, render=None) as env:
         for e in range(n_episodes):
             env.reset_to(*sample_start(rng, OPEN_LAYOUT))  # the dataset's start distribution
             states[e, 0] = np.concatenate([env.qpos, env.qvel])
             for t in range(steps):
                 actions[e, t] = sample_action(rng)
-                _, info = env.step(actions[e, t], render=False)
+                _, info = env.step(actions[e, t], render=None)
                 states[e, t + 1] = np.concatenate([info["xy"], info["vel"]])
     S, A = torch.from_numpy(states), torch.from_numpy(actions)
     torch.manual_seed(0)
@@ -454,7 +454,7 @@ def test_sweep_stage_writes_results_the_report_reads(tmp_path):
                                                 Trial("L0", (3, 3), (5.5, 5.5), (2.5, 5.5), 3, id=8),
                                                 Trial("L0", (5, 8), (5.5, 5.5), (1.5, 1.5), 8, id=9)]
            ).save(dirs["trials"] / "trials.json")
-    (dirs["stats"] / "stats.json").write_text(json.dumps({"resolution": 64}))
+    (dirs["stats"] / "stats.json").write_text(json.dumps({"render": {"resolution": 64, "agent_radius": 0.2, "render_samples": 4}}))
     inputs = {n: [InputArtifact(n, "k" + n, d, {})] for n, d in dirs.items()}
     records = []
     for method, planner in (("flat", "mppi"), ("hierarchical", "mppi"), ("flat", "cem"), ("random", "mppi"),

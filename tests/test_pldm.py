@@ -164,7 +164,7 @@ def test_short_training_stage_lowers_loss_no_collapse_and_writes_artifacts(tmp_p
     stats = write_stats(tmp_path, train)
     ctx = make_ctx(tmp_path, "train_pldm", {"datagen": train, "probegen": probe, "stats": [stats]})
     p = train_pldm.Params(arch="cpu", steps=40, batch_size=8, ckpt_every=10, probe_episodes=6, prober_steps=50,
-                          d_max=3, pred_horizon=8, device="cpu", predictor_steps=10, closed_loop_trials=0)
+                          d_max=3, pred_horizon=8, predictor_steps=10, closed_loop_trials=0)
     summary = train_pldm.run(p, ctx)
     m = np.load(ctx.out / "metrics.npz")
     assert len(m["loss"]) == 40
@@ -224,7 +224,7 @@ def test_stage_killed_mid_run_resumes_from_scratch_checkpoint(tmp_path):
     stats = write_stats(tmp_path, train)
     inputs = {"datagen": train, "probegen": probe, "stats": [stats]}
     p = train_pldm.Params(arch="cpu", steps=20, batch_size=4, ckpt_every=5, probe_episodes=4, prober_steps=5, d_max=2,
-                          pred_horizon=4, device="cpu", predictor_steps=10, closed_loop_trials=0)
+                          pred_horizon=4, predictor_steps=10, closed_loop_trials=0)
 
     ctx = make_ctx(tmp_path, "train_pldm", inputs, name="killed")
 

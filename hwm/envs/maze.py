@@ -23,6 +23,7 @@ export MUJOCO_GL=egl (osmesa also works where Debian's libosmesa6 is installed).
 from __future__ import annotations
 
 import os
+from dataclasses import asdict, dataclass, fields
 
 # Headless rendering: EGL unless the user chose a backend (read by mujoco at import time).
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -35,6 +36,39 @@ ACTION_REPEAT = 4
 SUCCESS_RADIUS = 0.5
 PHYSICS_RADIUS = 0.1  # gymnasium-robotics' collision sphere (not changed here)
 DEFAULT_AGENT_RADIUS = 0.2  # gymnasium-robotics' drawn site radius
+
+
+@dataclass(frozen=True)
+class RenderSpec:
+    """Everything that changes a frame's pixels. datagen declares it, its artifacts and stats.json
+    record it, and wherever frames of two sources meet (training data, probe data, the goals and
+    starts evaluation renders) they must agree: a mismatch is an error, never a silent default."""
+
+    resolution: int = 98  # image side in pixels (paper: 98)
+    agent_radius: float = DEFAULT_AGENT_RADIUS  # drawn agent disc radius in cells
+    render_samples: int = 4  # MSAA samples per pixel (MuJoCo default 4; 0 renders ~1.8x faster on CPU)
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict, where: str) -> "RenderSpec":
+        names = [f.name for f in fields(cls)]
+        missing = [n for n in names if n not in (d or {})]
+        if missing:
+            raise ValueError(f"{where} records no render spec {missing}: it was made by older code; regenerate it")
+        return cls(**{n: type(getattr(cls(), n))(d[n]) for n in names})
+
+    def require_same(self, other: "RenderSpec", mine: str, theirs: str) -> None:
+        if self != other:
+            raise ValueError(f"{mine} was rendered with {self} but {theirs} with {other}; give both the same "
+                             "resolution, agent_radius and render_samples in pipeline.yaml")
+
+
+# One episode of the dataset, as stages/datagen.py writes it (npz and MCAP, storage/mcap_codec.py):
+# obs (T+1, S, S, 3) uint8, qpos and qvel (T+1, 2) world units, action (T, 2), the layout's index.
+EPISODE_FORMAT = "hwm-maze-episodes/1"
+EPISODE_FIELDS = {"frame": {"qpos": 2, "qvel": 2}, "step": {"action": 2}, "episode": ("layout",)}
 
 
 # ---- conversions (numpy, any leading shape) ------------------------------------------------
@@ -80,11 +114,8 @@ class MazeEnv:
     def __init__(
         self,
         rows: list[str],
-        resolution: int = 98,
-        agent_radius: float = DEFAULT_AGENT_RADIUS,
+        render: RenderSpec | None = RenderSpec(),  # None: physics only, no renderer
         action_repeat: int = ACTION_REPEAT,
-        render: bool = True,
-        render_samples: int = 4,
     ):
         import mujoco
         from gymnasium_robotics.envs.maze.point_maze import PointMazeEnv
@@ -92,7 +123,8 @@ class MazeEnv:
         self.rows = list(rows)
         self.walls = to_walls(self.rows)  # (H, W) bool
         self.shape = self.walls.shape
-        self.resolution = resolution
+        self.render_spec = render
+        self.resolution = render.resolution if render is not None else 0
         self.action_repeat = action_repeat
 
         maze = PointMazeEnv(maze_map=to_maze_map(self.rows), continuing_task=True)
@@ -107,21 +139,21 @@ class MazeEnv:
         self._target_site = self.model.site("target").id
         self._agent_site = self.model.site("particle_site").id
         self.model.site_rgba[self._target_site, 3] = 0.0  # goal marker never drawn
-        self.model.site_size[self._agent_site, 0] = agent_radius
         assert abs(self.model.geom("particle_geom").size[0] - PHYSICS_RADIUS) < 1e-9
 
         self.goal = np.zeros(2)  # world xy
         self._renderer = None
-        if render:
+        if render is not None:
+            self.model.site_size[self._agent_site, 0] = render.agent_radius
             h, w = self.shape
             assert h == w, "the square orthographic render assumes a square maze"
             self.model.vis.global_.orthographic = 1
             self.model.vis.global_.fovy = float(h)  # orthographic: vertical extent in world units
             # An offscreen buffer of exactly the image size: with the default 640x480 buffer the
             # multisample resolve in mjr_readPixels cost ~30% of a 64 px frame on a CPU renderer.
-            self.model.vis.global_.offwidth = self.model.vis.global_.offheight = resolution
-            self.model.vis.quality.offsamples = render_samples  # MSAA; 0 = none (faster, no sub-pixel shading)
-            self._renderer = mujoco.Renderer(self.model, resolution, resolution)
+            self.model.vis.global_.offwidth = self.model.vis.global_.offheight = render.resolution
+            self.model.vis.quality.offsamples = render.render_samples  # 0 = no MSAA (no sub-pixel shading)
+            self._renderer = mujoco.Renderer(self.model, render.resolution, render.resolution)
             self._camera = mujoco.MjvCamera()
             self._camera.type = mujoco.mjtCamera.mjCAMERA_FREE
             self._camera.lookat[:] = (0.0, 0.0, 0.0)

@@ -182,8 +182,35 @@ class HWM(nn.Module):
         return autoregressive(self.predict, z0, codes)
 
 
-def count_params(module: nn.Module) -> int:
-    return sum(p.numel() for p in module.parameters())
+def waypoint_batch(batch: dict, low, n_waypoints: int, stride: int, spacing, device) -> tuple:
+    """Training examples of the high level from one window batch of the low level's data.
+
+    batch: obs (B, L, H, W, 3) uint8, qvel (B, L, 2), action (B, L-1, A) raw; spacing (B, N) env
+    steps between waypoints (None: every `stride`). Returns the frozen low level's latents of the
+    waypoints z (B, N+1, C+P, h, w), the action chunks between them (B, N, stride, A), normalised
+    and zero-padded, and their mask (B, N, stride)."""
+    B = batch["obs"].shape[0]
+    if spacing is None:
+        spacing = np.full((B, n_waypoints), stride)
+    idx = np.concatenate([np.zeros((B, 1), int), np.cumsum(spacing, axis=1)], axis=1)  # (B, N+1)
+    rows = np.arange(B)[:, None]
+    obs = torch.from_numpy(batch["obs"][rows, idx]).to(device)  # (B, N+1, H, W, 3)
+    vel = torch.from_numpy(batch["qvel"][rows, idx]).to(device)
+    act = low.normalize_action(torch.from_numpy(batch["action"]).to(device))  # (B, L-1, A)
+    if (spacing == stride).all():
+        chunks = act[:, : n_waypoints * stride].reshape(B, n_waypoints, stride, -1)
+        mask = torch.ones(B, n_waypoints, stride, device=device)
+    else:
+        chunks = torch.zeros(B, n_waypoints, stride, act.shape[-1], device=device)
+        mask = torch.zeros(B, n_waypoints, stride, device=device)
+        for i in range(B):  # chunk n holds actions idx[n] .. idx[n+1]-1, zero-padded
+            for n in range(n_waypoints):
+                s, e = idx[i, n], idx[i, n + 1]
+                chunks[i, n, : e - s] = act[i, s:e]
+                mask[i, n, : e - s] = 1
+    with torch.no_grad():
+        z = low.encode(low.normalize_obs(obs.flatten(0, 1)), low.normalize_vel(vel.flatten(0, 1)))
+    return z.unflatten(0, (B, n_waypoints + 1)), chunks, mask
 
 
 def save_hwm(path, model: HWM, meta: dict | None = None) -> None:

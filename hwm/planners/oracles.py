@@ -37,7 +37,7 @@ class TrueDynamics:
     def __init__(self, layouts: Sequence[list[str]], to_env_action: Callable[[torch.Tensor], np.ndarray]):
         from hwm.envs.maze import MazeEnv
 
-        self.envs = [MazeEnv(rows, render=False) for rows in layouts]
+        self.envs = [MazeEnv(rows, render=None) for rows in layouts]
         self.to_env_action = to_env_action  # planned normalised actions -> env actions in [-1, 1]
 
     def close(self) -> None:
@@ -125,8 +125,9 @@ class BFSSubgoalPlanner:
         self.low.advance(steps, rows)
 
 
-def cell_latents(layouts: Sequence[list[str]], encode_fn, resolution: int, agent_radius: float) -> list[dict]:
-    """{(row, col): latent} of every free cell centre of each layout (rendered at zero velocity)."""
+def cell_latents(layouts: Sequence[list[str]], encode_fn, render) -> list[dict]:
+    """{(row, col): latent} of every free cell centre of each layout, rendered at zero velocity with
+    `render` (the hwm.envs.maze.RenderSpec of the training frames)."""
     from hwm.envs.layouts import free_cells
     from hwm.envs.maze import MazeEnv, cell_to_world
 
@@ -136,7 +137,7 @@ def cell_latents(layouts: Sequence[list[str]], encode_fn, resolution: int, agent
         if key not in cache:
             cells = [tuple(int(v) for v in rc) for rc in free_cells(rows)]
             xy = np.stack([cell_to_world(np.array(rc, dtype=np.float64) + 0.5) for rc in cells])
-            with MazeEnv(rows, resolution=resolution, agent_radius=agent_radius) as env:
+            with MazeEnv(rows, render=render) as env:
                 frames = np.stack([env.render_at(p) for p in xy])
             z = encode_fn(frames, xy, np.zeros_like(xy), None)
             cache[key] = {rc: z[j] for j, rc in enumerate(cells)}

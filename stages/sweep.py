@@ -261,32 +261,30 @@ def write_results(p: Params, ctx: JobContext, band, budget, chosen, eval_trials,
     import numpy as np
     import torch
 
+    from hwm.analysis.results import SweepResults, TrialRecord
     from hwm.envs.maze import world_to_cell
 
-    to_cells = lambda xy: np.round(world_to_cell(xy), 4).tolist()  # noqa: E731
+    to_cells = lambda xy: [tuple(rc) for rc in np.round(world_to_cell(xy), 4).tolist()]  # noqa: E731
     records = []
     for i, (t, r) in enumerate(zip(chosen, res.records)):
         n = r["steps"] + 1
         sub = res.subgoal_xy[i]
         sub = sub[np.isfinite(sub).all(axis=1)]
-        records.append({
-            "trial": t.id, "layout": t.layout, "band": list(t.band), "distance": t.distance,
-            "start": list(t.start), "goal": list(t.goal), **r,
-            "xy": to_cells(res.xy[i, :n]),  # executed path, (row, col) cell units
-            "subgoals_xy": to_cells(sub) if len(sub) else None,  # decoded first high-level prediction per replan
-        })
+        records.append(TrialRecord(
+            trial=t.id, layout=t.layout, band=tuple(t.band), distance=t.distance, start=tuple(t.start),
+            goal=tuple(t.goal), **r,
+            xy=to_cells(res.xy[i, :n]),  # executed path, (row, col) cell units
+            subgoals_xy=to_cells(sub) if len(sub) else None,  # decoded first high-level prediction per replan
+        ))
     host = {**host_description(), "threads": torch.get_num_threads(), "device": device}
     if device == "cuda":
         host["gpu"] = torch.cuda.get_device_name()
-    results = {
-        "format": "hwm-sweep-results/1",
-        "method": p.method, "planner": p.planner, "band": list(band), "budget": budget,
-        "params": asdict(p), "host": host, "trials_key": trials_key, "job_key": ctx.key,
-        "max_steps": max_steps, "eval_wall_s": wall_s,
-        "batch_replan_s": res.batch_replan_s, "batch_sizes": res.batch_sizes,
-        "trials": records,
-    }
-    (ctx.out / "results.json").write_text(json.dumps(results) + "\n")
+    results = SweepResults(
+        method=p.method, planner=p.planner, band=tuple(band), budget=budget, params=asdict(p), host=host,
+        trials_key=trials_key, job_key=ctx.key, max_steps=max_steps, eval_wall_s=wall_s,
+        batch_replan_s=res.batch_replan_s, batch_sizes=res.batch_sizes, trials=records,
+    )
+    (ctx.out / "results.json").write_text(results.to_json())
     with open(ctx.out / "trajectories.npz", "wb") as f:
         np.savez(f, xy=res.xy.astype(np.float32), subgoal_xy=res.subgoal_xy.astype(np.float32),
                  hl_plan_xy=res.hl_plan_xy.astype(np.float32), trial_id=np.array([t.id for t in chosen], np.int32),

@@ -14,6 +14,7 @@ import pytest
 from scipy.stats import beta
 
 from hwm.analysis import report
+from hwm.analysis.results import SweepResults, TrialRecord
 from hwm.analysis.stats import clopper_pearson, pareto_frontier, success_stats
 
 # -- intervals -------------------------------------------------------------------------------
@@ -120,10 +121,11 @@ def _fake_trials(method: str, band: tuple, budget: dict, n: int, rng: np.random.
         subgoals = (cells[2::3] + rng.normal(0, 0.1, cells[2::3].shape)).round(3).tolist() if method == "hierarchical" else None
         t = 0.01 * budget["samples"] ** 0.8 * (0.5 if method == "hierarchical" else 1.0) * (1 + 0.2 * rng.random())
         trials.append({
-            "trial": i, "layout": name, "band": list(band), "start": [start[0] + 0.5, start[1] + 0.5],
-            "goal": [goal[0] + 0.5, goal[1] + 0.5], "success": ok, "steps": int(4 * len(xy)),
+            "trial": i, "layout": name, "band": list(band), "distance": len(path) - 1,
+            "start": [start[0] + 0.5, start[1] + 0.5], "goal": [goal[0] + 0.5, goal[1] + 0.5], "success": ok,
+            "steps_to_success": int(4 * len(xy)) if ok else None, "steps": int(4 * len(xy)),
             "final_distance": 0.3 if ok else float(np.abs(cells[-1] - (np.array(goal) + 0.5)).sum()),
-            "planning_time_s": round(t * len(xy), 4), "replan_times_s": [round(t, 5)] * len(xy),
+            "planning_time_s": round(t * len(xy), 4), "replan_times_s": [round(t, 5)] * len(xy), "seed": i,
             "xy": xy.round(3).tolist(), "subgoals_xy": subgoals,
         })
     return trials
@@ -160,10 +162,12 @@ def write_fake_store(root: Path, n_trials: int = 12, skip: tuple | None = None) 
                 if skip and (method, band, budget["samples"]) == skip:
                     continue
                 params = {"method": method, "band": list(band), "budget": budget}
-                results = {"method": method, "band": list(band), "budget": {**budget, "iterations": 1},
-                           "host": HOST, "trials_sha256": "ab" * 32, "profile": "quick",
-                           "trials": _fake_trials(method, band, budget, n_trials, rng)}
-                put("sweep", params, {"results.json": json.dumps(results).encode()})
+                trials = [TrialRecord(**t) for t in _fake_trials(method, band, budget, n_trials, rng)]
+                results = SweepResults(
+                    method=method, planner="mppi", band=band, budget={**budget, "iterations": 1}, params=params,
+                    host=HOST, trials_key="ab" * 32, job_key="cd" * 32, max_steps=500, eval_wall_s=1.0,
+                    batch_replan_s=[0.1], batch_sizes=[n_trials], trials=trials)
+                put("sweep", params, {"results.json": results.to_json().encode()})
 
     # metrics.npz and diagnostics.json as hwm.training.train_loop and the training stages write them
     steps = np.arange(600)
@@ -263,10 +267,10 @@ def test_report_tolerates_missing_inputs(tmp_path):
     broken.mkdir()
     sweeps = [report.load_sweep_dir(p, k, prm) for k, p, prm in store_out["sweep"][:3]]  # flat, band (3, 6)
     sweeps.append(report.load_sweep_dir(broken, "0" * 64, {"method": "flat", "band": [3, 6]}))
-    # results without times, subgoals or xy must not break the tables or plots
-    sweeps[1].results["trials"] = [{"trial": 0, "success": True}, {"trial": 1, "success": False}]
+    # a point without trials (so without times, subgoals or paths) must not break the tables or plots
+    sweeps[1].results.trials = []
     # a point timed on another CPU gets its own Pareto plot
-    sweeps[2].results["host"] = {**HOST, "cpu": "Other CPU 1"}
+    sweeps[2].results.host = {**HOST, "cpu": "Other CPU 1"}
     out = tmp_path / "rep"
     summary = report.build_report(out, sweeps, trainings={"low": None, "high": None}, layouts=None, profile="quick")
     assert summary["points"] == 3
@@ -277,29 +281,89 @@ def test_report_tolerates_missing_inputs(tmp_path):
     for name in ("report.md", "report.html", "summary.json", "trials.csv"):
         assert (out / name).stat().st_size > 0
     s = json.loads((out / "summary.json").read_text())
-    assert s["unusable_artifacts"][0]["artifact"] == "0" * 64
+    assert [a["artifact"] for a in s["unusable_artifacts"]] == [sweeps[1].key, "0" * 64]
     assert any(pt["planning_time_s_mean"] is None for pt in s["points"])
 
 
-def test_diagnostics_lookup_accepts_nested_and_flat_names():
-    nested = {"prober": {"test_err_cells": 0.12}, "highlevel_vs_lowlevel": {"crossover_horizon": 20}}
-    flat = {"prober_test_error_cells": 0.3, "crossover_horizon": 15}
-    for d, err, cross in ((nested, 0.12, 20), (flat, 0.3, 15)):
-        assert report._lookup(d, "prober.test_err_cells", "prober_test_error_cells") == err
-        assert report._lookup(d, "highlevel_vs_lowlevel.crossover_horizon", "crossover_horizon") == cross
-    assert report._lookup({}, "a.b", "c") is None
-    # the prediction block's scalar and its ragged list are not curves
-    s = report.as_series({"horizon": [1, 2, 3], "model_err": [0.1, 0.2, 0.3], "beats_copy_until": 2,
-                          "beats_copy_at": [1, 2], "pairs": [9, 9, 9]})
-    assert list(s) == ["model_err"]
+def test_diagnostics_are_read_under_the_names_the_training_stages_write():
+    assert report._lookup({"prober": {"test_err_cells": 0.12}}, "prober.test_err_cells") == 0.12
+    assert report._lookup({"prober_test_error_cells": 0.3}, "prober.test_err_cells") is None
+    assert report._lookup({}, "highlevel_vs_lowlevel.crossover_horizon") is None
+    # the prediction block's scalar, its ragged list and unknown names are not curves
+    d = {"prediction": {"horizon": [1, 2, 3], "model_err": [0.1, 0.2, 0.3], "copy_err": [0.3, 0.3, float("nan")],
+                        "beats_copy_until": 2, "beats_copy_at": [1, 2, 3], "other_err": [1, 2, 3]}}
+    s = report.curves(d, "prediction")
+    assert list(s) == ["model_err"] and s["model_err"][0].tolist() == [1, 2, 3]
+    assert report.curves({"pred_error_vs_horizon": d["prediction"]}, "prediction") == {}
+    assert report.curves({"cost_vs_distance": {"cost": [0.1]}}, "cost_vs_distance") == {}
 
 
-def test_as_series_reads_the_diagnostics_shapes():
-    s = report.as_series({"2": 0.5, "1": 0.25, "10": 2.0}, "low")
-    assert list(s) == ["low"] and s["low"][0].tolist() == [1, 2, 10] and s["low"][1].tolist() == [0.25, 0.5, 2.0]
-    s = report.as_series({"horizon": [10, 20], "low_level": [0.1, 0.3], "high_level": [0.2, 0.2], "note": "x"})
-    assert sorted(s) == ["high_level", "low_level"] and s["low_level"][0].tolist() == [10, 20]
-    s = report.as_series({"model": {"1": 0.1}, "identity": [0.3, 0.4]}, "low")
-    assert sorted(s) == ["low identity", "low model"] and s["low identity"][0].tolist() == [1, 2]
-    assert report.as_series([[1, 2.0], [3, 4.0]])["value"][1].tolist() == [2.0, 4.0]
-    assert report.as_series(None) == {} and report.as_series("text") == {} and report.as_series({"a": "b"}) == {}
+# -- results.json: the sweep writes it, the report reads it ------------------------------------
+
+
+def _write_sweep_results(out: Path) -> tuple:
+    """results.json as stages.sweep.write_results writes it, for two hand-made trials."""
+    from hwm.envs.trials import Trial
+    from hwm.eval import EvalResult, EvalTrial
+    from stages import sweep
+    from stages.api import JobContext
+
+    p = sweep.Params(method="hierarchical", band=[3, 6], budget={"samples": 70, "hl_samples": 250})
+    _, budget = sweep.resolved_budget(p)
+    chosen = [Trial("E00", (3, 6), (1.5, 1.5), (3.5, 3.5), 4, id=5), Trial("E01", (3, 6), (1.5, 1.5), (1.5, 5.5), 4, id=6)]
+    eval_trials = [EvalTrial(np.zeros(2), np.zeros(2), np.ones(2), seed=s) for s in (11, 12)]
+    xy = np.full((2, 9, 2), np.nan)
+    xy[0, :3], xy[1, :9] = [[-3.5, 3.5], [-3.0, 3.2], [-2.5, 1.5]], -3.5
+    subgoals = np.full((2, 3, 2), np.nan)
+    subgoals[0, 0] = [-3.0, 2.5]
+    records = [{"success": True, "steps_to_success": 2, "steps": 2, "final_distance": 0.2, "planning_time_s": 0.5,
+                "replan_times_s": [0.25, 0.25], "seed": 11},
+               {"success": False, "steps_to_success": None, "steps": 8, "final_distance": 4.0, "planning_time_s": 1.5,
+                "replan_times_s": [0.5, 0.5, 0.5], "seed": 12}]
+    res = EvalResult(records, xy, subgoals, np.full((2, 3, 0, 2), np.nan), [0.5, 0.5, 0.5], [2, 2, 1])
+    ctx = JobContext(key="j" * 64, stage="sweep", seed=0, out=out, scratch=out / "scratch", inputs={})
+    sweep.write_results(p, ctx, (3, 6), budget, chosen, eval_trials, res, 8, 2.0, "cpu", "t" * 64)
+    return budget, records
+
+
+def test_sweep_results_round_trip_from_the_writer_to_the_report(tmp_path):
+    budget, records = _write_sweep_results(tmp_path)
+    text = (tmp_path / "results.json").read_text()
+    rec = report.load_sweep_dir(tmp_path, "s" * 64, {"method": "hierarchical"})
+    assert rec.error is None and rec.results.to_json() == text
+    res = rec.results
+    assert (res.method, res.planner, res.band, res.budget, res.trials_key) == ("hierarchical", "mppi", (3, 6), budget,
+                                                                                "t" * 64)
+    assert res.host["device"] == "cpu" and res.host["threads"] >= 1 and res.params["budget"] == {"samples": 70, "hl_samples": 250}
+    first, second = res.trials
+    assert (first.trial, first.layout, first.band, first.start, first.goal) == (5, "E00", (3, 6), (1.5, 1.5), (3.5, 3.5))
+    assert [(t.success, t.steps, t.planning_time_s, t.seed) for t in res.trials] == [
+        (r["success"], r["steps"], r["planning_time_s"], r["seed"]) for r in records]
+    assert len(first.xy) == 3 and first.xy[0] == (1.5, 1.5) and first.subgoals_xy == [(2.5, 2.0)]
+    assert len(second.xy) == 9 and second.subgoals_xy is None
+    (point,), problems = report.evaluate_points([rec], profile="quick")
+    assert not problems and (point.method, point.n, point.successes, point.planning_time_s_mean) == (
+        "hierarchical", 2, 1, 1.0)
+
+
+@pytest.mark.parametrize("change,problem", [
+    (lambda d: d.pop("planner"), "results.json: missing field 'planner'"),
+    (lambda d: d.update(format="hwm-sweep-results/0"), "results.json: format 'hwm-sweep-results/0', expected"),
+    (lambda d: d.pop("format"), "results.json: format None"),
+    (lambda d: d["trials"][1].pop("xy"), "results.json: trials[1]: missing field 'xy'"),
+    (lambda d: d["trials"][0].update(success="yes"), "results.json: trials[0].success: expected bool, got a string"),
+    (lambda d: d.update(band=[3]), "results.json: band: expected [int, int], got a list"),
+    (lambda d: d.update(profile="quick"), "results.json: unknown field 'profile'"),
+])
+def test_malformed_sweep_results_are_one_line_errors(tmp_path, change, problem):
+    _write_sweep_results(tmp_path)
+    doc = json.loads((tmp_path / "results.json").read_text())
+    change(doc)
+    (tmp_path / "results.json").write_text(json.dumps(doc))
+    with pytest.raises(ValueError) as e:
+        SweepResults.from_json((tmp_path / "results.json").read_text())
+    assert str(e.value).startswith(problem) and "\n" not in str(e.value)
+    rec = report.load_sweep_dir(tmp_path, "s" * 64)
+    assert rec.results is None and rec.error == str(e.value)
+    with pytest.raises(ValueError, match=r"^results.json: not JSON \("):
+        SweepResults.from_json("{")

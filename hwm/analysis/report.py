@@ -24,6 +24,7 @@ from typing import Any, Iterable
 import numpy as np
 
 from hwm.analysis import plots
+from hwm.analysis.results import SweepResults, TrialRecord
 from hwm.analysis.stats import clopper_pearson, pareto_frontier
 
 SUMMARY_FORMAT = "hwm-report-summary/1"
@@ -56,11 +57,11 @@ SUCCESS_RADIUS_CELLS = 0.5  # success: ‖xy − goal‖ < 0.5 (maze_size_scalin
 # -- records ---------------------------------------------------------------------------------
 @dataclass
 class SweepRecord:
-    """One sweep artifact: its key, the job's params, and the parsed results.json (or why not)."""
+    """One sweep artifact: its key, the job's params, and its results.json (or why not)."""
 
     key: str
     params: dict[str, Any] = field(default_factory=dict)
-    results: dict[str, Any] | None = None
+    results: SweepResults | None = None
     error: str | None = None  # why results are missing / unreadable
 
 
@@ -87,10 +88,10 @@ class Point:
     ci95: tuple[float, float]
     planning_time_s_mean: float
     host: dict[str, Any]
-    trials_ref: str  # trials artifact key or the trials file's sha256
+    trials_ref: str  # the trials artifact key
     profile: str
     artifact: str  # the sweep artifact key
-    trials: list[dict[str, Any]]
+    trials: list[TrialRecord]
 
     @property
     def host_class(self) -> tuple:
@@ -164,36 +165,25 @@ def _time_str(t: float) -> str:
 
 
 # -- points ----------------------------------------------------------------------------------
-def evaluate_points(sweeps: list[SweepRecord], default_profile: str = "?") -> tuple[list[Point], list[dict]]:
+def evaluate_points(sweeps: list[SweepRecord], profile: str = "?") -> tuple[list[Point], list[dict]]:
     """Success statistics per sweep artifact; returns (points, problems) with one problem per
     artifact whose results could not be used."""
     points, problems = [], []
     for rec in sweeps:
-        if rec.results is None:
+        res = rec.results
+        if res is None:
             problems.append({"artifact": rec.key, "params": rec.params, "problem": rec.error or "no results.json"})
             continue
-        res, prm = rec.results, rec.params
-        try:
-            method = method_name(str(res.get("method", prm.get("method"))), res.get("planner"))
-            band = _band(res.get("band", prm.get("band")))
-        except (TypeError, ValueError):
-            problems.append({"artifact": rec.key, "params": prm, "problem": "results.json lacks method/band"})
-            continue
-        trials = [t for t in res.get("trials") or [] if isinstance(t, dict)]
-        k = sum(bool(t.get("success")) for t in trials)
-        n = len(trials)
-        times = [float(t["planning_time_s"]) for t in trials if _is_number(t.get("planning_time_s"))]
-        host = res.get("host") if isinstance(res.get("host"), dict) else {"cpu": str(res.get("host", "unknown CPU"))}
+        k = sum(t.success for t in res.trials)
+        n = len(res.trials)
         points.append(Point(
-            method=method, band=band, budget=dict(res.get("budget") or prm.get("budget") or {}),
+            method=method_name(res.method, res.planner), band=res.band, budget=dict(res.budget),
             n=n, successes=k, success_rate=k / n if n else float("nan"), ci95=clopper_pearson(k, n),
-            planning_time_s_mean=float(np.mean(times)) if times else float("nan"),
-            host=host, trials_ref=str(res.get("trials_key") or res.get("trials_sha256") or "unknown"),
-            profile=str(res.get("profile") or prm.get("profile") or default_profile),
-            artifact=rec.key, trials=trials,
+            planning_time_s_mean=float(np.mean([t.planning_time_s for t in res.trials])) if n else float("nan"),
+            host=res.host, trials_ref=res.trials_key, profile=profile, artifact=rec.key, trials=res.trials,
         ))
         if n == 0:
-            problems.append({"artifact": rec.key, "params": prm, "problem": "results.json has no trials"})
+            problems.append({"artifact": rec.key, "params": rec.params, "problem": "results.json has no trials"})
     points.sort(key=lambda p: (p.band, p.method, _budget_sort_key(p.budget)))
     return points, problems
 
@@ -355,7 +345,7 @@ def build_report(
     out_dir.mkdir(parents=True, exist_ok=True)
     trainings = trainings or {}
     provenance = dict(provenance or {})
-    points, problems = evaluate_points(sweeps, default_profile=profile)
+    points, problems = evaluate_points(sweeps, profile)
     missing, missing_source = find_missing(expected_points, points)
     bands = sorted({p.band for p in points} | {_band(m["band"]) for m in missing})
     commit = provenance.get("commit", "unknown")
@@ -558,23 +548,23 @@ def _cell(p: Point) -> str:
     return f"{_pct(p.success_rate)} {_ci_str(p.ci95)} ({p.n}) {_time_str(p.planning_time_s_mean)} s"
 
 
-def _trial_id(t: dict) -> tuple:
-    return (t.get("layout"), tuple(t.get("start") or ()), tuple(t.get("goal") or ()))
+def _trial_id(t: TrialRecord) -> tuple:
+    return t.layout, t.start, t.goal
 
 
 def _plan_panels(best: dict[str, Point | None], layouts: dict[str, list[str]] | None, band: tuple[int, int],
                  max_panels: int) -> list[dict]:
     """Pick trials to draw: the same start/goal under both methods, hierarchical wins first."""
-    by_method = {m: {_trial_id(t): t for t in best[m].trials if t.get("xy")} for m in METHODS if best[m]}
+    by_method = {m: {_trial_id(t): t for t in best[m].trials if t.xy} for m in METHODS if best[m]}
     ids = list(dict.fromkeys(i for trials in by_method.values() for i in trials))
 
     def rank(i: tuple) -> tuple:
         h = by_method.get("hierarchical", {}).get(i)
         f = by_method.get("flat", {}).get(i)
         both = h is not None and f is not None
-        h_wins = both and h.get("success") and not f.get("success")
-        has_sub = bool(h and h.get("subgoals_xy"))
-        return (not h_wins, not both, not has_sub, not (h or f).get("success"))
+        h_wins = both and h.success and not f.success
+        has_sub = bool(h and h.subgoals_xy)
+        return (not h_wins, not both, not has_sub, not (h or f).success)
 
     panels = []
     for i in sorted(ids, key=rank)[:max_panels]:
@@ -583,10 +573,10 @@ def _plan_panels(best: dict[str, Point | None], layouts: dict[str, list[str]] | 
         for m in METHODS:
             t = by_method.get(m, {}).get(i)
             if t is not None:
-                paths.append({"method": m, "xy": t["xy"], "subgoals": t.get("subgoals_xy"), "success": t.get("success")})
-                trial_no = t.get("trial", trial_no)
+                paths.append({"method": m, "xy": t.xy, "subgoals": t.subgoals_xy, "success": t.success})
+                trial_no = t.trial
         rows = _layout_rows(layouts, layout_name)
-        panels.append({"layout": rows, "start": start or None, "goal": goal or None, "paths": paths,
+        panels.append({"layout": rows, "start": start, "goal": goal, "paths": paths,
                        "title": f"{layout_name} trial {trial_no}, D∈{_band_str(band)}"})
     return panels
 
@@ -607,15 +597,15 @@ def _per_layout_section(doc: Doc, points: list[Point], bands: list[tuple[int, in
         return
     for band in bands:
         best = {m: best_point([p for p in points if p.band == band and p.method == m]) for m in METHODS}
-        names = sorted({str(t.get("layout")) for bp in best.values() if bp for t in bp.trials})
+        names = sorted({t.layout for bp in best.values() if bp for t in bp.trials})
         if not names:
             continue
         rows = []
         for name in names:
             row = [name]
             for m in METHODS:
-                ts = [t for t in best[m].trials if str(t.get("layout")) == name] if best[m] else []
-                k = sum(bool(t.get("success")) for t in ts)
+                ts = [t for t in best[m].trials if t.layout == name] if best[m] else []
+                k = sum(t.success for t in ts)
                 row.append(f"{k}/{len(ts)}" if ts else "–")
             rows.append(row)
         doc.h(3, f"D∈{_band_str(band)}")
@@ -623,65 +613,34 @@ def _per_layout_section(doc: Doc, points: list[Point], bands: list[tuple[int, in
 
 
 # -- diagnostics -----------------------------------------------------------------------------
-_X_KEYS = ("horizon", "horizons", "h", "d", "distance", "distances", "step", "steps", "x", "t")
-_NOT_Y = {"pairs", "n", "count", "counts"}  # same-length lists that are not curves (sample counts)
+# The curves of diagnostics.json as hwm.diagnostics writes them: block -> its x key and its curves' keys
+CURVES = {
+    "cost_vs_distance": ("d", ("cost",)),
+    "prediction": ("horizon", ("model_err", "copy_err")),
+    "highlevel_vs_lowlevel": ("horizon", ("highlevel_err", "lowlevel_err", "copy_err")),
+}
+CURVE_LABELS = {"cost": "mean cost", "model_err": "low-level rollout", "lowlevel_err": "low-level rollout",
+                "highlevel_err": "high-level steps", "copy_err": "no-change baseline"}
 
 
-def as_series(obj: Any, name: str = "") -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """Read a curve from the shapes diagnostics.json may use; {} when nothing numeric is found.
-
-    Accepted: ``{x: y}`` (string keys), ``{"horizon": [...], "a": [...], "b": [...]}`` (scalars and
-    count lists beside them are ignored), ``[y0, y1, ...]`` (x = 1..n), ``[[x, y], ...]``, and dicts
-    nesting any of these (one series per nested key, names joined with a space).
-    """
-    if isinstance(obj, dict):
-        numeric = {k: v for k, v in obj.items() if _is_number(v) and _is_number_str(k)}
-        if numeric and len(numeric) == len(obj):
-            xs = sorted(numeric, key=float)
-            return {name or "value": (np.array([float(x) for x in xs]), np.array([float(numeric[x]) for x in xs]))}
-        x_key = next((k for k in _X_KEYS if isinstance(obj.get(k), list)), None)
-        if x_key is not None:
-            x = np.asarray(obj[x_key], float)
-            out = {}
-            for k, v in obj.items():
-                if (k != x_key and k not in _NOT_Y and isinstance(v, list) and len(v) == len(x)
-                        and all(_is_number(e) for e in v)):
-                    out[f"{name} {k}".strip()] = (x, np.asarray(v, float))
-            return out
-        out = {}
-        for k, v in obj.items():
-            if isinstance(v, (dict, list)):
-                out.update(as_series(v, f"{name} {k}".strip()))
-        return out
-    if isinstance(obj, list) and obj:
-        if all(_is_number(e) for e in obj):
-            return {name or "value": (np.arange(1, len(obj) + 1, dtype=float), np.asarray(obj, float))}
-        if all(isinstance(e, (list, tuple)) and len(e) == 2 and all(_is_number(v) for v in e) for e in obj):
-            a = np.asarray(obj, float)
-            return {name or "value": (a[:, 0], a[:, 1])}
-    return {}
+def curves(diagnostics: dict[str, Any], block: str) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """The named block's curves, {y key: (x, y)} in the file's order; {} when the block is absent.
+    A curve with a non-finite value or of another length than x is left out."""
+    x_key, y_keys = CURVES[block]
+    d = diagnostics.get(block)
+    if not isinstance(d, dict) or not isinstance(d.get(x_key), list):
+        return {}
+    x = np.asarray(d[x_key], float)
+    return {k: (x, np.asarray(v, float)) for k, v in d.items()
+            if k in y_keys and isinstance(v, list) and len(v) == len(x) and all(_is_number(e) for e in v)}
 
 
-def _is_number_str(s: Any) -> bool:
-    try:
-        return math.isfinite(float(s))
-    except (TypeError, ValueError):
-        return False
-
-
-def _lookup(d: dict[str, Any], *paths: str) -> Any:
-    """The first of several dotted paths present in ``d`` (``"prober.test_err_cells"``), else None.
-
-    The training stages' diagnostics.json nests its numbers (``prober.test_err_cells``,
-    ``prediction``, ``highlevel_vs_lowlevel``); the flat names of the report brief are accepted too.
-    """
-    for path in paths:
-        v: Any = d
-        for part in path.split("."):
-            v = v.get(part) if isinstance(v, dict) else None
-        if v is not None:
-            return v
-    return None
+def _lookup(d: dict[str, Any], path: str) -> Any:
+    """The value at a dotted path of diagnostics.json (``"prober.test_err_cells"``), else None."""
+    v: Any = d
+    for part in path.split("."):
+        v = v.get(part) if isinstance(v, dict) else None
+    return v
 
 
 LEVEL_NAMES = {"low": "low level (PLDM, train_pldm)", "high": "high level (HWM, train_hwm)"}
@@ -716,7 +675,7 @@ def _diagnostics_section(doc: Doc, out_dir: Path, trainings: dict[str, TrainingR
     prober = {}
     for lvl, d in (("low", low), ("high", high)):
         for split in ("test", "train"):
-            v = _lookup(d, f"prober.{split}_err_cells", f"prober_{split}_error_cells")
+            v = _lookup(d, f"prober.{split}_err_cells")
             if _is_number(v):
                 prober[f"{lvl} level: {split}"] = float(v)
     if prober:
@@ -727,12 +686,12 @@ def _diagnostics_section(doc: Doc, out_dir: Path, trainings: dict[str, TrainingR
                                     f"(artifacts {keys}); the dashed line is the success radius: subgoals decoded "
                                     "with a larger error would be drawn in the wrong place.")
     else:
-        doc.p("No prober error (`prober.test_err_cells` / `prober_test_error_cells`) in any diagnostics.json.")
+        doc.p("No prober error (`prober.test_err_cells`) in any diagnostics.json.")
 
     doc.h(3, "Latent cost vs distance")
     cost = {}
     for lvl, d in (("low", low), ("high", high)):
-        for k, v in as_series(d.get("cost_vs_distance")).items():
+        for k, v in curves(d, "cost_vs_distance").items():
             cost[_series_name(lvl, k)] = v
     if cost:
         random_cost = _lookup(low, "cost_vs_distance.cost_random")
@@ -747,11 +706,10 @@ def _diagnostics_section(doc: Doc, out_dir: Path, trainings: dict[str, TrainingR
 
     doc.h(3, "Prediction error vs horizon: low level vs high level")
     err = {}
-    for lvl, obj in (("low", _lookup(low, "prediction", "pred_error_vs_horizon")),
-                     ("high", _lookup(high, "highlevel_vs_lowlevel", "hl_vs_ll_error_vs_horizon"))):
-        for k, v in as_series(obj).items():
+    for lvl, d, block in (("low", low, "prediction"), ("high", high, "highlevel_vs_lowlevel")):
+        for k, v in curves(d, block).items():
             err[_series_name(lvl, k)] = v
-    crossover = _lookup(high, "highlevel_vs_lowlevel.crossover_horizon", "crossover_horizon")
+    crossover = _lookup(high, "highlevel_vs_lowlevel.crossover_horizon")
     if err:
         plots.line_plot(err, out_dir / "pred_error_vs_horizon.png", "Latent prediction error vs horizon",
                         "prediction horizon [environment steps]", "latent prediction error (planner cost)", foot,
@@ -797,18 +755,9 @@ def _flat_scalars(d: dict[str, Any], prefix: str = "", depth: int = 2) -> list[t
     return out
 
 
-_SERIES_WORDS = {  # readable names for the keys the training stages use
-    "model": "low-level rollout", "model_err": "low-level rollout", "ll": "low-level rollout",
-    "low_level": "low-level rollout", "lowlevel_err": "low-level rollout", "hl": "high-level steps",
-    "high_level": "high-level steps", "highlevel_err": "high-level steps", "identity": "no-change baseline",
-    "copy": "no-change baseline", "copy_err": "no-change baseline", "cost": "mean cost", "value": "mean",
-}
-
-
 def _series_name(level: str, key: str) -> str:
     stage = {"low": "train_pldm", "high": "train_hwm"}.get(level, level)
-    words = " ".join(_SERIES_WORDS.get(w, w) for w in key.split(" "))
-    return f"[{stage}] {words}"
+    return f"[{stage}] {CURVE_LABELS[key]}"
 
 
 def _fmt_scalar(v: Any) -> str:
@@ -848,28 +797,23 @@ def _write_trials_csv(path: Path, points: list[Point]) -> None:
         w.writerow(TRIAL_COLUMNS)
         for p in points:
             for t in p.trials:
-                start = (list(t.get("start") or []) + [None, None])[:2]
-                goal = (list(t.get("goal") or []) + [None, None])[:2]
-                tband = (list(t.get("band") or []) + [None, None])[:2]
-                replans = [float(x) for x in t.get("replan_times_s") or [] if _is_number(x)]
                 w.writerow([p.artifact, p.method, p.band[0], p.band[1], json.dumps(p.budget, sort_keys=True),
-                            p.profile, host_label(p.host, with_hostname=True), p.trials_ref, t.get("trial"),
-                            t.get("layout"), *tband, *start, *goal, int(bool(t.get("success"))), t.get("steps"),
-                            t.get("final_distance"), t.get("planning_time_s"), len(replans),
-                            f"{np.mean(replans):.6g}" if replans else ""])
+                            p.profile, host_label(p.host, with_hostname=True), p.trials_ref, t.trial, t.layout,
+                            *t.band, *t.start, *t.goal, int(t.success), t.steps, t.final_distance,
+                            t.planning_time_s, len(t.replan_times_s),
+                            f"{np.mean(t.replan_times_s):.6g}" if t.replan_times_s else ""])
 
 
 # -- loaders: artifact directories -> records ------------------------------------------------
 def load_sweep_dir(path: Path, key: str, params: dict[str, Any] | None = None) -> SweepRecord:
+    """The sweep artifact's record; an absent or malformed results.json becomes its ``error``."""
     rec = SweepRecord(key=key, params=dict(params or {}))
     try:
-        rec.results = json.loads((Path(path) / "results.json").read_text())
-        if not isinstance(rec.results, dict):
-            rec.results, rec.error = None, "results.json is not a JSON object"
+        rec.results = SweepResults.from_json((Path(path) / "results.json").read_text())
     except FileNotFoundError:
         rec.error = "no results.json"
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        rec.error = f"results.json unreadable ({e})"
+    except ValueError as e:  # the one-line reason, e.g. "results.json: missing field 'planner'"
+        rec.error = str(e)
     return rec
 
 

@@ -37,15 +37,15 @@ def _git_commit() -> str:
 def run(p: Params, ctx: JobContext) -> dict | None:
     import socket
 
-    from hwm.analysis import report
+    from hwm.analysis import artifacts, report
 
-    sweeps = [report.load_sweep_dir(a.path, a.key, a.params) for a in ctx.inputs.get("sweep", [])]
+    sweeps = [artifacts.load_sweep_dir(a.path, a.key, a.params) for a in ctx.inputs.get("sweep", [])]
     trainings = {}
     for level, stage in (("low", "train_pldm"), ("high", "train_hwm")):
         arts = ctx.inputs.get(stage) or []
-        trainings[level] = report.load_training_dir(arts[0].path, arts[0].key) if arts else None
+        trainings[level] = artifacts.load_training_dir(arts[0].path, arts[0].key) if arts else None
     layout_arts = ctx.inputs.get("layouts") or []
-    layouts = report.load_layouts_file(layout_arts[0].path / "layouts.json") if layout_arts else None
+    layouts = artifacts.load_layouts_file(layout_arts[0].path / "layouts.json") if layout_arts else None
     if layout_arts and layouts is None:
         ctx.log.warning("layouts artifact %s has no readable layouts.json; plans drawn without walls",
                         layout_arts[0].key[:12])

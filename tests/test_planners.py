@@ -432,7 +432,8 @@ def test_sweep_stage_writes_results_the_report_reads(tmp_path):
     import json
     import logging
 
-    from hwm.analysis.report import evaluate_points, load_sweep_dir
+    from hwm.analysis.aggregate import evaluate_points
+    from hwm.analysis.artifacts import load_sweep_dir
     from hwm.envs.trials import Trial, Trials
     from hwm.models.highlevel import HWM, save_hwm
     from hwm.models.highlevel import cpu_config as hl_cpu_config

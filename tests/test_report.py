@@ -13,7 +13,9 @@ import numpy as np
 import pytest
 from scipy.stats import beta
 
-from hwm.analysis import report
+from hwm.analysis import diagnostics_section, report
+from hwm.analysis.aggregate import evaluate_points
+from hwm.analysis.artifacts import load_sweep_dir
 from hwm.analysis.results import SweepResults, TrialRecord
 from hwm.analysis.stats import clopper_pearson, pareto_frontier, success_stats
 
@@ -265,8 +267,8 @@ def test_report_tolerates_missing_inputs(tmp_path):
     store_out = write_fake_store(tmp_path, n_trials=4)
     broken = tmp_path / "broken"
     broken.mkdir()
-    sweeps = [report.load_sweep_dir(p, k, prm) for k, p, prm in store_out["sweep"][:3]]  # flat, band (3, 6)
-    sweeps.append(report.load_sweep_dir(broken, "0" * 64, {"method": "flat", "band": [3, 6]}))
+    sweeps = [load_sweep_dir(p, k, prm) for k, p, prm in store_out["sweep"][:3]]  # flat, band (3, 6)
+    sweeps.append(load_sweep_dir(broken, "0" * 64, {"method": "flat", "band": [3, 6]}))
     # a point without trials (so without times, subgoals or paths) must not break the tables or plots
     sweeps[1].results.trials = []
     # a point timed on another CPU gets its own Pareto plot
@@ -286,16 +288,16 @@ def test_report_tolerates_missing_inputs(tmp_path):
 
 
 def test_diagnostics_are_read_under_the_names_the_training_stages_write():
-    assert report._lookup({"prober": {"test_err_cells": 0.12}}, "prober.test_err_cells") == 0.12
-    assert report._lookup({"prober_test_error_cells": 0.3}, "prober.test_err_cells") is None
-    assert report._lookup({}, "highlevel_vs_lowlevel.crossover_horizon") is None
+    assert diagnostics_section.lookup({"prober": {"test_err_cells": 0.12}}, "prober.test_err_cells") == 0.12
+    assert diagnostics_section.lookup({"prober_test_error_cells": 0.3}, "prober.test_err_cells") is None
+    assert diagnostics_section.lookup({}, "highlevel_vs_lowlevel.crossover_horizon") is None
     # the prediction block's scalar, its ragged list and unknown names are not curves
     d = {"prediction": {"horizon": [1, 2, 3], "model_err": [0.1, 0.2, 0.3], "copy_err": [0.3, 0.3, float("nan")],
                         "beats_copy_until": 2, "beats_copy_at": [1, 2, 3], "other_err": [1, 2, 3]}}
-    s = report.curves(d, "prediction")
+    s = diagnostics_section.curves(d, "prediction")
     assert list(s) == ["model_err"] and s["model_err"][0].tolist() == [1, 2, 3]
-    assert report.curves({"pred_error_vs_horizon": d["prediction"]}, "prediction") == {}
-    assert report.curves({"cost_vs_distance": {"cost": [0.1]}}, "cost_vs_distance") == {}
+    assert diagnostics_section.curves({"pred_error_vs_horizon": d["prediction"]}, "prediction") == {}
+    assert diagnostics_section.curves({"cost_vs_distance": {"cost": [0.1]}}, "cost_vs_distance") == {}
 
 
 # -- results.json: the sweep writes it, the report reads it ------------------------------------
@@ -310,7 +312,8 @@ def _write_sweep_results(out: Path) -> tuple:
 
     p = sweep.Params(method="hierarchical", band=[3, 6], budget={"samples": 70, "hl_samples": 250})
     _, budget = sweep.resolved_budget(p)
-    chosen = [Trial("E00", (3, 6), (1.5, 1.5), (3.5, 3.5), 4, id=5), Trial("E01", (3, 6), (1.5, 1.5), (1.5, 5.5), 4, id=6)]
+    chosen = [Trial("E00", (3, 6), (1.5, 1.5), (3.5, 3.5), 4, id=5),
+              Trial("E01", (3, 6), (1.5, 1.5), (1.5, 5.5), 4, id=6)]
     eval_trials = [EvalTrial(np.zeros(2), np.zeros(2), np.ones(2), seed=s) for s in (11, 12)]
     xy = np.full((2, 9, 2), np.nan)
     xy[0, :3], xy[1, :9] = [[-3.5, 3.5], [-3.0, 3.2], [-2.5, 1.5]], -3.5
@@ -329,19 +332,21 @@ def _write_sweep_results(out: Path) -> tuple:
 def test_sweep_results_round_trip_from_the_writer_to_the_report(tmp_path):
     budget, records = _write_sweep_results(tmp_path)
     text = (tmp_path / "results.json").read_text()
-    rec = report.load_sweep_dir(tmp_path, "s" * 64, {"method": "hierarchical"})
+    rec = load_sweep_dir(tmp_path, "s" * 64, {"method": "hierarchical"})
     assert rec.error is None and rec.results.to_json() == text
     res = rec.results
     assert (res.method, res.planner, res.band, res.budget, res.trials_key) == ("hierarchical", "mppi", (3, 6), budget,
                                                                                 "t" * 64)
-    assert res.host["device"] == "cpu" and res.host["threads"] >= 1 and res.params["budget"] == {"samples": 70, "hl_samples": 250}
+    assert res.host["device"] == "cpu" and res.host["threads"] >= 1
+    assert res.params["budget"] == {"samples": 70, "hl_samples": 250}
     first, second = res.trials
-    assert (first.trial, first.layout, first.band, first.start, first.goal) == (5, "E00", (3, 6), (1.5, 1.5), (3.5, 3.5))
+    assert (first.trial, first.layout, first.band, first.start, first.goal) == (
+        5, "E00", (3, 6), (1.5, 1.5), (3.5, 3.5))
     assert [(t.success, t.steps, t.planning_time_s, t.seed) for t in res.trials] == [
         (r["success"], r["steps"], r["planning_time_s"], r["seed"]) for r in records]
     assert len(first.xy) == 3 and first.xy[0] == (1.5, 1.5) and first.subgoals_xy == [(2.5, 2.0)]
     assert len(second.xy) == 9 and second.subgoals_xy is None
-    (point,), problems = report.evaluate_points([rec], profile="quick")
+    (point,), problems = evaluate_points([rec], profile="quick")
     assert not problems and (point.method, point.n, point.successes, point.planning_time_s_mean) == (
         "hierarchical", 2, 1, 1.0)
 
@@ -363,7 +368,7 @@ def test_malformed_sweep_results_are_one_line_errors(tmp_path, change, problem):
     with pytest.raises(ValueError) as e:
         SweepResults.from_json((tmp_path / "results.json").read_text())
     assert str(e.value).startswith(problem) and "\n" not in str(e.value)
-    rec = report.load_sweep_dir(tmp_path, "s" * 64)
+    rec = load_sweep_dir(tmp_path, "s" * 64)
     assert rec.results is None and rec.error == str(e.value)
     with pytest.raises(ValueError, match=r"^results.json: not JSON \("):
         SweepResults.from_json("{")

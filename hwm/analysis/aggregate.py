@@ -1,0 +1,121 @@
+"""Sweep records to evaluated points: success statistics per point, the missing points, the best ones.
+
+A point is one method at one budget on one distance band; methods are grouped as the report
+shows them (``method_name``: a CEM sweep point is its own method, e.g. "flat/cem").
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from hwm.analysis.artifacts import SweepRecord
+from hwm.analysis.results import TrialRecord
+from hwm.analysis.stats import clopper_pearson
+
+
+@dataclass
+class Point:
+    """One evaluated sweep point (method × band × budget) with its success statistics."""
+
+    method: str
+    band: tuple[int, int]
+    budget: dict[str, int]
+    n: int
+    successes: int
+    success_rate: float
+    ci95: tuple[float, float]
+    planning_time_s_mean: float
+    host: dict[str, Any]
+    trials_ref: str  # the trials artifact key
+    profile: str
+    artifact: str  # the sweep artifact key
+    trials: list[TrialRecord]
+
+    @property
+    def host_class(self) -> tuple:
+        """Times are comparable only within one CPU model, thread count and device (and GPU model)."""
+        return tuple(str(self.host.get(k, "?")) for k in ("cpu", "threads", "device", "gpu"))
+
+
+def evaluate_points(sweeps: list[SweepRecord], profile: str = "?") -> tuple[list[Point], list[dict]]:
+    """Success statistics per sweep artifact; returns (points, problems) with one problem per
+    artifact whose results could not be used."""
+    points, problems = [], []
+    for rec in sweeps:
+        res = rec.results
+        if res is None:
+            problems.append({"artifact": rec.key, "params": rec.params, "problem": rec.error or "no results.json"})
+            continue
+        k = sum(t.success for t in res.trials)
+        n = len(res.trials)
+        points.append(Point(
+            method=method_name(res.method, res.planner), band=res.band, budget=dict(res.budget),
+            n=n, successes=k, success_rate=k / n if n else float("nan"), ci95=clopper_pearson(k, n),
+            planning_time_s_mean=float(np.mean([t.planning_time_s for t in res.trials])) if n else float("nan"),
+            host=res.host, trials_ref=res.trials_key, profile=profile, artifact=rec.key, trials=res.trials,
+        ))
+        if n == 0:
+            problems.append({"artifact": rec.key, "params": rec.params, "problem": "results.json has no trials"})
+    points.sort(key=lambda p: (p.band, p.method, sorted(p.budget.items())))  # samples 70 < 250 < 1000
+    return points, problems
+
+
+def _budget_matches(expected: dict[str, Any], actual: dict[str, Any]) -> bool:
+    """An expected budget names the swept keys; the stored budget may hold more (resolved defaults)."""
+    return all(k in actual and actual[k] == v for k, v in expected.items())
+
+
+def method_name(method: str, planner: str | None) -> str:
+    """A sweep point's method as the report groups it: MPPI (the maze default) keeps the bare
+    name, another sampler is its own method with its own rows and curve (e.g. "flat/cem")."""
+    return method if planner in (None, "mppi") else f"{method}/{planner}"
+
+
+def find_missing(expected: list[dict] | None, points: list[Point]) -> tuple[list[dict], str]:
+    """Expected sweep points with no evaluated point, and where the expected list came from.
+
+    Without an explicit list, the expected grid is inferred: every method at every band seen,
+    with each budget that method was seen with.
+    """
+    source = "given by the pipeline (expected_points)"
+    if not expected:
+        source = "inferred (every method × every band seen × that method's budgets seen)"
+        bands = sorted({p.band for p in points})
+        budgets: dict[str, list[dict]] = {}
+        for p in points:
+            if p.budget not in budgets.setdefault(p.method, []):
+                budgets[p.method].append(p.budget)
+        expected = [{"method": m, "band": list(b), "budget": bud} for m in budgets for b in bands for bud in budgets[m]]
+    missing = []
+    for e in expected:
+        band = _band(e["band"])
+        method = method_name(e["method"], e.get("planner"))
+        if not any(p.method == method and p.band == band and _budget_matches(e.get("budget") or {}, p.budget)
+                   for p in points):
+            missing.append({"method": method, "band": list(band), "budget": e.get("budget") or {}})
+    return missing, source
+
+
+def best_point(points: list[Point]) -> Point | None:
+    """Highest success rate; ties go to the faster point, then to the larger n."""
+    pts = [p for p in points if p.n > 0]
+    if not pts:
+        return None
+    return max(pts, key=lambda p: (p.success_rate, -_finite_or_inf(p.planning_time_s_mean), p.n))
+
+
+def _finite_or_inf(t: float) -> float:
+    return t if math.isfinite(t) else float("inf")
+
+
+def best_within_time(points: list[Point], time_limit: float) -> Point | None:
+    """The best point whose mean planning time does not exceed ``time_limit`` (same host class)."""
+    return best_point([p for p in points if math.isfinite(p.planning_time_s_mean) and p.planning_time_s_mean <= time_limit])
+
+
+def _band(x: Any) -> tuple[int, int]:
+    lo, hi = x
+    return int(lo), int(hi)

@@ -25,7 +25,7 @@ import torch
 
 from hwm.planners.hierarchical import PlanOutput
 
-# encode_fn(obs uint8 (b, H, W, 3) or None, qpos (b, 2), qvel (b, 2), rows (b,) trial indices) -> z (b, *S)
+# encode_fn(obs uint8 (b, H, W, 3) or None, qpos (b, Q), qvel (b, V), rows (b,) trial indices) -> z (b, *S)
 EncodeFn = Callable[[np.ndarray | None, np.ndarray, np.ndarray, np.ndarray], torch.Tensor]
 # action_fn(planned normalised actions (b, k, A)) -> env actions (b, k, 2) in [-1, 1]
 ActionFn = Callable[[torch.Tensor], np.ndarray]
@@ -34,9 +34,13 @@ ProberFn = Callable[[torch.Tensor], torch.Tensor]
 
 
 class Env(Protocol):
+    """An env's `step` info has `xy` (the point whose path is recorded: the maze's agent, Push-T's
+    block), `vel`, `success`, and `qpos` where the state is more than `xy`; an env may report
+    `distance` to the goal (else ‖xy − goal[:2]‖) and `xy_of(qpos)` (else qpos[:2])."""
+
     def reset_to(self, qpos, qvel=(0.0, 0.0)) -> np.ndarray | None: ...
 
-    def set_goal(self, goal_xy) -> None: ...
+    def set_goal(self, goal) -> None: ...
 
     def render_at(self, qpos, qvel=(0.0, 0.0)) -> np.ndarray: ...
 
@@ -55,9 +59,9 @@ class Planner(Protocol):
 
 @dataclass
 class EvalTrial:
-    start_qpos: np.ndarray  # (2,) world xy
-    start_qvel: np.ndarray  # (2,)
-    goal_xy: np.ndarray  # (2,) world xy (goal observation: rendered there at zero velocity)
+    start_qpos: np.ndarray  # (Q,) the env's state (maze: world xy)
+    start_qvel: np.ndarray  # (V,)
+    goal: np.ndarray  # (Q,) goal state; the goal observation is rendered there at zero velocity
     seed: int  # planner randomness of this trial
     env_key: object = None  # what make_env needs (e.g. the layout rows)
 
@@ -93,21 +97,23 @@ def evaluate(
     device = torch.device(device)
     B, max_steps = len(trials), planner.max_steps
     envs = [make_env(tr) for tr in trials]
-    goal_qpos = np.stack([np.asarray(tr.goal_xy, dtype=np.float64) for tr in trials])  # (B, 2)
+    goal_qpos = np.stack([np.asarray(tr.goal, dtype=np.float64) for tr in trials])  # (B, Q)
     goal_obs, obs = [], []
     for env, tr in zip(envs, trials):
-        env.set_goal(tr.goal_xy)
-        goal_obs.append(env.render_at(tr.goal_xy) if render else None)
+        env.set_goal(tr.goal)
+        goal_obs.append(env.render_at(tr.goal) if render else None)
         obs.append(env.reset_to(tr.start_qpos, tr.start_qvel))
-    qpos = np.stack([np.asarray(tr.start_qpos, dtype=np.float64) for tr in trials])  # (B, 2)
-    qvel = np.stack([np.asarray(tr.start_qvel, dtype=np.float64) for tr in trials])
+    qpos = np.stack([np.asarray(tr.start_qpos, dtype=np.float64) for tr in trials])  # (B, Q)
+    qvel = np.stack([np.asarray(tr.start_qvel, dtype=np.float64) for tr in trials])  # (B, V)
+    xy_of = getattr(envs[0], "xy_of", lambda q: np.asarray(q)[..., :2])
     stack = (lambda imgs: np.stack(imgs)) if render else (lambda imgs: None)
     z_goal = encode_fn(stack(goal_obs), goal_qpos, np.zeros_like(goal_qpos), np.arange(B))  # (B, *S)
 
     planner.reset([tr.seed for tr in trials])
     n_replans = -(-max_steps // k)
     xy = np.full((B, max_steps + 1, 2), np.nan)
-    xy[:, 0] = qpos
+    xy[:, 0] = xy_of(qpos)
+    distance = np.linalg.norm(xy[:, 0] - xy_of(goal_qpos), axis=1)
     subgoal_xy = np.full((B, n_replans, 2), np.nan)
     hl_plan_xy: np.ndarray | None = None
     success = np.zeros(B, dtype=bool)
@@ -149,7 +155,8 @@ def evaluate(
                 o, info = envs[i].step(env_actions[b, j], render=render and j == n_exec - 1)
                 steps_done[i] += 1
                 xy[i, steps_done[i]] = info["xy"]
-                qpos[i], qvel[i] = info["xy"], info["vel"]
+                qpos[i], qvel[i] = info.get("qpos", info["xy"]), info["vel"]
+                distance[i] = info.get("distance", np.linalg.norm(info["xy"] - xy_of(goal_qpos[i])))
                 if info["success"]:
                     success[i] = True
                     steps_to_success[i] = steps_done[i]
@@ -161,14 +168,12 @@ def evaluate(
         if progress is not None:
             progress(t / max_steps, f"step {t}/{max_steps}, {int(success.sum())}/{B} reached")
 
-    final_xy = np.array([xy[i, steps_done[i]] for i in range(B)])
-    final_distance = np.linalg.norm(final_xy - goal_qpos, axis=1)
     records = [
         {
             "success": bool(success[i]),
             "steps_to_success": int(steps_to_success[i]) if success[i] else None,
             "steps": int(steps_done[i]),
-            "final_distance": float(final_distance[i]),
+            "final_distance": float(distance[i]),
             "planning_time_s": float(sum(replan_times[i])),
             "replan_times_s": [float(x) for x in replan_times[i]],
             "seed": int(trials[i].seed),

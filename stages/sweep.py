@@ -141,7 +141,7 @@ def run(p: Params, ctx: JobContext) -> dict:
 
     seeds = np.random.SeedSequence(ctx.seed % (2**63)).generate_state(len(chosen), dtype=np.uint64) % (2**62)
     eval_trials = [EvalTrial(start_qpos=cell_to_world(np.array(t.start)), start_qvel=np.zeros(2),
-                             goal_xy=cell_to_world(np.array(t.goal)), seed=int(s), env_key=trials.layouts[t.layout])
+                             goal=cell_to_world(np.array(t.goal)), seed=int(s), env_key=trials.layouts[t.layout])
                    for t, s in zip(chosen, seeds)]
     make_env = lambda tr: MazeEnv(tr.env_key, render=render)  # noqa: E731
     ctx.log.info("%s on band %s: %d trials, budget %s, device %s, %d threads", p.method, list(band), len(chosen),
@@ -191,7 +191,7 @@ def write_results(p: Params, ctx: JobContext, band, budget, chosen, eval_trials,
     with open(ctx.out / "trajectories.npz", "wb") as f:
         np.savez(f, xy=res.xy.astype(np.float32), subgoal_xy=res.subgoal_xy.astype(np.float32),
                  hl_plan_xy=res.hl_plan_xy.astype(np.float32), trial_id=np.array([t.id for t in chosen], np.int32),
-                 goal_xy=np.stack([tr.goal_xy for tr in eval_trials]).astype(np.float32),
+                 goal_xy=np.stack([tr.goal for tr in eval_trials]).astype(np.float32),
                  meta_json=np.array(json.dumps({"job_key": ctx.key, "method": p.method, "band": list(band),
                                                 "coords": "world xy (x = col - 5, y = 5 - row)"})))
     successes = sum(r["success"] for r in res.records)

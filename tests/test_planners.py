@@ -316,7 +316,7 @@ def test_hierarchical_eval_records_subgoals(fitted_point_mass):
     np.testing.assert_allclose(res.hl_plan_xy[:, 0, 0], first)
     # the first subgoal lies between the start and the goal (closer to the goal than the start is)
     for i, tr in enumerate(trials):
-        assert np.linalg.norm(first[i] - tr.goal_xy) < np.linalg.norm(tr.start_qpos - tr.goal_xy)
+        assert np.linalg.norm(first[i] - tr.goal) < np.linalg.norm(tr.start_qpos - tr.goal)
 
 
 # ---- a tiny *trained* world model in the open room (both planners, closed loop) ------------------

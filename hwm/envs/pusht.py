@@ -37,6 +37,11 @@ WALLS = (((5, 506), (5, 5)), ((5, 5), (506, 5)), ((506, 5), (506, 506)), ((5, 50
 TABLE_MIN, TABLE_MAX = 5 + 2 + AGENT_RADIUS, 506 - 2 - AGENT_RADIUS  # agent centre inside the walls
 GOAL_REGION = (256.0, 256.0, math.pi / 4)  # the green target the reference env draws (x, y, angle)
 
+# One episode of the dataset (stages/pusht_datagen.py; storage/mcap_codec.py stores it): obs
+# (T+1, S, S, 3) uint8, qpos (T+1, 5) agent xy, block xy, angle; qvel (T+1, 2); action (T, 2).
+EPISODE_FORMAT = "hwm-pusht-episodes/1"
+EPISODE_FIELDS = {"frame": {"qpos": 5, "qvel": 2}, "step": {"action": 2}, "step_ns": 100_000_000}
+
 # RGB colours of the reference renderer (pygame colour names; fills drawn 1.2x lighter, clipped)
 _BLOCK, _AGENT, _WALL, _GOAL = (119, 136, 153), (65, 105, 225), (211, 211, 211), (144, 238, 144)
 
@@ -58,6 +63,16 @@ def angle_difference(a: np.ndarray | float, b: np.ndarray | float) -> np.ndarray
     return np.minimum(d, 2 * np.pi - d)
 
 
+def xy_of(qpos) -> np.ndarray:
+    """The point whose path evaluation records: the block's centre."""
+    return np.asarray(qpos)[..., 2:4]
+
+
+def goal_distance(goal_qpos, qpos) -> float:
+    """The position term of the success test: one norm over agent and block positions."""
+    return float(np.linalg.norm(np.asarray(goal_qpos, float)[:4] - np.asarray(qpos, float)[:4]))
+
+
 def is_success(goal_qpos, qpos) -> bool:
     """DINO-WM's test: agent and block positions within 20 (jointly), block angle within π/9."""
     goal_qpos, qpos = np.asarray(goal_qpos, float), np.asarray(qpos, float)
@@ -67,7 +82,10 @@ def is_success(goal_qpos, qpos) -> bool:
 
 class PushTEnv:
     """Push-T with the project's env interface: `reset_to`, `set_goal`, `step`, `render`, `render_at`.
-    `step` returns (obs or None, info); info has `qpos`, `vel`, `xy` (the block's), `success`."""
+    `step` returns (obs or None, info); info has `qpos`, `vel`, `xy` (the block's), `distance`
+    (`goal_distance`), `success`."""
+
+    xy_of = staticmethod(xy_of)
 
     def __init__(self, resolution: int = 96, render: bool = True, draw_goal_region: bool = False):
         import pymunk
@@ -126,7 +144,8 @@ class PushTEnv:
             self.space.step(dt)
             x, y = self.agent.position
         qpos = self.qpos
-        info = {"qpos": qpos, "vel": self.qvel, "xy": qpos[2:4], "success": is_success(self.goal, qpos)}
+        info = {"qpos": qpos, "vel": self.qvel, "xy": qpos[2:4], "distance": goal_distance(self.goal, qpos),
+                "success": is_success(self.goal, qpos)}
         obs = self.render() if (render and self._render) else None
         return obs, info
 

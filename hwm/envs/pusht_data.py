@@ -73,7 +73,8 @@ def push_actions(env: PushTEnv, rng: np.random.Generator, noise: float = 0.05):
         yield _toward(env, target, rng, noise) * rng.uniform(0.3, 1.0)
 
 
-def scripted_episode(env: PushTEnv, rng: np.random.Generator, steps: int = 100) -> dict[str, np.ndarray]:
+def scripted_episode(env: PushTEnv, rng: np.random.Generator, steps: int = 100,
+                     noise: float = 0.05) -> dict[str, np.ndarray]:
     """One episode: obs (T+1, S, S, 3) uint8, qpos (T+1, 5), qvel (T+1, 2), action (T, 2) float32."""
     s = env.resolution
     obs = np.empty((steps + 1, s, s, 3), dtype=np.uint8)
@@ -84,7 +85,7 @@ def scripted_episode(env: PushTEnv, rng: np.random.Generator, steps: int = 100) 
     qpos[0], qvel[0] = env.qpos, env.qvel
     t = 0
     while t < steps:
-        for a in push_actions(env, rng):
+        for a in push_actions(env, rng, noise):
             if t == steps:
                 break
             action[t] = a

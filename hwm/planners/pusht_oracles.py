@@ -4,8 +4,10 @@
 that steps the true physics: z = [qpos (5), agent velocity (2)] is the whole state (the block
 keeps no velocity between steps, ``hwm.envs.pusht``), so setting it is exact. One planned action
 is ``frameskip`` env actions (DINO-WM plans with a frameskip of 5: A = 2 × 5).
-`state_cost` scores the final predicted state by DINO-WM's success test, scaled: the position
-error over 20 plus the angle error over π/9, so a cost below 1 on both terms is a success.
+`state_cost` scores predicted states by DINO-WM's success test, scaled: the position error over
+20 plus the angle error over π/9, so a cost below 1 on both terms is a success; `final_state_cost`
+scores the last predicted state only (DINO-WM's objective), which under receding-horizon MPC
+lets every replan postpone the goal to the end of its horizon (measured: tests/test_pusht_stages.py).
 """
 from __future__ import annotations
 
@@ -40,10 +42,18 @@ class PushTDynamics:
         return torch.as_tensor(out, dtype=torch.float32, device=z0.device)
 
 
+def scaled_distance(states: torch.Tensor, z_goal: torch.Tensor) -> torch.Tensor:
+    """states (M, T, 7), z_goal (M, 7) -> (M, T): position error / 20 + angle error / (π/9)."""
+    pos = (states[..., :4] - z_goal[:, None, :4]).norm(dim=-1) / SUCCESS_POS
+    d = (states[..., 4] - z_goal[:, None, 4]).abs() % (2 * np.pi)
+    return pos + torch.minimum(d, 2 * np.pi - d) / SUCCESS_ANGLE
+
+
 def state_cost(states: torch.Tensor, z_goal: torch.Tensor) -> torch.Tensor:
-    """states (M, T, 7), z_goal (M, 7) -> (M,): the final state's scaled distance to the goal."""
-    final = states[:, -1]
-    pos = (final[:, :4] - z_goal[:, :4]).norm(dim=1) / SUCCESS_POS
-    d = (final[:, 4] - z_goal[:, 4]).abs() % (2 * np.pi)
-    angle = torch.minimum(d, 2 * np.pi - d) / SUCCESS_ANGLE
-    return pos + angle
+    """(M,): the scaled distance summed over every predicted step: the sooner, the cheaper."""
+    return scaled_distance(states, z_goal).sum(dim=1)
+
+
+def final_state_cost(states: torch.Tensor, z_goal: torch.Tensor) -> torch.Tensor:
+    """(M,): the scaled distance of the last predicted step only."""
+    return scaled_distance(states, z_goal)[:, -1]

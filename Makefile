@@ -1,5 +1,6 @@
 # Two commands reproduce the paper: `make all` (pipeline, PROFILE=quick|small|paper) and `make test`.
 PROFILE ?= small
+FAMILY ?=
 WORKERS ?=
 CONNECT ?= tcp/127.0.0.1:7447
 STORE ?= .hwm
@@ -10,10 +11,12 @@ export HWM_STORE ?= $(STORE)
 STAMP := $(VENV)/.installed
 
 TRIALS ?= docs/trials/handwritten.json
+FAMILY_ONLY = $(if $(filter maze,$(FAMILY)),--only report,$(if $(filter pusht,$(FAMILY)),--only pusht_report,$(if $(FAMILY),$(error FAMILY must be maze or pusht, not $(FAMILY)))))
 
 .PHONY: all setup test report bench worker clean status explain help handwritten
 help:
-	@echo "make all [PROFILE=quick|small|paper] [WORKERS=N]  run the pipeline, then the report"
+	@echo "make all [PROFILE=quick|small|paper] [WORKERS=N]  run the pipeline, then the reports"
+	@echo "         [FAMILY=maze|pusht]                      one experiment family only (default: both)"
 	@echo "make test                                         run the test suite"
 	@echo "make report                                       rebuild reports/ from stored results"
 	@echo "make bench                                        benchmarks -> reports/bench/*.json"
@@ -29,7 +32,7 @@ $(STAMP): pyproject.toml scripts/setup.sh
 setup: $(STAMP)
 
 all: $(STAMP)
-	$(HWM) run --profile $(PROFILE) $(if $(WORKERS),--workers $(WORKERS))
+	$(HWM) run --profile $(PROFILE) $(if $(WORKERS),--workers $(WORKERS)) $(FAMILY_ONLY)
 
 # The trained models are reused (same keys); only the trials, the sweep and the report run again.
 handwritten: $(STAMP)

@@ -1,5 +1,7 @@
-# hwm pipeline: Diverse Maze (paper §4.3 and appendix). Stage params default to the paper's
-# values in each stage module's Params; profiles scale them down for CPUs.
+# hwm pipeline: Diverse Maze (paper §4.3 and appendix) and Push-T (§4.2). Stage params default to
+# the paper's values in each stage module's Params; profiles scale them down for CPUs. One family
+# alone: `hwm run --only report` (maze) or `--only pusht_report` (`make all FAMILY=maze|pusht`).
+# This file is trusted code: every `entry` is imported and run.
 version: 1
 description: Hierarchical Planning with Latent World Models -- Diverse Maze
 seed: 0
@@ -78,6 +80,37 @@ stages:
     outs: [report.md, report.html, summary.json, trials.csv]
     publish: reports  # hwm run / hwm report copy the finished (hash-verified) artifact here
 
+  # ---- Push-T (§4.2): the simulator's ceiling and chance so far; the learned models are next (issue 16)
+  pusht_valgen:
+    description: held-out scripted Push-T episodes, one job per shard (MCAP + npz)
+    entry: stages.pusht_datagen:run
+    params: {n_episodes: 100, n_shards: 2}
+    matrix: {shard: [0, 1]}
+    outs: [episodes.mcap, episodes.npz]
+
+  pusht_trials:
+    description: start-goal pairs d = 25 / 50 / 75 steps apart on the held-out episodes (hwm-pusht-trials/1)
+    entry: stages.pusht_trials:run
+    deps: [pusht_valgen]
+    outs: [trials.json]
+
+  pusht_sweep:
+    description: closed-loop Push-T evaluation, one job per (method, d, CEM budget)
+    entry: stages.pusht_sweep:run
+    deps: [pusht_trials]
+    matrix:
+      - method: [oracle, random]
+        d: [25, 50, 75]
+        budget: [{samples: 300, iterations: 30, horizon: 5}]  # DINO-WM's CEM
+    outs: [results.json]
+
+  pusht_report:
+    description: Push-T success table beside the paper's, Pareto plot at d = 50, plan pictures
+    entry: stages.pusht_report:run
+    deps: [pusht_sweep]
+    outs: [report.md, report.html, summary.json]
+    publish: reports/pusht
+
 profiles:
   paper:
     description: the paper's scale (GPU or many workers)
@@ -124,6 +157,17 @@ profiles:
           band: [[1, 4], [5, 8]]
           budget: [{samples: 128, horizon: 48}]
     report: {params: {profile: small}}
+    pusht_valgen: {params: {n_episodes: 24, n_shards: 2}}
+    pusht_trials: {params: {per_distance: 10}}
+    pusht_sweep:
+      matrix:
+        - method: [random]  # chance: a goal-blind cost, so CEM's plans are its random samples
+          d: [25, 50, 75]
+          budget: [{samples: 64, iterations: 1, horizon: 5}]
+        - method: [oracle]  # the ceiling at two budgets (the Pareto plot's points at d = 50)
+          d: [25, 50, 75]
+          budget: [{samples: 64, iterations: 3, horizon: 5}, {samples: 128, iterations: 5, horizon: 5}]
+    pusht_report: {params: {profile: small}}
   quick:
     description: smoke run of every stage, < 5 min on 2 cores
     layouts: {params: {n_train: 3, n_test: 2}}
@@ -145,3 +189,9 @@ profiles:
         - {method: [random, oracle], band: [[5, 8]], budget: [{samples: 8, horizon: 8}]}
         - {method: [bfs], band: [[5, 8]], budget: [{samples: 8, low_horizon: 8}]}
     report: {params: {profile: quick}}
+    pusht_valgen: {params: {n_episodes: 2, n_shards: 2, steps: 60, resolution: 16}}
+    pusht_trials: {params: {per_distance: 2, distances: [25, 50]}}
+    pusht_sweep:
+      matrix:
+        - {method: [oracle, random], d: [25, 50], budget: [{samples: 16, iterations: 2, horizon: 3}]}
+    pusht_report: {params: {profile: quick}}

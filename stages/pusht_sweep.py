@@ -29,7 +29,7 @@ class Params:
     elites: int = 30  # DINO-WM: topk 30
     init_std: float = 0.3  # CEM's initial std per action dimension (actions in [-1, 1], 25 units per 0.25)
     frameskip: int = 5  # env actions per planned step (DINO-WM: 5)
-    cost: str = "all"  # oracle: "all" predicted steps (the sooner the cheaper) or the "final" one (DINO-WM)
+    cost: str = field(default="all", metadata={"when": {"method": ("oracle",)}})  # oracle: "all" predicted steps (the sooner the cheaper) or the "final" one (DINO-WM)
     budget_mult: float = 2.0  # env-step budget of a trial = budget_mult × d
     max_trials: int = 0  # evaluate only the first N trials of this d (0 = all)
 

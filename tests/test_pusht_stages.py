@@ -76,3 +76,27 @@ def test_cem_with_the_simulator_reaches_a_near_goal_that_chance_misses(tmp_path)
         res = PushTSweepResults.from_json((ctx.out / "results.json").read_text())
         assert res.trials[0].success == (out[method]["successes"] == 1)
     assert out["oracle"]["successes"] == 1 and out["random"]["successes"] == 0
+
+
+def test_the_report_tables_every_point_beside_chance_and_the_paper(tmp_path):
+    import stages.pusht_report as stage
+    from hwm.analysis.pusht_results import PushTSweepResults, PushTTrialRecord
+
+    arts = []
+    for i, (method, wins) in enumerate((("oracle", 3), ("random", 0), ("oracle", 2))):
+        q = (150.0, 315.0, 256.0, 300.0, 0.0)
+        trials = [PushTTrialRecord(j, 50, q, q, q, j < wins, 5 if j < wins else None, 10, 3.0, 0.5 + i, j,
+                                   [(256.0, 300.0), (258.0, 301.0)]) for j in range(4)]
+        res = PushTSweepResults(method, "cem", 50, {"samples": 32 * (i + 1), "iterations": 3, "horizon": 5}, {},
+                                {"cpu": "Fake CPU", "threads": 1, "device": "cpu"}, "t" * 64, f"{i}" * 64, 100, 1.0, trials)
+        d = tmp_path / f"r{i}"
+        d.mkdir()
+        (d / "results.json").write_text(res.to_json())
+        arts.append(InputArtifact("pusht_sweep", f"{i}" * 64, d, {}))
+    ctx = make_ctx(tmp_path, "pusht_report", 1, {"pusht_sweep": arts})
+    assert stage.run(stage.Params(profile="test"), ctx) == {"points": 3}
+    md = (ctx.out / "report.md").read_text()
+    assert "simulator + state cost (ceiling) | 75% [19.4, 99.4] (0.5 s, n=4)" in md  # its best budget
+    assert "chance (CEM, goal-blind cost) | 0% [0.0, 60.2]" in md and "hierarchical (DINO-WM features, GPU) | 78%" in md
+    assert md.count("| simulator + state cost (ceiling) | 50 |") == 2  # every budget in the points table
+    assert (ctx.out / "pusht_pareto_d50.png").stat().st_size > 1000 and (ctx.out / "pusht_plans_d50.png").exists()

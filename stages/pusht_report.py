@@ -1,0 +1,28 @@
+"""Stage `pusht_report`: the Push-T success table, Pareto plot at d = 50 and plan pictures from
+the `pusht_sweep` results (hwm.analysis.pusht_report). Writes only into ctx.out."""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+from stages.api import JobContext
+
+
+@dataclass
+class Params:
+    profile: str = "?"  # the pipeline profile the results come from (shown in the title)
+
+
+def run(p: Params, ctx: JobContext) -> dict:
+    from hwm.analysis.pusht_report import build_pusht_report
+    from hwm.analysis.pusht_results import PushTSweepResults
+    from stages.report import _git_commit
+
+    results = [PushTSweepResults.from_json(a.file("results.json").read_text(), f"pusht_sweep {a.key[:12]}")
+               for a in ctx.inputs.get("pusht_sweep", [])]
+    if not results:
+        raise ValueError("pusht_report has no pusht_sweep results; add pusht_sweep to its deps")
+    provenance = {"commit": _git_commit(), "report_key": ctx.key,
+                  "built_utc": time.strftime("%Y-%m-%d %H:%M:%SZ", time.gmtime())}
+    summary = build_pusht_report(ctx.out, results, p.profile, provenance)
+    return {"points": len(summary["points"])}

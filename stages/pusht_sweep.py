@@ -6,7 +6,8 @@ DINO-WM's Push-T planner) over `horizon` planned steps of `frameskip` env action
 after each planned step (MPC), for at most `budget_mult` × d env steps.
 - `oracle`: the simulator as the world model (hwm.planners.pusht_oracles), DINO-WM's success
   terms on the final predicted state as the cost: the ceiling any learned model plans under.
-- `random`: chance, the same CEM with a goal-blind cost (its plans are its random samples).
+- `random`: chance, the same CEM with a goal-blind cost (its plans are its random samples; no
+  world model is consulted).
 deps: `pusht_trials` (trials.json). outs: `results.json` (hwm.analysis.pusht_results).
 """
 from __future__ import annotations
@@ -70,7 +71,9 @@ def run(p: Params, ctx: JobContext) -> dict:
     if p.cost not in ("all", "final"):
         raise ValueError(f"cost must be 'all' or 'final', got {p.cost!r}")
     cost = {"all": state_cost, "final": final_state_cost}[p.cost] if p.method == "oracle" else RandomCost(ctx.seed)
-    cem = CEM(sim.rollout, cost, CEMConfig(samples=b["samples"], horizon=b["horizon"], action_dim=A,
+    # chance needs no model: its cost ignores the predictions, so a constant rollout stands in
+    rollout = sim.rollout if p.method == "oracle" else lambda z0, a: z0[:, None].expand(-1, a.shape[1], -1)
+    cem = CEM(rollout, cost, CEMConfig(samples=b["samples"], horizon=b["horizon"], action_dim=A,
                                            elites=min(p.elites, b["samples"]), iterations=b["iterations"],
                                            init_std=p.init_std, lower=[-1.0] * A, upper=[1.0] * A))
     max_steps = int(round(p.budget_mult * p.d))

@@ -1,5 +1,8 @@
 # hwm pipeline: Diverse Maze (paper §4.3 and appendix). Stage params default to the paper's
 # values in each stage module's Params; profiles scale them down for CPUs.
+# Stage fields (workers/spec.py): entry, deps, params, matrix, outs, resources, timeout, publish
+# (the CLI copies the finished artifact there) and partial_inputs (`hwm report` may build the stage
+# from the inputs stored so far; its Params field `expected_inputs` then gets the planned points).
 version: 1
 description: Hierarchical Planning with Latent World Models -- Diverse Maze
 seed: 0
@@ -77,6 +80,7 @@ stages:
     params: {profile: paper}
     outs: [report.md, report.html, summary.json, trials.csv]
     publish: reports  # hwm run / hwm report copy the finished (hash-verified) artifact here
+    partial_inputs: true  # hwm report builds it from the sweep points stored so far and lists the missing ones
 
 profiles:
   paper:

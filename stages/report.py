@@ -17,7 +17,8 @@ from stages.host import cpu_name
 @dataclass
 class Params:
     profile: str = "?"  # the pipeline profile the results come from (shown on every number)
-    expected_points: list[dict] = field(default_factory=list)  # [{method, band, budget}]: the planned sweep
+    # {stage: [matrix point]}: what was planned upstream, filled by `hwm report` (partial_inputs)
+    expected_inputs: dict[str, list[dict]] = field(default_factory=dict)
     max_plan_panels: int = 3  # trials drawn per band in the plan pictures
 
 
@@ -58,7 +59,8 @@ def run(p: Params, ctx: JobContext) -> dict | None:
         "inputs": {stage: [a.key for a in arts] for stage, arts in sorted(ctx.inputs.items())},
     }
     ctx.progress(0.1, f"building report from {len(sweeps)} sweep artifacts")
-    summary = report.build_report(ctx.out, sweeps, trainings, layouts, expected_points=p.expected_points or None,
+    expected = p.expected_inputs.get("sweep") or None
+    summary = report.build_report(ctx.out, sweeps, trainings, layouts, expected_points=expected,
                                   provenance=provenance, profile=p.profile, max_plan_panels=p.max_plan_panels)
     ctx.progress(1.0, f"report: {summary['points']} points, {summary['missing']} missing")
     return {"points": summary["points"], "missing": summary["missing"], "build_s": summary["build_s"]}

@@ -318,7 +318,7 @@ def test_hwm_report_verifies_a_cached_report_before_copying_it(tmp_path, monkeyp
 
     spec = tmp_path / "pipeline.yaml"
     spec.write_text("version: 1\nstages:\n  report:\n    entry: tests.toy_stages:run\n    params: {x: 3}\n"
-                    "    outs: [out.json]\nprofiles: {small: {}}\n")
+                    "    outs: [out.json]\n    publish: reports\nprofiles: {small: {}}\n")
     monkeypatch.chdir(tmp_path)
     pipeline, store = load_pipeline(spec), Store(tmp_path / "store")
     assert build_report_from_store(pipeline, store) == 0
@@ -341,7 +341,7 @@ def test_hwm_report_builds_a_partial_report_from_what_is_stored(tmp_path, monkey
     spec = tmp_path / "pipeline.yaml"
     spec.write_text("version: 1\nstages:\n  a:\n    entry: tests.toy_stages:run\n    matrix: {x: [1, 2]}\n"
                     "    outs: [out.json]\n  report:\n    entry: tests.toy_stages:run\n    deps: [a]\n"
-                    "    outs: [out.json]\nprofiles: {small: {}}\n")
+                    "    outs: [out.json]\n    partial_inputs: true\nprofiles: {small: {}}\n")
     monkeypatch.chdir(tmp_path)
     pipeline, store = load_pipeline(spec), Store(tmp_path / "store")
     first = next(j for j in pipeline.jobs() if j.stage == "a")
@@ -350,6 +350,46 @@ def test_hwm_report_builds_a_partial_report_from_what_is_stored(tmp_path, monkey
     assert "1 upstream artifacts are not in the store yet" in capsys.readouterr().err
     out = json.loads((tmp_path / "reports" / "out.json").read_text())
     assert out["total"] == 1  # built from the one stored point (x=1), not both (1 + 2)
+
+
+TOY_PARTIAL = '''
+import json
+from dataclasses import dataclass, field
+from stages.api import JobContext
+
+@dataclass
+class Params:
+    expected_inputs: dict = field(default_factory=dict)  # filled by hwm report (partial_inputs)
+
+def run(p: Params, ctx: JobContext):
+    seen = {"have": {s: len(arts) for s, arts in ctx.inputs.items()}, "expected": p.expected_inputs}
+    (ctx.out / "seen.json").write_text(json.dumps(seen))
+'''
+
+
+def test_hwm_report_builds_the_stages_that_declare_it_whatever_their_name(toy, capsys):
+    """Issue 15: the engine knows no stage names: `hwm report` builds the stages that declare
+    publish:, from partial inputs only where they declare partial_inputs:, and tells such a stage
+    every planned upstream point (expected_inputs) so it can list the missing ones."""
+    (toy / "toystages" / "partial.py").write_text(TOY_PARTIAL)
+    text = PIPELINE.replace("  c:\n", "  tally:\n    entry: toystages.partial:run\n    deps: [a]\n    publish: out\n"
+                            "    partial_inputs: true\n  c:\n")
+    (toy / "pipeline.yaml").write_text(text)
+    store = Store(toy / "store")
+    assert hwm(["run", "--store", str(store.root), "--only", "a"]) == 0
+    a_jobs = [j for j in load_pipeline("pipeline.yaml").jobs() if j.stage == "a"]
+    import shutil
+    shutil.rmtree(store.artifact_dir(a_jobs[0].key))
+    capsys.readouterr()
+    assert hwm(["report", "--store", str(store.root)]) == 0
+    assert "1 upstream artifacts are not in the store yet" in capsys.readouterr().err
+    seen = json.loads((toy / "out" / "seen.json").read_text())
+    assert seen == {"have": {"a": 3}, "expected": {"a": [j.matrix for j in a_jobs]}}
+    assert not (toy / "reports").exists()  # c declares neither publish nor partial_inputs: not built
+    # without partial_inputs, a stage with missing inputs is refused, not built from a part of them
+    (toy / "pipeline.yaml").write_text(text.replace("    partial_inputs: true\n", ""))
+    assert hwm(["report", "--store", str(store.root)]) == 1
+    assert "1 upstream artifacts are not in the store" in capsys.readouterr().err
 
 
 TOY_FILE = '''

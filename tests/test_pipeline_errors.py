@@ -43,6 +43,8 @@ CASES = {
     "profile unknown param": (variant("small: {}", "small: {b: {params: {scal: 1}}}"), ["profiles.small.b.params.scal", "unknown param"]),
     "profile bad key": (variant("small: {}", "small: {b: {parms: {}}}"), ["profiles.small.b.parms", "unknown key"]),
     "bad stage name": (variant("  c:\n", "  C-stage:\n"), ["stages"]),
+    "partial_inputs not a bool": (variant("    outs: [c.txt]", "    outs: [c.txt]\n    partial_inputs: maybe"),
+                                 ["stages.c.partial_inputs", "is not of type 'boolean'"]),
     "resources bad": (variant("    outs: [c.txt]", "    outs: [c.txt]\n    resources: {cpu: 0}"), ["stages.c.resources.cpu"]),
     # inputs that would exhaust memory or time while parsing or expanding (issue 14), and non-finite numbers
     "yaml alias bomb": ("x0: &a0 [1, 1, 1, 1, 1, 1, 1, 1, 1, 1]\n" + "".join(

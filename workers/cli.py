@@ -297,9 +297,12 @@ def build_parser() -> argparse.ArgumentParser:
     _common(p)
     p.set_defaults(func=cmd_status)
 
-    p = sub.add_parser("report", help="rebuild reports from stored results (no recompute)", description="Run only the report stage on whatever results are stored; missing sweep points are listed, not computed.")
+    p = sub.add_parser("report", help="rebuild reports from stored results (no recompute)",
+                       description="Build only the stages that declare publish: (or partial_inputs:) from whatever results "
+                                   "are stored; a partial_inputs stage lists what is missing, nothing upstream is computed.")
     _common(p)
-    p.add_argument("--stage", default="report", help="name of the report stage (default: report)")
+    p.add_argument("--stage", default=None, metavar="NAME",
+                   help="only this stage (default: every stage that declares publish: or partial_inputs:)")
     p.add_argument("--publish-dir", type=Path, default=None, metavar="DIR",
                    help="copy the report here instead of its stage's 'publish:' directory")
     p.set_defaults(func=cmd_report)

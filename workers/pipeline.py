@@ -18,6 +18,13 @@ from typing import Any
 from workers.codedigest import code_digest
 
 
+# The one param name the engine owns. A stage with ``partial_inputs: true`` whose Params has a field
+# of this name (``dict[str, list[dict]]``), built by ``hwm report`` while some inputs are missing,
+# gets there every planned upstream job's matrix point by upstream stage, so it can list what is
+# missing; in a normal run it keeps its default.
+EXPECTED_INPUTS = "expected_inputs"
+
+
 class PipelineError(Exception):
     """A problem with pipeline.yaml or the command line; the message is one line."""
 
@@ -99,6 +106,7 @@ class StageSpec:
     file_params: list[str] = field(default_factory=list)
     timeout_s: float = 0.0
     publish: str = ""  # directory (relative to the working directory) the CLI copies the artifact to
+    partial_inputs: bool = False  # `hwm report` may run it on the inputs stored so far (see EXPECTED_INPUTS)
 
 
 @dataclass

@@ -1,8 +1,10 @@
-"""``hwm report``: rebuild the report from whatever results are stored, computing nothing else.
+"""``hwm report``: rebuild the published stages from whatever results are stored, computing nothing else.
 
-The report job normally depends on every sweep point. Here its inputs are cut down to the
-artifacts present in the store; the stage lists the missing points instead of failing. A
-complete, cached report is just copied out again.
+It builds every stage that declares ``publish`` or ``partial_inputs`` (or the one ``--stage``
+names). A stage that declares ``partial_inputs: true`` may be built while some of its inputs
+are missing: its inputs are cut down to the artifacts present and it is told what was planned
+(``workers.pipeline.EXPECTED_INPUTS``), so it can list the missing ones instead of failing. A
+complete, cached artifact is just copied out again.
 """
 from __future__ import annotations
 
@@ -14,41 +16,53 @@ from pathlib import Path
 
 from storage.errors import CorruptArtifactError
 from storage.store import Store
-from workers.pipeline import Pipeline, canonical_json
+from workers.pipeline import EXPECTED_INPUTS, Pipeline, canonical_json
 from workers.runner import execute_job
 
 
-def build_report_from_store(pipeline: Pipeline, store: Store, stage: str = "report",
+def build_report_from_store(pipeline: Pipeline, store: Store, stage: str | None = None,
                             publish_dir: Path | None = None) -> int:
-    jobs = [j for j in pipeline.jobs() if j.stage == stage]
-    if not jobs:
-        print(f"error: {pipeline.path}: no stage {stage!r}; pass --stage NAME", file=sys.stderr)
+    names = [stage] if stage else [n for n, s in pipeline.stages.items() if s.publish or s.partial_inputs]
+    if not names or stage and stage not in pipeline.stages:
+        print(f"error: {pipeline.path}: " + (f"no stage {stage!r}" if stage else "no stage declares publish: or "
+              "partial_inputs:") + f"; pass --stage NAME (stages: {', '.join(pipeline.stages)})", file=sys.stderr)
+        return 2
+    return max(_build(pipeline, store, name, publish_dir) for name in names)
+
+
+def _build(pipeline: Pipeline, store: Store, name: str, publish_dir: Path | None) -> int:
+    spec = pipeline.stages[name]
+    jobs = [j for j in pipeline.jobs() if j.stage == name]
+    if len(jobs) != 1:
+        print(f"error: stage {name!r} has {len(jobs)} jobs (a matrix); hwm report builds single-job stages",
+              file=sys.stderr)
         return 2
     job = jobs[0].to_dict()
     present = {s: [k for k in keys if store.has(k)] for s, keys in job["inputs"].items()}
     missing = sum(len(keys) - len(present[s]) for s, keys in job["inputs"].items())
+    if missing and not spec.partial_inputs:
+        print(f"error: stage {name!r}: {missing} upstream artifacts are not in the store; run `hwm run` first "
+              "(or declare partial_inputs: true in pipeline.yaml to build it from what is stored)", file=sys.stderr)
+        return 1
     if missing:
-        # a stage with an `expected_points` param is told every planned upstream matrix point, so it
-        # can list the missing ones
-        if "expected_points" in job["params"] and not job["params"]["expected_points"]:
+        if EXPECTED_INPUTS in job["params"]:  # the stage's Params asks to be told what was planned
             upstream = {j.key: j for j in pipeline.jobs()}
-            job["params"]["expected_points"] = [upstream[k].matrix for keys in job["inputs"].values()
-                                                for k in keys if k in upstream and upstream[k].matrix]
+            job["params"][EXPECTED_INPUTS] = {s: [upstream[k].matrix for k in keys if k in upstream]
+                                              for s, keys in job["inputs"].items() if not s.startswith("@")}
         job["inputs"] = {s: ks for s, ks in present.items() if ks}
         job["deps"] = [k for ks in job["inputs"].values() for k in ks]
         job["key"] = hashlib.sha256(canonical_json({"partial_of": job["key"], "inputs": job["inputs"]}).encode()).hexdigest()
         job["id"] += "[partial]"
-        print(f"{missing} upstream artifacts are not in the store yet; building a partial report", file=sys.stderr)
-    manifest = execute_job(job, store, threads=1, device="cpu", check=False)  # a partial job's key is ours
-    try:  # a cached report is copied out only after its hashes check out (issue 14, case 6)
+        print(f"{missing} upstream artifacts are not in the store yet; building a partial {name}", file=sys.stderr)
+    execute_job(job, store, threads=1, device="cpu", check=False)  # a partial job's key is ours
+    try:  # a cached artifact is copied out only after its hashes check out (issue 14, case 6)
         store.verify(job["key"])
     except CorruptArtifactError as e:  # verify quarantined it: build it again
         print(f"{e}; rebuilding it", file=sys.stderr)
-        manifest = execute_job(job, store, threads=1, device="cpu", check=False)
-    spec = pipeline.stages[stage]
+        execute_job(job, store, threads=1, device="cpu", check=False)
     out_dir = Path(publish_dir or spec.publish or "reports")
     publish(store, job["key"], out_dir)
-    print(f"report {job['key'][:12]} -> {out_dir}/", file=sys.stderr)
+    print(f"{name} {job['key'][:12]} -> {out_dir}/", file=sys.stderr)
     return 0
 
 

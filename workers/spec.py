@@ -12,6 +12,9 @@ A stage is (DVC's words) cmd + deps + params + outs. Here:
         matrix: {shard: [0, 1, 2]}     # one job per combination (params override)
         outs: [episodes.mcap, episodes.npz]
         resources: {cpu: 1, gpu: 0}
+        timeout: 3600                  # seconds; a longer run is killed and failed
+        publish: reports               # the CLI copies the finished artifact here
+        partial_inputs: true           # ``hwm report`` may build it from the inputs stored so far
     profiles:
       quick: {datagen: {params: {...}, matrix: {...}}}
 
@@ -80,6 +83,7 @@ SCHEMA: dict[str, Any] = {
                     "outs": {"type": "array", "items": {"type": "string"}},
                     "timeout": {"type": "number", "exclusiveMinimum": 0},
                     "publish": {"type": "string", "minLength": 1},
+                    "partial_inputs": {"type": "boolean"},
                     "resources": {
                         "type": "object",
                         "additionalProperties": False,
@@ -443,7 +447,7 @@ def _stage_spec(name: str, st: dict, pprof: dict, profile: str, overrides: dict,
                      resources={"cpu": 1, "gpu": 0, **(st.get("resources") or {}), **(pprof.get("resources") or {})},
                      file_params=file_params,
                      timeout_s=float(pprof.get("timeout") or st.get("timeout") or default_timeout_s or 0),
-                     publish=str(st.get("publish", "")))
+                     publish=str(st.get("publish", "")), partial_inputs=bool(st.get("partial_inputs", False)))
 
 
 def _topological_order(raw_stages: dict[str, dict], err) -> list[str]:

@@ -40,16 +40,21 @@ def test_gc_keeps_referenced_and_asks_before_deleting(toy, capsys):  # noqa: F81
     assert "f" * 64 not in set(store.keys()) and len(list(store.keys())) == n - 1
 
 
-def test_run_ends_with_a_warning_when_a_model_reports_itself_unplannable(toy, capsys):  # noqa: F811
+def test_run_ends_with_the_warnings_of_the_stages_summaries(toy, capsys):  # noqa: F811
+    """Issue 15: the CLI knows no stage's summary fields; every stored job's summary["warnings"]
+    ends the run as one line each, also when the job was cached."""
+    from workers.spec import load_pipeline
     c = toy / "toystages" / "c.py"
-    c.write_text(c.read_text().replace("    (ctx.out / \"c.txt\")", "    return_value = {\"plannable\": False}\n"
-                                       "    (ctx.out / \"c.txt\")") + "    return return_value\n")
+    c.write_text(c.read_text().replace("    (ctx.out / \"c.txt\")", "    return_value = {\"warnings\": [\"model not "
+                                       "plannable\", \"second\"]}\n    (ctx.out / \"c.txt\")") + "    return return_value\n")
+    key = next(j.key for j in load_pipeline("pipeline.yaml").jobs() if j.stage == "c")
+    for _ in range(2):  # ran, then cached
+        assert hwm(["run", "--store", str(toy / "store")]) == 0
+        err = capsys.readouterr().err
+        assert f"warning: c ({key[:12]}): model not plannable\n" in err and f"warning: c ({key[:12]}): second" in err
+    c.write_text(c.read_text().replace("\"model not plannable\", \"second\"", ""))
     assert hwm(["run", "--store", str(toy / "store")]) == 0
-    err = capsys.readouterr().err
-    assert "warning: c (" in err and "plannable=false" in err
-    c.write_text(c.read_text().replace("False", "True"))
-    assert hwm(["run", "--store", str(toy / "store")]) == 0
-    assert "plannable=false" not in capsys.readouterr().err
+    assert "warning:" not in capsys.readouterr().err
 
 
 def test_hand_written_trials_file_enters_the_real_pipeline(tmp_path, capsys):

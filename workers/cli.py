@@ -106,24 +106,20 @@ def cmd_run(args) -> int:
 
     for line in publish_finished(pipeline, store, args.publish_dir):
         print(line, file=sys.stderr)
-    warn_unplannable(pipeline, store)
+    print_warnings(pipeline, store)
     return 1 if failed else 0
 
 
-def warn_unplannable(pipeline, store) -> None:
-    """A world model whose own diagnostics say planning with it is hopeless deserves a line at the
-    end of the run, not only in a worker's log: the sweep's numbers mean little on top of it."""
+def print_warnings(pipeline, store) -> None:
+    """A stage's own verdict that its result is suspect (``summary["warnings"]``, e.g. a world model
+    too poor to plan with) deserves a line at the end of the run, not only in a worker's log."""
     for job in pipeline.jobs():
-        if not store.has(job.key):
-            continue
         try:
-            summary = store.manifest(job.key).get("summary") or {}
-        except Exception:  # an unreadable manifest is the store check's business, not this hint's
+            warnings = store.manifest(job.key)["summary"]["warnings"] if store.has(job.key) else []
+        except Exception:  # none, or an unreadable manifest: the store check's business, not this hint's
             continue
-        if summary.get("plannable") is False:
-            print(f"warning: {job.id} ({job.key[:12]}) reports plannable=false: planning with it near the start "
-                  "reaches too little of what the simulator reaches; sweep results on it are near chance "
-                  f"(see its diagnostics.json, or `hwm report`)", file=sys.stderr)
+        for text in warnings if isinstance(warnings, list) else [warnings]:
+            print(f"warning: {job.id} ({job.key[:12]}): {text}", file=sys.stderr)
 
 
 def cmd_status(args) -> int:

@@ -46,11 +46,14 @@ CASES = {
     "partial_inputs not a bool": (variant("    outs: [c.txt]", "    outs: [c.txt]\n    partial_inputs: maybe"),
                                  ["stages.c.partial_inputs", "is not of type 'boolean'"]),
     "resources bad": (variant("    outs: [c.txt]", "    outs: [c.txt]\n    resources: {cpu: 0}"), ["stages.c.resources.cpu"]),
+    "profile resources bad": (variant("small: {}", "small: {c: {resources: {cpu: 0}}}"), ["profiles.small.c.resources.cpu"]),
     # inputs that would exhaust memory or time while parsing or expanding (issue 14), and non-finite numbers
     "yaml alias bomb": ("x0: &a0 [1, 1, 1, 1, 1, 1, 1, 1, 1, 1]\n" + "".join(
         f"x{i}: &a{i} [*a{i - 1}, *a{i - 1}, *a{i - 1}, *a{i - 1}, *a{i - 1}, *a{i - 1}, *a{i - 1}, *a{i - 1}]\n"
         for i in range(1, 12)) + GOOD, ["after expanding aliases"]),
     "recursive alias": ("loop: &l [*l]\n" + GOOD, ["after expanding aliases"]),
+    "yaml tag": (variant("matrix: {x: [1, 2]", "matrix: !!python/object:os.system {x: [1, 2]"),
+                 ["pipeline.yaml:6:", "could not determine a constructor"]),
     "matrix range too long": (variant("x: [1, 2]", "x: {range: 1000000000000}"), ["stages.a.matrix.x.range"]),
     "matrix product too big": (variant("matrix: {x: [1, 2], y: [10, 20]}", "matrix: {x: {range: 5000}, y: {range: 5000}}"),
                                ["more than 10000 jobs"]),
@@ -86,6 +89,7 @@ CLI_CASES = {
     "missing pipeline file": (["--pipeline", "nope.yaml"], ["nope.yaml: no such file"]),
     "--set not finite": (["--set", "b.scale=.inf"], ["expected a finite number"]),
     "--set recursive alias": (["--set", "b.scale=&l [*l]"], ["after expanding aliases"]),
+    "--set yaml tag": (["--set", "b.scale=!!python/name:os.system"], ["expected a number"]),
 }
 
 

@@ -14,7 +14,7 @@ from pathlib import Path
 
 from storage.errors import StoreError
 from storage.store import Store, default_root
-from workers.spec import PipelineError, load_pipeline
+from workers.spec import PROFILES_DEFAULT, PipelineError, load_pipeline
 
 EXIT_USAGE = 2
 
@@ -38,16 +38,12 @@ LAST_PROFILE = "last-profile"  # in the store's state/: what `hwm report` / `exp
 
 
 def _profile(args, store: Store) -> str:
-    if args.profile:
-        return args.profile
-    if args.func is not cmd_run:
-        try:
-            last = (store.root / "state" / LAST_PROFILE).read_text().strip()
-            if last:
-                return last
-        except OSError:
-            pass
-    return "small"
+    if args.profile or args.func is cmd_run:
+        return args.profile or PROFILES_DEFAULT
+    try:
+        return (store.root / "state" / LAST_PROFILE).read_text().strip() or PROFILES_DEFAULT
+    except OSError:
+        return PROFILES_DEFAULT
 
 
 def _load(args):
@@ -77,7 +73,7 @@ def cmd_run(args) -> int:
         return cmd_explain(args)
     from workers.engine import ingest_files
     from workers.execute import execute  # zenoh is imported only by the zenoh executor
-    from workers.coordinator import CoordinatorError
+    from workers.coordinator import CoordinatorError, listener_tls
     from workers.scheduler import SchedulerError
 
     t0 = time.perf_counter()
@@ -85,13 +81,12 @@ def cmd_run(args) -> int:
     args.lock = store_lock(store, exclusive=False)  # held until the process ends: hwm gc waits for it
     ingest_files(pipeline, store)
     (store.state_dir() / LAST_PROFILE).write_text(pipeline.profile + "\n")
-    tls = {"listen_certificate": args.tls_cert, "listen_private_key": args.tls_key} if args.tls_cert else None
     # default: one local worker with a slot per core, so a job that asks for {cpu: 2} can get both
     workers, slots = (args.workers, 1) if args.workers else (1, os.cpu_count() or 1)
     try:
         outcomes = execute(pipeline, store, executor=args.executor, workers=workers, slots=slots, port=args.port,
                            device=args.device, listen_host=args.listen, allow_remote=args.allow_remote,
-                           auth_dictionary=args.auth_dictionary, tls=tls, tls_ca=args.tls_ca)
+                           auth_dictionary=args.auth_dictionary, tls=listener_tls(args), tls_ca=args.tls_ca)
     except (CoordinatorError, SchedulerError) as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_USAGE
@@ -140,7 +135,7 @@ def cmd_status(args) -> int:
     if (state / "scheduler.sqlite").exists():
         try:
             from workers.scheduler import Scheduler
-            _print_scheduler(Scheduler.open_readonly(store).status())
+            _print_scheduler(Scheduler.for_store(store, readonly=True).status())
         except Exception as e:  # status must still show the store when the scheduler DB is busy
             print(f"(scheduler state unavailable: {e})")
     return 0
@@ -169,11 +164,6 @@ def cmd_report(args) -> int:
     return build_report_from_store(pipeline, store, stage=args.stage, publish_dir=args.publish_dir)
 
 
-def cmd_worker(args) -> int:
-    from workers.worker import main as worker_main
-    return worker_main(args)
-
-
 RUN_LOCK = "run.lock"  # in the store's state/: every `hwm run` holds it shared, `hwm gc` exclusively
 
 
@@ -198,10 +188,8 @@ def cmd_gc(args) -> int:
     if lock is None:  # a running job's temporary directory and inputs must not vanish under it
         print(f"error: an hwm run is using {store.root}; run gc after it ends", file=sys.stderr)
         return 1
-    try:
+    with lock:
         return _gc(args, store)
-    finally:
-        lock.close()
 
 
 def _gc(args, store: Store) -> int:
@@ -216,10 +204,9 @@ def _gc(args, store: Store) -> int:
     print(f"{len(dead)} unreferenced artifacts, {len(junk)} temporary/quarantined entries under {store.root}")
     if not (dead or junk):
         return 0
-    if not args.yes:
-        if not sys.stdin.isatty() or input("delete them? [y/N] ").strip().lower() != "y":
-            print("nothing deleted (pass --yes to delete without asking)")
-            return 0
+    if not args.yes and (not sys.stdin.isatty() or input("delete them? [y/N] ").strip().lower() != "y"):
+        print("nothing deleted (pass --yes to delete without asking)")
+        return 0
     for k in dead:
         shutil.rmtree(store.artifact_dir(k), ignore_errors=True)
     for p in junk:
@@ -231,6 +218,8 @@ def _gc(args, store: Store) -> int:
 def cmd_verify(args) -> int:
     """Re-hash artifacts (all, or those of --profile / --only) and quarantine every one that fails,
     so the next `hwm run` recomputes it instead of handing it to a stage."""
+    from tqdm import tqdm
+
     from storage.errors import CorruptArtifactError
     store = Store(args.store)
     if args.profile or args.only:
@@ -238,17 +227,13 @@ def cmd_verify(args) -> int:
         keys = [j.key for j in pipeline.jobs() if store.artifact_dir(j.key).exists()]
     else:
         keys = list(store.keys())
-    bad, tty = 0, sys.stderr.isatty()
-    for i, key in enumerate(keys):
+    bad = 0
+    for key in tqdm(keys, unit="artifact", file=sys.stderr, disable=not sys.stderr.isatty()):
         try:
             store.verify(key)
         except (CorruptArtifactError, KeyError) as e:
             bad += 1
-            print(("\r" if tty else "") + f"corrupt: {e}", file=sys.stderr)
-        if tty:
-            print(f"\r{i + 1}/{len(keys)} artifacts checked", end="", file=sys.stderr, flush=True)
-    if tty:
-        print(file=sys.stderr)
+            tqdm.write(f"corrupt: {e}", file=sys.stderr)
     print(f"{len(keys) - bad} of {len(keys)} artifacts verified"
           + (f", {bad} quarantined (the next `hwm run` recomputes them)" if bad else ""))
     return 1 if bad else 0
@@ -259,7 +244,9 @@ def build_parser() -> argparse.ArgumentParser:
                                  "a content-addressed pipeline of stages run by workers over zenoh.")
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    p = sub.add_parser("run", help="run the pipeline (skips cached jobs)", description="Run every job whose key is not in the store.")
+    from workers.coordinator import listener_parser  # one definition of the listener's flags, as the worker's
+    p = sub.add_parser("run", parents=[listener_parser()], help="run the pipeline (skips cached jobs)",
+                       description="Run every job whose key is not in the store.")
     _common(p)
     p.add_argument("--workers", type=int, default=None,
                    help="local worker processes with one slot each (default: one worker with a slot per CPU core)")
@@ -273,14 +260,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--executor", choices=["zenoh", "local"], default=os.environ.get("HWM_EXECUTOR", "zenoh"),
                    help="zenoh: coordinator + zenoh workers, others may join (default); local: the same scheduler "
                         "and worker in this process, jobs in subprocesses, no network")
-    p.add_argument("--port", type=int, default=7447, help="coordinator port (default: 7447)")
-    p.add_argument("--listen", default="127.0.0.1", metavar="HOST",
-                   help="coordinator listen address (default: loopback; others need --allow-remote and auth or TLS)")
-    p.add_argument("--allow-remote", action="store_true", help="allow listening on a non-loopback address")
-    p.add_argument("--auth-dictionary", type=Path, default=None, metavar="FILE",
-                   help="zenoh user:password file that remote workers must match (see docs/multi-machine.md)")
-    p.add_argument("--tls-cert", default=None, metavar="PEM", help="TLS certificate for the listener")
-    p.add_argument("--tls-key", default=None, metavar="PEM", help="TLS private key for the listener")
     p.add_argument("--tls-ca", default=None, metavar="PEM",
                    help="the CA that signed --tls-cert (this run's own workers verify the coordinator with it)")
     p.set_defaults(func=cmd_run)
@@ -300,13 +279,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stage", default=None, metavar="NAME",
                    help="only this stage (default: every stage that declares publish: or partial_inputs:)")
     p.add_argument("--publish-dir", type=Path, default=None, metavar="DIR",
-                   help="copy the report here instead of its stage's 'publish:' directory")
+                   help="copy the built artifacts here instead of their stage's 'publish:' directory")
     p.set_defaults(func=cmd_report)
 
-    from workers.worker import build_parser as worker_parser  # one definition of the worker's flags
+    from workers.worker import build_parser as worker_parser, main as worker_main  # one definition of its flags
     p = sub.add_parser("worker", parents=[worker_parser()], add_help=False, help="join a run as a worker over zenoh",
                        description="Pull jobs from a coordinator and run them.")
-    p.set_defaults(func=cmd_worker)
+    p.set_defaults(func=worker_main)
 
     p = sub.add_parser("verify", help="re-hash stored artifacts, quarantine the corrupt ones",
                        description="Check every file of every artifact (or of one profile's jobs) against its "
@@ -325,10 +304,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except PipelineError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return EXIT_USAGE
-    except StoreError as e:
+    except (PipelineError, StoreError) as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:

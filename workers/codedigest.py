@@ -18,13 +18,16 @@ REPO_ROOT = Path(__file__).resolve().parent.parent  # the checkout this code run
 def project_digest(root: Path = REPO_ROOT) -> str:
     """sha256 over every project source file: a worker must run the coordinator's code (a job's own
     key uses the narrower ``code_digest`` of its stage module)."""
+    return _files_digest((p.relative_to(root), p) for d in PROJECT_PACKAGES for p in sorted((root / d).rglob("*.py"))
+                         if "__pycache__" not in p.parts)
+
+
+def _files_digest(files) -> str:
+    """sha256 over (relative path, content sha256) of each ``(relative path, path)``."""
     h = hashlib.sha256()
-    for d in PROJECT_PACKAGES:
-        for p in sorted((root / d).rglob("*.py")):
-            if "__pycache__" in p.parts:
-                continue
-            h.update(p.relative_to(root).as_posix().encode() + b"\0")
-            h.update(hashlib.sha256(p.read_bytes()).digest())
+    for rel, path in files:
+        h.update(rel.as_posix().encode() + b"\0")
+        h.update(hashlib.sha256(path.read_bytes()).digest())
     return h.hexdigest()
 
 
@@ -44,16 +47,13 @@ def module_file(roots: tuple[Path, ...], module: str) -> Path | None:
 @lru_cache(maxsize=None)
 def _imports_of(path: Path, mtime_ns: int) -> tuple[str, ...]:
     tree = ast.parse(path.read_text(), filename=str(path))
-    package = path.parent
     names: set[str] = set()
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
             names.update(a.name for a in node.names)
         elif isinstance(node, ast.ImportFrom):
             if node.level:  # relative import: resolve against this file's package
-                pkg = package
-                for _ in range(node.level - 1):
-                    pkg = pkg.parent
+                pkg = path.parents[node.level - 1]
                 names.add(f"\0{pkg}\0{node.module or ''}")
                 for a in node.names:
                     names.add(f"\0{pkg}\0{(node.module + '.' if node.module else '')}{a.name}")
@@ -85,23 +85,15 @@ def module_closure(roots: tuple[Path, ...], module: str) -> list[Path]:
     seen: set[Path] = set()
     todo = [start]
     while todo:
-        path = todo.pop()
-        if path in seen:
-            continue
-        seen.add(path)
-        for name in _imports_of(path, path.stat().st_mtime_ns):
-            dep = _resolve(roots, name)
-            if dep is not None and dep not in seen:
-                todo.append(dep)
+        if (path := todo.pop()) not in seen:
+            seen.add(path)
+            todo.extend(dep for name in _imports_of(path, path.stat().st_mtime_ns)
+                        if (dep := _resolve(roots, name)) is not None and dep not in seen)
     return sorted(seen)
 
 
 def code_digest(roots: tuple[Path, ...], module: str) -> str:
     """sha256 over (relative path, content hash) of every file in the module's import closure."""
     roots = tuple(r.resolve() for r in roots)
-    h = hashlib.sha256()
-    for path in module_closure(roots, module):
-        rel = next(path.relative_to(r) for r in roots if path.is_relative_to(r))
-        h.update(rel.as_posix().encode() + b"\0")
-        h.update(hashlib.sha256(path.read_bytes()).digest())
-    return h.hexdigest()
+    return _files_digest((next(path.relative_to(r) for r in roots if path.is_relative_to(r)), path)
+                         for path in module_closure(roots, module))

@@ -8,6 +8,7 @@ it in-process through ``protocol.LocalTransport`` exactly as workers do over zen
 from __future__ import annotations
 
 import argparse
+import contextlib
 import errno
 import json
 import os
@@ -24,7 +25,7 @@ from typing import Any, Callable
 from storage.errors import CorruptArtifactError
 from storage.store import Store, check_file_name, check_key, inside
 from workers import protocol as P
-from workers.codedigest import REPO_ROOT, project_digest
+from workers.codedigest import project_digest
 from workers.scheduler import Scheduler
 
 
@@ -32,19 +33,41 @@ class CoordinatorError(Exception):
     """Cannot start (port in use, unsafe listen address): one line naming the fix."""
 
 
+UNKNOWN_UPLOAD = {"ok": False, "error": "unknown upload (coordinator restarted?): start again"}
+
+
 def check_listen(listen: str, *, allow_remote: bool, auth: tuple[str, str] | None,
                  auth_dictionary: Path | None, tls: dict[str, str] | None) -> tuple[str, int]:
     host, port = P.endpoint_host_port(listen)
     if not P.is_loopback(host):
         if not allow_remote:
-            raise CoordinatorError(
-                f"refusing to listen on {listen}: not a loopback address; pass --allow-remote "
-                f"(and configure --auth-dictionary or --tls) to accept workers from other machines")
+            raise CoordinatorError(f"refusing to listen on {listen}: not a loopback address; pass --allow-remote "
+                                   "(and configure --auth-dictionary or --tls) to accept workers from other machines")
         if not (auth_dictionary or auth) and not tls:
-            raise CoordinatorError(
-                f"refusing to listen on {listen} without authentication: configure zenoh user/password "
-                f"(--auth-dictionary FILE) or TLS (--tls-cert/--tls-key) first")
+            raise CoordinatorError(f"refusing to listen on {listen} without authentication: configure zenoh "
+                                   "user/password (--auth-dictionary FILE) or TLS (--tls-cert/--tls-key) first")
     return host, port
+
+
+def listener_parser() -> argparse.ArgumentParser:
+    """The listener's flags, one definition for ``hwm run`` and ``python -m workers.coordinator``."""
+    ap = argparse.ArgumentParser(add_help=False)
+    ap.add_argument("--port", type=int, default=P.DEFAULT_PORT, help=f"coordinator port (default: {P.DEFAULT_PORT})")
+    ap.add_argument("--listen", "--host", default="127.0.0.1", metavar="HOST",
+                    help="coordinator listen address (default: loopback; others need --allow-remote and auth or TLS)")
+    ap.add_argument("--allow-remote", action="store_true", help="allow listening on a non-loopback address")
+    ap.add_argument("--auth-dictionary", type=Path, default=None, metavar="FILE",
+                    help="zenoh user:password file that remote workers must match (see docs/multi-machine.md)")
+    ap.add_argument("--tls-cert", default=None, metavar="PEM", help="TLS certificate for the listener")
+    ap.add_argument("--tls-key", default=None, metavar="PEM", help="TLS private key for the listener")
+    return ap
+
+
+def listener_tls(args: argparse.Namespace) -> dict[str, str] | None:
+    """The zenoh TLS settings of --tls-cert/--tls-key, or None (plain TCP)."""
+    if not (args.tls_cert or args.tls_key):
+        return None
+    return {"listen_certificate": args.tls_cert, "listen_private_key": args.tls_key}
 
 
 def read_auth_dictionary(path: Path) -> list[tuple[str, str]]:
@@ -81,41 +104,23 @@ def port_free(host: str, port: int) -> bool:
 
 
 class Coordinator:
-    def __init__(
-        self,
-        store: Store,
-        scheduler: Scheduler,
-        listen: str = f"tcp/127.0.0.1:{P.DEFAULT_PORT}",
-        *,
-        ns: str = "hwm",
-        allow_remote: bool = False,
-        auth: tuple[str, str] | None = None,
-        auth_dictionary: Path | None = None,
-        tls: dict[str, str] | None = None,
-        code_digest: str | None = None,
-        heartbeat_s: float | None = None,
-        expire_every_s: float = 0.25,
-        shared_store: bool = True,
-        token: bytes | None = None,
-        log: Callable[[str], None] = lambda m: print(m, file=sys.stderr, flush=True),
-    ):
+    def __init__(self, store: Store, scheduler: Scheduler, listen: str = f"tcp/127.0.0.1:{P.DEFAULT_PORT}", *,
+                 ns: str = "hwm", allow_remote: bool = False, auth: tuple[str, str] | None = None,
+                 auth_dictionary: Path | None = None, tls: dict[str, str] | None = None, code_digest: str | None = None,
+                 heartbeat_s: float | None = None, expire_every_s: float = 0.25, shared_store: bool = True,
+                 token: bytes | None = None, log: Callable[[str], None] = lambda m: print(m, file=sys.stderr, flush=True)):
         self.store, self.scheduler, self.listen, self.ns = store, scheduler, listen, ns
         self.allow_remote, self.auth, self.auth_dictionary, self.tls = allow_remote, auth, auth_dictionary, tls
         self.code_digest = code_digest or os.environ.get("HWM_CODE_DIGEST") or project_digest()
         self.heartbeat_s = heartbeat_s or max(0.05, scheduler.lease_s / 4)
-        self.expire_every_s = expire_every_s
-        self.shared_store = shared_store
+        self.expire_every_s, self.shared_store, self.log = expire_every_s, shared_store, log
         # every request must be signed with this (protocol.py, "Authentication")
         self.token = token if token is not None else P.load_or_create_token(store.state_dir())
         self._guard = P.RequestGuard(self.token)
-        self.log = log
-        self.session = None
-        self._decls: list[Any] = []
-        self._stop = threading.Event()
-        self._expiry: threading.Thread | None = None
-        self._registered: dict[str, dict[str, Any]] = {}
-        self._uploads: dict[str, dict[str, Any]] = {}
-        self._lock = threading.Lock()
+        self.session, self._expiry, self._decls = None, None, []
+        self._stop, self._lock = threading.Event(), threading.Lock()
+        self._registered: dict[str, dict[str, Any]] = {}  # worker -> its register info, since this process started
+        self._uploads: dict[str, dict[str, Any]] = {}  # upload id -> key, manifest, temporary directory
         self.lost_at: dict[str, float] = {}  # worker -> time its liveliness token went away
 
     # -- life cycle --------------------------------------------------------------------------
@@ -126,8 +131,9 @@ class Coordinator:
                                   auth_dictionary=self.auth_dictionary, tls=self.tls)
         if self.auth_dictionary is not None:
             read_auth_dictionary(self.auth_dictionary)
+        in_use = CoordinatorError(f"port {port} is already in use on {host}; choose another with --port")
         if not port_free(host, port):
-            raise CoordinatorError(f"port {port} is already in use on {host}; choose another with --port")
+            raise in_use
         self._reconcile_store()
         cfg = P.zenoh_config("router", listen=[self.listen], auth=self.auth,
                              auth_dictionary=self.auth_dictionary, tls=self.tls, private_rpc_ns=self.ns)
@@ -135,7 +141,7 @@ class Coordinator:
             self.session = zenoh.open(cfg)
         except Exception as e:  # noqa: BLE001 - zenoh raises ZError for everything
             if "in use" in str(e).lower():
-                raise CoordinatorError(f"port {port} is already in use on {host}; choose another with --port") from None
+                raise in_use from None
             raise CoordinatorError(f"cannot start the zenoh router on {self.listen}: {str(e).splitlines()[0]}") from None
         try:
             for name, fn in self.handlers().items():
@@ -164,10 +170,8 @@ class Coordinator:
         if self._expiry is not None:
             self._expiry.join(timeout=5)
         for d in reversed(self._decls):
-            try:
+            with contextlib.suppress(Exception):  # already gone
                 d.undeclare()
-            except Exception:  # noqa: BLE001 - already gone
-                pass
         self._decls.clear()
         if self.session is not None:
             try:
@@ -177,12 +181,6 @@ class Coordinator:
         for up in list(self._uploads.values()):
             shutil.rmtree(up["tmp"], ignore_errors=True)
         self._uploads.clear()
-
-    def __enter__(self) -> "Coordinator":
-        return self.start()
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
     def _reconcile_store(self) -> None:
         """Jobs committed to the store but not recorded (coordinator died in between) are done."""
@@ -229,17 +227,14 @@ class Coordinator:
 
     # -- protocol ----------------------------------------------------------------------------
     def handlers(self) -> dict[str, P.Handler]:
-        table = {
-            "register": self._register, "claim": self._claim, "heartbeat": self._heartbeat,
-            "complete": self._complete, "fail": self._fail, "status": self._status,
-            "blob_manifest": self._blob_manifest, "blob_get": self._blob_get,
-            "blob_put_begin": self._put_begin, "blob_put_chunk": self._put_chunk, "blob_put_end": self._put_end,
-        }
-        return {name: P.guarded(name, self.token, self._guard, _refusing_errors(fn)) for name, fn in table.items()}
+        registered_only = ("claim", "heartbeat", "complete", "fail", "blob_put_begin")
+        return {name: P.guarded(name, self.token, self._guard, self._refusing_errors(
+                    getattr(self, f"_{name}"), name in registered_only)) for name in P.RPCS}  # "register": _register
 
     def _register(self, h, _b):
-        refusal = P.check_digest(h.get("code_digest", ""), self.code_digest)
-        if refusal:
+        if (theirs := str(h.get("code_digest", ""))) != self.code_digest:  # a worker must run our code
+            refusal = (f"refused: worker code {theirs[:12]} differs from coordinator code {self.code_digest[:12]}; "
+                       "run the same checkout on both machines")
             self.log(f"{refusal} (worker {h.get('worker')} on {h.get('host')})")
             return {"ok": False, "error": refusal, "fatal": True}, b""
         info = {k: h.get(k) for k in ("host", "pid", "slots", "resources", "code_digest")}
@@ -248,27 +243,28 @@ class Coordinator:
         return {"ok": True, "lease_s": self.scheduler.lease_s, "heartbeat_s": self.heartbeat_s,
                 "shared_store": str(self.store.root.resolve()) if self.shared_store else None}, b""
 
-    def _known(self, h) -> dict[str, Any] | None:
-        if h.get("worker") not in self._registered:
-            return {"ok": False, "error": "unknown worker: register first", "register": True}
-        return None
+    def _refusing_errors(self, fn: P.Handler, registered_only: bool) -> P.Handler:
+        """``fn``, whose exceptions (a malformed or forged request) become a one-line refusal; if
+        ``registered_only``, a worker not registered here (e.g. after a restart) is told to register."""
+        def handler(h, b):
+            if registered_only and h.get("worker") not in self._registered:
+                return {"ok": False, "error": "unknown worker: register first", "register": True}, b""
+            try:
+                return fn(h, b)
+            except (KeyError, ValueError, TypeError) as e:
+                return {"ok": False, "error": f"{type(e).__name__}: {e}".splitlines()[0]}, b""
+        return handler
 
     def _claim(self, h, _b):
-        if (r := self._known(h)) is not None:
-            return r, b""
         job = self.scheduler.claim(h["worker"], h.get("resources"))
         return {"ok": True, "job": job}, b""
 
     def _heartbeat(self, h, _b):
-        if (r := self._known(h)) is not None:
-            return r, b""
         ok = self.scheduler.heartbeat(h["worker"], h["key"], int(h["attempt"]), float(h.get("progress", 0.0)),
                                       h.get("message", ""))
         return {"ok": True, "current": ok}, b""
 
     def _complete(self, h, _b):
-        if (r := self._known(h)) is not None:
-            return r, b""
         key = h["key"]
         if not self.store.has(key):
             return {"ok": False, "error": f"artifact {key[:12]} is not in the coordinator's store; upload it first",
@@ -285,8 +281,6 @@ class Coordinator:
         return {"job": self.scheduler.claim(h["worker"], h["claim"])}
 
     def _fail(self, h, _b):
-        if (r := self._known(h)) is not None:
-            return r, b""
         recorded = self.scheduler.fail(h["worker"], h["key"], int(h["attempt"]), str(h.get("error", ""))[:2000],
                                        final=h.get("final") is True)
         if recorded:  # an input found corrupt was quarantined: recompute it before this job runs again
@@ -316,9 +310,7 @@ class Coordinator:
             return {"ok": False, "error": f"artifact {key[:12]}: {name!r} is not a regular file inside it"}, b""
         return P.serve_chunk(root / name, int(h["offset"]), int(h["size"]))
 
-    def _put_begin(self, h, _b):
-        if (r := self._known(h)) is not None:
-            return r, b""
+    def _blob_put_begin(self, h, _b):
         key = check_key(h.get("key"))
         if not self.scheduler.holds(h["worker"], key):  # results come only from the job's current lease holder
             return {"ok": False, "error": f"worker {h['worker']} holds no lease on job {key[:12]}; upload refused"}, b""
@@ -337,10 +329,10 @@ class Coordinator:
                                      "t": time.time()}
         return {"ok": True, "upload": upload}, b""
 
-    def _put_chunk(self, h, body):
+    def _blob_put_chunk(self, h, body):
         up = self._uploads.get(h["upload"])
         if up is None:
-            return {"ok": False, "error": "unknown upload (coordinator restarted?): start again"}, b""
+            return UNKNOWN_UPLOAD, b""
         if P.sha256_bytes(body) != h["sha256"]:
             return {"ok": False, "error": f"chunk of {h['file']} at {h['offset']} does not match its sha256"}, b""
         name = check_file_name(h.get("file"))
@@ -353,11 +345,11 @@ class Coordinator:
             f.write(body)
         return {"ok": True}, b""
 
-    def _put_end(self, h, _b):
+    def _blob_put_end(self, h, _b):
         with self._lock:
             up = self._uploads.pop(h["upload"], None)
         if up is None:
-            return {"ok": False, "error": "unknown upload (coordinator restarted?): start again"}, b""
+            return UNKNOWN_UPLOAD, b""
         try:
             committed = self.store.commit(up["key"], up["tmp"], up["manifest"])  # checks every file's hash
         except CorruptArtifactError as e:
@@ -367,45 +359,14 @@ class Coordinator:
         return {"ok": True, "committed": committed}, b""
 
 
-def _refusing_errors(fn: P.Handler) -> P.Handler:
-    """A handler whose exceptions (a malformed or forged request) become a one-line refusal."""
-    def handler(h, b):
-        try:
-            return fn(h, b)
-        except (KeyError, ValueError, TypeError) as e:
-            return {"ok": False, "error": f"{type(e).__name__}: {e}".splitlines()[0]}, b""
-    return handler
-
-
-def serve(coord: Coordinator, *, until_done: bool = False, poll_s: float = 0.2) -> int:
-    """Run ``coord`` until SIGTERM/SIGINT (or until every job finished); always closes."""
-    stop = threading.Event()
-    old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGTERM, signal.SIGINT)}
-    try:
-        coord.start()
-        while not stop.wait(poll_s):
-            if until_done and coord.scheduler.finished():
-                break
-        return 0
-    finally:
-        coord.close()
-        for s, h in old.items():
-            signal.signal(s, h)
-
-
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m workers.coordinator",
-                                 description="Serve a run's jobs to zenoh workers (normally started by `hwm run`).")
+    ap = argparse.ArgumentParser(prog="python -m workers.coordinator", parents=[listener_parser()],
+                                 description="Serve jobs to zenoh workers without running any here (`hwm run` "
+                                             "runs its coordinator in its own process).")
     ap.add_argument("--store", type=Path, required=True, help="artifact store root")
     ap.add_argument("--jobs", type=Path, help="JSON list of job dicts to add (topological order)")
     ap.add_argument("--pipeline", type=Path, help="add the jobs of this pipeline.yaml that are not cached")
     ap.add_argument("--profile", help="profile of --pipeline")
-    ap.add_argument("--host", default="127.0.0.1", help="listen address (non-loopback needs --allow-remote + auth/TLS)")
-    ap.add_argument("--port", type=int, default=P.DEFAULT_PORT, help="listen port")
-    ap.add_argument("--allow-remote", action="store_true", help="allow a non-loopback listen address")
-    ap.add_argument("--auth-dictionary", type=Path, help="zenoh user:password dictionary file")
-    ap.add_argument("--tls-cert", help="TLS certificate (PEM)")
-    ap.add_argument("--tls-key", help="TLS private key (PEM)")
     ap.add_argument("--lease-s", type=float, default=30.0, help="job lease (renewed by heartbeats)")
     ap.add_argument("--max-attempts", type=int, default=3, help="attempts before a job is failed")
     ap.add_argument("--no-shared-store", action="store_true", help="never offer the store path to workers")
@@ -415,29 +376,29 @@ def main(argv: list[str] | None = None) -> int:
     sched = Scheduler.for_store(store, lease_s=args.lease_s, max_attempts=args.max_attempts)
     if args.jobs:
         sched.add_jobs(json.loads(args.jobs.read_text()))
-    if args.pipeline:
-        from workers.engine import ingest_files, plan
-        from workers.spec import PipelineError, load_pipeline
-
-        try:
-            pipeline = load_pipeline(args.pipeline, args.profile)
-        except PipelineError as e:
-            print(f"error: {e}", file=sys.stderr)
-            return 2
-        ingest_files(pipeline, store)
-        sched.add_jobs(p.job.to_dict() for p in plan(pipeline, store) if p.will_run)
-    tls = None
-    if args.tls_cert or args.tls_key:
-        tls = {"listen_certificate": args.tls_cert, "listen_private_key": args.tls_key}
-    proto = "tls" if tls else "tcp"
-    coord = Coordinator(store, sched, f"{proto}/{args.host}:{args.port}", allow_remote=args.allow_remote,
-                        auth_dictionary=args.auth_dictionary, tls=tls, shared_store=not args.no_shared_store)
+    tls = listener_tls(args)
+    coord = Coordinator(store, sched, f"{'tls' if tls else 'tcp'}/{args.listen}:{args.port}",
+                        allow_remote=args.allow_remote, auth_dictionary=args.auth_dictionary, tls=tls,
+                        shared_store=not args.no_shared_store)
+    stop = threading.Event()  # SIGTERM/SIGINT, or every job finished with --until-done
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    from workers.spec import PipelineError, load_pipeline
     try:
-        return serve(coord, until_done=args.until_done)
-    except CoordinatorError as e:
+        if args.pipeline:
+            from workers.engine import ingest_files, plan
+            pipeline = load_pipeline(args.pipeline, args.profile)
+            ingest_files(pipeline, store)
+            sched.add_jobs(p.job.to_dict() for p in plan(pipeline, store) if p.will_run)
+        coord.start()
+        while not stop.wait(0.2) and not (args.until_done and sched.finished()):
+            pass
+        return 0
+    except (CoordinatorError, PipelineError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     finally:
+        coord.close()
         sched.close()
 
 

@@ -29,11 +29,6 @@ class PlannedJob:
         return self.reason != "cached"
 
 
-def _lock_entry(job: Job, profile: str) -> dict[str, Any]:
-    return {"format": LOCK_FORMAT, "key": job.key, "id": job.id, "code_digest": job.code_digest,
-            "params": job.params, "inputs": job.inputs, "profile": profile}
-
-
 def read_lock(store: Store, job: Job) -> dict[str, Any] | None:
     try:
         return json.loads(store.lock_path(job.stage, job.id).read_text())
@@ -42,7 +37,8 @@ def read_lock(store: Store, job: Job) -> dict[str, Any] | None:
 
 
 def write_lock(store: Store, job: Job, profile: str) -> None:
-    entry = _lock_entry(job, profile)
+    entry = {"format": LOCK_FORMAT, "key": job.key, "id": job.id, "code_digest": job.code_digest,
+             "params": job.params, "inputs": job.inputs, "profile": profile}
     if read_lock(store, job) != entry:
         write_json_atomic(store.lock_path(job.stage, job.id), entry)
 
@@ -91,17 +87,14 @@ class JobOutcome:
     status: str  # done | failed | skipped
     duration_s: float = 0.0
     error: str = ""
-    attempts: int = 0
 
 
 class Progress:
     """A tqdm bar (stage, job i/N, ETA) on a terminal; plain timestamped lines otherwise."""
 
     def __init__(self, total: int, enabled: bool | None = None):
-        self.total = total
-        self.done = 0
+        self.total, self.done, self.bar = total, 0, None
         self.tty = sys.stderr.isatty() if enabled is None else enabled
-        self.bar = None
         if self.tty and total:
             from tqdm import tqdm
             self.bar = tqdm(total=total, unit="job", dynamic_ncols=True, file=sys.stderr)

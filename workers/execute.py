@@ -28,12 +28,12 @@ from workers.scheduler import Scheduler, outcome_of
 from workers.worker import EXIT_REFUSED, Worker
 
 
-def spawn_worker(port: int, *, store_root: Path | None = None, shared: bool = True, slots: int = 1,
-                 device: str = "auto", extra: list[str] | None = None, env: dict[str, str] | None = None,
-                 log_file=None, code_digest: str | None = None, gpus: int = 0,
+def spawn_worker(port: int, *, slots: int = 1, device: str = "auto", extra: list[str] | None = None,
+                 env: dict[str, str] | None = None, log_file=None, code_digest: str | None = None, gpus: int = 0,
                  host: str = "127.0.0.1", token: bytes | None = None, proto: str = "tcp",
                  tls_ca: str | None = None) -> subprocess.Popen:
-    """A local zenoh worker in a fresh interpreter (never fork: zenoh sessions are not fork-safe).
+    """A local zenoh worker on the coordinator's store, in a fresh interpreter (never fork: zenoh
+    sessions are not fork-safe).
 
     ``code_digest``: the coordinator's, for a worker started from the coordinator's own checkout
     (so that files edited while a long run goes on do not lock out its own local workers).
@@ -44,14 +44,8 @@ def spawn_worker(port: int, *, store_root: Path | None = None, shared: bool = Tr
     if token is not None:  # the environment of a process is readable by its owner only
         env["HWM_RUN_TOKEN"] = token.hex()
     cmd = [sys.executable, "-m", "workers.worker", "--connect", f"{proto}/{host}:{port}", "--slots", str(slots),
-           "--gpus", str(gpus), "--device", device, "--parent-pid", str(os.getpid())]
-    if tls_ca:
-        cmd += ["--tls-ca", tls_ca]
-    if shared:
-        cmd.append("--shared-store")
-    if store_root is not None:
-        cmd += ["--store", str(store_root)]
-    cmd += extra or []
+           "--gpus", str(gpus), "--device", device, "--parent-pid", str(os.getpid()), "--shared-store",
+           *(["--tls-ca", tls_ca] if tls_ca else []), *(extra or [])]
     return subprocess.Popen(cmd, cwd=REPO_ROOT, stdin=subprocess.DEVNULL, stdout=log_file, stderr=log_file,
                             env={**os.environ, "PYTHONPATH": str(REPO_ROOT), **env})
 
@@ -69,34 +63,31 @@ def stop_workers(procs, timeout: float = 5.0) -> None:
             p.wait()
 
 
-class ThreadWorker:
+class ThreadWorker(Worker):
     """The local executor's worker: a ``Worker`` on a thread of this process, talking to the
     coordinator through its handlers. Looks like a ``Popen`` to the run loop (poll, terminate)."""
 
     def __init__(self, coord: Coordinator, *, slots: int, gpus: int, device: str, log):
-        self.worker = Worker("inprocess", slots=slots, gpus=gpus, store=coord.store, shared_store=True,
-                             code_digest=coord.code_digest, device=device, log=log,
-                             transport=P.LocalTransport(coord.handlers(), coord.token))
+        super().__init__("inprocess", slots=slots, gpus=gpus, store=coord.store, shared_store=True, log=log,
+                         code_digest=coord.code_digest, device=device,
+                         transport=P.LocalTransport(coord.handlers(), coord.token))
         self.returncode: int | None = None
         self.pid = os.getpid()
-        self.thread = threading.Thread(target=self._run, name="local-worker", daemon=True)
+        self.thread = threading.Thread(target=self._thread, name="local-worker", daemon=True)
         self.thread.start()
 
-    def _run(self) -> None:
+    def _thread(self) -> None:
         try:
-            self.returncode = self.worker.run()
+            self.returncode = self.run()
         except SystemExit as e:  # refused by the coordinator
-            self.worker.log(f"error: {e.code}")
+            self.log(f"error: {e.code}")
             self.returncode = EXIT_REFUSED
         except Exception as e:  # noqa: BLE001 - the run loop reports it and stops waiting
-            self.worker.log(f"local worker crashed: {type(e).__name__}: {e}")
+            self.log(f"local worker crashed: {type(e).__name__}: {e}")
             self.returncode = 1
 
     def poll(self) -> int | None:
         return None if self.thread.is_alive() else (self.returncode if self.returncode is not None else 1)
-
-    def terminate(self) -> None:
-        self.worker.shutdown()
 
     def wait(self, timeout: float | None = None) -> int | None:
         self.thread.join(timeout)
@@ -104,7 +95,7 @@ class ThreadWorker:
             raise subprocess.TimeoutExpired("local worker", timeout or 0)
         return self.poll()
 
-    kill = terminate
+    terminate = kill = Worker.shutdown
 
 
 def _todo(pipeline_or_jobs, store: Store) -> tuple[Any, list[Job]]:
@@ -133,10 +124,9 @@ def _queue(sched: Scheduler, todo: list[Job], say) -> None:
 
 def execute(pipeline_or_jobs, store: Store, *, executor: str = "zenoh", workers: int | None = None,
             slots: int = 1, port: int = P.DEFAULT_PORT, device: str = "auto", lease_s: float = 30.0,
-            max_attempts: int = 3, progress_every_s: float = 20.0, timeout_s: float | None = None,
-            stuck_s: float = 30.0, listen_host: str = "127.0.0.1", allow_remote: bool = False,
-            auth_dictionary: Path | None = None, tls: dict[str, str] | None = None,
-            tls_ca: str | None = None, log=None) -> list[JobOutcome]:
+            max_attempts: int = 3, progress_every_s: float = 20.0, stuck_s: float = 30.0,
+            listen_host: str = "127.0.0.1", allow_remote: bool = False, auth_dictionary: Path | None = None,
+            tls: dict[str, str] | None = None, tls_ca: str | None = None, log=None) -> list[JobOutcome]:
     """Run every job of a ``Pipeline`` that ``engine.plan`` says must run (writing lock entries),
     or the given job dicts that are not in the store. Returns one outcome per job that had to run.
 
@@ -165,18 +155,17 @@ def execute(pipeline_or_jobs, store: Store, *, executor: str = "zenoh", workers:
     stop = threading.Event()
     old = signal.signal(signal.SIGTERM, lambda *_: stop.set())
     try:
-        if executor == "local":
+        if executor == "local":  # one worker in this process, with every slot
+            workers, slots = 1, workers * slots
             coord.start_inprocess()
-            start = lambda i: ThreadWorker(coord, slots=workers * slots, gpus=gpus, device=device, log=say)  # noqa: E731
-            n_local = 1
+            start = lambda i: ThreadWorker(coord, slots=slots, gpus=gpus, device=device, log=say)  # noqa: E731
         else:
             coord.start()
             start = _zenoh_starter(coord, port, slots, device, gpus, listen_host, tls, tls_ca, auth_dictionary)
-            n_local = workers
-        procs = [start(i) for i in range(n_local)]
+        procs = [start(i) for i in range(workers)]
         say(f"coordinator {'in this process' if executor == 'local' else 'on ' + coord.listen}: {len(todo)} jobs, "
-            f"{n_local} local workers × {workers * slots if executor == 'local' else slots} slots")
-        _watch(sched, todo, procs, start, progress, say, stop, progress_every_s, timeout_s, stuck_s)
+            f"{workers} local workers × {slots} slots")
+        _watch(sched, todo, procs, start, progress, say, stop, progress_every_s, stuck_s)
     finally:
         stop_workers(procs)
         coord.close()
@@ -206,16 +195,15 @@ def _outcome(job: Job, rec: dict) -> JobOutcome:
     """A job's outcome from its scheduler row."""
     status = outcome_of(rec)
     dur = (rec.get("finished_at") or 0) - (rec.get("started_at") or rec.get("finished_at") or 0)
-    return JobOutcome(job, status, dur, "" if status == "done" else (rec.get("error") or rec.get("state") or ""),
-                      rec.get("attempt") or 0)
+    return JobOutcome(job, status, dur, "" if status == "done" else (rec.get("error") or rec.get("state") or ""))
 
 
-def _watch(sched, todo, procs, start, progress, say, stop, progress_every_s, timeout_s, stuck_s) -> None:
+def _watch(sched, todo, procs, start, progress, say, stop, progress_every_s, stuck_s) -> None:
     """Until every job is done or failed: print progress, replace dead local workers, give up
     (with a hint) when nothing runs and nobody takes the waiting jobs."""
     keys = {j.key: j for j in todo}
     seen: set[str] = set()
-    last_print, respawns, t0, given_up = 0.0, 0, time.time(), set()
+    last_print, respawns, given_up = 0.0, 0, set()
     last_mark, last_change = None, time.time()
     while not stop.wait(0.2):
         rows = [j for j in sched.jobs() if j["key"] in keys]
@@ -242,9 +230,6 @@ def _watch(sched, todo, procs, start, progress, say, stop, progress_every_s, tim
             last_mark, last_change = (st["done"], st["failed"], st["running"]), time.time()
         if st["running"] == 0 and time.time() - last_change > stuck_s:
             say(_stuck_hint(sched, keys, procs, st))
-            return
-        if timeout_s is not None and time.time() - t0 > timeout_s:
-            say(f"run timed out after {timeout_s:.0f} s")
             return
 
 

@@ -8,8 +8,10 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import importlib
 import itertools
 import json
+import sys
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,6 +29,17 @@ EXPECTED_INPUTS = "expected_inputs"
 
 class PipelineError(Exception):
     """A problem with pipeline.yaml or the command line; the message is one line."""
+
+
+def import_entry(entry: str, code_roots=()) -> tuple[Any, Any]:
+    """(stage module, its function) of ``entry`` ("module:function"), with the ``code_roots`` that
+    exist here first on sys.path."""
+    for root in reversed([str(r) for r in code_roots if Path(r).is_dir()]):
+        if root not in sys.path:
+            sys.path.insert(0, root)
+    module_name, func_name = entry.split(":")
+    module = importlib.import_module(module_name)
+    return module, getattr(module, func_name)
 
 
 def params_fields(params_cls: type) -> dict[str, tuple[Any, dataclasses.Field]]:
@@ -77,20 +90,14 @@ class Job:
     timeout_s: float = 0.0  # a run longer than this is killed and failed (0: no limit); not in the key
     pipeline_seed: int = 0  # the pipeline's seed (in the key): lets a worker recompute the key from the spec
 
+    _TUPLES = ("deps", "outs", "code_roots")  # lists in a job dict (JSON)
+
     def to_dict(self) -> dict[str, Any]:
-        d = dataclasses.asdict(self)
-        d["deps"] = list(self.deps)
-        d["outs"] = list(self.outs)
-        d["code_roots"] = list(self.code_roots)
-        return d
+        return {**dataclasses.asdict(self), **{f: list(getattr(self, f)) for f in self._TUPLES}}
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "Job":
-        d = dict(d)
-        d["deps"] = tuple(d["deps"])
-        d["outs"] = tuple(d.get("outs", ()))
-        d["code_roots"] = tuple(d.get("code_roots", ()))
-        return cls(**d)
+        return cls(**{**d, **{f: tuple(d.get(f, ())) for f in cls._TUPLES}})
 
 
 @dataclass
@@ -120,8 +127,7 @@ class Pipeline:
 
     def select(self, targets: list[str]) -> "Pipeline":
         """Only ``targets`` and what they depend on (``hwm run --only``)."""
-        unknown = [t for t in targets if t not in self.stages]
-        if unknown:
+        if unknown := [t for t in targets if t not in self.stages]:
             raise PipelineError(f"--only {','.join(unknown)}: unknown stage; stages: {', '.join(self.stages)}")
         keep: set[str] = set()
         todo = list(targets)
@@ -134,13 +140,8 @@ class Pipeline:
 
     def file_inputs(self) -> dict[str, Path]:
         """File-valued params in use: {file-artifact key: local path} (to ingest into the store)."""
-        out = {}
-        for spec in self.stages.values():
-            for fp in spec.file_params:
-                if spec.params.get(fp):
-                    path = Path(spec.params[fp])
-                    out[file_artifact_key(sha256_of(path))] = path
-        return out
+        paths = [Path(spec.params[fp]) for spec in self.stages.values() for fp in spec.file_params if spec.params.get(fp)]
+        return {file_artifact_key(sha256_of(path)): path for path in paths}
 
     def jobs(self) -> list[Job]:
         """Expand stages × matrix into jobs, in topological order, keys computed bottom-up.
@@ -155,9 +156,8 @@ class Pipeline:
         digests: dict[str, str] = {}
         for name, spec in self.stages.items():
             module = spec.entry.split(":")[0]
-            if module not in digests:
-                digests[module] = code_digest(self.code_roots, module)
-            digest = digests[module]
+            if (digest := digests.get(module)) is None:
+                digest = digests[module] = code_digest(self.code_roots, module)
             inputs = {d: [j.key for j in by_stage[d]] for d in spec.deps}
             base_params = dict(spec.params)
             for fp in spec.file_params:
@@ -189,8 +189,12 @@ class Pipeline:
 def job_key(stage: str, entry: str, code: str, params: dict[str, Any], inputs: dict[str, list[str]], seed: int) -> str:
     """The content address of a job: what it runs (stage, entry, code digest), with what (params,
     input keys) and the pipeline seed. Workers recompute it before running a job (runner.check_job)."""
-    return hashlib.sha256(canonical_json({"stage": stage, "entry": entry, "code": code, "params": params,
-                                          "inputs": inputs, "seed": seed}).encode()).hexdigest()
+    return content_key({"stage": stage, "entry": entry, "code": code, "params": params, "inputs": inputs, "seed": seed})
+
+
+def content_key(obj: Any) -> str:
+    """sha256 of ``obj``'s canonical JSON: the key of whatever it describes."""
+    return hashlib.sha256(canonical_json(obj).encode()).hexdigest()
 
 
 def job_seed(key: str) -> int:

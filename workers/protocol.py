@@ -49,6 +49,7 @@ import os
 import secrets
 import shutil
 import struct
+import threading
 import time
 from pathlib import Path
 from typing import Any, Callable, Protocol
@@ -56,10 +57,8 @@ from typing import Any, Callable, Protocol
 PROTOCOL_VERSION = 1
 DEFAULT_PORT = 7447
 CHUNK_SIZE = 4 << 20  # bytes per blob piece (must stay <= 16 MB)
-RPCS = (
-    "register", "claim", "heartbeat", "complete", "fail", "status",
-    "blob_manifest", "blob_get", "blob_put_begin", "blob_put_chunk", "blob_put_end",
-)
+RPCS = ("register", "claim", "heartbeat", "complete", "fail", "status",
+        "blob_manifest", "blob_get", "blob_put_begin", "blob_put_chunk", "blob_put_end")
 
 
 class ProtocolError(Exception):
@@ -95,15 +94,6 @@ def worker_token_key(ns: str, worker_id: str) -> str:
 
 def sha256_bytes(b: bytes) -> str:
     return hashlib.sha256(b).hexdigest()
-
-
-# -- code identity ----------------------------------------------------------------------------
-def check_digest(worker_digest: str, coord_digest: str) -> str | None:
-    """None if equal, else the one-line refusal naming both versions."""
-    if worker_digest == coord_digest:
-        return None
-    return (f"refused: worker code {worker_digest[:12]} differs from coordinator code {coord_digest[:12]}; "
-            f"run the same checkout on both machines")
 
 
 # -- authentication ---------------------------------------------------------------------------
@@ -169,8 +159,6 @@ class RequestGuard:
     """The coordinator's check of each request: a valid MAC, a fresh timestamp, a new nonce."""
 
     def __init__(self, token: bytes):
-        import threading
-
         self.token = token
         self._seen: dict[str, float] = {}  # nonce -> ts, kept for MAX_SKEW_S
         self._lock = threading.Lock()  # zenoh calls handlers from several threads
@@ -230,6 +218,12 @@ class AuthenticationError(ProtocolError):
     """The coordinator refused this worker's token: retrying cannot help."""
 
 
+def _outgoing(token: bytes | None, name: str, header: dict[str, Any], body: bytes) -> dict[str, Any]:
+    """A request header with the protocol version, signed unless ``token`` is None (an outsider)."""
+    header = {"v": PROTOCOL_VERSION, **header}
+    return header if token is None else seal_request(token, name, header, body)
+
+
 class LocalTransport:
     """Calls the coordinator's handlers directly: the same protocol, in-process (tests).
     ``token`` None sends unsigned requests (what an outsider can do)."""
@@ -238,13 +232,8 @@ class LocalTransport:
         self.handlers, self.token = handlers, token
 
     def request(self, name, header, body=b"", timeout=5.0):
-        header = {"v": PROTOCOL_VERSION, **header}
-        if self.token is not None:
-            header = seal_request(self.token, name, header, body)
-        reply = unpack(pack(*self.handlers[name](*unpack(pack(header, body)))))
-        if self.token is None:
-            return reply
-        return _accept(self.token, name, header, [reply])
+        header = _outgoing(self.token, name, header, body)
+        return _accept(self.token, name, header, [unpack(pack(*self.handlers[name](*unpack(pack(header, body)))))])
 
 
 class ZenohTransport:
@@ -257,14 +246,10 @@ class ZenohTransport:
     def request(self, name, header, body=b"", timeout=5.0):
         import zenoh
 
-        header = {"v": PROTOCOL_VERSION, **header}
-        if self.token is not None:
-            header = seal_request(self.token, name, header, body)
-        replies = self.session.get(
-            rpc_key(self.ns, name), payload=pack(header, body), timeout=timeout,
-            congestion_control=zenoh.CongestionControl.BLOCK, target=zenoh.QueryTarget.ALL,
-            consolidation=zenoh.ConsolidationMode.NONE,
-        )
+        header = _outgoing(self.token, name, header, body)
+        replies = self.session.get(rpc_key(self.ns, name), payload=pack(header, body), timeout=timeout,
+                                   congestion_control=zenoh.CongestionControl.BLOCK, target=zenoh.QueryTarget.ALL,
+                                   consolidation=zenoh.ConsolidationMode.NONE)
 
         def decoded():
             for reply in replies:
@@ -288,8 +273,7 @@ def call(transport: Transport, name: str, header: dict[str, Any], body: bytes = 
 # -- zenoh configuration ----------------------------------------------------------------------
 def zenoh_config(mode: str, *, listen: list[str] | None = None, connect: list[str] | None = None,
                  auth: tuple[str, str] | None = None, auth_dictionary: Path | None = None,
-                 tls: dict[str, str] | None = None, lease_ms: int | None = None,
-                 private_rpc_ns: str | None = None):
+                 tls: dict[str, str] | None = None, private_rpc_ns: str | None = None):
     """A zenoh Config: scouting off (no multicast surprises), explicit endpoints only.
 
     ``private_rpc_ns`` (a router's): zenoh's access control drops every queryable that a remote
@@ -312,8 +296,6 @@ def zenoh_config(mode: str, *, listen: list[str] | None = None, connect: list[st
         c.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(str(auth_dictionary)))
     for k, v in (tls or {}).items():  # e.g. listen_private_key, listen_certificate, root_ca_certificate
         c.insert_json5(f"transport/link/tls/{k}", json.dumps(str(v)))
-    if lease_ms is not None:
-        c.insert_json5("transport/link/tx/lease", str(int(lease_ms)))
     if private_rpc_ns is not None:
         rule = {"id": "rpc_queryables_are_the_coordinators", "permission": "deny", "flows": ["ingress"],
                 "messages": ["declare_queryable"], "key_exprs": [f"{private_rpc_ns}/rpc/**"]}
@@ -344,6 +326,12 @@ def serve_chunk(path: Path, offset: int, size: int) -> tuple[dict[str, Any], byt
     return {"ok": True, "sha256": sha256_bytes(data), "total": path.stat().st_size}, data
 
 
+def _pieces(size: int, chunk_size: int) -> list[tuple[int, int]]:
+    """(offset, length) of each piece of a file of ``size`` bytes: one piece even for an empty
+    file, so that the receiver creates it."""
+    return [(offset, min(chunk_size, size - offset)) for offset in range(0, max(size, 1), chunk_size)]
+
+
 def fetch_artifact(transport: Transport, store, key: str, *, chunk_size: int = CHUNK_SIZE,
                    retries: int = 3, timeout: float = 30.0, stats: dict | None = None) -> dict[str, Any]:
     """Copy artifact ``key`` from the coordinator's store into ``store`` (hash-verified).
@@ -361,30 +349,9 @@ def fetch_artifact(transport: Transport, store, key: str, *, chunk_size: int = C
         for name, meta in sorted(manifest["files"].items()):
             dst = tmp / name
             dst.parent.mkdir(parents=True, exist_ok=True)
-            for attempt in range(retries + 1):
-                digest = hashlib.sha256()
-                with open(dst, "wb") as f:
-                    offset = 0
-                    while True:  # one request even for an empty file
-                        n = min(chunk_size, meta["size"] - offset)
-                        for chunk_try in range(retries + 1):
-                            ch, data = call(transport, "blob_get",
-                                            {"key": key, "file": name, "offset": offset, "size": n},
-                                            timeout=timeout)
-                            if len(data) == n and sha256_bytes(data) == ch["sha256"]:
-                                break
-                            stats["rejected_chunks"] = stats.get("rejected_chunks", 0) + 1
-                        else:
-                            raise ProtocolError(f"blob {key[:12]}/{name}: chunk at {offset} corrupt {retries + 1} times")
-                        f.write(data)
-                        digest.update(data)
-                        offset += n
-                        stats["bytes"] = stats.get("bytes", 0) + n
-                        if offset >= meta["size"]:
-                            break
-                    f.flush()
-                    os.fsync(f.fileno())
-                if digest.hexdigest() == meta["sha256"]:
+            for _ in range(retries + 1):
+                if meta["sha256"] == _fetch_file(transport, key, name, meta["size"], dst, chunk_size, retries,
+                                                 timeout, stats):
                     break
                 stats["rejected_files"] = stats.get("rejected_files", 0) + 1
             else:
@@ -396,6 +363,29 @@ def fetch_artifact(transport: Transport, store, key: str, *, chunk_size: int = C
     return store.manifest(key)
 
 
+def _fetch_file(transport: Transport, key: str, name: str, size: int, dst: Path, chunk_size: int, retries: int,
+                timeout: float, stats: dict) -> str:
+    """Write one file of an artifact to ``dst``, each chunk checked against its sha256 (fetched up to
+    ``retries`` more times); return the sha256 of the whole file."""
+    digest = hashlib.sha256()
+    with open(dst, "wb") as f:
+        for offset, n in _pieces(size, chunk_size):
+            for _ in range(retries + 1):
+                ch, data = call(transport, "blob_get", {"key": key, "file": name, "offset": offset, "size": n},
+                                timeout=timeout)
+                if len(data) == n and sha256_bytes(data) == ch["sha256"]:
+                    break
+                stats["rejected_chunks"] = stats.get("rejected_chunks", 0) + 1
+            else:
+                raise ProtocolError(f"blob {key[:12]}/{name}: chunk at {offset} corrupt {retries + 1} times")
+            f.write(data)
+            digest.update(data)
+            stats["bytes"] = stats.get("bytes", 0) + n
+        f.flush()
+        os.fsync(f.fileno())
+    return digest.hexdigest()
+
+
 def upload_artifact(transport: Transport, store, key: str, *, worker: str, chunk_size: int = CHUNK_SIZE,
                     timeout: float = 30.0) -> bool:
     """Send artifact ``key`` from ``store`` to the coordinator's store. True if newly committed.
@@ -405,18 +395,13 @@ def upload_artifact(transport: Transport, store, key: str, *, worker: str, chunk
     if h.get("exists"):
         return False
     upload = h["upload"]
-    d = Path(store.artifact_dir(key))
     for name, meta in sorted(manifest["files"].items()):
-        with open(d / name, "rb") as f:
-            offset = 0
-            while True:  # one piece even for an empty file, so the receiver creates it
-                data = f.read(chunk_size)
+        with open(Path(store.artifact_dir(key)) / name, "rb") as f:
+            for offset, n in _pieces(meta["size"], chunk_size):
+                data = f.read(n)
                 call(transport, "blob_put_chunk",
                      {"upload": upload, "file": name, "offset": offset, "sha256": sha256_bytes(data)},
                      data, timeout=timeout)
-                offset += len(data)
-                if offset >= meta["size"]:
-                    break
     h, _ = call(transport, "blob_put_end", {"upload": upload}, timeout=timeout)
     return bool(h.get("committed"))
 
@@ -424,6 +409,3 @@ def upload_artifact(transport: Transport, store, key: str, *, worker: str, chunk
 def backoff(attempt: int, base: float = 0.2, cap: float = 5.0) -> float:
     return min(cap, base * (2 ** min(attempt, 10)))
 
-
-def now() -> float:
-    return time.time()

@@ -8,7 +8,6 @@ complete, cached artifact is just copied out again.
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import shutil
 import sys
@@ -16,7 +15,7 @@ from pathlib import Path
 
 from storage.errors import CorruptArtifactError
 from storage.store import Store
-from workers.pipeline import EXPECTED_INPUTS, Pipeline, canonical_json
+from workers.pipeline import EXPECTED_INPUTS, Pipeline, content_key
 from workers.runner import execute_job
 
 
@@ -51,7 +50,7 @@ def _build(pipeline: Pipeline, store: Store, name: str, publish_dir: Path | None
                                               for s, keys in job["inputs"].items() if not s.startswith("@")}
         job["inputs"] = {s: ks for s, ks in present.items() if ks}
         job["deps"] = [k for ks in job["inputs"].values() for k in ks]
-        job["key"] = hashlib.sha256(canonical_json({"partial_of": job["key"], "inputs": job["inputs"]}).encode()).hexdigest()
+        job["key"] = content_key({"partial_of": job["key"], "inputs": job["inputs"]})
         job["id"] += "[partial]"
         print(f"{missing} upstream artifacts are not in the store yet; building a partial {name}", file=sys.stderr)
     execute_job(job, store, threads=1, device="cpu", check=False)  # a partial job's key is ours

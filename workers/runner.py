@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import errno
-import importlib
 import json
 import logging
 import os
@@ -27,8 +26,11 @@ from pathlib import Path
 from typing import Any, Callable
 
 from stages.api import InputArtifact, JobContext
+from stages.host import cpu_name
 from storage.errors import CorruptArtifactError
 from storage.store import Store
+from workers.codedigest import REPO_ROOT, code_digest
+from workers.pipeline import import_entry, job_key, job_seed
 
 EXIT_STAGE_FAILED = 1
 EXIT_CORRUPT_INPUT = 3
@@ -46,9 +48,6 @@ def check_job(job: dict[str, Any]) -> None:
     """Recompute the job's code digest (from the code this process will import) and its key (from
     the spec): a spec planned with other code, or edited after planning, must not run under its
     key (issue 14, case 5)."""
-    from workers.codedigest import REPO_ROOT, code_digest
-    from workers.pipeline import job_key, job_seed
-
     roots = tuple(dict.fromkeys([*(Path(r) for r in job.get("code_roots", []) if Path(r).is_dir()), REPO_ROOT]))
     module = str(job["entry"]).split(":")[0]
     ours = code_digest(roots, module)
@@ -81,29 +80,18 @@ def load_inputs(job: dict[str, Any], store: Store) -> tuple[dict[str, list[Input
     return inputs, files
 
 
-def build_params(entry: str, params: dict[str, Any], files: dict[str, Path]):
-    module_name, func_name = entry.split(":")
-    module = importlib.import_module(module_name)
-    values = dict(params)
-    for name, path in files.items():
-        values[name] = str(path)  # the stage opens the local copy
-    return module.Params(**values), getattr(module, func_name)
-
-
 def execute_job(job: dict[str, Any], store: Store, progress: Callable[..., None] | None = None,
                 threads: int = 1, device: str = "auto", check: bool = True) -> dict[str, Any]:
     """Run ``job`` (a ``Job.to_dict()``) and commit its artifact; return the manifest. ``check``:
     recompute its key first (off only for jobs this process derived itself, e.g. a partial report)."""
-    for root in job.get("code_roots", []):
-        if Path(root).is_dir() and root not in sys.path:
-            sys.path.insert(0, root)
     key = job["key"]
     if store.has(key):  # someone finished it meanwhile: exactly one artifact per key
         return store.manifest(key)
     if check:
         check_job(job)
     inputs, files = load_inputs(job, store)
-    params, run = build_params(job["entry"], job["params"], files)
+    module, run = import_entry(job["entry"], job.get("code_roots", []))
+    params = module.Params(**{**job["params"], **{name: str(path) for name, path in files.items()}})  # local copies
     out = store.new_tmp()
     ctx = JobContext(key=key, stage=job["stage"], seed=job["seed"], out=out, scratch=store.scratch_dir(key),
                      inputs=inputs, threads=threads, device=device, files=files,
@@ -120,8 +108,8 @@ def execute_job(job: dict[str, Any], store: Store, progress: Callable[..., None]
         "id": job["id"], "stage": job["stage"], "entry": job["entry"], "params": job["params"],
         "matrix": job.get("matrix", {}), "seed": job["seed"], "code_digest": job["code_digest"],
         "inputs": job["inputs"], "summary": summary or {}, "duration_s": round(duration, 3),
-        "created_by": socket.gethostname(), "cpu": cpu_description(), "threads": threads, "device": device,
-        "python": platform.python_version(),
+        "created_by": socket.gethostname(), "cpu": f"{cpu_name()} ({os.cpu_count()} cores)", "threads": threads,
+        "device": device, "python": platform.python_version(),
     }
     try:
         store.commit(key, out, manifest)
@@ -129,12 +117,6 @@ def execute_job(job: dict[str, Any], store: Store, progress: Callable[..., None]
         raise MissingOutputError(f"stage {job['stage']!r} wrote an invalid output: {e}") from None
     store.remove_scratch(key)
     return store.manifest(key)
-
-
-def cpu_description() -> str:
-    from stages.host import cpu_name
-
-    return f"{cpu_name()} ({os.cpu_count()} cores)"
 
 
 def disk_message(e: OSError, store_root: Path) -> str:

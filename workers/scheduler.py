@@ -27,6 +27,7 @@ import socket
 import sqlite3
 import threading
 import time
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Iterable
 
@@ -99,9 +100,14 @@ def outcome_of(rec: dict[str, Any]) -> str:
     return "running"
 
 
-def _resources(job: dict[str, Any]) -> tuple[int, int]:
+def job_resources(job: dict[str, Any]) -> tuple[int, int]:
+    """(cpu, gpu) a job dict asks for."""
     r = job.get("resources") or {}
     return int(r.get("cpu", 1)), int(r.get("gpu", 0))
+
+
+def _as_dict(job) -> dict[str, Any]:
+    return job.to_dict() if hasattr(job, "to_dict") else dict(job)
 
 
 class SchedulerError(RuntimeError):
@@ -111,24 +117,13 @@ class SchedulerError(RuntimeError):
 class Scheduler:
     """Durable job table. Thread-safe (one connection behind a lock)."""
 
-    def __init__(
-        self,
-        db_path: Path | str,
-        *,
-        lease_s: float = 30.0,
-        max_attempts: int = 3,
-        clock=time.time,
-        readonly: bool = False,
-        is_dead=None,
-    ):
+    def __init__(self, db_path: Path | str, *, lease_s: float = 30.0, max_attempts: int = 3, clock=time.time,
+                 readonly: bool = False, is_dead=None):
         self.db_path = Path(db_path)
         self.db_path.parent.mkdir(parents=True, exist_ok=True)
-        self.lease_s = lease_s
-        self.max_attempts = max_attempts
-        self.clock = clock
+        self.lease_s, self.max_attempts, self.clock = lease_s, max_attempts, clock
         self.is_dead = is_dead or local_process_gone  # (worker info) -> True if that worker is known dead
         self._lock = threading.RLock()
-        self._started = self.clock()
         if readonly:  # another process (``hwm status``) looking at a live run: never write
             self._db = sqlite3.connect(f"file:{self.db_path}?mode=ro", uri=True, check_same_thread=False,
                                        isolation_level=None, timeout=30)
@@ -152,17 +147,21 @@ class Scheduler:
     def for_store(cls, store, **kw) -> "Scheduler":
         return cls(Path(store.state_dir()) / DB_NAME, **kw)
 
-    @classmethod
-    def open_readonly(cls, store) -> "Scheduler":
-        return cls(Path(store.state_dir()) / DB_NAME, readonly=True)
-
     def close(self) -> None:
         with self._lock:
             self._db.close()
 
-    # -- transactions ------------------------------------------------------------------------
+    @contextmanager
     def _tx(self):
-        return _Tx(self._db, self._lock)
+        """``BEGIN IMMEDIATE ... COMMIT`` under the scheduler's lock (rollback on error)."""
+        with self._lock:
+            self._db.execute("BEGIN IMMEDIATE")
+            try:
+                yield self._db
+            except BaseException:
+                self._db.execute("ROLLBACK")
+                raise
+            self._db.execute("COMMIT")
 
     def _recover(self) -> None:
         """On (re)start: running jobs get a fresh lease so live workers can reconcile, except the
@@ -189,20 +188,16 @@ class Scheduler:
         added = 0
         with self._tx() as db:
             (seq,) = db.execute("SELECT COALESCE(MAX(seq), 0) FROM jobs").fetchone()
-            for job in jobs:
-                job = job.to_dict() if hasattr(job, "to_dict") else dict(job)
-                cpu, gpu = _resources(job)
+            for job in map(_as_dict, jobs):
                 seq += 1
-                cur = db.execute(
-                    "INSERT OR IGNORE INTO jobs (key, seq, id, stage, spec, deps, cpu, gpu, state, added_at)"
-                    " VALUES (?, ?, ?, ?, ?, ?, ?, ?, 'pending', ?)",
-                    (job["key"], seq, job.get("id", job["key"][:12]), job.get("stage", "?"),
-                     json.dumps(job, sort_keys=True), json.dumps(list(job.get("deps", []))), cpu, gpu, now),
-                )
+                spec = json.dumps(job, sort_keys=True)
+                cur = db.execute("INSERT OR IGNORE INTO jobs (key, seq, id, stage, spec, deps, cpu, gpu, state, added_at)"
+                                 " VALUES (?, ?, ?, ?, ?, ?, ?, ?, 'pending', ?)",
+                                 (job["key"], seq, job.get("id", job["key"][:12]), job.get("stage", "?"), spec,
+                                  json.dumps(list(job.get("deps", []))), *job_resources(job), now))
                 added += cur.rowcount
                 if not cur.rowcount:  # a waiting row of the same key runs the spec planned now, not an older one
-                    db.execute("UPDATE jobs SET spec=? WHERE key=? AND state='pending'",
-                               (json.dumps(job, sort_keys=True), job["key"]))
+                    db.execute("UPDATE jobs SET spec=? WHERE key=? AND state='pending'", (spec, job["key"]))
         return added
 
     def claim(self, worker_id: str, resources: dict[str, int] | None = None) -> dict[str, Any] | None:
@@ -214,32 +209,22 @@ class Scheduler:
         free_cpu, free_gpu = int(resources.get("cpu", 1)), int(resources.get("gpu", 0))
         now = self.clock()
         with self._tx() as db:
-            done = None
-            for key, spec, deps, attempt in db.execute(
-                "SELECT key, spec, deps, attempt FROM jobs WHERE state='pending' AND cpu<=? AND gpu<=? ORDER BY seq",
-                (free_cpu, free_gpu),
-            ).fetchall():
+            blocking = None  # keys not done yet: looked up once, and only when a candidate has deps
+            rows = db.execute("SELECT key, spec, deps, attempt FROM jobs WHERE state='pending' AND cpu<=? AND gpu<=?"
+                              " ORDER BY seq", (free_cpu, free_gpu)).fetchall()
+            for key, spec, deps, attempt in rows:
                 deps = json.loads(deps)
-                if deps:
-                    if done is None:
-                        done = self._blocking_keys(db)
-                    if any(d in done for d in deps):
-                        continue
+                if deps and blocking is None:
+                    blocking = self._blocking_keys(db)
+                if any(d in blocking for d in deps):
+                    continue
                 attempt += 1
-                db.execute(
-                    "UPDATE jobs SET state='running', attempt=?, worker=?, lease_until=?, progress=0, message='',"
-                    " started_at=? WHERE key=?",
-                    (attempt, worker_id, now + self.lease_s, now, key),
-                )
-                db.execute(
-                    "INSERT OR REPLACE INTO attempts (key, attempt, worker, started_at) VALUES (?, ?, ?, ?)",
-                    (key, attempt, worker_id, now),
-                )
+                db.execute("UPDATE jobs SET state='running', attempt=?, worker=?, lease_until=?, progress=0, message='',"
+                           " started_at=? WHERE key=?", (attempt, worker_id, now + self.lease_s, now, key))
+                db.execute("INSERT OR REPLACE INTO attempts (key, attempt, worker, started_at) VALUES (?, ?, ?, ?)",
+                           (key, attempt, worker_id, now))
                 self._touch(db, worker_id, now)
-                job = json.loads(spec)
-                job["attempt"] = attempt
-                job["lease_s"] = self.lease_s
-                return job
+                return {**json.loads(spec), "attempt": attempt, "lease_s": self.lease_s}
         return None
 
     @staticmethod
@@ -247,19 +232,17 @@ class Scheduler:
         """Keys of jobs that are not done yet (a dep among them blocks its dependant)."""
         return {k for (k,) in db.execute("SELECT key FROM jobs WHERE state!='done'")}
 
-    def _current(self, db, key: str, worker_id: str, attempt: int) -> bool:
+    def _current(self, db, key: str, worker_id: str, attempt: int | None = None) -> bool:
+        """``worker_id`` holds the lease of job ``key`` (of that attempt, if given)."""
         row = db.execute("SELECT state, attempt, worker FROM jobs WHERE key=?", (key,)).fetchone()
-        return row is not None and row[0] == "running" and row[1] == attempt and row[2] == worker_id
+        return row is not None and row[0] == "running" and attempt in (None, row[1]) and row[2] == worker_id
 
     def drop_superseded(self, jobs: Iterable[dict[str, Any]]) -> list[str]:
         """Delete unfinished rows that have the id of a planned job but another key: a stage whose
         code or params changed since a run was killed. Left in place, a worker would claim such a
         row and run the edited code under the old key (issue 14, case 5). Rows of other pipelines
         (other ids) and finished rows stay. Returns the dropped job ids."""
-        planned = {}
-        for job in jobs:
-            job = job.to_dict() if hasattr(job, "to_dict") else dict(job)
-            planned[job.get("id", job["key"][:12])] = job["key"]
+        planned = {job.get("id", job["key"][:12]): job["key"] for job in map(_as_dict, jobs)}
         dropped = []
         with self._tx() as db:
             for key, job_id in db.execute("SELECT key, id FROM jobs WHERE state != 'done'").fetchall():
@@ -270,9 +253,8 @@ class Scheduler:
 
     def holds(self, worker_id: str, key: str) -> bool:
         """True while ``worker_id`` holds the lease of job ``key`` (running, assigned to it)."""
-        with self._tx() as db:
-            row = db.execute("SELECT state, worker FROM jobs WHERE key=?", (key,)).fetchone()
-        return row is not None and row[0] == "running" and row[1] == worker_id
+        with self._lock:
+            return self._current(self._db, key, worker_id)
 
     def heartbeat(self, worker_id: str, key: str, attempt: int, progress: float = 0.0, message: str = "") -> bool:
         """Renew the lease of a running attempt. False: the attempt is stale (stop working on it)."""
@@ -281,10 +263,8 @@ class Scheduler:
             self._touch(db, worker_id, now)
             if not self._current(db, key, worker_id, attempt):
                 return False
-            db.execute(
-                "UPDATE jobs SET lease_until=?, progress=?, message=? WHERE key=?",
-                (now + self.lease_s, float(progress), str(message)[:200], key),
-            )
+            db.execute("UPDATE jobs SET lease_until=?, progress=?, message=? WHERE key=?",
+                       (now + self.lease_s, float(progress), str(message)[:200], key))
             return True
 
     def complete(self, worker_id: str, key: str, attempt: int) -> bool:
@@ -293,18 +273,11 @@ class Scheduler:
         with self._tx() as db:
             self._touch(db, worker_id, now)
             if not self._current(db, key, worker_id, attempt):
-                db.execute(
-                    "UPDATE attempts SET outcome=COALESCE(outcome, 'stale'), ended_at=COALESCE(ended_at, ?)"
-                    " WHERE key=? AND attempt=?",
-                    (now, key, attempt),
-                )
+                db.execute("UPDATE attempts SET outcome=COALESCE(outcome, 'stale'), ended_at=COALESCE(ended_at, ?)"
+                           " WHERE key=? AND attempt=?", (now, key, attempt))
                 return False
-            db.execute(
-                "UPDATE jobs SET state='done', progress=1, lease_until=NULL, finished_at=? WHERE key=?", (now, key)
-            )
-            db.execute(
-                "UPDATE attempts SET outcome='done', ended_at=? WHERE key=? AND attempt=?", (now, key, attempt)
-            )
+            db.execute("UPDATE jobs SET state='done', progress=1, lease_until=NULL, finished_at=? WHERE key=?", (now, key))
+            db.execute("UPDATE attempts SET outcome='done', ended_at=? WHERE key=? AND attempt=?", (now, key, attempt))
             return True
 
     def fail(self, worker_id: str, key: str, attempt: int, error: str, final: bool = False) -> bool:
@@ -319,21 +292,15 @@ class Scheduler:
             return True
 
     def _requeue(self, db, key: str, attempt: int, outcome: str, error: str, now: float, final: bool = False) -> None:
-        db.execute(
-            "UPDATE attempts SET outcome=?, error=?, ended_at=? WHERE key=? AND attempt=?",
-            (outcome, error, now, key, attempt),
-        )
+        db.execute("UPDATE attempts SET outcome=?, error=?, ended_at=? WHERE key=? AND attempt=?",
+                   (outcome, error, now, key, attempt))
         if attempt >= self.max_attempts or final:
-            db.execute(
-                "UPDATE jobs SET state='failed', last_error=?, lease_until=NULL, finished_at=? WHERE key=?",
-                (error, now, key),
-            )
+            db.execute("UPDATE jobs SET state='failed', last_error=?, lease_until=NULL, finished_at=? WHERE key=?",
+                       (error, now, key))
             self._fail_dependants(db, key, now)
         else:
-            db.execute(
-                "UPDATE jobs SET state='pending', last_error=?, worker=NULL, lease_until=NULL WHERE key=?",
-                (error, key),
-            )
+            db.execute("UPDATE jobs SET state='pending', last_error=?, worker=NULL, lease_until=NULL WHERE key=?",
+                       (error, key))
 
     def _fail_dependants(self, db, key: str, now: float) -> None:
         todo = [key]
@@ -343,10 +310,8 @@ class Scheduler:
             (bad_id,) = db.execute("SELECT id FROM jobs WHERE key=?", (bad,)).fetchone()
             for k, _id, deps in rows:
                 if bad in json.loads(deps):
-                    cur = db.execute(
-                        "UPDATE jobs SET state='failed', last_error=?, finished_at=? WHERE key=? AND state='pending'",
-                        (f"upstream job {bad_id} failed", now, k),
-                    )
+                    cur = db.execute("UPDATE jobs SET state='failed', last_error=?, finished_at=? WHERE key=? AND "
+                                     "state='pending'", (f"upstream job {bad_id} failed", now, k))
                     if cur.rowcount:
                         todo.append(k)
 
@@ -364,9 +329,8 @@ class Scheduler:
         """Re-queue running jobs whose lease ran out (no heartbeat: a hung or stopped worker)."""
         now = self.clock() if now is None else now
         with self._tx() as db:
-            rows = db.execute(
-                "SELECT key, attempt, worker FROM jobs WHERE state='running' AND lease_until<?", (now,)
-            ).fetchall()
+            rows = db.execute("SELECT key, attempt, worker FROM jobs WHERE state='running' AND lease_until<?",
+                              (now,)).fetchall()
             for key, attempt, worker in rows:
                 self._requeue(db, key, attempt, "expired", f"lease expired (no heartbeat from {worker})", now)
         return [k for k, _, _ in rows]
@@ -378,11 +342,8 @@ class Scheduler:
             row = db.execute("SELECT attempt FROM jobs WHERE key=? AND state!='done'", (key,)).fetchone()
             if row is None:
                 return
-            db.execute(
-                "UPDATE jobs SET state='done', progress=1, lease_until=NULL, finished_at=COALESCE(finished_at, ?)"
-                " WHERE key=?",
-                (now, key),
-            )
+            db.execute("UPDATE jobs SET state='done', progress=1, lease_until=NULL, finished_at=COALESCE(finished_at, ?)"
+                       " WHERE key=?", (now, key))
             # the attempt that committed it is the result (its own report will then be a duplicate)
             db.execute("UPDATE attempts SET outcome='done', error='reconciled from the store', ended_at=?"
                        " WHERE key=? AND attempt=? AND outcome IS NULL", (now, key, row[0]))
@@ -390,40 +351,34 @@ class Scheduler:
     def reset(self, key: str) -> None:
         """Run a job again (its artifact vanished from the store, e.g. quarantined as corrupt)."""
         with self._tx() as db:
-            db.execute(
-                "UPDATE jobs SET state='pending', attempt=0, worker=NULL, lease_until=NULL, finished_at=NULL,"
-                " last_error=NULL WHERE key=? AND state IN ('done', 'failed')",
-                (key,),
-            )
+            db.execute("UPDATE jobs SET state='pending', attempt=0, worker=NULL, lease_until=NULL, finished_at=NULL,"
+                       " last_error=NULL WHERE key=? AND state IN ('done', 'failed')", (key,))
 
     # -- workers -----------------------------------------------------------------------------
     def register_worker(self, worker_id: str, info: dict[str, Any]) -> None:
         now = self.clock()
         with self._tx() as db:
-            db.execute(
-                "INSERT INTO workers (worker, info, joined_at, last_seen, alive) VALUES (?, ?, ?, ?, 1)"
-                " ON CONFLICT(worker) DO UPDATE SET info=excluded.info, last_seen=excluded.last_seen, alive=1",
-                (worker_id, json.dumps(info, sort_keys=True), now, now),
-            )
+            db.execute("INSERT INTO workers (worker, info, joined_at, last_seen, alive) VALUES (?, ?, ?, ?, 1)"
+                       " ON CONFLICT(worker) DO UPDATE SET info=excluded.info, last_seen=excluded.last_seen, alive=1",
+                       (worker_id, json.dumps(info, sort_keys=True), now, now))
 
     def _touch(self, db, worker_id: str, now: float) -> None:
         db.execute("UPDATE workers SET last_seen=?, alive=1 WHERE worker=?", (now, worker_id))
 
     # -- queries -----------------------------------------------------------------------------
-    def job(self, key: str) -> dict[str, Any] | None:
+    _JOB_ROW = ("key", "id", "stage", "state", "attempt", "worker", "progress", "message", "error", "started_at",
+                "finished_at", "deps", "cpu", "gpu")
+
+    def jobs(self, key: str | None = None) -> list[dict[str, Any]]:
+        """Rows of every job in topological order (or of job ``key``), as dicts."""
+        where, args = (" WHERE key=?", (key,)) if key is not None else ("", ())
+        cols = ", ".join("last_error" if c == "error" else c for c in self._JOB_ROW)
         with self._lock:
-            row = self._db.execute(
-                "SELECT key, id, stage, state, attempt, worker, progress, message, last_error, started_at, finished_at,"
-                " deps, cpu, gpu FROM jobs WHERE key=?",
-                (key,),
-            ).fetchone()
-        if row is None:
-            return None
-        names = ("key", "id", "stage", "state", "attempt", "worker", "progress", "message", "error",
-                 "started_at", "finished_at", "deps", "cpu", "gpu")
-        d = dict(zip(names, row))
-        d["deps"] = json.loads(d["deps"])
-        return d
+            rows = self._db.execute(f"SELECT {cols} FROM jobs{where} ORDER BY seq", args).fetchall()
+        return [{**dict(zip(self._JOB_ROW, row)), "deps": json.loads(row[-3])} for row in rows]
+
+    def job(self, key: str) -> dict[str, Any] | None:
+        return next(iter(self.jobs(key)), None)
 
     def spec(self, key: str) -> dict[str, Any] | None:
         """The job dict as planned (what its worker was handed)."""
@@ -431,20 +386,11 @@ class Scheduler:
             row = self._db.execute("SELECT spec FROM jobs WHERE key=?", (key,)).fetchone()
         return json.loads(row[0]) if row else None
 
-    def jobs(self) -> list[dict[str, Any]]:
-        with self._lock:
-            keys = [k for (k,) in self._db.execute("SELECT key FROM jobs ORDER BY seq")]
-        return [self.job(k) for k in keys]
-
     def attempts(self, key: str | None = None) -> list[dict[str, Any]]:
-        q = "SELECT key, attempt, worker, started_at, ended_at, outcome, error FROM attempts"
-        args: tuple = ()
-        if key is not None:
-            q += " WHERE key=?"
-            args = (key,)
-        with self._lock:
-            rows = self._db.execute(q + " ORDER BY started_at", args).fetchall()
         names = ("key", "attempt", "worker", "started_at", "ended_at", "outcome", "error")
+        where, args = (" WHERE key=?", (key,)) if key is not None else ("", ())
+        with self._lock:
+            rows = self._db.execute(f"SELECT {', '.join(names)} FROM attempts{where} ORDER BY started_at", args).fetchall()
         return [dict(zip(names, r)) for r in rows]
 
     def finished(self) -> bool:
@@ -453,7 +399,7 @@ class Scheduler:
             (n,) = self._db.execute("SELECT COUNT(*) FROM jobs WHERE state IN ('pending', 'running')").fetchone()
         return n == 0
 
-    def status(self, window_s: float = 60.0) -> dict[str, Any]:
+    def status(self) -> dict[str, Any]:
         """Workers, queue depth, counts by state, throughput: what ``hwm status`` prints."""
         now = self.clock()
         with self._lock:
@@ -463,62 +409,18 @@ class Scheduler:
             ready = 0
             for (deps,) in db.execute("SELECT deps FROM jobs WHERE state='pending'"):
                 ready += not any(d in blocking for d in json.loads(deps))
-            running = db.execute(
-                "SELECT worker, id, progress, message, lease_until FROM jobs WHERE state='running'"
-            ).fetchall()
+            running = db.execute("SELECT worker, id, progress, message FROM jobs WHERE state='running'").fetchall()
             workers = []
-            for wid, info, joined, seen, alive in db.execute(
-                "SELECT worker, info, joined_at, last_seen, alive FROM workers ORDER BY joined_at"
-            ):
+            for wid, info, seen, alive in db.execute("SELECT worker, info, last_seen, alive FROM workers ORDER BY joined_at"):
                 info = json.loads(info)
-                workers.append({
-                    "worker": wid, "host": info.get("host"), "slots": info.get("slots"),
-                    "resources": info.get("resources"), "alive": bool(alive),
-                    "last_seen_s": round(now - seen, 3),
-                    "jobs": [{"id": j, "progress": p, "message": m} for w, j, p, m, _ in running if w == wid],
-                })
-            (recent,) = db.execute("SELECT COUNT(*) FROM jobs WHERE state='done' AND finished_at>?",
-                                   (now - window_s,)).fetchone()
-            first, last, n_done = db.execute(
-                "SELECT MIN(started_at), MAX(finished_at), COUNT(*) FROM jobs WHERE state='done' AND started_at IS NOT NULL"
-            ).fetchone()
-            failed = [
-                {"id": i, "stage": s, "error": e}
-                for i, s, e in db.execute("SELECT id, stage, last_error FROM jobs WHERE state='failed' ORDER BY seq")
-            ]
+                workers.append({"worker": wid, "host": info.get("host"), "slots": info.get("slots"),
+                                "resources": info.get("resources"), "alive": bool(alive), "last_seen_s": round(now - seen, 3),
+                                "jobs": [{"id": j, "progress": p, "message": m} for w, j, p, m in running if w == wid]})
+            first, last, n_done = db.execute("SELECT MIN(started_at), MAX(finished_at), COUNT(*) FROM jobs"
+                                             " WHERE state='done' AND started_at IS NOT NULL").fetchone()
+            failed = [{"id": i, "stage": s, "error": e}
+                      for i, s, e in db.execute("SELECT id, stage, last_error FROM jobs WHERE state='failed' ORDER BY seq")]
         span = (last - first) if first is not None and last is not None else 0.0
-        return {
-            "jobs": sum(counts.values()),
-            "pending": counts.get("pending", 0),
-            "ready": ready,
-            "running": counts.get("running", 0),
-            "done": counts.get("done", 0),
-            "failed": counts.get("failed", 0),
-            "failed_jobs": failed,
-            "workers": workers,
-            "throughput_jobs_per_min": round(60.0 * n_done / span, 3) if span > 0 else None,
-            "done_last_window": recent,
-            "window_s": window_s,
-        }
-
-
-class _Tx:
-    """``BEGIN IMMEDIATE ... COMMIT`` under the scheduler's lock (rollback on error)."""
-
-    def __init__(self, db: sqlite3.Connection, lock: threading.RLock):
-        self.db, self.lock = db, lock
-
-    def __enter__(self) -> sqlite3.Connection:
-        self.lock.acquire()
-        try:
-            self.db.execute("BEGIN IMMEDIATE")
-        except BaseException:
-            self.lock.release()
-            raise
-        return self.db
-
-    def __exit__(self, exc_type, exc, tb) -> None:
-        try:
-            self.db.execute("ROLLBACK" if exc_type else "COMMIT")
-        finally:
-            self.lock.release()
+        return {"jobs": sum(counts.values()), "ready": ready, "failed_jobs": failed, "workers": workers,
+                **{state: counts.get(state, 0) for state in ("pending", "running", "done", "failed")},
+                "throughput_jobs_per_min": round(60.0 * n_done / span, 3) if span > 0 else None}

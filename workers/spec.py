@@ -23,9 +23,9 @@ one line: ``pipeline.yaml:12: stages.datagen.params.n_epsiodes: unknown param ..
 """
 from __future__ import annotations
 
-import importlib
+import graphlib
 import math
-import sys
+import types
 import typing
 from pathlib import Path
 from typing import Any, Callable
@@ -34,7 +34,7 @@ import jsonschema
 import yaml
 
 from workers.codedigest import REPO_ROOT
-from workers.pipeline import Pipeline, PipelineError, StageSpec, params_defaults, params_fields
+from workers.pipeline import Pipeline, PipelineError, StageSpec, import_entry, params_defaults, params_fields
 
 PROFILES_DEFAULT = "small"
 # Limits that keep a hostile or mistyped pipeline.yaml / --set from exhausting memory or time while
@@ -58,6 +58,15 @@ MATRIX = {"oneOf": [
     {"type": "array", "minItems": 1, "items": {"type": "object", "minProperties": 1, "additionalProperties": MATRIX_VALUES}},
 ]}
 
+# what a profile may override of a stage
+OVERRIDABLE: dict[str, Any] = {
+    "params": {"type": "object"},
+    "matrix": MATRIX,
+    "timeout": {"type": "number", "exclusiveMinimum": 0},
+    "resources": {"type": "object", "additionalProperties": False,
+                  "properties": {"cpu": {"type": "integer", "minimum": 1}, "gpu": {"type": "integer", "minimum": 0}}},
+}
+
 SCHEMA: dict[str, Any] = {
     "type": "object",
     "additionalProperties": False,
@@ -70,45 +79,21 @@ SCHEMA: dict[str, Any] = {
             "type": "object",
             "minProperties": 1,
             "propertyNames": {"pattern": "^[a-z][a-z0-9_]*$"},
-            "additionalProperties": {
-                "type": "object",
-                "additionalProperties": False,
-                "required": ["entry"],
-                "properties": {
-                    "description": {"type": "string"},
-                    "entry": {"type": "string", "pattern": r"^[A-Za-z_][\w.]*:[A-Za-z_]\w*$"},
-                    "deps": {"type": "array", "items": {"type": "string"}, "uniqueItems": True},
-                    "params": {"type": "object"},
-                    "matrix": MATRIX,
-                    "outs": {"type": "array", "items": {"type": "string"}},
-                    "timeout": {"type": "number", "exclusiveMinimum": 0},
-                    "publish": {"type": "string", "minLength": 1},
-                    "partial_inputs": {"type": "boolean"},
-                    "resources": {
-                        "type": "object",
-                        "additionalProperties": False,
-                        "properties": {"cpu": {"type": "integer", "minimum": 1}, "gpu": {"type": "integer", "minimum": 0}},
-                    },
-                },
-            },
+            "additionalProperties": {"type": "object", "additionalProperties": False, "required": ["entry"], "properties": {
+                "description": {"type": "string"},
+                "entry": {"type": "string", "pattern": r"^[A-Za-z_][\w.]*:[A-Za-z_]\w*$"},
+                "deps": {"type": "array", "items": {"type": "string"}, "uniqueItems": True},
+                "outs": {"type": "array", "items": {"type": "string"}},
+                "publish": {"type": "string", "minLength": 1},
+                "partial_inputs": {"type": "boolean"},
+                **OVERRIDABLE,
+            }},
         },
-        "profiles": {
-            "type": "object",
-            "additionalProperties": {
-                "type": ["object", "null"],
-                "properties": {"description": {"type": "string"}},
-                "additionalProperties": {
-                    "type": "object",
-                    "additionalProperties": False,
-                    "properties": {
-                        "params": {"type": "object"},
-                        "matrix": MATRIX,
-                        "timeout": {"type": "number", "exclusiveMinimum": 0},
-                        "resources": {"type": "object"},
-                    },
-                },
-            },
-        },
+        "profiles": {"type": "object", "additionalProperties": {
+            "type": ["object", "null"],
+            "properties": {"description": {"type": "string"}},
+            "additionalProperties": {"type": "object", "additionalProperties": False, "properties": OVERRIDABLE},
+        }},
     },
 }
 
@@ -134,28 +119,35 @@ def _walk_yaml(node: yaml.Node, where):
             stack.extend((v, path + (i,)) for i, v in reversed(list(enumerate(n.value))))
 
 
+def _safe_load(text: str, where, visit=lambda node, path: None) -> Any:
+    """``yaml.safe_load``, but the composed document is walked (``visit(node, path)``, bounded: see
+    ``_walk_yaml``) before anything is constructed. Raises yaml.YAMLError for text that is not YAML."""
+    loader = yaml.SafeLoader(text)
+    try:
+        node = loader.get_single_node()
+        for n, path in _walk_yaml(node, where) if node is not None else ():
+            visit(n, path)
+        return loader.construct_document(node) if node is not None else None
+    finally:
+        loader.dispose()
+
+
 def _load_yaml_with_lines(text: str, filename: str) -> tuple[Any, dict[tuple, int]]:
     """Parse YAML; also return {path tuple: 1-based line} for every mapping key and item."""
-    try:
-        node = yaml.compose(text, Loader=yaml.SafeLoader)
-    except yaml.YAMLError as e:
-        mark = getattr(e, "problem_mark", None)
-        line = mark.line + 1 if mark else 1
-        problem = getattr(e, "problem", None) or str(e).splitlines()[0]
-        raise PipelineError(f"{filename}:{line}: YAML syntax error: {problem}; fix the YAML at that line") from None
     lines: dict[tuple, int] = {}
-    if node is None:
-        return None, lines
-    for n, path in _walk_yaml(node, lambda n: f"{filename}:{n.start_mark.line + 1}"):
+
+    def visit(n: yaml.Node, path: tuple) -> None:
         lines.setdefault(path, n.start_mark.line + 1)
         if isinstance(n, yaml.MappingNode):
             for k, _ in n.value:
                 lines[path + (k.value,)] = k.start_mark.line + 1
     try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as e:  # e.g. a duplicate anchor; compose passed
-        raise PipelineError(f"{filename}:1: YAML error: {e}; fix the YAML") from None
-    return data, lines
+        return _safe_load(text, lambda n: f"{filename}:{n.start_mark.line + 1}", visit), lines
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        line = mark.line + 1 if mark else 1
+        problem = getattr(e, "problem", None) or str(e).splitlines()[0]
+        raise PipelineError(f"{filename}:{line}: YAML syntax error: {problem}; fix the YAML at that line") from None
 
 
 # --- param types ---------------------------------------------------------------------------
@@ -166,7 +158,7 @@ def check_value(value: Any, hint: Any) -> Any:
     args = typing.get_args(hint)
     if hint is Any:
         return _finite(value)
-    if origin is typing.Union or (origin is not None and str(origin) == "<class 'types.UnionType'>"):
+    if origin in (typing.Union, types.UnionType):
         for a in args:
             try:
                 return check_value(value, a)
@@ -181,26 +173,18 @@ def check_value(value: Any, hint: Any) -> Any:
         if value in args:
             return value
         raise TypeError(f"expected one of {list(args)}, got {value!r}")
-    if hint is bool:
-        if isinstance(value, bool):
+    if hint in (bool, str):
+        if isinstance(value, hint):
             return value
-        raise TypeError(f"expected true/false, got {value!r}")
-    if hint is int:
-        if isinstance(value, int) and not isinstance(value, bool):
-            if abs(value) >= 2**63:
-                raise TypeError(f"expected a 64-bit integer, got {_clip(value)}")
-            return value
-        raise TypeError(f"expected an integer, got {_clip(value)}")
-    if hint is float:
-        if isinstance(value, (int, float)) and not isinstance(value, bool):
-            if not math.isfinite(value):
-                raise TypeError(f"expected a finite number, got {value!r}")
-            return float(value)
-        raise TypeError(f"expected a number, got {_clip(value)}")
-    if hint is str:
-        if isinstance(value, str):
-            return value
-        raise TypeError(f"expected a string, got {value!r}")
+        raise TypeError(f"expected {'true/false' if hint is bool else 'a string'}, got {value!r}")
+    if hint in (int, float):  # a bool is an int to Python, not to a pipeline
+        if isinstance(value, bool) or not isinstance(value, int if hint is int else (int, float)):
+            raise TypeError(f"expected {'an integer' if hint is int else 'a number'}, got {_clip(value)}")
+        if hint is int and abs(value) >= 2**63:
+            raise TypeError(f"expected a 64-bit integer, got {_clip(value)}")
+        if hint is float and not math.isfinite(value):
+            raise TypeError(f"expected a finite number, got {value!r}")
+        return float(value) if hint is float else value
     if origin in (list, tuple) or hint in (list, tuple):
         if not isinstance(value, (list, tuple)):
             raise TypeError(f"expected a list, got {value!r}")
@@ -238,17 +222,6 @@ def _type_name(hint: Any) -> str:
 
 # --- loading -----------------------------------------------------------------------------------
 
-def _import_entry(entry: str, code_roots: tuple[Path, ...]) -> tuple[type, Any]:
-    """(Params class, optional ``validate(params, matrix) -> str | None`` of the stage module)."""
-    module_name, func_name = entry.split(":")
-    for r in reversed(code_roots):
-        if str(r) not in sys.path:
-            sys.path.insert(0, str(r))
-    module = importlib.import_module(module_name)
-    getattr(module, func_name)
-    return getattr(module, "Params"), getattr(module, "validate", None)
-
-
 def parse_set(expr: str) -> tuple[str, str, Any]:
     """``stage.param=value`` → (stage, param, YAML-parsed value)."""
     if "=" not in expr or "." not in expr.split("=", 1)[0]:
@@ -256,13 +229,9 @@ def parse_set(expr: str) -> tuple[str, str, Any]:
     lhs, raw = expr.split("=", 1)
     stage, param = lhs.split(".", 1)
     try:
-        node = yaml.compose(raw, Loader=yaml.SafeLoader) if raw != "" else None
+        return stage, param, _safe_load(raw, lambda n: f"--set {lhs}") if raw != "" else ""
     except yaml.YAMLError:
         return stage, param, raw  # not YAML: the plain string
-    if node is not None:
-        for _ in _walk_yaml(node, lambda n: f"--set {lhs}"):
-            pass
-    return stage, param, yaml.safe_load(raw) if raw != "" else ""
 
 
 def load_pipeline(path: Path | str = "pipeline.yaml", profile: str | None = None,
@@ -360,9 +329,10 @@ def _overrides(sets, raw_stages: dict[str, dict]) -> dict[str, dict[str, Any]]:
 
 
 def _stage_params_cls(name: str, entry: str, code_roots, err) -> tuple[type, Any, dict]:
-    """(Params class, the module's validate or None, its fields) of the stage's entry."""
+    """(Params class, the module's ``validate(params, matrix) -> str | None`` or None, its fields)."""
     try:
-        params_cls, validate = _import_entry(entry, code_roots)
+        module, _ = import_entry(entry, code_roots)
+        params_cls, validate = module.Params, getattr(module, "validate", None)
     except ModuleNotFoundError as e:
         raise err(("stages", name, "entry"), f"cannot import {entry.split(':')[0]!r} ({e}); fix the module path") from None
     except AttributeError:
@@ -379,22 +349,18 @@ def _stage_params_cls(name: str, entry: str, code_roots, err) -> tuple[type, Any
 
 def _merged_params(name: str, entry: str, fields: dict, defaults: dict, layers, overrides: dict, err) -> dict:
     """defaults < stage params < profile params < --set, each value checked against its type."""
+    def at_set(path: tuple, msg: str) -> PipelineError:  # a --set value has no line in the file
+        return PipelineError(f"--set {name}.{path[-1]}: {msg}")
+
     params = dict(defaults)
-    for base, layer in layers:
+    for base, layer, error in [(base, layer, err) for base, layer in layers] + [((), overrides, at_set)]:
         for k, v in layer.items():
             if k not in fields:
-                raise err(base + (k,), f"unknown param {k!r} of {entry.split(':')[0]}.Params; known: {', '.join(fields)}")
+                raise error(base + (k,), f"unknown param {k!r} of {entry.split(':')[0]}.Params; known: {', '.join(fields)}")
             try:
                 params[k] = check_value(v, fields[k][0])
             except TypeError as e:
-                raise err(base + (k,), f"{e} for param {k!r}") from None
-    for k, v in overrides.items():
-        if k not in fields:
-            raise PipelineError(f"--set {name}.{k}: unknown param {k!r} of stage {name!r}; known: {', '.join(fields)}")
-        try:
-            params[k] = check_value(v, fields[k][0])
-        except TypeError as e:
-            raise PipelineError(f"--set {name}.{k}={v!r}: {e}") from None
+                raise error(base + (k,), f"{e} for param {k!r}") from None
     return params
 
 
@@ -428,11 +394,9 @@ def _stage_spec(name: str, st: dict, pprof: dict, profile: str, overrides: dict,
     layers = [(("stages", name, "params"), st.get("params") or {}),
               (("profiles", profile, name, "params"), pprof.get("params") or {})]
     params = _merged_params(name, entry, fields, params_defaults(params_cls), layers, overrides, err)
-    mbase: tuple = ("stages", name, "matrix")
-    raw_matrix = st.get("matrix") or {}
-    if "matrix" in pprof:
-        raw_matrix, mbase = pprof["matrix"], ("profiles", profile, name, "matrix")
-    matrix = _matrix(raw_matrix, mbase, fields, err)
+    where = pprof if "matrix" in pprof else st  # a profile's matrix replaces the stage's
+    mbase: tuple = ("profiles", profile, name, "matrix") if where is pprof else ("stages", name, "matrix")
+    matrix = _matrix(where.get("matrix") or {}, mbase, fields, err)
     if validate is not None and (problem := validate(params, matrix)):
         raise err(mbase if matrix else ("stages", name, "params"), problem)
     file_params = [k for k, (_, f) in fields.items() if f.metadata.get("file")]
@@ -445,28 +409,15 @@ def _stage_spec(name: str, st: dict, pprof: dict, profile: str, overrides: dict,
     return StageSpec(name=name, entry=entry, params_cls=params_cls, params=params, matrix=matrix,
                      deps=list(st.get("deps", [])), outs=list(st.get("outs", [])),
                      resources={"cpu": 1, "gpu": 0, **(st.get("resources") or {}), **(pprof.get("resources") or {})},
-                     file_params=file_params,
+                     file_params=file_params, publish=str(st.get("publish", "")),
                      timeout_s=float(pprof.get("timeout") or st.get("timeout") or default_timeout_s or 0),
-                     publish=str(st.get("publish", "")), partial_inputs=bool(st.get("partial_inputs", False)))
+                     partial_inputs=bool(st.get("partial_inputs", False)))
 
 
 def _topological_order(raw_stages: dict[str, dict], err) -> list[str]:
-    """Stages in dependency order (DVC's plan_repro: one small pure function); a cycle is an error."""
-    order: list[str] = []
-    state: dict[str, int] = {}  # 1 = visiting, 2 = done
-
-    def visit(name: str, trail: list[str]) -> None:
-        if state.get(name) == 2:
-            return
-        if state.get(name) == 1:
-            cycle = trail[trail.index(name):] + [name]
-            raise err(("stages", name, "deps"), f"dependency cycle {' -> '.join(cycle)}; remove one of these deps")
-        state[name] = 1
-        for d in raw_stages[name].get("deps", []):
-            visit(d, trail + [name])
-        state[name] = 2
-        order.append(name)
-
-    for name in raw_stages:
-        visit(name, [])
-    return order
+    """Stages in dependency order (each after the stages it depends on); a cycle is an error."""
+    try:
+        return list(graphlib.TopologicalSorter({n: st.get("deps", []) for n, st in raw_stages.items()}).static_order())
+    except graphlib.CycleError as e:
+        cycle = e.args[1][::-1]  # graphlib lists each stage before one that depends on it
+        raise err(("stages", cycle[0], "deps"), f"dependency cycle {' -> '.join(cycle)}; remove one of these deps") from None

@@ -10,6 +10,7 @@ heartbeat answered "not current" (the job was given to someone else) kills the c
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import queue
@@ -29,7 +30,8 @@ from typing import Any, Callable
 from storage.store import Store
 from workers import protocol as P
 from workers.codedigest import REPO_ROOT, project_digest
-from workers.runner import EXIT_STAGE_FAILED
+from workers.runner import EXIT_STAGE_FAILED, execute_job, main as run_job
+from workers.scheduler import job_resources
 
 EXIT_REFUSED = 4  # refused by the coordinator (code digest, token): restarting it would not help
 
@@ -51,61 +53,40 @@ class RunningJob:
         self.timed_out = False  # killed by the job's timeout_s watchdog
         self.final = False  # failed in a way a retry would repeat (the stage raised, or timed out)
         self.finished = threading.Event()  # set by the slot thread when fetch/run/upload ended
-        self.t_claimed = time.perf_counter()
         self.exec_s = 0.0
+        self.cpu, self.gpu = job_resources(job)
 
-    def cancel(self) -> None:
-        self.cancelled = True
+    def cancel(self, timed_out: bool = False) -> None:
+        """Kill the job's process: no longer ours (cancelled), or past its ``timeout_s``."""
+        self.timed_out, self.cancelled = self.timed_out or timed_out, self.cancelled or not timed_out
         if self.proc is not None and self.proc.poll() is None:
             self.proc.kill()
 
 
 class Worker:
-    def __init__(
-        self,
-        connect: str,
-        *,
-        slots: int = 1,
-        gpus: int = 0,
-        store: Store | None = None,
-        shared_store: bool | str = False,
-        ns: str = "hwm",
-        code_digest: str | None = None,
-        worker_id: str | None = None,
-        auth: tuple[str, str] | None = None,
-        tls: dict[str, str] | None = None,
-        poll_s: float = 0.05,
-        isolation: str = "subprocess",
-        parent_pid: int | None = None,
-        device: str = "auto",
-        transport_factory: Callable[[Any], P.Transport] | None = None,
-        transport: P.Transport | None = None,
-        token: bytes | None = None,
-        log: Callable[[str], None] = _log,
-    ):
-        self.connect, self.slots, self.gpus, self.ns = connect, slots, gpus, ns
-        self.local_store = store or Store(Path(tempfile.gettempdir()) / f"hwm-worker-{os.getuid()}")
-        self.store = self.local_store
+    def __init__(self, connect: str, *, slots: int = 1, gpus: int = 0, store: Store | None = None,
+                 shared_store: bool | str = False, ns: str = "hwm", code_digest: str | None = None,
+                 worker_id: str | None = None, auth: tuple[str, str] | None = None, tls: dict[str, str] | None = None,
+                 poll_s: float = 0.05, isolation: str = "subprocess", parent_pid: int | None = None,
+                 device: str = "auto", transport: P.Transport | None = None, token: bytes | None = None,
+                 log: Callable[[str], None] = _log):
+        self.connect, self.slots, self.gpus, self.ns, self.run_token = connect, slots, gpus, ns, token
+        self.store = store or Store(Path(tempfile.gettempdir()) / f"hwm-worker-{os.getuid()}")
         self.shared_store = shared_store
         # HWM_CODE_DIGEST: set by the coordinator for local workers it spawns from its own checkout
         self.code_digest = code_digest or os.environ.get("HWM_CODE_DIGEST") or project_digest()
         self.host = socket.gethostname()
         self.worker_id = worker_id or f"{self.host}-{os.getpid()}-{uuid.uuid4().hex[:6]}"
         self.auth, self.tls, self.poll_s, self.isolation = auth, tls, poll_s, isolation
-        self.parent_pid = parent_pid
-        self.device = device
-        self.transport_factory = transport_factory or (lambda s: P.ZenohTransport(s, ns, token))
-        self.log = log
+        self.parent_pid, self.device, self.log = parent_pid, device, log
         self.stop = threading.Event()
         self._wake = threading.Event()  # a job finished or we are stopping: look now, not at poll_s
-        self.session = None
-        self.token = None
-        self._inprocess = transport  # a coordinator in this process (hwm run --executor local): no zenoh
-        self.transport: P.Transport | None = None
+        self.session = self.token = None
+        self.transport = transport  # given: a coordinator in this process (hwm run --executor local), no zenoh
         self.registered = False
         self.heartbeat_s = 1.0
         self.running: dict[str, RunningJob] = {}
-        self.reports: deque[tuple[str, dict[str, Any]]] = deque()  # unacknowledged complete/fail
+        self.reports: deque[tuple[str, dict[str, Any], RunningJob]] = deque()  # unacknowledged complete/fail
         self.stats = {"claimed": 0, "done": 0, "failed": 0, "stale": 0, "fetch": {}}
         self.dispatch_s: list[float] = []  # per job: result-to-result interval minus execution time
         self._last_ack: float | None = None
@@ -122,15 +103,12 @@ class Worker:
 
     # -- connection --------------------------------------------------------------------------
     def _open(self) -> None:
-        if self._inprocess is not None:
-            self.transport = self._inprocess
-            return
         import zenoh
 
         cfg = P.zenoh_config("client", connect=[self.connect], auth=self.auth, tls=self.tls)
         self.session = zenoh.open(cfg)
         self.token = self.session.liveliness().declare_token(P.worker_token_key(self.ns, self.worker_id))
-        self.transport = self.transport_factory(self.session)
+        self.transport = P.ZenohTransport(self.session, self.ns, self.run_token)
 
     def close(self) -> None:
         for rj in list(self.running.values()):
@@ -139,11 +117,9 @@ class Worker:
             rj.finished.wait(timeout=5)
         for _ in self._slot_threads:
             self._queue.put(None)
-        try:
+        with contextlib.suppress(Exception):  # already gone
             if self.token is not None:
                 self.token.undeclare()
-        except Exception:  # noqa: BLE001
-            pass
         if self.session is not None:
             try:
                 self.session.close()
@@ -151,10 +127,9 @@ class Worker:
                 self.session, self.token = None, None
 
     def _register(self) -> None:
-        h, _ = self.transport.request("register", {
-            "worker": self.worker_id, "host": self.host, "pid": os.getpid(), "slots": self.slots,
-            "resources": {"cpu": self.slots, "gpu": self.gpus}, "code_digest": self.code_digest,
-        })
+        h, _ = self.transport.request("register", {"worker": self.worker_id, "host": self.host, "pid": os.getpid(),
+                                                   "slots": self.slots, "code_digest": self.code_digest,
+                                                   "resources": {"cpu": self.slots, "gpu": self.gpus}})
         if not h.get("ok"):
             if h.get("fatal"):
                 raise SystemExit(h["error"])
@@ -178,8 +153,8 @@ class Worker:
         return h, b
 
     # -- main loop ---------------------------------------------------------------------------
-    def run(self, *, max_idle_s: float | None = None) -> int:
-        """Work until stopped (SIGTERM/SIGINT in ``main``); returns an exit code."""
+    def _connect(self) -> None:
+        """Open the session, retrying with backoff while no coordinator is there yet."""
         tries = refused = 0
         while not self.stop.is_set() and self.transport is None:
             try:
@@ -192,15 +167,19 @@ class Worker:
                     raise SystemExit(f"{self.connect} accepts connections but refuses this worker's zenoh session: "
                                      "a wrong --user or password ($HWM_ZENOH_PASSWORD), or TLS settings (--tls-ca) "
                                      "that do not match the coordinator's") from None
-                delay = P.backoff(tries)
                 if tries == 0:
                     self.log(f"no coordinator at {self.connect} ({str(e).splitlines()[0][:80]}); retrying")
+                self.stop.wait(P.backoff(tries))
                 tries += 1
-                self.stop.wait(delay)
-        last_hb = 0.0
-        idle_since = time.time()
-        down_since: float | None = None
-        tries = 0
+
+    def run(self, *, max_idle_s: float | None = None) -> int:
+        """Work until stopped (SIGTERM/SIGINT in ``main``); returns an exit code."""
+        self._connect()
+        last_hb, idle_since, down_since, tries = 0.0, time.time(), None, 0
+
+        def idle_too_long() -> bool:
+            return (max_idle_s is not None and not self.running and not self.reports
+                    and time.time() - idle_since > max_idle_s)
         try:
             while not self.stop.is_set():
                 if self.parent_pid is not None and os.getppid() != self.parent_pid:
@@ -222,8 +201,7 @@ class Worker:
                         down_since = time.time()
                         self.log("coordinator not answering; keeping jobs and retrying")
                     self.registered = False
-                    if (max_idle_s is not None and not self.running and not self.reports
-                            and time.time() - idle_since > max_idle_s):
+                    if idle_too_long():
                         break
                     tries += 1
                     self.stop.wait(P.backoff(tries, base=0.1, cap=2.0))
@@ -235,26 +213,26 @@ class Worker:
                     tries += 1
                     self.stop.wait(P.backoff(tries, base=0.1, cap=2.0))
                     continue
+                if got or self.running or self.reports:
+                    idle_since = time.time()
                 if got:
-                    idle_since = time.time()
                     continue
-                if self.running or self.reports:
-                    idle_since = time.time()
-                elif max_idle_s is not None and time.time() - idle_since > max_idle_s:
+                if idle_too_long():
                     break
                 self._idle(self.poll_s)
         finally:
             self.close()
         return 0
 
-    def _free(self) -> dict[str, int]:
-        used_cpu = sum(int((rj.job.get("resources") or {}).get("cpu", 1)) for rj in self.running.values())
-        used_gpu = sum(int((rj.job.get("resources") or {}).get("gpu", 0)) for rj in self.running.values())
-        return {"cpu": self.slots - used_cpu, "gpu": self.gpus - used_gpu}
+    def _free(self) -> dict[str, int] | None:
+        """The cpu/gpu this worker can offer now, or None if a slot is not free."""
+        cpu = self.slots - sum(rj.cpu for rj in self.running.values())
+        if cpu <= 0 or len(self.running) >= self.slots:
+            return None
+        return {"cpu": cpu, "gpu": self.gpus - sum(rj.gpu for rj in self.running.values())}
 
     def _claim_if_free(self) -> bool:
-        free = self._free()
-        if free["cpu"] <= 0 or len(self.running) >= self.slots:
+        if (free := self._free()) is None:
             return False
         h, _ = self._rpc("claim", {"resources": free})
         if not h.get("ok") or not h.get("job"):
@@ -267,10 +245,10 @@ class Worker:
         self.running[rj.key] = rj
         self.stats["claimed"] += 1
         if not self._slot_threads:  # persistent slot threads: starting a thread per job costs ~1 ms
-            for i in range(self.slots):
-                t = threading.Thread(target=self._slot_loop, name=f"slot-{i}", daemon=True)
+            self._slot_threads = [threading.Thread(target=self._slot_loop, name=f"slot-{i}", daemon=True)
+                                  for i in range(self.slots)]
+            for t in self._slot_threads:
                 t.start()
-                self._slot_threads.append(t)
         self._queue.put(rj)
 
     def _heartbeats(self) -> None:
@@ -293,23 +271,17 @@ class Worker:
                 if rj.cancelled or rj.outcome is None:
                     continue
                 state, error = rj.outcome
-                if state == "done":
-                    self.reports.append(("complete", {"key": rj.key, "attempt": rj.attempt, "_rj": rj}))
-                else:
-                    self.reports.append(("fail", {"key": rj.key, "attempt": rj.attempt, "error": error,
-                                                  "final": rj.final}))
+                hdr = {"key": rj.key, "attempt": rj.attempt}
+                self.reports.append(("complete", hdr, rj) if state == "done" else
+                                    ("fail", {**hdr, "error": error, "final": rj.final}, rj))
         while self.reports:
-            name, hdr = self.reports[0]
-            rj = hdr.get("_rj")
-            req = {k: v for k, v in hdr.items() if k != "_rj"}
-            free = self._free()
-            if free["cpu"] > 0 and len(self.running) < self.slots:
-                req["claim"] = free  # ask for the next job in the same round trip
-            h, _ = self._rpc(name, req)  # NoReply: keep the report, retry
+            name, hdr, rj = self.reports[0]
+            free = self._free()  # if a slot is free, ask for the next job in the same round trip
+            h, _ = self._rpc(name, {**hdr, "claim": free} if free else hdr)  # NoReply: keep the report, retry
             if not h.get("ok") and h.get("missing") and not self.shared_store:
                 # the coordinator lost the upload (restarted mid-transfer): send it again
                 P.upload_artifact(self.transport, self.store, hdr["key"], worker=self.worker_id)
-                h, _ = self._rpc(name, {k: v for k, v in hdr.items() if k != "_rj"})
+                h, _ = self._rpc(name, hdr)
             self.reports.popleft()
             if h.get("job"):
                 self._start(h["job"])
@@ -318,11 +290,10 @@ class Worker:
                 continue
             if name == "complete":
                 self.stats["done" if h.get("recorded") else "stale"] += 1
-                if rj is not None:  # one slot: time between two results minus the work = overhead
-                    t = time.perf_counter()
-                    if self._last_ack is not None:
-                        self.dispatch_s.append(t - self._last_ack - rj.exec_s)
-                    self._last_ack = t
+                t = time.perf_counter()  # one slot: time between two results minus the work = overhead
+                if self._last_ack is not None:
+                    self.dispatch_s.append(t - self._last_ack - rj.exec_s)
+                self._last_ack = t
             else:
                 self.stats["failed"] += 1
 
@@ -332,16 +303,14 @@ class Worker:
             rj = self._queue.get()
             if rj is None:
                 return
-            self._work(rj)
+            try:
+                self._work(rj)
+            finally:
+                rj.finished.set()
+                self._wake.set()
 
     def _work(self, rj: RunningJob) -> None:
-        try:
-            self._work_inner(rj)
-        finally:
-            rj.finished.set()
-            self._wake.set()
-
-    def _work_inner(self, rj: RunningJob) -> None:
+        """Fetch the inputs, run the job, upload its artifact; the outcome lands in ``rj.outcome``."""
         job = rj.job
         try:
             if not self.shared_store:
@@ -351,12 +320,10 @@ class Worker:
                         P.fetch_artifact(self.transport, self.store, key, stats=self.stats["fetch"])
             t0 = time.perf_counter()
             if self.isolation == "inprocess":
-                from workers.runner import execute_job
-
                 def progress(fraction: float, message: str = "") -> None:
                     rj.progress, rj.message = float(fraction), str(message)
 
-                execute_job(job, self.store, progress, threads=int((job.get("resources") or {}).get("cpu", 1)),
+                execute_job(job, self.store, progress, threads=rj.cpu,
                             device="cpu" if self.device == "auto" else self.device)
                 rc, err = 0, ""
             else:
@@ -379,7 +346,7 @@ class Worker:
             rj.outcome = ("failed", f"{type(e).__name__}: {e}".splitlines()[0])
 
     def _run_child(self, rj: RunningJob) -> tuple[int, str]:
-        threads = int((rj.job.get("resources") or {}).get("cpu", 1))
+        threads = rj.cpu
         tmp = Path(self.store.new_tmp())
         job_file = tmp / "job.json"
         job_file.write_text(json.dumps(rj.job))
@@ -388,9 +355,7 @@ class Worker:
         roots = [r for r in rj.job.get("code_roots", []) if Path(r).is_dir()] or [str(REPO_ROOT)]
         env = dict(os.environ, OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads), PYTHONUNBUFFERED="1",
                    PYTHONPATH=os.pathsep.join([*roots, str(REPO_ROOT), os.environ.get("PYTHONPATH", "")]))
-        device = self.device
-        if device == "auto":
-            device = "cuda" if int((rj.job.get("resources") or {}).get("gpu", 0)) else "cpu"
+        device = ("cuda" if rj.gpu else "cpu") if self.device == "auto" else self.device
         cmd = [sys.executable, "-m", "workers.worker", "--exec", str(job_file), "--store", str(self.store.root),
                "--threads", str(threads), "--device", device]
         try:
@@ -400,9 +365,9 @@ class Worker:
                 if rj.cancelled:
                     rj.proc.kill()
                 limit = float(rj.job.get("timeout_s") or 0)
-                watchdog = threading.Timer(limit, _kill_on_timeout, (rj,)) if limit > 0 else None
-                if watchdog is not None:
-                    watchdog.daemon = True
+                watchdog = threading.Timer(limit, rj.cancel, kwargs={"timed_out": True})
+                watchdog.daemon = True
+                if limit > 0:
                     watchdog.start()
                 for line in rj.proc.stdout:
                     kind, _, rest = line.decode(errors="replace").partition(" ")
@@ -413,18 +378,15 @@ class Worker:
                         except (ValueError, KeyError):
                             pass
                 rc = rj.proc.wait()
-                if watchdog is not None:
-                    watchdog.cancel()
-            err = ""
+                watchdog.cancel()
             if rj.timed_out:
-                return 1, timeout_message(rj.job)
-            if rc != 0:
-                lines = [l for l in err_file.read_text(errors="replace").splitlines() if l.strip()]
-                errs = [l for l in lines if l.startswith("ERROR ")]
-                err = (errs[-1][6:] if errs else (lines[-1] if lines else f"exit code {rc}"))[:500]
-                if rc < 0:
-                    err = f"job process killed by signal {-rc}"
-            return rc, err
+                return 1, (f"timed out after {limit:.0f} s and killed; raise 'timeout:' of stage {rj.job.get('stage')!r} "
+                           "in pipeline.yaml (or hwm run --timeout), or find why it hangs")
+            if rc <= 0:
+                return rc, f"job process killed by signal {-rc}" if rc else ""
+            lines = [ln for ln in err_file.read_text(errors="replace").splitlines() if ln.strip()]
+            errs = [ln for ln in lines if ln.startswith("ERROR ")]
+            return rc, (errs[-1][6:] if errs else (lines[-1] if lines else f"exit code {rc}"))[:500]
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
 
@@ -438,31 +400,16 @@ def _accepts_tcp(endpoint: str) -> bool:
         return False
 
 
-def timeout_message(job: dict[str, Any]) -> str:
-    return (f"timed out after {float(job.get('timeout_s') or 0):.0f} s and killed; raise 'timeout:' of stage "
-            f"{job.get('stage')!r} in pipeline.yaml (or hwm run --timeout), or find why it hangs")
-
-
-def _kill_on_timeout(rj: "RunningJob") -> None:
-    rj.timed_out = True
-    if rj.proc is not None and rj.proc.poll() is None:
-        rj.proc.kill()
-
-
 def _exec_child(argv: list[str]) -> int:
     """Child side: die with the worker (PDEATHSIG), then run the job via ``workers.runner``."""
-    parent = os.getppid()
-    try:
-        import ctypes
+    import ctypes
 
+    parent = os.getppid()
+    with contextlib.suppress(OSError):
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-    except OSError:
-        pass
     if os.getppid() != parent:  # the worker died before prctl took effect
         return 1
-    from workers import runner
-
-    return runner.main(argv)
+    return run_job(argv)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -493,8 +440,7 @@ def worker_token(args: argparse.Namespace) -> bytes:
     token of a shared --store; ValueError (one line, with the fix) when there is none."""
     if args.token_file:
         return P.read_token(args.token_file)
-    env = os.environ.get("HWM_RUN_TOKEN", "")
-    if env:
+    if env := os.environ.get("HWM_RUN_TOKEN", ""):
         return P.parse_token(env, "$HWM_RUN_TOKEN")
     if args.shared_store and args.store and (Path(args.store) / "state" / P.TOKEN_FILE).exists():
         return P.read_token(Path(args.store) / "state" / P.TOKEN_FILE)
@@ -514,9 +460,7 @@ def main(argv: list[str] | argparse.Namespace | None = None) -> int:
         args = build_parser().parse_args(argv)
     auth = (args.user, os.environ.get(args.password_env, "")) if args.user else None
     tls = {"root_ca_certificate": args.tls_ca} if args.tls_ca else None
-    shared: bool | str = args.shared_store
-    if shared and args.store:
-        shared = str(args.store)
+    shared: bool | str = str(args.store) if args.shared_store and args.store else args.shared_store
     try:
         token = worker_token(args)
     except ValueError as e:

@@ -2,8 +2,11 @@
 # the paper's values in each stage module's Params; profiles scale them down for CPUs. One family
 # alone: `hwm run --only report` (maze) or `--only pusht_report` (`make all FAMILY=maze|pusht`).
 # This file is trusted code: every `entry` is imported and run.
+# Stage fields (workers/spec.py): entry, deps, params, matrix, outs, resources, timeout, publish
+# (the CLI copies the finished artifact there) and partial_inputs (`hwm report` may build the stage
+# from the inputs stored so far; its Params field `expected_inputs` then gets the planned points).
 version: 1
-description: Hierarchical Planning with Latent World Models -- Diverse Maze
+description: Hierarchical Planning with Latent World Models -- Diverse Maze and Push-T
 seed: 0
 
 stages:
@@ -79,6 +82,7 @@ stages:
     params: {profile: paper}
     outs: [report.md, report.html, summary.json, trials.csv]
     publish: reports  # hwm run / hwm report copy the finished (hash-verified) artifact here
+    partial_inputs: true  # hwm report builds it from the sweep points stored so far and lists the missing ones
 
   # ---- Push-T (§4.2): the simulator's ceiling and chance so far; the learned models are next (issue 16)
   pusht_valgen:

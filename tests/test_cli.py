@@ -150,3 +150,23 @@ def test_verify_quarantines_a_flipped_byte_and_the_next_run_recomputes_it(toy, c
     assert hwm(["verify", "--store", str(store.root)]) == 0
     assert hwm(["explain", "--store", str(store.root)]) == 0
     assert "1 of" in capsys.readouterr().out.splitlines()[-1]  # only the quarantined job will run
+
+
+def test_a_second_run_on_a_store_in_use_is_refused_with_one_line(toy, capsys):  # noqa: F811
+    """Two runs on one store shared its scheduler database, and each coordinator handed the other
+    run's jobs to its own workers (measured: a Push-T run's worker took two maze datagen shards)."""
+    from storage.store import Store
+    from workers.cli import SCHEDULER_LOCK, store_lock
+    store = Store(toy / "store")
+    store.state_dir().mkdir(parents=True, exist_ok=True)
+    other = store_lock(store, exclusive=True, name=SCHEDULER_LOCK)  # as a running `hwm run` holds it
+    other.write("pid 4242, started earlier\n")
+    other.flush()
+    try:
+        assert hwm(["run", "--store", str(store.root)]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "another hwm run (pid 4242, started earlier)" in err and "--store" in err
+        assert not list(store.keys())  # nothing ran
+    finally:
+        other.close()
+    assert hwm(["run", "--store", str(store.root)]) == 0 and list(store.keys())

@@ -36,7 +36,7 @@ all: $(STAMP)
 
 # The trained models are reused (same keys); only the trials, the sweep and the report run again.
 handwritten: $(STAMP)
-	$(HWM) run --profile $(PROFILE) --set trials.file=$(TRIALS) --publish-dir reports/handwritten
+	$(HWM) run --profile $(PROFILE) --set trials.file=$(TRIALS) --only report --publish-dir reports/handwritten
 
 test: $(STAMP)
 	$(VENV)/bin/python -m pytest -q -p no:cacheprovider

@@ -485,13 +485,17 @@ def test_a_hanging_stage_is_killed_at_its_timeout(toy, capsys, executor):
 
 def test_run_publishes_stages_that_ask_for_it(toy, capsys):
     """A stage writes only its artifact; `publish:` makes the CLI copy it out (engine issue)."""
-    (toy / "pipeline.yaml").write_text(PIPELINE.replace("    outs: [c.txt]\n", "    outs: [c.txt]\n    publish: out\n"))
+    (toy / "pipeline.yaml").write_text(PIPELINE.replace("    outs: [c.txt]\n", "    outs: [c.txt]\n    publish: out\n")
+                                       .replace("    outs: [b.json]\n", "    outs: [b.json]\n    publish: out/b\n"))
     assert hwm(["run", "--store", str(toy / "store")]) == 0
     (c,) = [j for j in load_pipeline("pipeline.yaml").jobs() if j.stage == "c"]
     assert (toy / "out" / "c.txt").read_text() == (Store(toy / "store").artifact_dir(c.key) / "c.txt").read_text()
-    assert not (toy / "reports").exists()
+    assert (toy / "out" / "b" / "b.json").exists() and not (toy / "reports").exists()
+    # --publish-dir takes the place of the first directory: two publishing stages stay apart
+    # (before, both were copied into the one directory, the second over the first)
     assert hwm(["run", "--store", str(toy / "store"), "--publish-dir", str(toy / "elsewhere")]) == 0
-    assert (toy / "elsewhere" / "c.txt").exists()
+    assert (toy / "elsewhere" / "c.txt").exists() and (toy / "elsewhere" / "b" / "b.json").exists()
+    assert not (toy / "elsewhere" / "b.json").exists()
 
 
 def test_explain_and_report_default_to_the_profile_that_last_ran(toy, capsys):

@@ -265,7 +265,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="auto", help="auto | cpu | cuda (default: auto = CUDA when present)")
     p.add_argument("--dry-run", action="store_true", help="print what would run and why, run nothing")
     p.add_argument("--publish-dir", type=Path, default=None, metavar="DIR",
-                   help="copy finished artifacts of stages with 'publish:' here instead (e.g. reports/handwritten)")
+                   help="publish under DIR instead of the first directory of each stage's 'publish:' (reports/ -> DIR/, "
+                        "reports/pusht -> DIR/pusht)")
     p.add_argument("--timeout", type=float, default=0, metavar="SECONDS",
                    help="kill and fail a job running longer than this, for stages without their own "
                         "'timeout:' in pipeline.yaml (default: no limit)")
@@ -291,7 +292,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stage", default=None, metavar="NAME",
                    help="only this stage (default: every stage that declares publish: or partial_inputs:)")
     p.add_argument("--publish-dir", type=Path, default=None, metavar="DIR",
-                   help="copy the built artifacts here instead of their stage's 'publish:' directory")
+                   help="publish under DIR instead of the first directory of each stage's 'publish:'")
     p.set_defaults(func=cmd_report)
 
     from workers.worker import build_parser as worker_parser, main as worker_main  # one definition of its flags

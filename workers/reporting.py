@@ -59,7 +59,7 @@ def _build(pipeline: Pipeline, store: Store, name: str, publish_dir: Path | None
     except CorruptArtifactError as e:  # verify quarantined it: build it again
         print(f"{e}; rebuilding it", file=sys.stderr)
         execute_job(job, store, threads=1, device="cpu", check=False)
-    out_dir = Path(publish_dir or spec.publish or "reports")
+    out_dir = publish_path(spec.publish or "reports", publish_dir)
     publish(store, job["key"], out_dir)
     print(f"{name} {job['key'][:12]} -> {out_dir}/", file=sys.stderr)
     return 0
@@ -84,6 +84,14 @@ def publish(store: Store, key: str, dst: Path) -> None:
             shutil.copyfile(src / name, dst / name)
 
 
+def publish_path(publish: str, publish_dir: Path | None) -> Path:
+    """Where a stage's ``publish:`` directory goes: ``--publish-dir D`` takes the place of its first
+    component, so stages publishing to ``reports`` and ``reports/pusht`` land in D and D/pusht
+    instead of overwriting each other in D."""
+    parts = Path(publish).parts
+    return Path(publish) if publish_dir is None else Path(publish_dir).joinpath(*parts[1:])
+
+
 def publish_finished(pipeline: Pipeline, store: Store, publish_dir: Path | None = None) -> list[str]:
     """After a run: every stage that declares ``publish`` and has a single finished job is copied
     out. Returns one line per copy."""
@@ -91,7 +99,7 @@ def publish_finished(pipeline: Pipeline, store: Store, publish_dir: Path | None 
     for name, spec in pipeline.stages.items():
         jobs = [j for j in pipeline.jobs() if j.stage == name]
         if spec.publish and len(jobs) == 1 and store.has(jobs[0].key):
-            dst = Path(publish_dir or spec.publish)
+            dst = publish_path(spec.publish, publish_dir)
             publish(store, jobs[0].key, dst)
             lines.append(f"{name} {jobs[0].key[:12]} -> {dst}/")
     return lines

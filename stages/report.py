@@ -59,7 +59,8 @@ def run(p: Params, ctx: JobContext) -> dict | None:
         "inputs": {stage: [a.key for a in arts] for stage, arts in sorted(ctx.inputs.items())},
     }
     ctx.progress(0.1, f"building report from {len(sweeps)} sweep artifacts")
-    expected = p.expected_inputs.get("sweep") or None
+    # `hwm report` on a partial store lists the planned points; a full run hands over every one
+    expected = p.expected_inputs.get("sweep", []) if p.expected_inputs else None
     summary = report.build_report(ctx.out, sweeps, trainings, layouts, expected_points=expected,
                                   provenance=provenance, profile=p.profile, max_plan_panels=p.max_plan_panels)
     ctx.progress(1.0, f"report: {summary['points']} points, {summary['missing']} missing")

@@ -372,3 +372,16 @@ def test_malformed_sweep_results_are_one_line_errors(tmp_path, change, problem):
     assert rec.results is None and rec.error == str(e.value)
     with pytest.raises(ValueError, match=r"^results.json: not JSON \("):
         SweepResults.from_json("{")
+
+
+def test_a_full_run_reports_no_missing_point_for_a_grid_it_never_planned():
+    """`small` plans flat CEM on two of four bands; the report used to infer a full grid and list
+    the other two as missing. Without a planned list (a full run) nothing is missing; with one
+    (`hwm report` on a partial store) exactly the planned points without results are."""
+    from hwm.analysis.aggregate import Point, find_missing
+
+    pt = lambda m, band: Point(m, band, {"samples": 128}, 20, 20, 1.0, (0.8, 1.0), 1.0, {}, "t", "small", "k", [])  # noqa: E731
+    points = [pt("flat", (1, 4)), pt("flat", (5, 8)), pt("flat/cem", (1, 4))]
+    assert find_missing(None, points)[0] == []
+    planned = [{"method": "flat", "planner": "cem", "band": [5, 8], "budget": {"samples": 128}}]
+    assert find_missing(planned, points)[0] == [{"method": "flat/cem", "band": [5, 8], "budget": {"samples": 128}}]

@@ -77,18 +77,13 @@ def method_name(method: str, planner: str | None) -> str:
 def find_missing(expected: list[dict] | None, points: list[Point]) -> tuple[list[dict], str]:
     """Expected sweep points with no evaluated point, and where the expected list came from.
 
-    Without an explicit list, the expected grid is inferred: every method at every band seen,
-    with each budget that method was seen with.
+    Without a list, the report ran inside a full run, which hands it every planned point: none is
+    missing. (It used to guess a full method × band × budget grid and listed points a profile
+    never planned, such as `small`'s flat CEM on the long bands.)
     """
-    source = "given by the pipeline (expected_points)"
-    if not expected:
-        source = "inferred (every method × every band seen × that method's budgets seen)"
-        bands = sorted({p.band for p in points})
-        budgets: dict[str, list[dict]] = {}
-        for p in points:
-            if p.budget not in budgets.setdefault(p.method, []):
-                budgets[p.method].append(p.budget)
-        expected = [{"method": m, "band": list(b), "budget": bud} for m in budgets for b in bands for bud in budgets[m]]
+    if expected is None:
+        return [], "a full run (every planned point is an input)"
+    source = "given by the pipeline (expected_inputs)"
     missing = []
     for e in expected:
         band = _band(e["band"])

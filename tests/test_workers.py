@@ -886,3 +886,30 @@ def test_a_full_disk_fails_the_job_with_one_line_naming_the_store(tmp_path, monk
     assert runner.main([str(job_file), "--store", str(tmp_path / "store")]) == runner.EXIT_STAGE_FAILED
     err = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("ERROR ")]
     assert len(err) == 1 and "is full" in err[0] and str(tmp_path / "store") in err[0] and "hwm gc" in err[0]
+
+
+def test_the_import_cache_is_keyed_by_content_so_an_edit_still_changes_the_closure(tmp_path, monkeypatch):
+    """A cached `hwm run` reads each file's imports from a disk cache; an edited file (same path,
+    same mtime even) is parsed again, and a garbled cache file is ignored, never trusted."""
+    import workers.codedigest as cd
+
+    monkeypatch.setattr(cd, "IMPORTS_CACHE", tmp_path / "cache" / "imports.json")
+    monkeypatch.setattr(cd, "_parsed", None)
+    pkg = tmp_path / "proj" / "stages"
+    pkg.mkdir(parents=True)
+    (pkg / "__init__.py").write_text("")
+    (pkg / "helper.py").write_text("X = 1\n")
+    (pkg / "other.py").write_text("Y = 2\n")
+    (pkg / "s.py").write_text("def run():\n    from stages import helper\n")
+    roots = (tmp_path / "proj",)
+    names = lambda: {p.name for p in cd.module_closure(roots, "stages.s")}  # noqa: E731
+    assert names() == {"__init__.py", "s.py", "helper.py"} and cd.IMPORTS_CACHE.exists()
+    st = (pkg / "s.py").stat()
+    (pkg / "s.py").write_text("def run():\n    from stages import other\n")
+    os.utime(pkg / "s.py", ns=(st.st_atime_ns, st.st_mtime_ns))  # same mtime: only the content tells
+    cd._imports_of.cache_clear()
+    assert names() == {"__init__.py", "s.py", "other.py"}
+    cd.IMPORTS_CACHE.write_text("{not json")
+    monkeypatch.setattr(cd, "_parsed", None)
+    cd._imports_of.cache_clear()
+    assert names() == {"__init__.py", "s.py", "other.py"}

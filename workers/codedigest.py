@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import ast
 import hashlib
+import json
+import os
 from functools import lru_cache
 from pathlib import Path
 
@@ -56,9 +58,52 @@ def _import_statements(body: list[ast.stmt]):
                 yield from _import_statements(block)
 
 
+# Parsing is most of a cached `hwm run`: the imports of a file are kept on disk under the sha256 of
+# its bytes, so an entry can never describe other content than the file has now.
+IMPORTS_CACHE = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "hwm" / "imports-v1.json"
+_parsed: dict[str, list[str]] | None = None
+_unsaved = False
+
+
+def _cache() -> dict[str, list[str]]:
+    global _parsed
+    if _parsed is None:
+        try:
+            _parsed = {k: v for k, v in json.loads(IMPORTS_CACHE.read_text()).items() if isinstance(v, list)}
+        except (OSError, ValueError, AttributeError):
+            _parsed = {}
+    return _parsed
+
+
+def _save_cache() -> None:
+    global _unsaved
+    if _unsaved:
+        try:
+            IMPORTS_CACHE.parent.mkdir(parents=True, exist_ok=True)
+            tmp = IMPORTS_CACHE.with_name(f"{IMPORTS_CACHE.name}.{os.getpid()}")
+            tmp.write_text(json.dumps(_cache()))
+            os.replace(tmp, IMPORTS_CACHE)
+            _unsaved = False
+        except OSError:  # a read-only home only costs the parse next time
+            pass
+
+
 @lru_cache(maxsize=None)
 def _imports_of(path: Path, mtime_ns: int) -> tuple[str, ...]:
-    tree = ast.parse(path.read_text(), filename=str(path))
+    global _unsaved
+    source = path.read_bytes()
+    digest = hashlib.sha256(source).hexdigest()
+    if (hit := _cache().get(digest)) is not None and not any(n.startswith("\0") for n in hit):
+        return tuple(hit)
+    names = _parse_imports(path, source)
+    if not any(n.startswith("\0") for n in names):  # relative imports name the file's own folder
+        _cache()[digest] = list(names)
+        _unsaved = True
+    return names
+
+
+def _parse_imports(path: Path, source: bytes) -> tuple[str, ...]:
+    tree = ast.parse(source, filename=str(path))
     names: set[str] = set()
     for node in _import_statements(tree.body):
         if isinstance(node, ast.Import):
@@ -101,6 +146,7 @@ def module_closure(roots: tuple[Path, ...], module: str) -> list[Path]:
             seen.add(path)
             todo.extend(dep for name in _imports_of(path, path.stat().st_mtime_ns)
                         if (dep := _resolve(roots, name)) is not None and dep not in seen)
+    _save_cache()
     return sorted(seen)
 
 

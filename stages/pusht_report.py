@@ -16,13 +16,13 @@ class Params:
 def run(p: Params, ctx: JobContext) -> dict:
     from hwm.analysis.pusht_report import build_pusht_report
     from hwm.analysis.pusht_results import PushTSweepResults
-    from stages.report import _git_commit
+    from stages.report import git_commit
 
     results = [PushTSweepResults.from_json(a.file("results.json").read_text(), f"pusht_sweep {a.key[:12]}")
                for a in ctx.inputs.get("pusht_sweep", [])]
     if not results:
         raise ValueError("pusht_report has no pusht_sweep results; add pusht_sweep to its deps")
-    provenance = {"commit": _git_commit(), "report_key": ctx.key,
+    provenance = {"commit": git_commit(), "report_key": ctx.key,
                   "built_utc": time.strftime("%Y-%m-%d %H:%M:%SZ", time.gmtime())}
     summary = build_pusht_report(ctx.out, results, p.profile, provenance)
     return {"points": len(summary["points"])}

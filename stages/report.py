@@ -22,7 +22,7 @@ class Params:
     max_plan_panels: int = 3  # trials drawn per band in the plan pictures
 
 
-def _git_commit() -> str:
+def git_commit() -> str:
     """HEAD, with "+dirty" when the tree has changes; "unknown" outside a git checkout."""
     try:
         head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10)
@@ -52,7 +52,7 @@ def run(p: Params, ctx: JobContext) -> dict | None:
                         layout_arts[0].key[:12])
 
     provenance = {
-        "commit": _git_commit(),
+        "commit": git_commit(),
         "report_key": ctx.key,
         "built_utc": time.strftime("%Y-%m-%d %H:%M:%SZ", time.gmtime()),
         "report_host": f"{cpu_name()} on {socket.gethostname()}",

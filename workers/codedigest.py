@@ -93,7 +93,7 @@ def _imports_of(path: Path, mtime_ns: int) -> tuple[str, ...]:
     global _unsaved
     source = path.read_bytes()
     digest = hashlib.sha256(source).hexdigest()
-    if (hit := _cache().get(digest)) is not None and not any(n.startswith("\0") for n in hit):
+    if (hit := _cache().get(digest)) is not None:  # never holds a file's relative imports (below)
         return tuple(hit)
     names = _parse_imports(path, source)
     if not any(n.startswith("\0") for n in names):  # relative imports name the file's own folder

@@ -84,7 +84,14 @@ stages:
     publish: reports  # hwm run / hwm report copy the finished (hash-verified) artifact here
     partial_inputs: true  # hwm report builds it from the sweep points stored so far and lists the missing ones
 
-  # ---- Push-T (§4.2): the simulator's ceiling and chance so far; the learned models are next (issue 16)
+  # ---- Push-T (§4.2): the simulator's ceiling and chance (pusht_sweep), the learned models (pusht_plan)
+  pusht_datagen:
+    description: scripted Push-T training episodes, one job per shard (MCAP + npz)
+    entry: stages.pusht_datagen:run
+    params: {n_episodes: 1000, n_shards: 10}
+    matrix: {shard: {range: 10}}
+    outs: [episodes.mcap, episodes.npz]
+
   pusht_valgen:
     description: held-out scripted Push-T episodes, one job per shard (MCAP + npz)
     entry: stages.pusht_datagen:run
@@ -108,10 +115,37 @@ stages:
         budget: [{samples: 300, iterations: 30, horizon: 5}]  # DINO-WM's CEM
     outs: [results.json]
 
+  pusht_train_wm:
+    description: Push-T low level from pixels (keypoint autoencoder, frozen; then the predictor), with diagnostics
+    entry: stages.pusht_train_wm:run
+    deps: [pusht_datagen, pusht_valgen]
+    outs: [model.npz, metrics.npz, diagnostics.json]
+    resources: {cpu: 2}
+
+  pusht_train_hwm:
+    description: Push-T HWM high level (macro-actions of dimension 4) over the frozen low-level latent
+    entry: stages.pusht_train_hwm:run
+    deps: [pusht_train_wm, pusht_datagen, pusht_valgen]
+    outs: [model.npz, metrics.npz, diagnostics.json]
+    resources: {cpu: 2}
+
+  pusht_plan:
+    description: closed-loop Push-T evaluation with the learned models, one job per (method, d, CEM budget)
+    entry: stages.pusht_plan:run
+    deps: [pusht_trials, pusht_train_wm, pusht_train_hwm]
+    matrix:
+      - method: [flat]
+        d: [25, 50, 75]
+        budget: [{samples: 300, iterations: 30, horizon: 5}]  # the paper's d = 25 flat CEM
+      - method: [hierarchical]
+        d: [25, 50, 75]
+        budget: [{hl_samples: 900, hl_iterations: 20, hl_horizon: 4, samples: 300, iterations: 30, horizon: 5}]
+    outs: [results.json]
+
   pusht_report:
     description: Push-T success table beside the paper's, Pareto plot at d = 50, plan pictures
     entry: stages.pusht_report:run
-    deps: [pusht_sweep]
+    deps: [pusht_sweep, pusht_plan]
     outs: [report.md, report.html, summary.json]
     publish: reports/pusht
 
@@ -171,6 +205,28 @@ profiles:
         - method: [oracle]  # the ceiling at two budgets (the Pareto plot's points at d = 50)
           d: [25, 50, 75]
           budget: [{samples: 64, iterations: 3, horizon: 5}, {samples: 128, iterations: 5, horizon: 5}]
+    pusht_datagen: {params: {n_episodes: 300, n_shards: 2}, matrix: {shard: [0, 1]}}
+    pusht_train_wm: {params: {ae_steps: 1200, pred_steps: 3000}}
+    pusht_train_hwm: {params: {steps: 3000}}
+    pusht_plan:
+      params: {max_trials: 10}
+      # two CEM budgets per method (the Pareto plot's points); the high-level horizon is the paper's per d
+      matrix:
+        - method: [flat]
+          d: [25, 50, 75]
+          budget: [{samples: 128, iterations: 10, horizon: 5}, {samples: 300, iterations: 10, horizon: 5}]
+        - method: [hierarchical]
+          d: [25]
+          budget: [{hl_samples: 256, hl_iterations: 10, hl_horizon: 2, samples: 128, iterations: 10, horizon: 5},
+                   {hl_samples: 512, hl_iterations: 10, hl_horizon: 2, samples: 300, iterations: 10, horizon: 5}]
+        - method: [hierarchical]
+          d: [50]
+          budget: [{hl_samples: 256, hl_iterations: 10, hl_horizon: 4, samples: 128, iterations: 10, horizon: 5},
+                   {hl_samples: 512, hl_iterations: 10, hl_horizon: 4, samples: 300, iterations: 10, horizon: 5}]
+        - method: [hierarchical]
+          d: [75]
+          budget: [{hl_samples: 256, hl_iterations: 10, hl_horizon: 5, samples: 128, iterations: 10, horizon: 5},
+                   {hl_samples: 512, hl_iterations: 10, hl_horizon: 5, samples: 300, iterations: 10, horizon: 5}]
     pusht_report: {params: {profile: small}}
   quick:
     description: smoke run of every stage, < 5 min on 2 cores
@@ -198,4 +254,13 @@ profiles:
     pusht_sweep:
       matrix:
         - {method: [oracle, random], d: [25, 50], budget: [{samples: 16, iterations: 2, horizon: 3}]}
+    pusht_datagen: {params: {n_episodes: 4, n_shards: 2, steps: 60, resolution: 16}, matrix: {shard: [0, 1]}}
+    pusht_train_wm: {params: {keypoints: 4, ae_steps: 20, ae_batch: 8, pred_steps: 20, pred_batch: 16, horizon: 2,
+                              hidden: 32, depth: 1}}
+    pusht_train_hwm: {params: {max_gap: 10, steps: 20, batch_size: 16, hidden: 32, depth: 1}}
+    pusht_plan:
+      params: {max_trials: 1}
+      matrix:
+        - {method: [flat], d: [25], budget: [{samples: 16, iterations: 2, horizon: 3}]}
+        - {method: [hierarchical], d: [25], budget: [{hl_samples: 16, hl_iterations: 2, hl_horizon: 2, samples: 16, iterations: 2, horizon: 3}]}
     pusht_report: {params: {profile: quick}}

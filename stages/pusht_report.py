@@ -1,5 +1,5 @@
 """Stage `pusht_report`: the Push-T success table, Pareto plot at d = 50 and plan pictures from
-the `pusht_sweep` results (hwm.analysis.pusht_report). Writes only into ctx.out."""
+the `pusht_sweep` (ceiling, chance) and `pusht_plan` (learned models) results (hwm.analysis.pusht_report). Writes only into ctx.out."""
 from __future__ import annotations
 
 import time
@@ -18,8 +18,8 @@ def run(p: Params, ctx: JobContext) -> dict:
     from hwm.analysis.pusht_results import PushTSweepResults
     from stages.report import git_commit
 
-    results = [PushTSweepResults.from_json(a.file("results.json").read_text(), f"pusht_sweep {a.key[:12]}")
-               for a in ctx.inputs.get("pusht_sweep", [])]
+    results = [PushTSweepResults.from_json(a.file("results.json").read_text(), f"{stage} {a.key[:12]}")
+               for stage in ("pusht_sweep", "pusht_plan") for a in ctx.inputs.get(stage, [])]
     if not results:
         raise ValueError("pusht_report has no pusht_sweep results; add pusht_sweep to its deps")
     provenance = {"commit": git_commit(), "report_key": ctx.key,

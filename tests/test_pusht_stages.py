@@ -99,4 +99,4 @@ def test_the_report_tables_every_point_beside_chance_and_the_paper(tmp_path):
     assert "simulator + state cost (ceiling) | 75% [19.4, 99.4] (0.5 s, n=4)" in md  # its best budget
     assert "chance (CEM, goal-blind cost) | 0% [0.0, 60.2]" in md and "hierarchical (DINO-WM features, GPU) | 78%" in md
     assert md.count("| simulator + state cost (ceiling) | 50 |") == 2  # every budget in the points table
-    assert (ctx.out / "pusht_pareto_d50.png").stat().st_size > 1000 and (ctx.out / "pusht_plans_d50.png").exists()
+    assert (ctx.out / "pusht_pareto_d50.png").stat().st_size > 1000 and (ctx.out / "pusht_plans_oracle_d50.png").exists()

@@ -43,12 +43,13 @@ def build_pusht_report(out_dir: Path, results: list[PushTSweepResults], profile:
         figures.append(_pareto(out_dir, [p for p in points if p["d"] == 50], profile))
         doc.img(figures[-1], "success vs mean planning time per episode at d = 50")
     for d in ds:
-        best = max((r for r in results if r.d == d and r.method == "oracle"), key=lambda r: summarise(r)["rate"],
-                   default=None)
-        if best is not None:
-            figures.append(_plan_picture(out_dir, best))
-            doc.img(figures[-1], f"d = {d}: block start (grey), goal (green), final pose (blue) and path of the "
-                                 f"simulator-ceiling planner ({_budget(best.budget)}), first trials")
+        for method in ("oracle", "flat", "hierarchical"):
+            best = max((r for r in results if r.d == d and r.method == method), key=lambda r: summarise(r)["rate"],
+                       default=None)
+            if best is not None:
+                figures.append(_plan_picture(out_dir, best))
+                doc.img(figures[-1], f"d = {d}: block start (grey), goal (green), final pose (blue) and path, "
+                                     f"{ROW_NAMES[method]} ({_budget(best.budget)}), first trials")
     doc.h(2, "Provenance")
     doc.items([f"{k}: `{v}`" for k, v in provenance.items() if k != "inputs"])
     (out_dir / "report.md").write_text(doc.markdown())
@@ -60,7 +61,8 @@ def build_pusht_report(out_dir: Path, results: list[PushTSweepResults], profile:
 
 
 def _budget(b: dict) -> str:
-    return f"{b['samples']}×{b['iterations']}, H={b['horizon']}"
+    low = f"{b['samples']}×{b['iterations']}, H={b['horizon']}"
+    return f"high {b['hl_samples']}×{b['hl_iterations']}, H={b['hl_horizon']}; low {low}" if "hl_samples" in b else low
 
 
 def _success_table(doc: Doc, points: list[dict], ds: list[int]) -> None:
@@ -131,7 +133,7 @@ def _plan_picture(out_dir: Path, res: PushTSweepResults, n: int = 4) -> str:
         ax.set_xticks([])
         ax.set_yticks([])
         ax.set_title(f"trial {t.trial}: {'success' if t.success else 'miss'}, {t.steps} steps", fontsize=9)
-    name = f"pusht_plans_d{res.d}.png"
+    name = f"pusht_plans_{res.method}_d{res.d}.png"
     fig.tight_layout()
     fig.savefig(out_dir / name, dpi=100)
     plt.close(fig)

@@ -1,0 +1,217 @@
+"""Push-T latent world model at CPU scale: the block's pose from pixels, the agent's state from
+proprioception (DINO-WM conditions its Push-T predictor on the agent's position and velocity too).
+
+    encoder(frame) -> K soft-argmax keypoints p (B, 2K), table coordinates in [-1, 1], x right,
+        y down (as the image rows; the table's y is the image's)
+    state z = [p (2K) | agent xy (2, /256 - 1) | agent velocity (2, /VEL_SCALE)]       (B, D = 2K + 4)
+    predictor(z, a): a = `frameskip` env actions flattened (B, 2 fs) -> MLP -> z + dz (one planned
+        step = fs env steps, DINO-WM's frameskip 5)
+
+The encoder is trained first, alone, as a keypoint autoencoder (Jakab et al. 2018; Finn et al.
+2016's deep spatial autoencoder for pushing): a decoder redraws the frame at `recon_size`² from
+Gaussian blobs at the keypoints and at the agent's known position, so the keypoints must carry
+what the agent does not: the block's position and angle. It is then frozen (as DINO-WM freezes
+its encoder) and the predictor learns on the encoded latents. No pretrained weights, no pose
+labels: pixels, proprioception and actions only.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from hwm.models.keypoint import soft_argmax
+from hwm.models.pldm import autoregressive, load_state_arrays, state_arrays
+
+TABLE_HALF = 256.0  # table units -> [-1, 1]: xy / 256 - 1
+VEL_SCALE = 250.0  # agent speed in units/s at a demonstrator's pace (25 units per 0.1 s step)
+
+
+@dataclass
+class PushTWMConfig:
+    image_size: int = 64  # square input frames
+    keypoints: int = 6  # K
+    trunk_layers: tuple = ((32, 5, 2, 2), (32, 3, 1, 1), (32, 3, 1, 1))  # (out, kernel, stride, pad)
+    heat_gain: float = 5.0  # initial softmax gain of the heatmaps (learned)
+    recon_size: int = 32  # the decoder redraws the frame at this side
+    blob_std: float = 0.08  # Gaussian blob std in [-1, 1] units (0.08 = 1.3 px at 32)
+    decoder_channels: tuple = (32, 32)
+    decoder_kernel: int = 5
+    frameskip: int = 5  # env actions per predictor step
+    action_dim: int = 2  # per env action
+    hidden: int = 256  # predictor MLP width
+    depth: int = 3  # predictor hidden layers
+    agent_weight: float = 1.0  # weight of the agent's xy in the planning cost, beside the keypoints
+    kind: str = "pusht_keypoint"
+
+    @property
+    def state_dim(self) -> int:
+        return 2 * self.keypoints + 4
+
+    @property
+    def step_action_dim(self) -> int:  # what the planner samples per planned step
+        return self.frameskip * self.action_dim
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self), sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "PushTWMConfig":
+        d = dict(d)
+        for k in ("trunk_layers", "decoder_channels"):
+            d[k] = tuple(tuple(v) if isinstance(v, list) else v for v in d[k])
+        return cls(**d)
+
+
+def proprio(qpos: torch.Tensor, qvel: torch.Tensor) -> torch.Tensor:
+    """qpos (B, >=2) table units, qvel (B, 2) units/s -> (B, 4) normalised agent xy and velocity."""
+    return torch.cat([qpos[:, :2] / TABLE_HALF - 1, qvel[:, :2] / VEL_SCALE], dim=1)
+
+
+def blobs(points: torch.Tensor, size: int, std: float) -> torch.Tensor:
+    """points (B, N, 2) in [-1, 1] (x right, y down) -> Gaussian maps (B, N, size, size)."""
+    c = (torch.arange(size, dtype=points.dtype, device=points.device) + 0.5) / size * 2 - 1
+    gx = torch.exp(-(c[None, None, :] - points[..., :1]) ** 2 / (2 * std**2))  # (B, N, size) over columns
+    gy = torch.exp(-(c[None, None, :] - points[..., 1:]) ** 2 / (2 * std**2))  # over rows
+    return gy[..., :, None] * gx[..., None, :]
+
+
+def _convs(c_in: int, layers, kernel: int | None = None) -> tuple[nn.Sequential, int]:
+    mods: list[nn.Module] = []
+    for spec in layers:
+        c_out, k, stride, pad = spec if kernel is None else (spec, kernel, 1, kernel // 2)
+        mods += [nn.Conv2d(c_in, c_out, k, stride, pad), nn.GroupNorm(max(1, c_out // 4), c_out), nn.ReLU()]
+        c_in = c_out
+    return nn.Sequential(*mods), c_in
+
+
+class KeypointEncoder(nn.Module):
+    def __init__(self, cfg: PushTWMConfig):
+        super().__init__()
+        self.trunk, c = _convs(3, cfg.trunk_layers)
+        self.heat = nn.Conv2d(c, cfg.keypoints, 1)
+        self.heat_gain = nn.Parameter(torch.tensor(float(cfg.heat_gain)))
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        """obs (B, H, W, 3) uint8 -> keypoints (B, 2K) in [-1, 1], x right, y down."""
+        x = obs.permute(0, 3, 1, 2).float() / 255.0 - 0.5
+        p, _ = soft_argmax(self.heat_gain * self.heat(self.trunk(x)), 1.0)  # y up
+        return (p * torch.tensor([1.0, -1.0], device=p.device)).flatten(1)
+
+
+class BlobDecoder(nn.Module):
+    """Keypoints and the agent's xy -> the frame at recon_size² (RGB in [0, 1])."""
+
+    def __init__(self, cfg: PushTWMConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.net, c = _convs(cfg.keypoints + 1, cfg.decoder_channels, cfg.decoder_kernel)
+        self.out = nn.Conv2d(c, 3, cfg.decoder_kernel, 1, cfg.decoder_kernel // 2)
+
+    def forward(self, p: torch.Tensor, agent_xy: torch.Tensor) -> torch.Tensor:
+        pts = torch.cat([p.view(len(p), -1, 2), agent_xy[:, None]], dim=1)  # (B, K+1, 2)
+        return torch.sigmoid(self.out(self.net(blobs(pts, self.cfg.recon_size, self.cfg.blob_std))))
+
+
+class Predictor(nn.Module):
+    """(z (B, D), a (B, fs * 2)) -> z' = z + MLP(z, a)."""
+
+    def __init__(self, cfg: PushTWMConfig, cond_dim: int | None = None):
+        super().__init__()
+        d_in = cfg.state_dim + (cfg.step_action_dim if cond_dim is None else cond_dim)
+        layers: list[nn.Module] = []
+        for _ in range(cfg.depth):
+            layers += [nn.Linear(d_in, cfg.hidden), nn.ReLU()]
+            d_in = cfg.hidden
+        layers.append(nn.Linear(d_in, cfg.state_dim))
+        self.net = nn.Sequential(*layers)
+        nn.init.zeros_(self.net[-1].weight)  # starts as "nothing moves"
+        nn.init.zeros_(self.net[-1].bias)
+
+    def forward(self, z: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        return z + self.net(torch.cat([z, cond], dim=1))
+
+
+class PushTWM(nn.Module):
+    def __init__(self, cfg: PushTWMConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.encoder = KeypointEncoder(cfg)
+        self.decoder = BlobDecoder(cfg)
+        self.predictor = Predictor(cfg)
+
+    def encode(self, obs: torch.Tensor, qpos: torch.Tensor, qvel: torch.Tensor) -> torch.Tensor:
+        """obs (B, H, W, 3) uint8, qpos (B, >=2), qvel (B, 2) -> z (B, D)."""
+        return torch.cat([self.encoder(obs), proprio(qpos, qvel)], dim=1)
+
+    def rollout(self, z0: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """z0 (B, D), actions (B, T, fs * 2) -> z_1..z_T (B, T, D)."""
+        return autoregressive(self.predictor, z0, actions)
+
+    def cost(self, states: torch.Tensor, z_goal: torch.Tensor) -> torch.Tensor:
+        """states (M, T, D), z_goal (M, D) -> (M,): squared keypoint + weighted agent-xy distance to the
+        goal, summed over the predicted steps (the sooner, the cheaper; a final-step cost lets MPC
+        postpone the goal: hwm.planners.pusht_oracles)."""
+        k2 = 2 * self.cfg.keypoints
+        err = (states[..., : k2 + 2] - z_goal[:, None, : k2 + 2]) ** 2
+        return (err[..., :k2].sum(-1) + self.cfg.agent_weight * err[..., k2:].sum(-1)).sum(1)
+
+
+def autoencoder_loss(model: PushTWM, obs: torch.Tensor, qpos: torch.Tensor, std_coeff: float = 0.0,
+                     std_target: float = 0.2, sep_coeff: float = 0.0, sep_sigma: float = 0.1,
+                     fg_weight: float = 1.0) -> tuple[torch.Tensor, dict]:
+    """obs (B, H, W, 3) uint8, qpos (B, 5) -> (loss, terms).
+
+    recon: MSE of the redrawn frame.
+    std:   hinge on each keypoint coordinate's std over the batch (VICReg's variance term): a
+           keypoint parked on a static spot (a wall, a corner) varies by nothing, draws nothing
+           the decoder's bias could not, and gets no reconstruction gradient; this moves it.
+    sep:   keypoints repel within a frame (Gaussian of their distance), so they spread over the
+           T's parts instead of all sitting on its centre, which fixes its position but not its angle.
+    """
+    S = model.cfg.recon_size
+    target = F.interpolate(obs.permute(0, 3, 1, 2).float() / 255.0, size=(S, S), mode="area")
+    p = model.encoder(obs)
+    # pixels off the white table weigh fg_weight: the T covers 2% of the frame, and its angle
+    # moves a fraction of those, too little of a plain MSE to be learned in minutes (measured)
+    weight = 1 + (fg_weight - 1) * (target.min(dim=1, keepdim=True).values < 0.95).float()
+    recon = (weight * (model.decoder(p, qpos[:, :2] / TABLE_HALF - 1) - target) ** 2).mean()
+    std = F.relu(std_target - p.std(dim=0)).mean()
+    pts = p.view(len(p), -1, 2)
+    d2 = ((pts[:, :, None] - pts[:, None]) ** 2).sum(-1)  # (B, K, K)
+    K = pts.shape[1]
+    sep = (torch.exp(-d2 / (2 * sep_sigma**2)).sum(dim=(1, 2)) - K).mean() / max(1, K * (K - 1))
+    loss = recon + std_coeff * std + sep_coeff * sep
+    return loss, {"recon": recon.detach(), "std": std.detach(), "sep": sep.detach()}
+
+
+def rollout_loss(model: PushTWM, z: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, dict]:
+    """z (B, T+1, D) encoded (frozen encoder), actions (B, T, fs * 2) -> rollout MSE from z_0, and
+    the same MSE of "nothing moves" (the copy baseline the predictor must beat)."""
+    z_hat = model.rollout(z[:, 0], actions)
+    k2 = 2 * model.cfg.keypoints
+    err = (z_hat - z[:, 1:]) ** 2
+    loss = err.mean()
+    copy = ((z[:, :1] - z[:, 1:]) ** 2)
+    return loss, {"keypoints": err[..., :k2].mean().detach(), "proprio": err[..., k2:].mean().detach(),
+                  "copy_keypoints": copy[..., :k2].mean().detach()}
+
+
+def save_pusht_wm(path, model: PushTWM, meta: dict | None = None) -> None:
+    arrays = state_arrays(model, "w/")
+    arrays["config_json"] = np.array(model.cfg.to_json())
+    arrays["meta_json"] = np.array(json.dumps(meta or {}, sort_keys=True))
+    with open(path, "wb") as f:
+        np.savez(f, **arrays)
+
+
+def load_pusht_wm(path) -> tuple[PushTWM, dict]:
+    with np.load(path, allow_pickle=False) as data:
+        arrays = {k: data[k] for k in data.files}
+    model = PushTWM(PushTWMConfig.from_dict(json.loads(str(arrays["config_json"]))))
+    load_state_arrays(model, arrays, "w/")
+    return model.eval(), json.loads(str(arrays["meta_json"]))

@@ -1,0 +1,47 @@
+"""Flat and hierarchical CEM over the learned Push-T world models, and the per-trial records
+the Push-T results schema (hwm.analysis.pusht_results) keeps."""
+from __future__ import annotations
+
+from hwm.analysis.pusht_results import PushTTrialRecord
+from hwm.planners.cem import CEM, CEMConfig
+from hwm.planners.frameskip import Frameskip
+from hwm.planners.hierarchical import FlatPlanner, HierarchicalConfig, HierarchicalPlanner
+
+
+def build_learned_planner(low, high, p: dict, max_steps: int) -> Frameskip:
+    """low: hwm.models.pusht_wm.PushTWM; high: hwm.models.pusht_highlevel.PushTHWM or None (flat).
+    p: samples / iterations / horizon / elites / var_ema / init_std, and for the high level
+    hl_samples / hl_iterations / hl_horizon / hl_elites / hl_stride / hl_every; frameskip.
+    -> a planner in env steps (hwm.eval's interface)."""
+    A = low.cfg.step_action_dim
+    low_cem = CEM(low.rollout, low.cost, CEMConfig(
+        samples=p["samples"], horizon=p["horizon"], action_dim=A, elites=min(p["elites"], p["samples"]),
+        iterations=p["iterations"], var_ema=p["var_ema"], init_std=p["init_std"], lower=[-1.0] * A, upper=[1.0] * A))
+    if high is None:
+        return Frameskip(FlatPlanner(low_cem, max_steps=max_steps), p["frameskip"])
+    lo, hi = high.code_low.tolist(), high.code_high.tolist()
+    high_cem = CEM(high.rollout, low.cost, CEMConfig(
+        samples=p["hl_samples"], horizon=p["hl_horizon"], action_dim=len(lo), elites=min(p["hl_elites"], p["hl_samples"]),
+        iterations=p["hl_iterations"], var_ema=p["var_ema"], init_std=[(h - l) / 4 for l, h in zip(lo, hi)],
+        lower=lo, upper=hi))
+    stride = p["hl_stride"]
+    hierarchical_steps = stride * p["hl_horizon"]
+    cfg = HierarchicalConfig(stride=stride, hl_horizon_max=p["hl_horizon"], hl_horizon_min=1,
+                             final_flat_steps=max(0, max_steps - hierarchical_steps), hl_every=p["hl_every"])
+    planner = HierarchicalPlanner(high_cem, low_cem, high.rollout, cfg)
+    planner.max_steps = max_steps  # the same env-step budget as the flat planner
+    return Frameskip(planner, p["frameskip"])
+
+
+def trial_records(chosen, res, envs) -> list[PushTTrialRecord]:
+    """chosen: hwm.envs.pusht_trials trials; res: hwm.eval.EvalResult; envs: each trial's env at its end."""
+    records = []
+    for i, (t, r) in enumerate(zip(chosen, res.records)):
+        path = res.xy[i, : r["steps"] + 1]
+        records.append(PushTTrialRecord(
+            trial=t.id, d=t.d, start_qpos=tuple(t.start_qpos), goal_qpos=tuple(t.goal_qpos),
+            final_qpos=tuple(float(v) for v in envs[i].qpos), success=r["success"],
+            steps_to_success=r["steps_to_success"], steps=r["steps"], final_distance=r["final_distance"],
+            planning_time_s=r["planning_time_s"], seed=r["seed"],
+            block_xy=[tuple(round(float(v), 2) for v in xy) for xy in path]))
+    return records

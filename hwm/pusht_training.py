@@ -1,0 +1,106 @@
+"""Data plumbing and diagnostics of the Push-T world models (hwm.models.pusht_wm).
+
+The frozen encoder turns the episodes into latents once; both the low-level predictor and the
+high level then train on windows of those vectors (milliseconds per batch, not a pass of convs).
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+import torch
+
+KEYS = ("obs", "qpos", "qvel", "action")
+
+
+def load_episodes(paths) -> dict[str, np.ndarray]:
+    """Concatenate `episodes.npz` shards: obs (E, T+1, S, S, 3) uint8, qpos (E, T+1, 5), qvel, action."""
+    parts = []
+    for p in paths:
+        with np.load(p, allow_pickle=False) as d:
+            parts.append({k: d[k] for k in KEYS})
+    if len({x["obs"].shape[1:] for x in parts}) != 1:
+        raise ValueError("Push-T shards of different episode lengths or resolutions; regenerate them with one setting")
+    return {k: np.concatenate([x[k] for x in parts]) for k in KEYS}
+
+
+@torch.no_grad()
+def encode_episodes(model, obs: np.ndarray, qpos: np.ndarray, qvel: np.ndarray, chunk: int = 1024) -> torch.Tensor:
+    """-> z (E, T+1, D) of every frame (the encoder in eval mode, no gradient)."""
+    E, T1 = obs.shape[:2]
+    o = torch.from_numpy(obs.reshape(E * T1, *obs.shape[2:]))
+    q = torch.from_numpy(qpos.reshape(E * T1, -1)).float()
+    v = torch.from_numpy(qvel.reshape(E * T1, -1)).float()
+    z = torch.cat([model.encode(o[i:i + chunk], q[i:i + chunk], v[i:i + chunk]) for i in range(0, E * T1, chunk)])
+    return z.view(E, T1, -1)
+
+
+def windows(z: torch.Tensor, action: torch.Tensor, start: np.ndarray, ep: np.ndarray, horizon: int,
+            frameskip: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """-> latents every `frameskip` frames (B, horizon+1, D) and the actions between them
+    flattened per planned step (B, horizon, frameskip * 2)."""
+    e = torch.from_numpy(ep)[:, None]
+    frames = torch.from_numpy(start[:, None] + np.arange(0, frameskip * horizon + 1, frameskip)[None])
+    steps = torch.from_numpy(start[:, None] + np.arange(frameskip * horizon)[None])
+    return z[e, frames], action[e, steps].reshape(len(ep), horizon, -1)
+
+
+def predictor_batches(z: torch.Tensor, action: torch.Tensor, horizon: int, frameskip: int, batch: int,
+                      seed: int) -> Callable[[int], tuple[torch.Tensor, torch.Tensor]]:
+    """batch(step) -> windows of that step: a pure function of (seed, step), so a resumed run
+    sees the batches the killed one would have."""
+    E, T1 = z.shape[:2]
+    if T1 <= frameskip * horizon:
+        raise ValueError(f"episodes of {T1} frames are too short for {horizon} planned steps of {frameskip}")
+
+    def at(step: int):
+        rng = np.random.default_rng([seed % 2**63, 2, step])
+        return windows(z, action, rng.integers(0, T1 - frameskip * horizon, batch), rng.integers(0, E, batch),
+                       horizon, frameskip)
+    return at
+
+
+def _ridge(x: np.ndarray, y: np.ndarray, ridge: float = 1e-4) -> np.ndarray:
+    x1 = np.c_[x, np.ones(len(x))]
+    return np.linalg.solve(x1.T @ x1 + ridge * len(x1) * np.eye(x1.shape[1]), x1.T @ y)
+
+
+def pose_probe(kp_train: torch.Tensor, qpos_train: np.ndarray, kp_val: torch.Tensor, qpos_val: np.ndarray,
+               fit_frames: int = 20000) -> dict:
+    """An affine map from keypoints to the block's (x, y, cos, sin), fitted on training frames and
+    scored on held-out ones: what of the block's pose the latent holds, in the success test's units."""
+    def target(q):
+        return np.c_[q[:, 2:4], np.cos(q[:, 4]), np.sin(q[:, 4])]
+
+    x_tr, q_tr = kp_train.reshape(-1, kp_train.shape[-1]).numpy(), qpos_train.reshape(-1, 5)
+    sel = np.random.default_rng(0).permutation(len(x_tr))[:fit_frames]
+    w = _ridge(x_tr[sel], target(q_tr[sel]))
+    x_va, q_va = kp_val.reshape(-1, kp_val.shape[-1]).numpy(), qpos_val.reshape(-1, 5)
+    pred, y = np.c_[x_va, np.ones(len(x_va))] @ w, target(q_va)
+    r2 = 1 - ((pred - y) ** 2).mean(0) / y.var(0)
+    angle_err = np.abs(np.angle(np.exp(1j * (np.arctan2(pred[:, 3], pred[:, 2]) - q_va[:, 4]))))
+    return {"r2": {k: round(float(v), 4) for k, v in zip(("block_x", "block_y", "cos", "sin"), r2)},
+            "block_pos_err": round(float(np.linalg.norm(pred[:, :2] - y[:, :2], axis=1).mean()), 2),
+            "block_angle_err_deg": round(float(np.degrees(angle_err).mean()), 2)}
+
+
+@torch.no_grad()
+def prediction_error(model, z: torch.Tensor, action: torch.Tensor, horizon: int, frameskip: int,
+                     n: int = 512) -> dict:
+    """Keypoint MSE after 1..horizon planned steps on held-out windows, and of "nothing moves"."""
+    E, T1 = z.shape[:2]
+    rng = np.random.default_rng(0)
+    zz, aa = windows(z, action, rng.integers(0, T1 - frameskip * horizon, n), rng.integers(0, E, n), horizon, frameskip)
+    return rollout_vs_copy(model.rollout(zz[:, 0], aa), zz, 2 * model.cfg.keypoints)
+
+
+def rollout_vs_copy(pred: torch.Tensor, z: torch.Tensor, k2: int) -> dict:
+    """pred (B, T, D) from z[:, 0]; z (B, T+1, D) encoded -> MSE per step of the keypoints and of
+    the agent's xy, the model's and "nothing moves"'s; ratio: the keypoints' at the last step."""
+    def per_step(x, lo, hi):
+        return [round(float(v), 6) for v in (x[..., lo:hi] ** 2).mean(dim=(0, 2))]
+    model, copy = pred - z[:, 1:], z[:, :1] - z[:, 1:]
+    out = {"model": per_step(model, 0, k2), "copy": per_step(copy, 0, k2),
+           "agent_model": per_step(model, k2, k2 + 2), "agent_copy": per_step(copy, k2, k2 + 2)}
+    out["ratio"] = round(out["model"][-1] / max(out["copy"][-1], 1e-12), 4)
+    return out

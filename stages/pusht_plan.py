@@ -1,0 +1,112 @@
+"""Stage `pusht_plan`: closed-loop Push-T evaluation with the learned world models, one job per
+(method, d, budget): the paper's Table (flat DINO-WM-style CEM vs hierarchical CEM).
+
+- `flat`: CEM over `horizon` planned steps of `frameskip` env actions through the low-level
+  predictor (hwm.models.pusht_wm), cost to the goal's latent summed over the predicted steps;
+  replanned after each planned step (MPC).
+- `hierarchical`: CEM over `hl_horizon` macro-actions (dimension 4, inside the training
+  macro-actions' 2nd-98th percentile box) through the high level (hwm.models.pusht_highlevel)
+  toward the goal; its first predicted waypoint is the low-level CEM's subgoal. The high-level
+  horizon shrinks as `hl_stride` env steps pass per macro-step; after `hl_stride × hl_horizon`
+  steps the low level plans toward the goal itself (hwm.planners.hierarchical). Both methods get
+  the same env-step budget, `budget_mult` × d.
+Observations are rendered and encoded at every replan; the goal's latent is its rendered frame
+and its agent position at zero velocity.
+deps: `pusht_trials`, `pusht_train_wm`, `pusht_train_hwm`. outs: `results.json`
+(hwm.analysis.pusht_results, the ceiling's schema).
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+from stages.api import JobContext
+
+METHODS = ("flat", "hierarchical")
+BUDGET_KEYS = ("samples", "iterations", "horizon", "hl_samples", "hl_iterations", "hl_horizon")
+
+
+@dataclass
+class Params:
+    method: str = "flat"
+    d: int = 50
+    budget: dict[str, int] = field(default_factory=dict)  # overrides of BUDGET_KEYS (matrix axis)
+    samples: int = 300  # low-level CEM samples per replan (paper, d = 25: 300)
+    iterations: int = 30  # low-level CEM refits per replan (paper: 20-30)
+    horizon: int = 5  # low-level planned steps (paper: 5)
+    elites: int = 30
+    var_ema: float = 0.0  # weight of the previous std in CEM's std update (paper: 0-0.9)
+    init_std: float = 0.3  # low level: initial std per action dimension (actions in [-1, 1])
+    hl_samples: int = field(default=900, metadata={"when": {"method": ("hierarchical",)}})  # paper, d = 25: 900
+    hl_iterations: int = field(default=20, metadata={"when": {"method": ("hierarchical",)}})
+    hl_horizon: int = field(default=4, metadata={"when": {"method": ("hierarchical",)}})  # paper: 2 / 4 / 5 for d = 25 / 50 / 75
+    hl_elites: int = field(default=10, metadata={"when": {"method": ("hierarchical",)}})
+    hl_stride: int = field(default=11, metadata={"when": {"method": ("hierarchical",)}})  # env steps per macro-step (mean training gap)
+    hl_every: int = field(default=10, metadata={"when": {"method": ("hierarchical",)}})  # replan the high level every N env steps
+    frameskip: int = 5
+    budget_mult: float = 2.0  # env-step budget of a trial = budget_mult × d
+    max_trials: int = 0  # only the first N trials of this d (0 = all)
+
+
+def run(p: Params, ctx: JobContext) -> dict:
+    import time
+
+    import numpy as np
+    import torch
+
+    from hwm.analysis.pusht_results import PushTSweepResults
+    from hwm.envs.pusht import PushTEnv
+    from hwm.envs.pusht_trials import load_trials
+    from hwm.models.pusht_highlevel import load_pusht_hwm
+    from hwm.models.pusht_wm import load_pusht_wm
+    from hwm.pusht_planning import build_learned_planner, trial_records
+    from hwm.eval import EvalTrial, evaluate
+    from hwm.planners.frameskip import clipped_actions
+    from stages.host import host_description
+
+    if p.method not in METHODS:
+        raise ValueError(f"method must be one of {list(METHODS)}, got {p.method!r}")
+    unknown = set(p.budget) - set(BUDGET_KEYS)
+    if unknown:
+        raise ValueError(f"unknown budget keys {sorted(unknown)}; use {sorted(BUDGET_KEYS)}")
+    b = {k: int(p.budget.get(k, getattr(p, k))) for k in BUDGET_KEYS
+         if p.method == "hierarchical" or not k.startswith("hl_")}
+    torch.set_num_threads(max(1, ctx.threads))
+    trials_art = ctx.one("pusht_trials")
+    chosen = [t for t in load_trials(trials_art.file("trials.json")) if t.d == p.d]
+    chosen = chosen[: p.max_trials] if p.max_trials else chosen
+    if not chosen:
+        raise ValueError(f"trials.json has no trials with d = {p.d}; add d to pusht_trials' distances")
+    low, _ = load_pusht_wm(ctx.one("pusht_train_wm").file("model.npz"))
+    high = load_pusht_hwm(ctx.one("pusht_train_hwm").file("model.npz"))[0] if p.method == "hierarchical" else None
+    max_steps = int(round(p.budget_mult * p.d))
+    planner = build_learned_planner(low, high, {**asdict(p), **b}, max_steps)
+    seeds = np.random.SeedSequence(ctx.seed % (2**63)).generate_state(len(chosen), dtype=np.uint64) % (2**62)
+    eval_trials = [EvalTrial(np.array(t.start_qpos), np.array(t.start_qvel), np.array(t.goal_qpos), seed=int(s))
+                   for t, s in zip(chosen, seeds)]
+
+    @torch.no_grad()
+    def encode(obs, qpos, qvel, rows):
+        return low.encode(torch.from_numpy(obs), torch.as_tensor(qpos, dtype=torch.float32),
+                          torch.as_tensor(qvel[:, :2], dtype=torch.float32))  # the goal's zero velocity is qpos-shaped
+
+    ctx.log.info("%s at d = %d: %d trials, budget %s", p.method, p.d, len(chosen), b)
+    envs = []  # kept to read each trial's final state
+
+    def make_env(trial):
+        envs.append(PushTEnv(resolution=low.cfg.image_size))
+        return envs[-1]
+
+    t0 = time.perf_counter()
+    res = evaluate(eval_trials, make_env, encode, clipped_actions, planner, k=p.frameskip, render=True,
+                   progress=lambda f, m="": ctx.progress(f, m))
+    wall_s = time.perf_counter() - t0
+    records = trial_records(chosen, res, envs)
+    host = {**host_description(), "threads": torch.get_num_threads(), "device": "cpu"}
+    results = PushTSweepResults(method=p.method, planner="cem", d=p.d, budget=b, params=asdict(p), host=host,
+                                trials_key=trials_art.key, job_key=ctx.key, max_steps=max_steps,
+                                eval_wall_s=wall_s, trials=records)
+    (ctx.out / "results.json").write_text(results.to_json())
+    successes = sum(r.success for r in records)
+    return {"method": p.method, "d": p.d, "budget": b, "n": len(records), "successes": successes,
+            "success_rate": successes / len(records),
+            "planning_time_s_mean": float(np.mean([r.planning_time_s for r in records])), "eval_wall_s": round(wall_s, 2)}

@@ -1,0 +1,119 @@
+"""Stage `pusht_train_wm`: the Push-T low-level world model (hwm.models.pusht_wm) from pixels.
+
+Phase 1 trains the keypoint encoder alone as an autoencoder (frames and the agent's position in,
+the frame redrawn); phase 2 freezes it (DINO-WM freezes its encoder), encodes every training
+frame once and trains the predictor on rollouts of `horizon` planned steps of `frameskip` env
+actions. Both phases checkpoint into ctx.scratch and resume after a kill.
+
+deps: `pusht_datagen` (training shards), `pusht_valgen` (held-out episodes for the diagnostics).
+outs: `model.npz` (hwm.models.pusht_wm.load_pusht_wm), `metrics.npz` (per-step losses, phase 2's
+prefixed `predictor/`), `diagnostics.json`:
+- `probe`: how much of the block's pose an affine map reads from the keypoints on held-out
+  frames (R² of block x, y, cos and sin of the angle; mean position and angle errors);
+- `prediction`: the predictor's keypoint error after 1..horizon planned steps on held-out
+  windows, beside "nothing moves" (copy).
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+from stages.api import JobContext
+
+
+@dataclass
+class Params:
+    keypoints: int = 8  # K soft-argmax keypoints
+    blob_std: float = 0.06  # decoder's Gaussian blob std in [-1, 1] units
+    heat_gain: float = 5.0  # initial heatmap softmax gain
+    std_coeff: float = 1.0  # keypoint-variance hinge (revives keypoints parked on static spots)
+    sep_coeff: float = 0.1  # keypoint separation (spreads them over the T's parts)
+    fg_weight: float = 20.0  # weight of pixels off the white table in the reconstruction
+    ae_steps: int = 3000  # phase 1: autoencoder steps
+    ae_batch: int = 64  # frames per autoencoder step
+    ae_lr: float = 0.003
+    pred_steps: int = 4000  # phase 2: predictor steps
+    pred_batch: int = 256  # windows per predictor step
+    pred_lr: float = 0.001
+    horizon: int = 4  # planned steps per training rollout
+    frameskip: int = 5  # env actions per planned step (DINO-WM: 5)
+    hidden: int = 256  # predictor MLP width
+    depth: int = 3  # predictor hidden layers
+    weight_decay: float = 1e-6
+    ckpt_every: int = 200
+
+
+def run(p: Params, ctx: JobContext) -> dict:
+    import json
+    import time
+
+    import numpy as np
+    import torch
+
+    from hwm.models import pusht_wm as wm
+    from hwm.models.pldm import count_params
+    from hwm.pusht_training import encode_episodes, load_episodes, predictor_batches, prediction_error, pose_probe
+    from hwm.training import OptimConfig, seed_everything, train_loop
+
+    torch.set_num_threads(max(1, ctx.threads))
+    seed_everything(ctx.seed)
+    train = load_episodes([a.file("episodes.npz") for a in ctx.inputs["pusht_datagen"]])
+    val = load_episodes([a.file("episodes.npz") for a in ctx.inputs["pusht_valgen"]])
+    S = train["obs"].shape[2]
+    cfg = wm.PushTWMConfig(image_size=S, recon_size=min(32, S), keypoints=p.keypoints, blob_std=p.blob_std, heat_gain=p.heat_gain,
+                           trunk_layers=((16, 5, 2, 2), (32, 3, 1, 1)), decoder_channels=(16, 16),
+                           frameskip=p.frameskip, hidden=p.hidden, depth=p.depth)
+    model = wm.PushTWM(cfg)
+    ctx.log.info("Push-T WM: encoder %d + decoder %d + predictor %d params, %d training frames",
+                 count_params(model.encoder), count_params(model.decoder), count_params(model.predictor),
+                 train["obs"].shape[0] * train["obs"].shape[1])
+    frames = torch.from_numpy(train["obs"].reshape(-1, S, S, 3))
+    qpos = torch.from_numpy(train["qpos"].reshape(-1, 5))
+    total = p.ae_steps + p.pred_steps
+
+    def ae_loss(step: int):
+        i = torch.from_numpy(np.random.default_rng([ctx.seed % 2**63, 1, step]).integers(0, len(frames), p.ae_batch))
+        return wm.autoencoder_loss(model, frames[i], qpos[i], std_coeff=p.std_coeff, sep_coeff=p.sep_coeff,
+                                   fg_weight=p.fg_weight)
+
+    t0 = time.perf_counter()
+    metrics = train_loop(ae_loss, {"model": model}, list(model.encoder.parameters()) + list(model.decoder.parameters()),
+                         OptimConfig(lr=p.ae_lr, weight_decay=p.weight_decay, warmup_frac=0.05, steps=p.ae_steps),
+                         ckpt_path=ctx.scratch / "autoencoder.npz", ckpt_every=p.ckpt_every,
+                         progress=lambda f, m="": ctx.progress(0.9 * f * p.ae_steps / total, "encoder " + m),
+                         log=ctx.log.info)
+    model.encoder.requires_grad_(False)
+    model.eval()
+    z = encode_episodes(model, train["obs"], train["qpos"], train["qvel"])  # (E, T+1, D)
+    action = torch.from_numpy(train["action"])
+    batches = predictor_batches(z, action, p.horizon, p.frameskip, p.pred_batch, ctx.seed)
+    pred_metrics = train_loop(lambda s: wm.rollout_loss(model, *batches(s)), {"model": model},
+                              list(model.predictor.parameters()),
+                              OptimConfig(lr=p.pred_lr, weight_decay=p.weight_decay, warmup_frac=0.05, steps=p.pred_steps),
+                              ckpt_path=ctx.scratch / "predictor.npz", ckpt_every=p.ckpt_every,
+                              progress=lambda f, m="": ctx.progress(0.9 * (p.ae_steps + f * p.pred_steps) / total,
+                                                                    "predictor " + m),
+                              log=ctx.log.info)
+    train_s = time.perf_counter() - t0
+    metrics.update({f"predictor/{k}": v for k, v in pred_metrics.items()})
+    with open(ctx.out / "metrics.npz", "wb") as f:
+        np.savez(f, **metrics)
+
+    ctx.progress(0.9, "diagnostics")
+    z_val = encode_episodes(model, val["obs"], val["qpos"], val["qvel"])
+    report = {
+        "probe": pose_probe(z[..., : 2 * cfg.keypoints], train["qpos"], z_val[..., : 2 * cfg.keypoints], val["qpos"]),
+        "prediction": prediction_error(model, z_val, torch.from_numpy(val["action"]), p.horizon, p.frameskip),
+        "params": {"encoder": count_params(model.encoder), "decoder": count_params(model.decoder),
+                   "predictor": count_params(model.predictor)},
+        "config": json.loads(cfg.to_json()),
+        "train_seconds": train_s,
+        "threads": torch.get_num_threads(),
+        "final": {k: float(np.mean(v[-max(1, len(v) // 20):])) for k, v in metrics.items()
+                  if k.split("/")[-1] not in ("step", "lr", "step_s")},
+    }
+    (ctx.out / "diagnostics.json").write_text(json.dumps(report, indent=1))
+    wm.save_pusht_wm(ctx.out / "model.npz", model, {"stage": ctx.stage, "key": ctx.key, "params": asdict(p)})
+    ctx.progress(1.0, "done")
+    probe = report["probe"]
+    return {"block_pos_err": probe["block_pos_err"], "block_angle_err_deg": probe["block_angle_err_deg"],
+            "pred_vs_copy": report["prediction"]["ratio"], "train_seconds": round(train_s, 1)}

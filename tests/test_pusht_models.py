@@ -1,0 +1,74 @@
+"""The learned Push-T models and their planners, without the engine, on a few tiny episodes."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from stages.api import InputArtifact
+from tests.test_pusht_stages import datagen, make_ctx
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """Two tiny shards (train, held out), the low level and the high level trained briefly."""
+    import stages.pusht_train_hwm as high_stage
+    import stages.pusht_train_wm as low_stage
+
+    tmp = tmp_path_factory.mktemp("pusht_models")
+    train = [datagen(tmp / f"t{k}", 11, shard=k, n_episodes=8, steps=60, resolution=32) for k in (0, 1)]
+    val = [datagen(tmp / "v", 12, n_shards=1, n_episodes=2, steps=60, resolution=32)]
+    ctx = make_ctx(tmp, "pusht_train_wm", 1, {"pusht_datagen": train, "pusht_valgen": val})
+    low_summary = low_stage.run(low_stage.Params(keypoints=4, ae_steps=60, ae_batch=16, pred_steps=300, pred_batch=64,
+                                                 horizon=3, hidden=64, depth=2, ckpt_every=50), ctx)
+    low = InputArtifact("pusht_train_wm", "1" * 64, ctx.out, {}, low_summary)
+    ctx_h = make_ctx(tmp, "pusht_train_hwm", 2, {"pusht_train_wm": [low], "pusht_datagen": train, "pusht_valgen": val})
+    high_summary = high_stage.run(high_stage.Params(max_gap=10, steps=200, batch_size=64, hidden=64, depth=2), ctx_h)
+    high = InputArtifact("pusht_train_hwm", "2" * 64, ctx_h.out, {}, high_summary)
+    return tmp, low, high
+
+
+def test_the_low_level_learns_to_redraw_frames_and_to_predict_the_agent(trained):
+    _, low, _ = trained
+    m = np.load(low.path / "metrics.npz")
+    recon = m["recon"]
+    assert recon[-10:].mean() < 0.5 * recon[:10].mean()  # the autoencoder's loss falls
+    diag = json.loads((low.path / "diagnostics.json").read_text())
+    pred = diag["prediction"]  # held-out windows: the agent moves as the actions say, "nothing moves" misses it
+    assert pred["agent_model"][0] < 0.5 * pred["agent_copy"][0]
+    assert set(diag["probe"]["r2"]) == {"block_x", "block_y", "cos", "sin"}
+
+
+def test_the_high_level_predicts_waypoints_better_than_nothing_moves(trained):
+    _, _, high = trained
+    diag = json.loads((high.path / "diagnostics.json").read_text())
+    assert diag["prediction"]["agent_model"][0] < 0.5 * diag["prediction"]["agent_copy"][0]
+    assert all(lo < hi for lo, hi in zip(diag["code_low"], diag["code_high"])) and len(diag["code_low"]) == 4
+
+
+@pytest.mark.parametrize("method", ["flat", "hierarchical"])
+def test_learned_planners_run_closed_loop_and_write_the_ceiling_schema(trained, method):
+    import stages.pusht_plan as stage
+    from hwm.analysis.pusht_results import PushTSweepResults
+    from hwm.envs.pusht_trials import PushTTrial, save_trials
+
+    tmp, low, high = trained
+    start = (100.0, 100.0, 350.0, 350.0, 0.0)
+    goal = (140.0, 100.0, 350.0, 350.0, 0.0)  # only the agent moves: 40 units right
+    save_trials(tmp / f"trials-{method}.json", [PushTTrial(10, start, (0.0, 0.0), goal, id=0)])
+    (tmp / f"tr-{method}").mkdir()
+    (tmp / f"trials-{method}.json").rename(tmp / f"tr-{method}" / "trials.json")
+    trials = InputArtifact("pusht_trials", "7" * 64, tmp / f"tr-{method}", {})
+    ctx = make_ctx(tmp, f"plan-{method}", 3, {"pusht_trials": [trials], "pusht_train_wm": [low],
+                                               "pusht_train_hwm": [high]})
+    budget = {"samples": 32, "iterations": 3, "horizon": 3}
+    if method == "hierarchical":
+        budget.update(hl_samples=32, hl_iterations=3, hl_horizon=2)
+    summary = stage.run(stage.Params(method=method, d=10, budget=budget, budget_mult=3.0, elites=8), ctx)
+    res = PushTSweepResults.from_json((ctx.out / "results.json").read_text())
+    assert res.method == method and len(res.trials) == 1 and summary["n"] == 1
+    t = res.trials[0]
+    assert t.steps > 0 and len(t.block_xy) == t.steps + 1
+    # the learned model moves the agent as the actions say: CEM through it takes the agent to the goal
+    assert t.success

@@ -35,7 +35,9 @@ def build_pusht_report(out_dir: Path, results: list[PushTSweepResults], profile:
     doc.p("Closed-loop success in the simulator: start and goal are states d env steps apart on held-out "
           "scripted trajectories; success is DINO-WM's test (agent and block positions within 20 units, one "
           "norm; block angle within π/9) at any step of a budget of 2d env steps. CEM plans 5 steps of 5 env "
-          "actions and replans after each. Intervals: 95% Clopper–Pearson.")
+          "actions and replans after each. Intervals: 95% Clopper–Pearson. The simulator row steps the "
+          "Python physics once per sampled action, ~100× a learned model's cost per sample, so it is planned at "
+          "smaller CEM budgets: it bounds what any world model reaches at those budgets, not at the learned rows'.")
     _success_table(doc, points, ds)
     _points_table(doc, points)
     figures = []

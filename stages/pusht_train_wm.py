@@ -22,7 +22,7 @@ from stages.api import JobContext
 
 @dataclass
 class Params:
-    keypoints: int = 12  # K soft-argmax keypoints (8 read the angle to 44°, 12 to 16°: docs/experiments.md)
+    keypoints: int = 12  # K soft-argmax keypoints (the probe read the angle to 23-44° with 8, 16° with 12: docs/experiments.md)
     blob_std: float = 0.06  # decoder's Gaussian blob std in [-1, 1] units
     heat_gain: float = 5.0  # initial heatmap softmax gain
     std_coeff: float = 1.0  # keypoint-variance hinge (revives keypoints parked on static spots)

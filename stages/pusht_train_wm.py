@@ -60,7 +60,6 @@ def run(p: Params, ctx: JobContext) -> dict:
     val = load_episodes([a.file("episodes.npz") for a in ctx.inputs["pusht_valgen"]])
     S = train["obs"].shape[2]
     cfg = wm.PushTWMConfig(image_size=S, recon_size=min(32, S), keypoints=p.keypoints, blob_std=p.blob_std, heat_gain=p.heat_gain,
-                           trunk_layers=((16, 5, 2, 2), (32, 3, 1, 1)), decoder_channels=(16, 16),
                            frameskip=p.frameskip, hidden=p.hidden, depth=p.depth)
     model = wm.PushTWM(cfg)
     ctx.log.info("Push-T WM: encoder %d + decoder %d + predictor %d params, %d training frames",

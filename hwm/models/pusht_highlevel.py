@@ -20,8 +20,8 @@ import torch
 import torch.nn as nn
 
 from hwm.models.highlevel import HWMConfig, MacroActionEncoder
-from hwm.models.pldm import autoregressive, load_state_arrays, state_arrays
-from hwm.models.pusht_wm import Predictor, PushTWMConfig
+from hwm.models.pldm import autoregressive
+from hwm.models.pusht_wm import Predictor, PushTWMConfig, load_model, save_model
 
 
 @dataclass
@@ -101,16 +101,8 @@ def high_level_loss(model: PushTHWM, zw: torch.Tensor, chunks: torch.Tensor, mas
 
 
 def save_pusht_hwm(path, model: PushTHWM, meta: dict | None = None) -> None:
-    arrays = state_arrays(model, "w/")
-    arrays["config_json"] = np.array(model.cfg.to_json())
-    arrays["meta_json"] = np.array(json.dumps(meta or {}, sort_keys=True))
-    with open(path, "wb") as f:
-        np.savez(f, **arrays)
+    save_model(path, model, meta)  # code_low / code_high are buffers: saved with the weights
 
 
 def load_pusht_hwm(path) -> tuple[PushTHWM, dict]:
-    with np.load(path, allow_pickle=False) as data:
-        arrays = {k: data[k] for k in data.files}
-    model = PushTHWM(PushTHighConfig.from_dict(json.loads(str(arrays["config_json"]))))
-    load_state_arrays(model, arrays, "w/")
-    return model.eval(), json.loads(str(arrays["meta_json"]))
+    return load_model(path, lambda d: PushTHWM(PushTHighConfig.from_dict(d)))

@@ -34,12 +34,13 @@ VEL_SCALE = 250.0  # agent speed in units/s at a demonstrator's pace (25 units p
 @dataclass
 class PushTWMConfig:
     image_size: int = 64  # square input frames
-    keypoints: int = 6  # K
-    trunk_layers: tuple = ((32, 5, 2, 2), (32, 3, 1, 1), (32, 3, 1, 1))  # (out, kernel, stride, pad)
+    keypoints: int = 12  # K
+    # (out, kernel, stride, pad): 64x64 -> 32x32 heatmaps (a stride-4 trunk, 16x16, read the angle worse)
+    trunk_layers: tuple = ((16, 5, 2, 2), (32, 3, 1, 1))
     heat_gain: float = 5.0  # initial softmax gain of the heatmaps (learned)
     recon_size: int = 32  # the decoder redraws the frame at this side
     blob_std: float = 0.08  # Gaussian blob std in [-1, 1] units (0.08 = 1.3 px at 32)
-    decoder_channels: tuple = (32, 32)
+    decoder_channels: tuple = (16, 16)
     decoder_kernel: int = 5
     frameskip: int = 5  # env actions per predictor step
     action_dim: int = 2  # per env action
@@ -201,7 +202,8 @@ def rollout_loss(model: PushTWM, z: torch.Tensor, actions: torch.Tensor) -> tupl
                   "copy_keypoints": copy[..., :k2].mean().detach()}
 
 
-def save_pusht_wm(path, model: PushTWM, meta: dict | None = None) -> None:
+def save_model(path, model: nn.Module, meta: dict | None = None) -> None:
+    """Weights under 'w/', `model.cfg` and `meta` as JSON strings (np.savez keeps float32 bits; no pickle)."""
     arrays = state_arrays(model, "w/")
     arrays["config_json"] = np.array(model.cfg.to_json())
     arrays["meta_json"] = np.array(json.dumps(meta or {}, sort_keys=True))
@@ -209,9 +211,18 @@ def save_pusht_wm(path, model: PushTWM, meta: dict | None = None) -> None:
         np.savez(f, **arrays)
 
 
-def load_pusht_wm(path) -> tuple[PushTWM, dict]:
+def load_model(path, build) -> tuple[nn.Module, dict]:
+    """build(config dict) -> the module; -> (the module with the stored weights, in eval mode; meta)."""
     with np.load(path, allow_pickle=False) as data:
         arrays = {k: data[k] for k in data.files}
-    model = PushTWM(PushTWMConfig.from_dict(json.loads(str(arrays["config_json"]))))
+    model = build(json.loads(str(arrays["config_json"])))
     load_state_arrays(model, arrays, "w/")
     return model.eval(), json.loads(str(arrays["meta_json"]))
+
+
+def save_pusht_wm(path, model: PushTWM, meta: dict | None = None) -> None:
+    save_model(path, model, meta)
+
+
+def load_pusht_wm(path) -> tuple[PushTWM, dict]:
+    return load_model(path, lambda d: PushTWM(PushTWMConfig.from_dict(d)))

@@ -129,10 +129,17 @@ stages:
     outs: [model.npz, metrics.npz, diagnostics.json]
     resources: {cpu: 2}
 
+  pusht_trials_wm:
+    description: start-goal pairs for the learned rows (they plan ~100x faster than the simulator, so profiles may draw more)
+    entry: stages.pusht_trials:run
+    deps: [pusht_valgen]
+    outs: [trials.json]
+
   pusht_plan:
     description: closed-loop Push-T evaluation with the learned models, one job per (method, d, CEM budget)
     entry: stages.pusht_plan:run
-    deps: [pusht_trials, pusht_train_wm, pusht_train_hwm]
+    deps: [pusht_trials_wm, pusht_train_wm, pusht_train_hwm]
+    params: {trials: pusht_trials_wm}
     matrix:
       - method: [flat]
         d: [25, 50, 75]
@@ -208,8 +215,8 @@ profiles:
     pusht_datagen: {params: {n_episodes: 300, n_shards: 2}, matrix: {shard: [0, 1]}}
     pusht_train_wm: {params: {ae_steps: 1200, pred_steps: 3000}}
     pusht_train_hwm: {params: {steps: 3000}}
+    pusht_trials_wm: {params: {per_distance: 30}}  # 3x the ceiling's 10: the learned rows' intervals are the comparison
     pusht_plan:
-      params: {max_trials: 10}
       # two CEM budgets per method (the Pareto plot's points); the high-level horizon is the paper's per d
       matrix:
         - method: [flat]
@@ -258,8 +265,8 @@ profiles:
     pusht_train_wm: {params: {keypoints: 4, ae_steps: 20, ae_batch: 8, pred_steps: 20, pred_batch: 16, horizon: 2,
                               hidden: 32, depth: 1}}
     pusht_train_hwm: {params: {max_gap: 10, steps: 20, batch_size: 16, hidden: 32, depth: 1}}
+    pusht_trials_wm: {params: {per_distance: 1, distances: [25]}}
     pusht_plan:
-      params: {max_trials: 1}
       matrix:
         - {method: [flat], d: [25], budget: [{samples: 16, iterations: 2, horizon: 3}]}
         - {method: [hierarchical], d: [25], budget: [{hl_samples: 16, hl_iterations: 2, hl_horizon: 2, samples: 16, iterations: 2, horizon: 3}]}

@@ -12,7 +12,8 @@
   the same env-step budget, `budget_mult` × d.
 Observations are rendered and encoded at every replan; the goal's latent is its rendered frame
 and its agent position at zero velocity.
-deps: `pusht_trials`, `pusht_train_wm`, `pusht_train_hwm`. outs: `results.json`
+deps: `pusht_train_wm`, `pusht_train_hwm` and the trials stage named by `trials` (`small` plans
+more trials than the simulator's ceiling gets: the learned models plan 100x faster). outs: `results.json`
 (hwm.analysis.pusht_results, the ceiling's schema).
 """
 from __future__ import annotations
@@ -45,6 +46,7 @@ class Params:
     frameskip: int = 5
     budget_mult: float = 2.0  # env-step budget of a trial = budget_mult × d
     max_trials: int = 0  # only the first N trials of this d (0 = all)
+    trials: str = "pusht_trials"  # the upstream stage whose trials.json is planned
 
 
 def run(p: Params, ctx: JobContext) -> dict:
@@ -71,7 +73,7 @@ def run(p: Params, ctx: JobContext) -> dict:
     b = {k: int(p.budget.get(k, getattr(p, k))) for k in BUDGET_KEYS
          if p.method == "hierarchical" or not k.startswith("hl_")}
     torch.set_num_threads(max(1, ctx.threads))
-    trials_art = ctx.one("pusht_trials")
+    trials_art = ctx.one(p.trials)
     chosen = [t for t in load_trials(trials_art.file("trials.json")) if t.d == p.d]
     chosen = chosen[: p.max_trials] if p.max_trials else chosen
     if not chosen:

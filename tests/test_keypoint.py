@@ -15,6 +15,10 @@ import torch
 from hwm.models.keypoint import KeypointConfig, KeypointWM, glimpse, keypoint_loss, soft_argmax, spread_schedule
 from hwm.training import OptimConfig, train_loop
 
+# the trained-model fixture takes ~3.5 min on an idle 2-core VM and timed out at the suite's 300 s
+# beside a pipeline run (CI on a clean clone, 2026-12-17): its tests get twice the limit
+pytestmark = pytest.mark.timeout(600)
+
 SPREAD, STEPS = 0.05, 800  # the pipeline default; the open room locks onto the agent at ~370 steps (measured)
 OPEN_LAYOUT = ["##########"] + ["#OOOOOOOO#"] * 8 + ["##########"]
 

@@ -56,9 +56,8 @@ def test_learned_planners_run_closed_loop_and_write_the_ceiling_schema(trained, 
     tmp, low, high = trained
     start = (100.0, 100.0, 350.0, 350.0, 0.0)
     goal = (140.0, 100.0, 350.0, 350.0, 0.0)  # only the agent moves: 40 units right
-    save_trials(tmp / f"trials-{method}.json", [PushTTrial(10, start, (0.0, 0.0), goal, id=0)])
     (tmp / f"tr-{method}").mkdir()
-    (tmp / f"trials-{method}.json").rename(tmp / f"tr-{method}" / "trials.json")
+    save_trials(tmp / f"tr-{method}" / "trials.json", [PushTTrial(10, start, (0.0, 0.0), goal, id=0)])
     trials = InputArtifact("pusht_trials", "7" * 64, tmp / f"tr-{method}", {})
     ctx = make_ctx(tmp, f"plan-{method}", 3, {"pusht_trials": [trials], "pusht_train_wm": [low],
                                                "pusht_train_hwm": [high]})

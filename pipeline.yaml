@@ -209,9 +209,12 @@ profiles:
         - method: [random]  # chance: a goal-blind cost, so CEM's plans are its random samples
           d: [25, 50, 75]
           budget: [{samples: 64, iterations: 1, horizon: 5}]
-        - method: [oracle]  # the ceiling at two budgets (the Pareto plot's points at d = 50)
+        - method: [oracle]  # the ceiling (64 x 3 gave 8/5/1 of 10 beside 128 x 5's 10/5/3: one budget is kept)
           d: [25, 50, 75]
-          budget: [{samples: 64, iterations: 3, horizon: 5}, {samples: 128, iterations: 5, horizon: 5}]
+          budget: [{samples: 128, iterations: 5, horizon: 5}]
+        - method: [oracle_subgoals]  # the ladder: the ceiling through the demonstration's states every 25 steps
+          d: [50, 75]
+          budget: [{samples: 128, iterations: 5, horizon: 5}]
     pusht_datagen: {params: {n_episodes: 300, n_shards: 2}, matrix: {shard: [0, 1]}}
     pusht_train_wm: {params: {ae_steps: 1200, pred_steps: 3000}}
     pusht_train_hwm: {params: {steps: 3000}}
@@ -234,6 +237,9 @@ profiles:
           d: [75]
           budget: [{hl_samples: 256, hl_iterations: 10, hl_horizon: 5, samples: 128, iterations: 10, horizon: 5},
                    {hl_samples: 512, hl_iterations: 10, hl_horizon: 5, samples: 300, iterations: 10, horizon: 5}]
+        - method: [subgoals]  # the ladder: a perfect high level (the demonstration's states) over the learned low level
+          d: [50, 75]
+          budget: [{samples: 128, iterations: 10, horizon: 5}]
     pusht_report: {params: {profile: small}}
   quick:
     description: smoke run of every stage, < 5 min on 2 cores
@@ -261,13 +267,15 @@ profiles:
     pusht_sweep:
       matrix:
         - {method: [oracle, random], d: [25, 50], budget: [{samples: 16, iterations: 2, horizon: 3}]}
+        - {method: [oracle_subgoals], d: [50], budget: [{samples: 16, iterations: 2, horizon: 3}]}
     pusht_datagen: {params: {n_episodes: 4, n_shards: 2, steps: 60, resolution: 16}, matrix: {shard: [0, 1]}}
     pusht_train_wm: {params: {keypoints: 4, ae_steps: 20, ae_batch: 8, pred_steps: 20, pred_batch: 16, horizon: 2,
                               hidden: 32, depth: 1}}
     pusht_train_hwm: {params: {max_gap: 10, steps: 20, batch_size: 16, hidden: 32, depth: 1}}
-    pusht_trials_wm: {params: {per_distance: 1, distances: [25]}}
+    pusht_trials_wm: {params: {per_distance: 1, distances: [25, 50]}}
     pusht_plan:
       matrix:
         - {method: [flat], d: [25], budget: [{samples: 16, iterations: 2, horizon: 3}]}
         - {method: [hierarchical], d: [25], budget: [{hl_samples: 16, hl_iterations: 2, hl_horizon: 2, samples: 16, iterations: 2, horizon: 3}]}
+        - {method: [subgoals], d: [50], budget: [{samples: 16, iterations: 2, horizon: 3}]}
     pusht_report: {params: {profile: quick}}

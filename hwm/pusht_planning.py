@@ -1,11 +1,39 @@
-"""Flat and hierarchical CEM over the learned Push-T world models, and the per-trial records
-the Push-T results schema (hwm.analysis.pusht_results) keeps."""
+"""Flat and hierarchical CEM over the learned Push-T world models, the demonstration-subgoal
+ladder row (any world model), and the per-trial records the Push-T results schema
+(hwm.analysis.pusht_results) keeps."""
 from __future__ import annotations
 
+import numpy as np
+import torch
+
 from hwm.analysis.pusht_results import PushTTrialRecord
+from hwm.envs.pusht import is_success
 from hwm.planners.cem import CEM, CEMConfig
 from hwm.planners.frameskip import Frameskip
 from hwm.planners.hierarchical import FlatPlanner, HierarchicalConfig, HierarchicalPlanner
+from hwm.planners.subgoals import ScheduledSubgoalPlanner
+
+
+def low_level_cem(rollout, cost, action_dim: int, p: dict) -> CEM:
+    """p: samples / iterations / horizon / elites / var_ema / init_std; actions in [-1, 1]."""
+    A = action_dim
+    return CEM(rollout, cost, CEMConfig(
+        samples=p["samples"], horizon=p["horizon"], action_dim=A, elites=min(p["elites"], p["samples"]),
+        iterations=p["iterations"], var_ema=p.get("var_ema", 0.0), init_std=p["init_std"],
+        lower=[-1.0] * A, upper=[1.0] * A))
+
+
+def demo_subgoal_planner(low: CEM, chosen, encode_states, budget_mult: float, frameskip: int,
+                         max_steps: int) -> Frameskip:
+    """The ladder's perfect high level: `low` toward each trial's demonstration states (`via_qpos`,
+    `via_every` env steps apart), `budget_mult` × `via_every` env steps each, then the goal.
+    encode_states: qpos (n, 5) -> latents (n, *S) at zero velocity, as the goal is encoded."""
+    if not all(t.via_every for t in chosen):
+        raise ValueError("the trials hold no demonstration subgoals (via_qpos); draw them with pusht_trials' via_every > 0")
+    states = [np.asarray(t.via_qpos, dtype=np.float64).reshape(-1, 5) for t in chosen]
+    latents = [encode_states(s) if len(s) else torch.zeros(0) for s in states]
+    steps_per = int(round(budget_mult * chosen[0].via_every))
+    return Frameskip(ScheduledSubgoalPlanner(low, latents, states, is_success, steps_per, max_steps), frameskip)
 
 
 def build_learned_planner(low, high, p: dict, max_steps: int) -> Frameskip:
@@ -13,10 +41,7 @@ def build_learned_planner(low, high, p: dict, max_steps: int) -> Frameskip:
     p: samples / iterations / horizon / elites / var_ema / init_std, and for the high level
     hl_samples / hl_iterations / hl_horizon / hl_elites / hl_stride / hl_every; frameskip.
     -> a planner in env steps (hwm.eval's interface)."""
-    A = low.cfg.step_action_dim
-    low_cem = CEM(low.rollout, low.cost, CEMConfig(
-        samples=p["samples"], horizon=p["horizon"], action_dim=A, elites=min(p["elites"], p["samples"]),
-        iterations=p["iterations"], var_ema=p["var_ema"], init_std=p["init_std"], lower=[-1.0] * A, upper=[1.0] * A))
+    low_cem = low_level_cem(low.rollout, low.cost, low.cfg.step_action_dim, p)
     if high is None:
         return Frameskip(FlatPlanner(low_cem, max_steps=max_steps), p["frameskip"])
     lo, hi = high.code_low.tolist(), high.code_high.tolist()

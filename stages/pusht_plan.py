@@ -10,6 +10,9 @@
   horizon shrinks as `hl_stride` env steps pass per macro-step; after `hl_stride × hl_horizon`
   steps the low level plans toward the goal itself (hwm.planners.hierarchical). Both methods get
   the same env-step budget, `budget_mult` × d.
+- `subgoals`: a ladder row, the flat low level toward the demonstration's own states every
+  `via_every` steps (the trials' via_qpos; `budget_mult` × `via_every` env steps each), then the
+  goal (hwm.pusht_planning.demo_subgoal_planner): a perfect high level over the learned low level.
 Observations are rendered and encoded at every replan; the goal's latent is its rendered frame
 and its agent position at zero velocity.
 deps: `pusht_train_wm`, `pusht_train_hwm` and the trials stage named by `trials` (`small` plans
@@ -22,7 +25,7 @@ from dataclasses import asdict, dataclass, field
 
 from stages.api import JobContext
 
-METHODS = ("flat", "hierarchical")
+METHODS = ("flat", "hierarchical", "subgoals")
 BUDGET_KEYS = ("samples", "iterations", "horizon", "hl_samples", "hl_iterations", "hl_horizon")
 
 
@@ -60,7 +63,7 @@ def run(p: Params, ctx: JobContext) -> dict:
     from hwm.envs.pusht_trials import load_trials
     from hwm.models.pusht_highlevel import load_pusht_hwm
     from hwm.models.pusht_wm import load_pusht_wm
-    from hwm.pusht_planning import build_learned_planner, trial_records
+    from hwm.pusht_planning import build_learned_planner, demo_subgoal_planner, low_level_cem, trial_records
     from hwm.eval import EvalTrial, evaluate
     from hwm.planners.frameskip import clipped_actions
     from stages.host import host_description
@@ -81,15 +84,23 @@ def run(p: Params, ctx: JobContext) -> dict:
     low, _ = load_pusht_wm(ctx.one("pusht_train_wm").file("model.npz"))
     high = load_pusht_hwm(ctx.one("pusht_train_hwm").file("model.npz"))[0] if p.method == "hierarchical" else None
     max_steps = int(round(p.budget_mult * p.d))
-    planner = build_learned_planner(low, high, {**asdict(p), **b}, max_steps)
-    seeds = np.random.SeedSequence(ctx.seed % (2**63)).generate_state(len(chosen), dtype=np.uint64) % (2**62)
-    eval_trials = [EvalTrial(np.array(t.start_qpos), np.array(t.start_qvel), np.array(t.goal_qpos), seed=int(s))
-                   for t, s in zip(chosen, seeds)]
+    env = PushTEnv(resolution=low.cfg.image_size)
 
     @torch.no_grad()
     def encode(obs, qpos, qvel, rows):
         return low.encode(torch.from_numpy(obs), torch.as_tensor(qpos, dtype=torch.float32),
                           torch.as_tensor(qvel[:, :2], dtype=torch.float32))  # the goal's zero velocity is qpos-shaped
+
+    if p.method == "subgoals":  # the demonstration's states, rendered and encoded as the goal is
+        planner = demo_subgoal_planner(
+            low_level_cem(low.rollout, low.cost, low.cfg.step_action_dim, {**asdict(p), **b}), chosen,
+            lambda q: encode(np.stack([env.render_at(x) for x in q]), q, np.zeros_like(q), None),
+            p.budget_mult, p.frameskip, max_steps)
+    else:
+        planner = build_learned_planner(low, high, {**asdict(p), **b}, max_steps)
+    seeds = np.random.SeedSequence(ctx.seed % (2**63)).generate_state(len(chosen), dtype=np.uint64) % (2**62)
+    eval_trials = [EvalTrial(np.array(t.start_qpos), np.array(t.start_qvel), np.array(t.goal_qpos), seed=int(s))
+                   for t, s in zip(chosen, seeds)]
 
     ctx.log.info("%s at d = %d: %d trials, budget %s", p.method, p.d, len(chosen), b)
     envs = []  # kept to read each trial's final state

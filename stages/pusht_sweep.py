@@ -6,6 +6,9 @@ DINO-WM's Push-T planner) over `horizon` planned steps of `frameskip` env action
 after each planned step (MPC), for at most `budget_mult` × d env steps.
 - `oracle`: the simulator as the world model (hwm.planners.pusht_oracles), DINO-WM's success
   terms on the final predicted state as the cost: the ceiling any learned model plans under.
+- `oracle_subgoals`: the `oracle` CEM toward the demonstration's own states every `via_every`
+  steps (the trials' via_qpos), then the goal (hwm.pusht_planning.demo_subgoal_planner): what a
+  perfect high level adds with perfect dynamics.
 - `random`: chance, the same CEM with a goal-blind cost (its plans are its random samples; no
   world model is consulted).
 deps: `pusht_trials` (trials.json). outs: `results.json` (hwm.analysis.pusht_results).
@@ -16,7 +19,7 @@ from dataclasses import asdict, dataclass, field
 
 from stages.api import JobContext
 
-METHODS = ("oracle", "random")
+METHODS = ("oracle", "oracle_subgoals", "random")
 
 
 @dataclass
@@ -30,7 +33,7 @@ class Params:
     elites: int = 30  # DINO-WM: topk 30
     init_std: float = 0.3  # CEM's initial std per action dimension (actions in [-1, 1], 25 units per 0.25)
     frameskip: int = 5  # env actions per planned step (DINO-WM: 5)
-    cost: str = field(default="all", metadata={"when": {"method": ("oracle",)}})  # oracle: "all" predicted steps (the sooner the cheaper) or the "final" one (DINO-WM)
+    cost: str = field(default="all", metadata={"when": {"method": ("oracle", "oracle_subgoals")}})  # oracle: "all" predicted steps (the sooner the cheaper) or the "final" one (DINO-WM)
     budget_mult: float = 2.0  # env-step budget of a trial = budget_mult × d
     max_trials: int = 0  # evaluate only the first N trials of this d (0 = all)
 
@@ -41,15 +44,15 @@ def run(p: Params, ctx: JobContext) -> dict:
     import numpy as np
     import torch
 
-    from hwm.analysis.pusht_results import PushTSweepResults, PushTTrialRecord
+    from hwm.analysis.pusht_results import PushTSweepResults
     from hwm.envs.pusht import PushTEnv
     from hwm.envs.pusht_trials import load_trials
     from hwm.eval import EvalTrial, evaluate
-    from hwm.planners.cem import CEM, CEMConfig
     from hwm.planners.frameskip import Frameskip, clipped_actions
     from hwm.planners.hierarchical import FlatPlanner
     from hwm.planners.oracles import RandomCost
     from hwm.planners.pusht_oracles import PushTDynamics, final_state_cost, state_cost
+    from hwm.pusht_planning import demo_subgoal_planner, low_level_cem, trial_records
     from stages.host import host_description
 
     if p.method not in METHODS:
@@ -70,14 +73,17 @@ def run(p: Params, ctx: JobContext) -> dict:
     A = 2 * p.frameskip
     if p.cost not in ("all", "final"):
         raise ValueError(f"cost must be 'all' or 'final', got {p.cost!r}")
-    cost = {"all": state_cost, "final": final_state_cost}[p.cost] if p.method == "oracle" else RandomCost(ctx.seed)
+    chance = p.method == "random"
+    cost = RandomCost(ctx.seed) if chance else {"all": state_cost, "final": final_state_cost}[p.cost]
     # chance needs no model: its cost ignores the predictions, so a constant rollout stands in
-    rollout = sim.rollout if p.method == "oracle" else lambda z0, a: z0[:, None].expand(-1, a.shape[1], -1)
-    cem = CEM(rollout, cost, CEMConfig(samples=b["samples"], horizon=b["horizon"], action_dim=A,
-                                           elites=min(p.elites, b["samples"]), iterations=b["iterations"],
-                                           init_std=p.init_std, lower=[-1.0] * A, upper=[1.0] * A))
+    rollout = (lambda z0, a: z0[:, None].expand(-1, a.shape[1], -1)) if chance else sim.rollout
+    cem = low_level_cem(rollout, cost, A, {**b, "elites": p.elites, "init_std": p.init_std})
     max_steps = int(round(p.budget_mult * p.d))
-    planner = Frameskip(FlatPlanner(cem, max_steps=max_steps), p.frameskip)
+    if p.method == "oracle_subgoals":
+        planner = demo_subgoal_planner(cem, chosen, lambda q: sim.state(q, np.zeros((len(q), 2))),
+                                       p.budget_mult, p.frameskip, max_steps)
+    else:
+        planner = Frameskip(FlatPlanner(cem, max_steps=max_steps), p.frameskip)
     seeds = np.random.SeedSequence(ctx.seed % (2**63)).generate_state(len(chosen), dtype=np.uint64) % (2**62)
     eval_trials = [EvalTrial(np.array(t.start_qpos), np.array(t.start_qvel), np.array(t.goal_qpos), seed=int(s))
                    for t, s in zip(chosen, seeds)]
@@ -94,15 +100,7 @@ def run(p: Params, ctx: JobContext) -> dict:
     res = evaluate(eval_trials, make_env, encode, clipped_actions, planner,
                    k=p.frameskip, render=False, progress=lambda f, m="": ctx.progress(f, m))
     wall_s = time.perf_counter() - t0
-    records = []
-    for i, (t, r) in enumerate(zip(chosen, res.records)):
-        path = res.xy[i, : r["steps"] + 1]
-        final = tuple(float(v) for v in envs[i].qpos)
-        records.append(PushTTrialRecord(
-            trial=t.id, d=t.d, start_qpos=tuple(t.start_qpos), goal_qpos=tuple(t.goal_qpos), final_qpos=final,
-            success=r["success"], steps_to_success=r["steps_to_success"], steps=r["steps"],
-            final_distance=r["final_distance"], planning_time_s=r["planning_time_s"], seed=r["seed"],
-            block_xy=[tuple(round(float(v), 2) for v in xy) for xy in path]))
+    records = trial_records(chosen, res, envs)
     host = {**host_description(), "threads": torch.get_num_threads(), "device": "cpu"}
     results = PushTSweepResults(method=p.method, planner="cem", d=p.d, budget=b, params=asdict(p), host=host,
                                 trials_key=trials_art.key, job_key=ctx.key, max_steps=max_steps,

@@ -2,7 +2,8 @@
 
 Format `hwm-pusht-trials/1` (hwm/envs/pusht_trials.py): per d, start = the state at step t of a
 validation episode, goal = the state at step t + d of the same episode (the paper's §4.2 after
-DINO-WM), so every goal is reachable in d steps.
+DINO-WM), so every goal is reachable in d steps; with the demonstration's states every
+`via_every` steps in between (the ladder's perfect subgoals).
 """
 from __future__ import annotations
 
@@ -17,6 +18,7 @@ class Params:
     distances: list[int] = field(default_factory=lambda: [25, 50, 75])  # env steps between start and goal
     source: str = "pusht_valgen"  # upstream stage with the validation episodes
     min_block_motion: float = 10.0  # re-draw pairs whose block barely moved (units; 1 rad counts 100)
+    via_every: int = 25  # record the trajectory's states this many steps apart between start and goal (0: none)
 
 
 def run(p: Params, ctx: JobContext) -> dict:
@@ -33,6 +35,6 @@ def run(p: Params, ctx: JobContext) -> dict:
             qpos.append(z["qpos"])
             qvel.append(z["qvel"])
     trials = sample_trials(np.concatenate(qpos).astype(np.float64), np.concatenate(qvel).astype(np.float64),
-                           p.per_distance, ctx.seed % (2**63), tuple(p.distances), p.min_block_motion)
+                           p.per_distance, ctx.seed % (2**63), tuple(p.distances), p.min_block_motion, p.via_every)
     save_trials(ctx.out / "trials.json", trials, meta={"source_keys": [a.key for a in shards]})
     return {"trials": len(trials), "distances": list(p.distances)}

@@ -555,3 +555,41 @@ def test_hierarchical_hl_every_replans_the_high_level_only_every_n_steps():
         assert (out.hl_latents is None) == (t % 12 != 0)
     assert torch.equal(subgoals[0], subgoals[1]) and torch.equal(subgoals[1], subgoals[2])
     assert not torch.equal(subgoals[2], subgoals[3])  # t = 12: 10 steps passed, the high level planned again
+
+
+def test_scheduled_subgoals_advance_when_reached_or_when_their_time_is_up():
+    """The demonstration-subgoal ladder row: each trial aims at its own next subgoal, moves on once the
+    true state reaches it (or after steps_per env steps), and ends at the goal."""
+    from hwm.planners.subgoals import ScheduledSubgoalPlanner
+
+    class Recorder:  # a low level that returns no actions and records its targets
+        def __init__(self):
+            self.targets = []
+
+        def reset(self, seeds):
+            pass
+
+        def plan(self, z, z_goal, rows=None, horizon=None):
+            self.targets.append(z_goal.clone())
+            return torch.zeros(len(z), 1, 2)
+
+        def advance(self, steps, rows=None):
+            pass
+
+    low = Recorder()
+    latents = [torch.tensor([[1.0], [2.0]]), torch.zeros(0)]  # trial 0: two subgoals; trial 1: none
+    states = [np.array([[10.0], [20.0]]), np.zeros((0, 1))]
+    planner = ScheduledSubgoalPlanner(low, latents, states, lambda s, q: abs(s[0] - q[0]) < 1, steps_per=50, max_steps=150)
+    planner.reset([0, 1])
+    goal = torch.tensor([[9.0], [8.0]])
+    rows, z = torch.arange(2), torch.zeros(2, 1)
+    with pytest.raises(RuntimeError, match="observe"):
+        planner.plan(z, goal, 0, rows)
+    schedule = []
+    for t, q0 in ((0, 0.0), (5, 5.0), (10, 10.2), (15, 14.0), (50, 15.0), (100, 15.0)):
+        planner.observe(np.arange(2), np.array([[q0], [0.0]]), np.zeros((2, 1)))
+        out = planner.plan(z, goal, t, rows)
+        schedule.append(out.subgoal[:, 0].tolist())
+    # trial 0: subgoal 1 until reached at t = 10, subgoal 2 until its time is up (t >= 100), then the goal
+    assert schedule == [[1, 8], [1, 8], [2, 8], [2, 8], [2, 8], [9, 8]]
+    assert torch.equal(low.targets[-1], torch.tensor([[9.0], [8.0]]))

@@ -47,7 +47,7 @@ def test_the_high_level_predicts_waypoints_better_than_nothing_moves(trained):
     assert all(lo < hi for lo, hi in zip(diag["code_low"], diag["code_high"])) and len(diag["code_low"]) == 4
 
 
-@pytest.mark.parametrize("method", ["flat", "hierarchical"])
+@pytest.mark.parametrize("method", ["flat", "hierarchical", "subgoals"])
 def test_learned_planners_run_closed_loop_and_write_the_ceiling_schema(trained, method):
     import stages.pusht_plan as stage
     from hwm.analysis.pusht_results import PushTSweepResults
@@ -57,7 +57,9 @@ def test_learned_planners_run_closed_loop_and_write_the_ceiling_schema(trained, 
     start = (100.0, 100.0, 350.0, 350.0, 0.0)
     goal = (140.0, 100.0, 350.0, 350.0, 0.0)  # only the agent moves: 40 units right
     (tmp / f"tr-{method}").mkdir()
-    save_trials(tmp / f"tr-{method}" / "trials.json", [PushTTrial(10, start, (0.0, 0.0), goal, id=0)])
+    via = ((120.0, 100.0, 350.0, 350.0, 0.0),)  # the demonstration's state halfway (the subgoals row)
+    save_trials(tmp / f"tr-{method}" / "trials.json", [PushTTrial(10, start, (0.0, 0.0), goal, id=0, via_every=5,
+                                                                  via_qpos=via)])
     trials = InputArtifact("pusht_trials", "7" * 64, tmp / f"tr-{method}", {})
     ctx = make_ctx(tmp, f"plan-{method}", 3, {"pusht_trials": [trials], "pusht_train_wm": [low],
                                                "pusht_train_hwm": [high]})

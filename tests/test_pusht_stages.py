@@ -49,13 +49,15 @@ def test_trials_pair_states_d_steps_apart_on_held_out_episodes(tmp_path):
 
     shards = [datagen(tmp_path / f"s{k}", 5, shard=k) for k in (0, 1)]
     ctx = make_ctx(tmp_path, "pusht_trials", 1, {"pusht_valgen": shards})
-    stage.run(stage.Params(per_distance=3, distances=[10, 25]), ctx)
+    stage.run(stage.Params(per_distance=3, distances=[10, 25], via_every=10), ctx)
     trials = load_trials(ctx.out / "trials.json")
     qpos = np.concatenate([np.load(s.path / "episodes.npz")["qpos"] for s in shards]).astype(np.float64)
     assert sorted(t.d for t in trials) == [10, 10, 10, 25, 25, 25]
     for t in trials:  # the goal is the state of the same episode d steps after the start
         e, s = np.argwhere(np.abs(qpos - np.array(t.start_qpos)).max(-1) < 1e-6)[0]
         assert np.allclose(qpos[e, s + t.d], t.goal_qpos, atol=1e-6)
+        # and the demonstration's subgoals are its states every 10 steps in between (none for d = 10)
+        assert t.via_every == 10 and np.allclose(np.reshape(t.via_qpos, (-1, 5)), qpos[e, s + 10: s + t.d: 10], atol=1e-6)
 
 
 def test_cem_with_the_simulator_reaches_a_near_goal_that_chance_misses(tmp_path):
@@ -66,16 +68,18 @@ def test_cem_with_the_simulator_reaches_a_near_goal_that_chance_misses(tmp_path)
 
     start = (150.0, 315.0, 256.0, 300.0, 0.0)  # agent level with the T's bar, left of it
     goal = (190.0, 315.0, 276.0, 300.0, 0.0)  # block pushed 20 units right, agent behind it
-    save_trials(tmp_path / "trials.json", [PushTTrial(10, start, (0.0, 0.0), goal, id=0)])
+    via = ((170.0, 315.0, 266.0, 300.0, 0.0),)  # a demonstration's state halfway
+    save_trials(tmp_path / "trials.json", [PushTTrial(10, start, (0.0, 0.0), goal, id=0, via_every=5, via_qpos=via)])
     trials = InputArtifact("pusht_trials", "7" * 64, tmp_path, {})
     out = {}
-    for method in ("oracle", "random"):
+    for method in ("oracle", "random", "oracle_subgoals"):
         ctx = make_ctx(tmp_path, f"sweep-{method}", 2, {"pusht_trials": [trials]})
         out[method] = stage.run(stage.Params(method=method, d=10, samples=48, iterations=3, horizon=3, elites=8,
                                              budget_mult=3.0), ctx)
         res = PushTSweepResults.from_json((ctx.out / "results.json").read_text())
         assert res.trials[0].success == (out[method]["successes"] == 1)
     assert out["oracle"]["successes"] == 1 and out["random"]["successes"] == 0
+    assert out["oracle_subgoals"]["successes"] == 1  # through the halfway state, then to the goal
 
 
 def test_the_report_tables_every_point_beside_chance_and_the_paper(tmp_path):

@@ -17,7 +17,10 @@ from hwm.analysis.stats import clopper_pearson
 # The paper's Table (§4.2): CEM success on Push-T, start and goal d steps apart, its best budget.
 PAPER = {"flat": {25: 0.84, 50: 0.55, 75: 0.17}, "hierarchical": {25: 0.89, 50: 0.78, 75: 0.61}}
 ROW_NAMES = {"random": "chance (CEM, goal-blind cost)", "oracle": "simulator + state cost (ceiling)",
-             "flat": "flat (learned)", "hierarchical": "hierarchical (learned)"}
+             "oracle_subgoals": "simulator + state cost, demonstration subgoals",
+             "flat": "flat (learned)", "subgoals": "demonstration subgoals → learned low level",
+             "hierarchical": "hierarchical (learned)"}
+LADDER = tuple(ROW_NAMES)  # the table's row order
 
 
 def summarise(res: PushTSweepResults) -> dict:
@@ -37,7 +40,10 @@ def build_pusht_report(out_dir: Path, results: list[PushTSweepResults], profile:
           "norm; block angle within π/9) at any step of a budget of 2d env steps. CEM plans 5 steps of 5 env "
           "actions and replans after each. Intervals: 95% Clopper–Pearson. The simulator row steps the "
           "Python physics once per sampled action, ~100× a learned model's cost per sample, so it is planned at "
-          "smaller CEM budgets: it bounds what any world model reaches at those budgets, not at the learned rows'.")
+          "smaller CEM budgets: it bounds what any world model reaches at those budgets, not at the learned rows'. "
+          "The two subgoal rows hand the planner the held-out trajectory's own states every 25 steps as "
+          "subgoals (the next one once the current is reached by the success test, or after 50 env steps): "
+          "what a perfect high level would give, with the simulator or with the learned low level.")
     _success_table(doc, points, ds)
     _points_table(doc, points)
     figures = []
@@ -45,7 +51,7 @@ def build_pusht_report(out_dir: Path, results: list[PushTSweepResults], profile:
         figures.append(_pareto(out_dir, [p for p in points if p["d"] == 50], profile))
         doc.img(figures[-1], "success vs mean planning time per episode at d = 50")
     for d in ds:
-        for method in ("oracle", "flat", "hierarchical"):
+        for method in LADDER[1:]:
             best = max((r for r in results if r.d == d and r.method == method), key=lambda r: summarise(r)["rate"],
                        default=None)
             if best is not None:
@@ -71,7 +77,7 @@ def _success_table(doc: Doc, points: list[dict], ds: list[int]) -> None:
     """Per method its best budget per d, beside the paper's."""
     header = ["method"] + [f"d = {d}" for d in ds]
     rows = []
-    for method in ("random", "oracle", "flat", "hierarchical"):
+    for method in LADDER:
         cells = []
         for d in ds:
             mine = [p for p in points if p["method"] == method and p["d"] == d]

@@ -30,7 +30,7 @@ class PushTTrialRecord:
 
 @dataclass
 class PushTSweepResults:
-    method: str  # oracle (the simulator as the world model) or random (chance: a goal-blind cost)
+    method: str  # a row of hwm.analysis.pusht_report.ROW_NAMES (oracle: the simulator as world model; random: chance)
     planner: str  # cem
     d: int
     budget: dict[str, int]

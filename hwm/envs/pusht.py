@@ -131,18 +131,24 @@ class PushTEnv:
     def set_goal(self, goal_qpos) -> None:
         self.goal = np.asarray(goal_qpos, dtype=np.float64).copy()
 
+    def advance(self, actions) -> None:
+        """The physics alone (no state read-out, no success test): per action, the agent tracks
+        position + 100·action for 10 substeps. actions: (k, 2) floats."""
+        agent, space, dt = self.agent, self.space, 1.0 / SIM_HZ
+        (x, y), (vx, vy) = agent.position, agent.velocity
+        for ax, ay in actions:  # plain floats: numpy per substep cost more than the physics
+            tx = min(max(x + ACTION_SCALE * float(ax), TABLE_MIN), TABLE_MAX)
+            ty = min(max(y + ACTION_SCALE * float(ay), TABLE_MIN), TABLE_MAX)
+            for _ in range(SIM_HZ // CONTROL_HZ):
+                vx += (K_P * (tx - x) - K_V * vx) * dt
+                vy += (K_P * (ty - y) - K_V * vy) * dt
+                agent.velocity = (vx, vy)
+                space.step(dt)
+                x, y = agent.position
+
     def step(self, action, render: bool = True) -> tuple[np.ndarray | None, dict]:
         """One control step: the agent tracks position + 100·action for 10 physics substeps."""
-        (x, y), (vx, vy) = self.agent.position, self.agent.velocity
-        tx = min(max(x + ACTION_SCALE * float(action[0]), TABLE_MIN), TABLE_MAX)
-        ty = min(max(y + ACTION_SCALE * float(action[1]), TABLE_MIN), TABLE_MAX)
-        dt = 1.0 / SIM_HZ
-        for _ in range(SIM_HZ // CONTROL_HZ):  # plain floats: numpy per substep cost more than the physics
-            vx += (K_P * (tx - x) - K_V * vx) * dt
-            vy += (K_P * (ty - y) - K_V * vy) * dt
-            self.agent.velocity = (vx, vy)
-            self.space.step(dt)
-            x, y = self.agent.position
+        self.advance([action])
         qpos = self.qpos
         info = {"qpos": qpos, "vel": self.qvel, "xy": qpos[2:4], "distance": goal_distance(self.goal, qpos),
                 "success": is_success(self.goal, qpos)}

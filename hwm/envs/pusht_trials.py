@@ -5,8 +5,13 @@ validation trajectories: the start is the state at step t of a held-out trajecto
 state at step t + d of the same one, so every goal is reachable in d steps.
 
     {"format": "hwm-pusht-trials/1",
-     "trials": [{"id": 0, "d": 25, "start_qpos": [ax, ay, bx, by, angle], "start_qvel": [vx, vy],
-                 "goal_qpos": [ax, ay, bx, by, angle]}]}
+     "trials": [{"id": 0, "d": 75, "start_qpos": [ax, ay, bx, by, angle], "start_qvel": [vx, vy],
+                 "goal_qpos": [ax, ay, bx, by, angle],
+                 "via_every": 25, "via_qpos": [[...5], [...5]]}]}
+
+`via_qpos` (optional): the same trajectory's states every `via_every` steps strictly between start
+and goal (t + 25, t + 50 for d = 75): the demonstration's own subgoals, for the ladder rows that
+hand a planner perfect subgoals (hwm.planners.subgoals).
 
 Coordinates are the table's (``hwm.envs.pusht``): x right, y down, 0..512; angles in radians.
 """
@@ -35,18 +40,21 @@ class PushTTrial:
     start_qvel: tuple[float, float]
     goal_qpos: tuple[float, ...]  # (5,)
     id: int = 0
+    via_every: int = 0  # env steps between the demonstration's subgoals (0: none recorded)
+    via_qpos: tuple[tuple[float, ...], ...] = ()  # (n, 5) states at t + via_every·k, 0 < via_every·k < d
 
     def to_json(self) -> dict[str, Any]:
+        via = {"via_every": self.via_every, "via_qpos": [list(q) for q in self.via_qpos]} if self.via_every else {}
         return {"id": self.id, "d": self.d, "start_qpos": list(self.start_qpos),
-                "start_qvel": list(self.start_qvel), "goal_qpos": list(self.goal_qpos)}
+                "start_qvel": list(self.start_qvel), "goal_qpos": list(self.goal_qpos), **via}
 
 
 def sample_trials(qpos: np.ndarray, qvel: np.ndarray, per_distance: int, seed: int,
-                  distances=DEFAULT_DISTANCES, min_block_motion: float = 10.0) -> list[PushTTrial]:
+                  distances=DEFAULT_DISTANCES, min_block_motion: float = 10.0, via_every: int = 0) -> list[PushTTrial]:
     """From validation trajectories qpos (E, T+1, 5), qvel (E, T+1, 2): per d, `per_distance`
     (start, start + d) pairs, episodes used round-robin, t uniform. A pair whose block moved less
     than `min_block_motion` (position, or angle in the same units: 1 rad = 100) is re-drawn, so a
-    trial is never solved by standing still."""
+    trial is never solved by standing still. `via_every` > 0 records the states in between."""
     rng = np.random.default_rng(seed)
     E, T1 = qpos.shape[:2]
     trials: list[PushTTrial] = []
@@ -61,8 +69,9 @@ def sample_trials(qpos: np.ndarray, qvel: np.ndarray, per_distance: int, seed: i
             if moved < min_block_motion and tries < 50 * per_distance:
                 tries += 1
                 continue
+            via = tuple(tuple(map(float, qpos[e, t + k])) for k in range(via_every, d, via_every)) if via_every else ()
             trials.append(PushTTrial(d, tuple(map(float, s)), tuple(map(float, qvel[e, t])), tuple(map(float, g)),
-                                     id=len(trials)))
+                                     id=len(trials), via_every=via_every, via_qpos=via))
             made += 1
     return trials
 
@@ -82,9 +91,15 @@ def load_trials(path: Path) -> list[PushTTrial]:
     out = []
     for i, t in enumerate(doc.get("trials") or []):
         where = f"{path}: trials[{i}]"
+        if not isinstance(t, dict):
+            raise PushTTrialsError(f"{where}: expected an object, got {type(t).__name__}")
         try:
+            via = t.get("via_qpos", [])
+            if not isinstance(via, list):
+                raise TypeError(f"via_qpos must be a list, got {type(via).__name__}")
             trial = PushTTrial(int(t["d"]), _numbers(t["start_qpos"], 5, where), _numbers(t["start_qvel"], 2, where),
-                               _numbers(t["goal_qpos"], 5, where), id=int(t.get("id", i)))
+                               _numbers(t["goal_qpos"], 5, where), id=int(t.get("id", i)),
+                               via_every=int(t.get("via_every", 0)), via_qpos=tuple(_numbers(q, 5, where) for q in via))
         except (KeyError, TypeError) as e:
             raise PushTTrialsError(f"{where}: missing or malformed field ({e})") from None
         out.append(trial)

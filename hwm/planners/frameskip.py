@@ -14,6 +14,8 @@ class Frameskip:
     def __init__(self, planner, frameskip: int):
         self.planner, self.frameskip = planner, frameskip
         self.max_steps = planner.max_steps  # env steps
+        if hasattr(planner, "observe"):  # oracle planners read the true state (hwm.eval calls it)
+            self.observe = planner.observe
 
     def reset(self, seeds: Sequence[int]) -> None:
         self.planner.reset(seeds)

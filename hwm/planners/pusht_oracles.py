@@ -30,14 +30,13 @@ class PushTDynamics:
     def rollout(self, z0: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """z0 (M, 7), actions (M, T, 2 * frameskip) -> the state after each planned step (M, T, 7)."""
         z = z0.detach().cpu().double().numpy()
-        acts = actions.detach().cpu().double().numpy().reshape(len(z), actions.shape[1], self.frameskip, 2)
-        out = np.empty((len(z), acts.shape[1], 7))
+        acts = actions.detach().cpu().double().numpy().reshape(len(z), actions.shape[1], self.frameskip, 2).tolist()
+        out = np.empty((len(z), len(acts[0]) if len(z) else 0, 7))
         env = self.env
         for i in range(len(z)):
             env.reset_to(z[i, :5], z[i, 5:7])
-            for t in range(acts.shape[1]):
-                for a in acts[i, t]:
-                    env.step(a, render=False)
+            for t, step_actions in enumerate(acts[i]):
+                env.advance(step_actions)  # physics only: the state is read once per planned step
                 out[i, t, :5], out[i, t, 5:] = env.qpos, env.qvel
         return torch.as_tensor(out, dtype=torch.float32, device=z0.device)
 

@@ -94,6 +94,21 @@ def prediction_error(model, z: torch.Tensor, action: torch.Tensor, horizon: int,
     return rollout_vs_copy(model.rollout(zz[:, 0], aa), zz, 2 * model.cfg.keypoints)
 
 
+@torch.no_grad()
+def predictability_weights(model, z: torch.Tensor, action: torch.Tensor, frameskip: int, n: int = 4096) -> torch.Tensor:
+    """(K,) weights, mean 1, proportional to 1 / each keypoint's 1-step prediction MSE on windows of z:
+    a diagonal-Gaussian planning cost. Keypoints parked on the empty table jitter from frame to frame
+    (measured: 10-26 units per step with the block still); the plain distance lets that noise, in
+    the goal's latent and in the predictions, outweigh the few keypoints that follow the block."""
+    E, T1 = z.shape[:2]
+    rng = np.random.default_rng(1)
+    zz, aa = windows(z, action, rng.integers(0, T1 - frameskip, n), rng.integers(0, E, n), 1, frameskip)
+    K = model.cfg.keypoints
+    mse = ((model.rollout(zz[:, 0], aa)[:, 0] - zz[:, 1]) ** 2)[:, : 2 * K].reshape(-1, K, 2).sum(-1).mean(0)
+    w = 1.0 / mse.clamp_min(1e-8)
+    return w / w.mean()
+
+
 def rollout_vs_copy(pred: torch.Tensor, z: torch.Tensor, k2: int) -> dict:
     """pred (B, T, D) from z[:, 0]; z (B, T+1, D) encoded -> MSE per step of the keypoints and of
     the agent's xy, the model's and "nothing moves"'s; ratio: the keypoints' at the last step."""

@@ -51,7 +51,8 @@ def run(p: Params, ctx: JobContext) -> dict:
 
     from hwm.models import pusht_wm as wm
     from hwm.models.pldm import count_params
-    from hwm.pusht_training import encode_episodes, load_episodes, predictor_batches, prediction_error, pose_probe
+    from hwm.pusht_training import (encode_episodes, load_episodes, pose_probe, predictability_weights,
+                                    prediction_error, predictor_batches)
     from hwm.training import OptimConfig, seed_everything, train_loop
 
     torch.set_num_threads(max(1, ctx.threads))
@@ -92,6 +93,7 @@ def run(p: Params, ctx: JobContext) -> dict:
                               progress=lambda f, m="": ctx.progress(0.9 * (p.ae_steps + f * p.pred_steps) / total,
                                                                     "predictor " + m),
                               log=ctx.log.info)
+    model.kp_weight.copy_(predictability_weights(model, z, action, p.frameskip))  # the planning cost's weights
     train_s = time.perf_counter() - t0
     metrics.update({f"predictor/{k}": v for k, v in pred_metrics.items()})
     with open(ctx.out / "metrics.npz", "wb") as f:
@@ -102,6 +104,7 @@ def run(p: Params, ctx: JobContext) -> dict:
     report = {
         "probe": pose_probe(z[..., : 2 * cfg.keypoints], train["qpos"], z_val[..., : 2 * cfg.keypoints], val["qpos"]),
         "prediction": prediction_error(model, z_val, torch.from_numpy(val["action"]), p.horizon, p.frameskip),
+        "keypoint_weights": [round(float(w), 4) for w in model.kp_weight],
         "params": {"encoder": count_params(model.encoder), "decoder": count_params(model.decoder),
                    "predictor": count_params(model.predictor)},
         "config": json.loads(cfg.to_json()),

@@ -73,3 +73,26 @@ def test_learned_planners_run_closed_loop_and_write_the_ceiling_schema(trained, 
     assert t.steps > 0 and len(t.block_xy) == t.steps + 1
     # the learned model moves the agent as the actions say: CEM through it takes the agent to the goal
     assert t.success
+
+
+def test_keypoints_that_jitter_weigh_less_in_the_planning_cost():
+    """predictability_weights: 1 / each keypoint's 1-step prediction error; a jittering keypoint
+    must count less than one the predictor follows, and the cost must use the weights."""
+    import torch
+
+    from hwm.models.pusht_wm import PushTWM, PushTWMConfig
+    from hwm.pusht_training import predictability_weights
+
+    model = PushTWM(PushTWMConfig(keypoints=2, hidden=8, depth=1))
+    model.rollout = lambda z0, a: z0[:, None].expand(-1, a.shape[1], -1)  # "nothing moves" as the predictor
+    g = torch.Generator().manual_seed(0)
+    z = torch.zeros(4, 31, 8)
+    z[..., 0:2] = 0.01 * torch.randn(4, 31, 2, generator=g)  # keypoint 0: still, barely any noise
+    z[..., 2:4] = 0.3 * torch.randn(4, 31, 2, generator=g)  # keypoint 1: jitters from frame to frame
+    w = predictability_weights(model, z, torch.zeros(4, 30, 2), frameskip=5)
+    assert w.shape == (2,) and abs(float(w.mean()) - 1) < 1e-5 and w[0] > 100 * w[1]
+    model.kp_weight.copy_(w)
+    goal = torch.zeros(1, 8)
+    off0, off1 = torch.zeros(1, 1, 8), torch.zeros(1, 1, 8)
+    off0[..., 0], off1[..., 2] = 0.5, 0.5  # the same error, on keypoint 0 or on keypoint 1
+    assert model.cost(off0, goal) > 100 * model.cost(off1, goal)

@@ -18,14 +18,20 @@ from hwm.analysis.stats import clopper_pearson
 PAPER = {"flat": {25: 0.84, 50: 0.55, 75: 0.17}, "hierarchical": {25: 0.89, 50: 0.78, 75: 0.61}}
 ROW_NAMES = {"random": "chance (CEM, goal-blind cost)", "oracle": "simulator + state cost (ceiling)",
              "oracle_subgoals": "simulator + state cost, demonstration subgoals",
+             "flat_uniform": "flat (learned), unweighted keypoint cost",
              "flat": "flat (learned)", "subgoals": "demonstration subgoals → learned low level",
              "hierarchical": "hierarchical (learned)"}
 LADDER = tuple(ROW_NAMES)  # the table's row order
 
 
+def row_of(res: PushTSweepResults) -> str:
+    """The table row: the method, or its ablation with the plain keypoint distance (stages/pusht_plan)."""
+    return f"{res.method}_uniform" if res.params.get("keypoint_cost") == "uniform" else res.method
+
+
 def summarise(res: PushTSweepResults) -> dict:
     wins, n = sum(t.success for t in res.trials), len(res.trials)
-    return {"method": res.method, "d": res.d, "budget": res.budget, "n": n, "successes": wins, "rate": wins / n,
+    return {"method": row_of(res), "d": res.d, "budget": res.budget, "n": n, "successes": wins, "rate": wins / n,
             "ci": clopper_pearson(wins, n), "time": float(np.mean([t.planning_time_s for t in res.trials])),
             "host": host_label(res.host), "job_key": res.job_key}
 
@@ -52,7 +58,7 @@ def build_pusht_report(out_dir: Path, results: list[PushTSweepResults], profile:
         doc.img(figures[-1], "success vs mean planning time per episode at d = 50")
     for d in ds:
         for method in LADDER[1:]:
-            best = max((r for r in results if r.d == d and r.method == method), key=lambda r: summarise(r)["rate"],
+            best = max((r for r in results if r.d == d and row_of(r) == method), key=lambda r: summarise(r)["rate"],
                        default=None)
             if best is not None:
                 figures.append(_plan_picture(out_dir, best))
@@ -141,7 +147,7 @@ def _plan_picture(out_dir: Path, res: PushTSweepResults, n: int = 4) -> str:
         ax.set_xticks([])
         ax.set_yticks([])
         ax.set_title(f"trial {t.trial}: {'success' if t.success else 'miss'}, {t.steps} steps", fontsize=9)
-    name = f"pusht_plans_{res.method}_d{res.d}.png"
+    name = f"pusht_plans_{row_of(res)}_d{res.d}.png"
     fig.tight_layout()
     fig.savefig(out_dir / name, dpi=100)
     plt.close(fig)

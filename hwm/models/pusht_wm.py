@@ -144,6 +144,9 @@ class PushTWM(nn.Module):
         self.encoder = KeypointEncoder(cfg)
         self.decoder = BlobDecoder(cfg)
         self.predictor = Predictor(cfg)
+        # per-keypoint weight of the planning cost: 1 / the predictor's 1-step error on training windows
+        # (set after training, hwm.pusht_training.predictability_weights); ones = the plain distance
+        self.register_buffer("kp_weight", torch.ones(cfg.keypoints))
 
     def encode(self, obs: torch.Tensor, qpos: torch.Tensor, qvel: torch.Tensor) -> torch.Tensor:
         """obs (B, H, W, 3) uint8, qpos (B, >=2), qvel (B, 2) -> z (B, D)."""
@@ -154,12 +157,13 @@ class PushTWM(nn.Module):
         return autoregressive(self.predictor, z0, actions)
 
     def cost(self, states: torch.Tensor, z_goal: torch.Tensor) -> torch.Tensor:
-        """states (M, T, D), z_goal (M, D) -> (M,): squared keypoint + weighted agent-xy distance to the
-        goal, summed over the predicted steps (the sooner, the cheaper; a final-step cost lets MPC
-        postpone the goal: hwm.planners.pusht_oracles)."""
+        """states (M, T, D), z_goal (M, D) -> (M,): squared keypoint distance, each keypoint weighted
+        by `kp_weight`, + weighted agent-xy distance to the goal, summed over the predicted steps (the
+        sooner, the cheaper; a final-step cost lets MPC postpone the goal: hwm.planners.pusht_oracles)."""
         k2 = 2 * self.cfg.keypoints
         err = (states[..., : k2 + 2] - z_goal[:, None, : k2 + 2]) ** 2
-        return (err[..., :k2].sum(-1) + self.cfg.agent_weight * err[..., k2:].sum(-1)).sum(1)
+        kp = (err[..., :k2].reshape(*err.shape[:-1], -1, 2).sum(-1) * self.kp_weight).sum(-1)
+        return (kp + self.cfg.agent_weight * err[..., k2:].sum(-1)).sum(1)
 
 
 def autoencoder_loss(model: PushTWM, obs: torch.Tensor, qpos: torch.Tensor, std_coeff: float = 0.0,

@@ -225,8 +225,8 @@ profiles:
         - method: [flat]
           d: [25, 50, 75]
           budget: [{samples: 128, iterations: 10, horizon: 5}, {samples: 300, iterations: 10, horizon: 5}]
-        - method: [flat]  # the ablation: the plain keypoint distance instead of the predictability-weighted one
-          keypoint_cost: [uniform]
+        - method: [flat]  # the ablations: the plain keypoint distance; the agent's position alone (no block)
+          keypoint_cost: [uniform, agent_only]
           d: [25, 50, 75]
           budget: [{samples: 128, iterations: 10, horizon: 5}]
         - method: [flat]  # the paper's flat planner looks further at longer d (pred h 10 at d = 50, 15 at d = 75)
@@ -288,5 +288,5 @@ profiles:
         - {method: [flat], d: [25], budget: [{samples: 16, iterations: 2, horizon: 3}]}
         - {method: [hierarchical], d: [25], budget: [{hl_samples: 16, hl_iterations: 2, hl_horizon: 2, samples: 16, iterations: 2, horizon: 3}]}
         - {method: [subgoals], d: [50], budget: [{samples: 16, iterations: 2, horizon: 3}]}
-        - {method: [flat], keypoint_cost: [uniform], d: [25], budget: [{samples: 16, iterations: 2, horizon: 3}]}
+        - {method: [flat], keypoint_cost: [uniform, agent_only], d: [25], budget: [{samples: 16, iterations: 2, horizon: 3}]}
     pusht_report: {params: {profile: quick}}

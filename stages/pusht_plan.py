@@ -16,7 +16,9 @@
 Observations are rendered and encoded at every replan; the goal's latent is its rendered frame
 and its agent position at zero velocity. The cost weights each keypoint by its predictability
 (the low level's `kp_weight`); `keypoint_cost: uniform` plans with the plain distance instead (the
-ablation row).
+ablation row), `agent_only` with the agent's position alone: no block in the cost. That baseline
+is stronger than chance: on scripted trajectories the agent's goal position lies behind the
+block's goal, so walking the agent there pushes the block along (docs/experiments.md).
 deps: `pusht_train_wm`, `pusht_train_hwm` and the trials stage named by `trials` (`small` plans
 more trials than the simulator's ceiling gets: the learned models plan 100x faster). outs: `results.json`
 (hwm.analysis.pusht_results, the ceiling's schema).
@@ -28,6 +30,7 @@ from dataclasses import asdict, dataclass, field
 from stages.api import JobContext
 
 METHODS = ("flat", "hierarchical", "subgoals")
+KEYPOINT_COSTS = ("predictability", "uniform", "agent_only")
 BUDGET_KEYS = ("samples", "iterations", "horizon", "hl_samples", "hl_iterations", "hl_horizon")
 
 
@@ -52,7 +55,7 @@ class Params:
     budget_mult: float = 2.0  # env-step budget of a trial = budget_mult × d
     max_trials: int = 0  # only the first N trials of this d (0 = all)
     trials: str = "pusht_trials"  # the upstream stage whose trials.json is planned
-    keypoint_cost: str = "predictability"  # keypoint weights of the cost: the model's kp_weight, or "uniform"
+    keypoint_cost: str = "predictability"  # keypoint weights of the cost: the model's kp_weight, "uniform" or "agent_only" (none)
 
 
 def run(p: Params, ctx: JobContext) -> dict:
@@ -84,11 +87,11 @@ def run(p: Params, ctx: JobContext) -> dict:
     chosen = chosen[: p.max_trials] if p.max_trials else chosen
     if not chosen:
         raise ValueError(f"trials.json has no trials with d = {p.d}; add d to pusht_trials' distances")
-    if p.keypoint_cost not in ("predictability", "uniform"):
-        raise ValueError(f"keypoint_cost must be 'predictability' or 'uniform', got {p.keypoint_cost!r}")
+    if p.keypoint_cost not in KEYPOINT_COSTS:
+        raise ValueError(f"keypoint_cost must be one of {list(KEYPOINT_COSTS)}, got {p.keypoint_cost!r}")
     low, _ = load_pusht_wm(ctx.one("pusht_train_wm").file("model.npz"))
-    if p.keypoint_cost == "uniform":
-        low.kp_weight.fill_(1.0)
+    if p.keypoint_cost != "predictability":
+        low.kp_weight.fill_(1.0 if p.keypoint_cost == "uniform" else 0.0)
     high = load_pusht_hwm(ctx.one("pusht_train_hwm").file("model.npz"))[0] if p.method == "hierarchical" else None
     max_steps = int(round(p.budget_mult * p.d))
     env = PushTEnv(resolution=low.cfg.image_size)

@@ -47,9 +47,10 @@ def test_the_high_level_predicts_waypoints_better_than_nothing_moves(trained):
     assert all(lo < hi for lo, hi in zip(diag["code_low"], diag["code_high"])) and len(diag["code_low"]) == 4
 
 
-@pytest.mark.parametrize("method", ["flat", "hierarchical", "subgoals"])
+@pytest.mark.parametrize("method", ["flat", "hierarchical", "subgoals", "agent_only"])
 def test_learned_planners_run_closed_loop_and_write_the_ceiling_schema(trained, method):
     import stages.pusht_plan as stage
+    from hwm.analysis.pusht_report import row_of
     from hwm.analysis.pusht_results import PushTSweepResults
     from hwm.envs.pusht_trials import PushTTrial, save_trials
 
@@ -66,9 +67,12 @@ def test_learned_planners_run_closed_loop_and_write_the_ceiling_schema(trained, 
     budget = {"samples": 32, "iterations": 3, "horizon": 3}
     if method == "hierarchical":
         budget.update(hl_samples=32, hl_iterations=3, hl_horizon=2)
-    summary = stage.run(stage.Params(method=method, d=10, budget=budget, budget_mult=3.0, elites=8), ctx)
+    cost = "agent_only" if method == "agent_only" else "predictability"  # the baseline: flat, no block in the cost
+    method = "flat" if method == "agent_only" else method
+    summary = stage.run(stage.Params(method=method, d=10, budget=budget, budget_mult=3.0, elites=8, keypoint_cost=cost), ctx)
     res = PushTSweepResults.from_json((ctx.out / "results.json").read_text())
     assert res.method == method and len(res.trials) == 1 and summary["n"] == 1
+    assert row_of(res) == ("flat_agent_only" if cost == "agent_only" else method)
     t = res.trials[0]
     assert t.steps > 0 and len(t.block_xy) == t.steps + 1
     # the learned model moves the agent as the actions say: CEM through it takes the agent to the goal

@@ -16,7 +16,9 @@ from hwm.analysis.stats import clopper_pearson
 
 # The paper's Table (§4.2): CEM success on Push-T, start and goal d steps apart, its best budget.
 PAPER = {"flat": {25: 0.84, 50: 0.55, 75: 0.17}, "hierarchical": {25: 0.89, 50: 0.78, 75: 0.61}}
-ROW_NAMES = {"random": "chance (CEM, goal-blind cost)", "oracle": "simulator + state cost (ceiling)",
+ROW_NAMES = {"random": "chance (CEM, goal-blind cost)",
+             "flat_agent_only": "baseline: flat (learned), the agent's position only (no block in the cost)",
+             "oracle": "simulator + state cost (ceiling)",
              "oracle_subgoals": "simulator + state cost, demonstration subgoals",
              "flat_uniform": "flat (learned), unweighted keypoint cost",
              "flat": "flat (learned)", "subgoals": "demonstration subgoals → learned low level",
@@ -25,8 +27,9 @@ LADDER = tuple(ROW_NAMES)  # the table's row order
 
 
 def row_of(res: PushTSweepResults) -> str:
-    """The table row: the method, or its ablation with the plain keypoint distance (stages/pusht_plan)."""
-    return f"{res.method}_uniform" if res.params.get("keypoint_cost") == "uniform" else res.method
+    """The table row: the method, or its ablation of the keypoint cost (stages/pusht_plan)."""
+    cost = res.params.get("keypoint_cost", "predictability")
+    return res.method if cost == "predictability" else f"{res.method}_{cost}"
 
 
 def summarise(res: PushTSweepResults) -> dict:
@@ -49,7 +52,9 @@ def build_pusht_report(out_dir: Path, results: list[PushTSweepResults], profile:
           "smaller CEM budgets: it bounds what any world model reaches at those budgets, not at the learned rows'. "
           "The two subgoal rows hand the planner the held-out trajectory's own states every 25 steps as "
           "subgoals (the next one once the current is reached by the success test, or after 50 env steps): "
-          "what a perfect high level would give, with the simulator or with the learned low level.")
+          "what a perfect high level would give, with the simulator or with the learned low level. The "
+          "baseline plans the agent's goal position alone: on scripted trajectories the agent's goal lies "
+          "behind the block's, so walking there pushes the block along; a row above it uses the block.")
     _success_table(doc, points, ds)
     _points_table(doc, points)
     figures = []

@@ -1,6 +1,7 @@
 """Push-T environment (issue 16): physics, rendering determinism, DINO-WM's success test."""
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -129,6 +130,12 @@ def test_trials_pair_states_d_steps_apart_and_round_trip(tmp_path):
                        (doc.replace("hwm-pusht-trials/1", "hwm-maze-trials/1"), "format"),
                        (doc.replace('"start_qvel": [', '"start_qvel": [1, ', 1), "list of 2 numbers")):
         (tmp_path / "bad.json").write_text(bad)
+        with pytest.raises(PushTTrialsError, match=words):
+            load_trials(tmp_path / "bad.json")
+    listed = json.loads(doc)  # a trial that is not an object, and demonstration subgoals that are not a list
+    for bad_trial, words in (([1, 2], "expected an object"), ({**listed["trials"][0], "via_qpos": 3}, "via_qpos must be a list"),
+                             ({**listed["trials"][0], "via_qpos": [[1, 2]]}, "list of 5 numbers")):
+        (tmp_path / "bad.json").write_text(json.dumps({**listed, "trials": [bad_trial]}))
         with pytest.raises(PushTTrialsError, match=words):
             load_trials(tmp_path / "bad.json")
     with pytest.raises(PushTTrialsError, match="longer"):

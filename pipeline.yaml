@@ -202,7 +202,7 @@ profiles:
           band: [[1, 4], [5, 8]]
           budget: [{samples: 128, horizon: 48}]
     report: {params: {profile: small}}
-    pusht_valgen: {params: {n_episodes: 24, n_shards: 2}}
+    pusht_valgen: {params: {n_episodes: 60, n_shards: 2}}  # halves: validation trials, test trials
     pusht_trials: {params: {per_distance: 10}}
     pusht_sweep:
       matrix:
@@ -215,7 +215,7 @@ profiles:
         - method: [oracle_subgoals]  # the ladder: the ceiling through the demonstration's states every 25 steps
           d: [50, 75]
           budget: [{samples: 128, iterations: 5, horizon: 5}]
-    pusht_datagen: {params: {n_episodes: 300, n_shards: 2}, matrix: {shard: [0, 1]}}
+    pusht_datagen: {params: {n_episodes: 1000, n_shards: 2}, matrix: {shard: [0, 1]}}
     pusht_train_wm: {params: {ae_steps: 1200, pred_steps: 3000}}
     pusht_train_hwm: {params: {steps: 3000}}
     pusht_trials_wm: {params: {per_distance: 30}}  # 3x the ceiling's 10: the learned rows' intervals are the comparison

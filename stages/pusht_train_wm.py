@@ -28,6 +28,7 @@ class Params:
     std_coeff: float = 1.0  # keypoint-variance hinge (revives keypoints parked on static spots)
     sep_coeff: float = 0.1  # keypoint separation (spreads them over the T's parts)
     fg_weight: float = 20.0  # weight of pixels off the white table in the reconstruction
+    table_coeff: float = 0.0  # heatmap mass on the empty table; 1.0 emptied it but read the block worse (17 -> 21 units, 21 -> 31 deg: docs/experiments.md)
     ae_steps: int = 3000  # phase 1: autoencoder steps
     ae_batch: int = 64  # frames per autoencoder step
     ae_lr: float = 0.003
@@ -73,7 +74,7 @@ def run(p: Params, ctx: JobContext) -> dict:
     def ae_loss(step: int):
         i = torch.from_numpy(np.random.default_rng([ctx.seed % 2**63, 1, step]).integers(0, len(frames), p.ae_batch))
         return wm.autoencoder_loss(model, frames[i], qpos[i], std_coeff=p.std_coeff, sep_coeff=p.sep_coeff,
-                                   fg_weight=p.fg_weight)
+                                   fg_weight=p.fg_weight, table_coeff=p.table_coeff)
 
     t0 = time.perf_counter()
     metrics = train_loop(ae_loss, {"model": model}, list(model.encoder.parameters()) + list(model.decoder.parameters()),

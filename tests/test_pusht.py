@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from hwm.envs.pusht import TABLE_MAX, TABLE_MIN, PushTEnv, angle_difference, is_success
+from hwm.envs.pusht import PushTEnv, angle_difference, is_success
 
 START = [150.0, 315.0, 256.0, 300.0, 0.0]  # agent left of the T's bar, level with it
 
@@ -28,12 +28,37 @@ def test_the_block_moves_only_while_the_agent_pushes_it():
     assert info["qpos"][2:] == pytest.approx([256.0, 300.0, 0.0], abs=1e-9)
 
 
-def test_the_agent_stays_on_the_table():
+def _reference_agent_path(start_xy, actions, sim_hz=100, control_hz=10, k_p=100.0, k_v=20.0, scale=100.0):
+    """The reference env's agent (DINO-WM / gym-pusht ``step``), written out: a kinematic circle whose
+    velocity follows k_p (target - position) + k_v (0 - velocity), target = position + scale · action,
+    neither clipped; no block in its space (the block is far from this path)."""
+    import pymunk
+
+    space = pymunk.Space()
+    agent = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
+    agent.position = tuple(start_xy)
+    space.add(agent, pymunk.Circle(agent, 15))
+    for a, b in ((5, 506), (5, 5)), ((5, 5), (506, 5)), ((506, 5), (506, 506)), ((5, 506), (506, 506)):
+        space.add(pymunk.Segment(space.static_body, a, b, 2))
+    path = []
+    for act in actions:
+        target = agent.position + pymunk.Vec2d(*act) * scale
+        for _ in range(sim_hz // control_hz):
+            agent.velocity += (k_p * (target - agent.position) + k_v * (pymunk.Vec2d(0, 0) - agent.velocity)) / sim_hz
+            space.step(1.0 / sim_hz)
+        path.append(tuple(agent.position))
+    return np.array(path)
+
+
+def test_reference_style_actions_near_a_wall_replay_as_the_reference_does():
+    """A target past the wall, and an action outside [-1, 1]: the reference clips neither, so its agent
+    (kinematic) passes the wall; an earlier hwm clip to the table held it at x = 22 and diverged."""
+    actions = [(-0.6, 0.0)] * 4 + [(-1.5, 0.2)] + [(0.9, 0.0)] * 3
     env = PushTEnv(render=False)
-    env.reset_to([60.0, 450.0, 256.0, 256.0, 0.0])
-    for _ in range(20):
-        _, info = env.step([-1.0, 1.0])
-    assert TABLE_MIN - 1 <= info["qpos"][0] < 40 and 470 < info["qpos"][1] <= TABLE_MAX + 1
+    env.reset_to([40.0, 256.0, 300.0, 300.0, 0.0])
+    path = np.array([env.step(a)[1]["qpos"][:2] for a in actions])
+    np.testing.assert_allclose(path, _reference_agent_path((40.0, 256.0), actions), atol=1e-6)
+    assert path[:5, 0].min() < 0  # past the left wall (x = 5), where a clip to the table would stop it
 
 
 def test_same_actions_give_the_same_states_and_frames():
@@ -173,3 +198,18 @@ def test_cem_with_the_simulator_reaches_a_near_goal():
     assert reached
     assert float(state_cost(sim.state(goal, np.zeros(2))[:, None], z_goal)) == 0.0
     assert torch.is_tensor(sim.rollout(z_goal, torch.zeros(1, 3, 4))) and sim.rollout(z_goal, torch.zeros(1, 3, 4)).shape == (1, 3, 7)
+
+
+def test_a_reset_state_steps_as_in_a_fresh_env_whatever_came_before():
+    """pymunk keeps a contact's position correction in the body until its next step: without a fresh
+    block at reset, a block reset after a push moved on its own (0.02-0.05 units)."""
+    env = PushTEnv(render=False)
+    env.reset_to(START)
+    for _ in range(6):
+        env.step([0.3, 0.05])  # pushing: the block is in contact at the last step
+    start = [250.0, 430.0, 143.2, 384.6, 1.96]  # agent clear of the block
+    env.reset_to(start)
+    fresh = PushTEnv(render=False)
+    fresh.reset_to(start)
+    a, b = env.step([-0.1, 0.0])[1]["qpos"], fresh.step([-0.1, 0.0])[1]["qpos"]
+    assert np.array_equal(a, b) and np.array_equal(a[2:], start[2:])

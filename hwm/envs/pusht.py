@@ -12,8 +12,10 @@ pymunk without pygame (``gym-pusht`` pins ``opencv-python<5``, which clashes wit
   of gravity halfway between the two boxes' (the reference code's formula; its `body.friction = 1`
   sets nothing in pymunk, so contacts are frictionless there and here);
 - actions are relative (DINO-WM: ``relative=True, action_scale=100``): target = agent position +
-  100 · action, clipped to the table: a kinematic body passes through static walls in pymunk,
-  and the reference's absolute targets in [0, 512] never asked it to leave (relative ones can).
+  100 · action, neither the action nor the target clipped, as in the reference: the agent is a
+  kinematic body, so a target past a wall takes it through the wall (the block, a dynamic body,
+  stays inside). An earlier clip to the table made replayed reference episodes diverge near walls
+  (9 of 20); tests/test_pusht.py replays such actions against the reference's PD law.
 
 State (``qpos``): agent x, y, block x, y, block angle (mod 2π); ``qvel``: the agent's velocity.
 Success (DINO-WM, ``env/pusht/pusht_wrapper.py``, ``eval_state``): the agent and block positions
@@ -34,7 +36,6 @@ AGENT_RADIUS = 15.0
 T_SCALE, T_LENGTH = 30.0, 4
 SUCCESS_POS, SUCCESS_ANGLE = 20.0, math.pi / 9
 WALLS = (((5, 506), (5, 5)), ((5, 5), (506, 5)), ((506, 5), (506, 506)), ((5, 506), (506, 506)))  # radius 2
-TABLE_MIN, TABLE_MAX = 5 + 2 + AGENT_RADIUS, 506 - 2 - AGENT_RADIUS  # agent centre inside the walls
 GOAL_REGION = (256.0, 256.0, math.pi / 4)  # the green target the reference env draws (x, y, angle)
 
 # One episode of the dataset (stages/pusht_datagen.py; storage/mcap_codec.py stores it): obs
@@ -100,13 +101,19 @@ class PushTEnv:
         self.agent = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
         self.agent.position = (256, 400)
         space.add(self.agent, pymunk.Circle(self.agent, AGENT_RADIUS))
-        bar, stem = t_shapes()
-        self.block = pymunk.Body(1.0, 2 * pymunk.moment_for_poly(1.0, bar))  # the reference's inertia
-        shapes = [pymunk.Poly(self.block, v) for v in (bar, stem)]
-        self.block.center_of_gravity = tuple((shapes[0].center_of_gravity + shapes[1].center_of_gravity) / 2)
-        space.add(self.block, *shapes)
+        self.block = self._new_block()
         self.goal = np.array([*GOAL_REGION[:2], *GOAL_REGION[:2], GOAL_REGION[2]], dtype=np.float64)
         self._render = render
+
+    def _new_block(self):
+        import pymunk
+
+        bar, stem = t_shapes()
+        block = pymunk.Body(1.0, 2 * pymunk.moment_for_poly(1.0, bar))  # the reference's inertia
+        shapes = [pymunk.Poly(block, v) for v in (bar, stem)]
+        block.center_of_gravity = tuple((shapes[0].center_of_gravity + shapes[1].center_of_gravity) / 2)
+        self.space.add(block, *shapes)
+        return block
 
     # -- state --
 
@@ -122,9 +129,13 @@ class PushTEnv:
         """Set agent position and velocity, block position and angle; returns the observation."""
         q = [float(v) for v in qpos]
         self.agent.position, self.agent.velocity = (q[0], q[1]), tuple(float(v) for v in qvel)
+        # a new block body: pymunk keeps a contact's position-correction velocity (v_bias) in the body
+        # until its next step, out of reach of its API, so a block reset after a push moved 0.02-0.05
+        # units on its own (measured) and a planner's rollouts depended on the sample before them
+        self.space.remove(self.block, *self.block.shapes)
+        self.block = self._new_block()
         self.block.angle = q[4]  # the angle first: it turns the block about its centre of gravity
         self.block.position = (q[2], q[3])
-        self.block.velocity, self.block.angular_velocity = (0.0, 0.0), 0.0
         self.space.reindex_shapes_for_body(self.block)
         return self.render() if self._render else None
 
@@ -133,12 +144,11 @@ class PushTEnv:
 
     def advance(self, actions) -> None:
         """The physics alone (no state read-out, no success test): per action, the agent tracks
-        position + 100·action for 10 substeps. actions: (k, 2) floats."""
+        position + 100·action (unclipped, as the reference) for 10 substeps. actions: (k, 2) floats."""
         agent, space, dt = self.agent, self.space, 1.0 / SIM_HZ
         (x, y), (vx, vy) = agent.position, agent.velocity
         for ax, ay in actions:  # plain floats: numpy per substep cost more than the physics
-            tx = min(max(x + ACTION_SCALE * float(ax), TABLE_MIN), TABLE_MAX)
-            ty = min(max(y + ACTION_SCALE * float(ay), TABLE_MIN), TABLE_MAX)
+            tx, ty = x + ACTION_SCALE * float(ax), y + ACTION_SCALE * float(ay)
             for _ in range(SIM_HZ // CONTROL_HZ):
                 vx += (K_P * (tx - x) - K_V * vx) * dt
                 vy += (K_P * (ty - y) - K_V * vy) * dt

@@ -97,11 +97,13 @@ class KeypointEncoder(nn.Module):
         self.heat = nn.Conv2d(c, cfg.keypoints, 1)
         self.heat_gain = nn.Parameter(torch.tensor(float(cfg.heat_gain)))
 
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        """obs (B, H, W, 3) uint8 -> keypoints (B, 2K) in [-1, 1], x right, y down."""
+    def forward(self, obs: torch.Tensor, with_logits: bool = False):
+        """obs (B, H, W, 3) uint8 -> keypoints (B, 2K) in [-1, 1], x right, y down[, heatmap logits (B, K, s, s)]."""
         x = obs.permute(0, 3, 1, 2).float() / 255.0 - 0.5
-        p, _ = soft_argmax(self.heat_gain * self.heat(self.trunk(x)), 1.0)  # y up
-        return (p * torch.tensor([1.0, -1.0], device=p.device)).flatten(1)
+        logits = self.heat_gain * self.heat(self.trunk(x))
+        p, _ = soft_argmax(logits, 1.0)  # y up
+        p = (p * torch.tensor([1.0, -1.0], device=p.device)).flatten(1)
+        return (p, logits) if with_logits else p
 
 
 class BlobDecoder(nn.Module):
@@ -168,7 +170,7 @@ class PushTWM(nn.Module):
 
 def autoencoder_loss(model: PushTWM, obs: torch.Tensor, qpos: torch.Tensor, std_coeff: float = 0.0,
                      std_target: float = 0.2, sep_coeff: float = 0.0, sep_sigma: float = 0.1,
-                     fg_weight: float = 1.0) -> tuple[torch.Tensor, dict]:
+                     fg_weight: float = 1.0, table_coeff: float = 0.0) -> tuple[torch.Tensor, dict]:
     """obs (B, H, W, 3) uint8, qpos (B, 5) -> (loss, terms).
 
     recon: MSE of the redrawn frame.
@@ -177,10 +179,14 @@ def autoencoder_loss(model: PushTWM, obs: torch.Tensor, qpos: torch.Tensor, std_
            the decoder's bias could not, and gets no reconstruction gradient; this moves it.
     sep:   keypoints repel within a frame (Gaussian of their distance), so they spread over the
            T's parts instead of all sitting on its centre, which fixes its position but not its angle.
+    table: each heatmap's probability mass on the empty (white) table, read from the frame itself
+           (no labels): two of three trainings parked most keypoints there, where they jitter and
+           follow nothing (docs/experiments.md); this pulls them onto drawn bodies (the block, the
+           agent, the walls; the std hinge moves them off the static walls).
     """
     S = model.cfg.recon_size
     target = F.interpolate(obs.permute(0, 3, 1, 2).float() / 255.0, size=(S, S), mode="area")
-    p = model.encoder(obs)
+    p, logits = model.encoder(obs, with_logits=True)
     # pixels off the white table weigh fg_weight: the T covers 2% of the frame, and its angle
     # moves a fraction of those, too little of a plain MSE to be learned in minutes (measured)
     weight = 1 + (fg_weight - 1) * (target.min(dim=1, keepdim=True).values < 0.95).float()
@@ -190,8 +196,12 @@ def autoencoder_loss(model: PushTWM, obs: torch.Tensor, qpos: torch.Tensor, std_
     d2 = ((pts[:, :, None] - pts[:, None]) ** 2).sum(-1)  # (B, K, K)
     K = pts.shape[1]
     sep = (torch.exp(-d2 / (2 * sep_sigma**2)).sum(dim=(1, 2)) - K).mean() / max(1, K * (K - 1))
-    loss = recon + std_coeff * std + sep_coeff * sep
-    return loss, {"recon": recon.detach(), "std": std.detach(), "sep": sep.detach()}
+    s = logits.shape[-1]
+    empty = (F.interpolate(obs.permute(0, 3, 1, 2).float() / 255.0, size=(s, s), mode="area").min(dim=1).values > 0.95)
+    prob = torch.softmax(logits.flatten(2), dim=2)  # (B, K, s*s)
+    table = (prob * empty.flatten(1)[:, None].float()).sum(-1).mean()
+    loss = recon + std_coeff * std + sep_coeff * sep + table_coeff * table
+    return loss, {"recon": recon.detach(), "std": std.detach(), "sep": sep.detach(), "table": table.detach()}
 
 
 def rollout_loss(model: PushTWM, z: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, dict]:

@@ -100,17 +100,25 @@ stages:
     outs: [episodes.mcap, episodes.npz]
 
   pusht_trials:
-    description: start-goal pairs d = 25 / 50 / 75 steps apart on the held-out episodes (hwm-pusht-trials/1)
+    description: test trials, start-goal pairs d = 25 / 50 / 75 steps apart on one half of the held-out episodes (hwm-pusht-trials/1)
     entry: stages.pusht_trials:run
     deps: [pusht_valgen]
+    params: {split: test}
+    outs: [trials.json]
+
+  pusht_trials_val:
+    description: validation trials from the other half of the held-out episodes (budgets, horizons, cost weights are chosen on them)
+    entry: stages.pusht_trials:run
+    deps: [pusht_valgen]
+    params: {split: validation}
     outs: [trials.json]
 
   pusht_sweep:
-    description: closed-loop Push-T evaluation, one job per (method, d, CEM budget)
+    description: closed-loop Push-T evaluation with the simulator and chance, one job per (method, d, CEM budget)
     entry: stages.pusht_sweep:run
     deps: [pusht_trials]
     matrix:
-      - method: [oracle, random]
+      - method: [oracle, oracle_agent_only, random]
         d: [25, 50, 75]
         budget: [{samples: 300, iterations: 30, horizon: 5}]  # DINO-WM's CEM
     outs: [results.json]
@@ -129,24 +137,20 @@ stages:
     outs: [model.npz, metrics.npz, diagnostics.json]
     resources: {cpu: 2}
 
-  pusht_trials_wm:
-    description: start-goal pairs for the learned rows (they plan ~100x faster than the simulator, so profiles may draw more)
-    entry: stages.pusht_trials:run
-    deps: [pusht_valgen]
-    outs: [trials.json]
-
   pusht_plan:
-    description: closed-loop Push-T evaluation with the learned models, one job per (method, d, CEM budget)
+    description: closed-loop Push-T evaluation with the learned models, one job per (method, d, CEM budget, trial set)
     entry: stages.pusht_plan:run
-    deps: [pusht_trials_wm, pusht_train_wm, pusht_train_hwm]
-    params: {trials: pusht_trials_wm}
+    deps: [pusht_trials, pusht_trials_val, pusht_train_wm, pusht_train_hwm]
     matrix:
       - method: [flat]
         d: [25, 50, 75]
-        budget: [{samples: 300, iterations: 30, horizon: 5}]  # the paper's d = 25 flat CEM
+        trials: [pusht_trials_val, pusht_trials]  # a row with several configurations is chosen on validation
+        budget: [{samples: 300, iterations: 30, horizon: 5}, {samples: 300, iterations: 30, horizon: 10}]
       - method: [hierarchical]
         d: [25, 50, 75]
-        budget: [{hl_samples: 900, hl_iterations: 20, hl_horizon: 4, samples: 300, iterations: 30, horizon: 5}]
+        trials: [pusht_trials_val, pusht_trials]
+        budget: [{hl_samples: 900, hl_iterations: 20, hl_horizon: 4, samples: 300, iterations: 30, horizon: 5},
+                 {hl_samples: 900, hl_iterations: 20, hl_horizon: 5, samples: 300, iterations: 30, horizon: 5}]
     outs: [results.json]
 
   pusht_report:
@@ -203,13 +207,16 @@ profiles:
           budget: [{samples: 128, horizon: 48}]
     report: {params: {profile: small}}
     pusht_valgen: {params: {n_episodes: 60, n_shards: 2}}  # halves: validation trials, test trials
-    pusht_trials: {params: {per_distance: 10}}
+    # 50 test trials per d (DINO-WM's count); the simulator rows plan the first 30 of them, so every row is paired
+    pusht_trials: {params: {per_distance: 50}}
+    pusht_trials_val: {params: {per_distance: 20}}
     pusht_sweep:
+      params: {max_trials: 30}
       matrix:
         - method: [random]  # chance: a goal-blind cost, so CEM's plans are its random samples
           d: [25, 50, 75]
           budget: [{samples: 64, iterations: 1, horizon: 5}]
-        - method: [oracle]  # the ceiling (64 x 3 gave 8/5/1 of 10 beside 128 x 5's 10/5/3: one budget is kept)
+        - method: [oracle, oracle_agent_only]  # the ceiling, and the simulator walking the agent alone
           d: [25, 50, 75]
           budget: [{samples: 128, iterations: 5, horizon: 5}]
         - method: [oracle_subgoals]  # the ladder: the ceiling through the demonstration's states every 25 steps
@@ -218,33 +225,40 @@ profiles:
     pusht_datagen: {params: {n_episodes: 1000, n_shards: 2}, matrix: {shard: [0, 1]}}
     pusht_train_wm: {params: {ae_steps: 1200, pred_steps: 3000}}
     pusht_train_hwm: {params: {steps: 3000}}
-    pusht_trials_wm: {params: {per_distance: 30}}  # 3x the ceiling's 10: the learned rows' intervals are the comparison
     pusht_plan:
-      # two CEM budgets per method (the Pareto plot's points); the high-level horizon is the paper's per d
+      # rows with several configurations plan them on the validation trials too: the report shows the test
+      # point of the one that did best there (hwm.analysis.selection); the high-level horizon is the paper's per d
       matrix:
         - method: [flat]
           d: [25, 50, 75]
-          budget: [{samples: 128, iterations: 10, horizon: 5}, {samples: 300, iterations: 10, horizon: 5}]
-        - method: [flat]  # the ablations: the plain keypoint distance; the agent's position alone (no block)
-          keypoint_cost: [uniform, agent_only]
-          d: [25, 50, 75]
+          trials: [pusht_trials_val, pusht_trials]
           budget: [{samples: 128, iterations: 10, horizon: 5}]
+          keypoint_cost: [predictability, uniform]  # the cost weights are a choice too
         - method: [flat]  # the paper's flat planner looks further at longer d (pred h 10 at d = 50, 15 at d = 75)
           d: [50]
+          trials: [pusht_trials_val, pusht_trials]
           budget: [{samples: 128, iterations: 10, horizon: 10}]
         - method: [flat]
           d: [75]
+          trials: [pusht_trials_val, pusht_trials]
           budget: [{samples: 128, iterations: 10, horizon: 15}]
+        - method: [flat]  # the baseline: the agent's goal position alone (no block); one configuration, test only
+          keypoint_cost: [agent_only]
+          d: [25, 50, 75]
+          budget: [{samples: 128, iterations: 10, horizon: 5}]
         - method: [hierarchical]
           d: [25]
+          trials: [pusht_trials_val, pusht_trials]
           budget: [{hl_samples: 256, hl_iterations: 10, hl_horizon: 2, samples: 128, iterations: 10, horizon: 5},
                    {hl_samples: 512, hl_iterations: 10, hl_horizon: 2, samples: 300, iterations: 10, horizon: 5}]
         - method: [hierarchical]
           d: [50]
+          trials: [pusht_trials_val, pusht_trials]
           budget: [{hl_samples: 256, hl_iterations: 10, hl_horizon: 4, samples: 128, iterations: 10, horizon: 5},
                    {hl_samples: 512, hl_iterations: 10, hl_horizon: 4, samples: 300, iterations: 10, horizon: 5}]
         - method: [hierarchical]
           d: [75]
+          trials: [pusht_trials_val, pusht_trials]
           budget: [{hl_samples: 256, hl_iterations: 10, hl_horizon: 5, samples: 128, iterations: 10, horizon: 5},
                    {hl_samples: 512, hl_iterations: 10, hl_horizon: 5, samples: 300, iterations: 10, horizon: 5}]
         - method: [subgoals]  # the ladder: a perfect high level (the demonstration's states) over the learned low level
@@ -274,19 +288,21 @@ profiles:
     report: {params: {profile: quick}}
     pusht_valgen: {params: {n_episodes: 2, n_shards: 2, steps: 60, resolution: 16}}
     pusht_trials: {params: {per_distance: 2, distances: [25, 50]}}
+    pusht_trials_val: {params: {per_distance: 1, distances: [25, 50]}}
     pusht_sweep:
       matrix:
-        - {method: [oracle, random], d: [25, 50], budget: [{samples: 16, iterations: 2, horizon: 3}]}
+        - {method: [oracle, oracle_agent_only, random], d: [25, 50], budget: [{samples: 16, iterations: 2, horizon: 3}]}
         - {method: [oracle_subgoals], d: [50], budget: [{samples: 16, iterations: 2, horizon: 3}]}
     pusht_datagen: {params: {n_episodes: 4, n_shards: 2, steps: 60, resolution: 16}, matrix: {shard: [0, 1]}}
     pusht_train_wm: {params: {keypoints: 4, ae_steps: 20, ae_batch: 8, pred_steps: 20, pred_batch: 16, horizon: 2,
                               hidden: 32, depth: 1}}
     pusht_train_hwm: {params: {max_gap: 10, steps: 20, batch_size: 16, hidden: 32, depth: 1}}
-    pusht_trials_wm: {params: {per_distance: 1, distances: [25, 50]}}
     pusht_plan:
       matrix:
-        - {method: [flat], d: [25], budget: [{samples: 16, iterations: 2, horizon: 3}]}
-        - {method: [hierarchical], d: [25], budget: [{hl_samples: 16, hl_iterations: 2, hl_horizon: 2, samples: 16, iterations: 2, horizon: 3}]}
+        - {method: [flat], d: [25], trials: [pusht_trials_val, pusht_trials], keypoint_cost: [predictability, uniform],
+           budget: [{samples: 16, iterations: 2, horizon: 3}]}
+        - {method: [hierarchical], d: [25], trials: [pusht_trials_val, pusht_trials],
+           budget: [{hl_samples: 16, hl_iterations: 2, hl_horizon: 2, samples: 16, iterations: 2, horizon: 3}]}
         - {method: [subgoals], d: [50], budget: [{samples: 16, iterations: 2, horizon: 3}]}
-        - {method: [flat], keypoint_cost: [uniform, agent_only], d: [25], budget: [{samples: 16, iterations: 2, horizon: 3}]}
+        - {method: [flat], keypoint_cost: [agent_only], d: [25], budget: [{samples: 16, iterations: 2, horizon: 3}]}
     pusht_report: {params: {profile: quick}}

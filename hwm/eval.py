@@ -7,7 +7,10 @@ batched tensor computation (the released code loops over environments one at a t
     loop t = 0, k, 2k, ... while a trial runs and t < planner.max_steps:
         z = encode(observation of each running trial)
         plan = planner.plan(z, z_goal, t, rows)       # timed: planning only
-        each running trial executes the first k actions, stopping at its first success
+        each running trial executes the first k actions (a chunk)
+        success_at="step":  a trial ends at the first env step that passes the success test
+        success_at="chunk": only where its chunk ends (DINO-WM's MPC tests there); a pass
+                            inside a chunk is kept as the lenient `success_any_step`
         planner.advance(k, rows)                      # warm starts shift
 
 Each trial's randomness comes from its own seed, so a trial gives the same result alone or in
@@ -92,8 +95,12 @@ def evaluate(
     render: bool = True,
     device: str | torch.device = "cpu",
     progress: Callable[[float, str], None] | None = None,
+    success_at: str = "step",
 ) -> EvalResult:
-    """Run all trials to success or ``planner.max_steps`` env steps, replanning every k steps."""
+    """Run all trials to success or ``planner.max_steps`` env steps, replanning every k steps;
+    success is tested at every env step or only where a chunk of k ends (``success_at``)."""
+    if success_at not in ("step", "chunk"):
+        raise ValueError(f"success_at must be 'step' or 'chunk', got {success_at!r}")
     device = torch.device(device)
     B, max_steps = len(trials), planner.max_steps
     envs = [make_env(tr) for tr in trials]
@@ -118,6 +125,7 @@ def evaluate(
     hl_plan_xy: np.ndarray | None = None
     success = np.zeros(B, dtype=bool)
     steps_to_success = np.full(B, -1)
+    steps_to_any = np.full(B, -1)  # the first env step that passed the test, chunk end or not
     steps_done = np.zeros(B, dtype=int)
     replan_times: list[list[float]] = [[] for _ in range(B)]  # this trial's share of each replan
     batch_replan_s, batch_sizes = [], []
@@ -157,7 +165,9 @@ def evaluate(
                 xy[i, steps_done[i]] = info["xy"]
                 qpos[i], qvel[i] = info.get("qpos", info["xy"]), info["vel"]
                 distance[i] = info.get("distance", np.linalg.norm(info["xy"] - xy_of(goal_qpos[i])))
-                if info["success"]:
+                if info["success"] and steps_to_any[i] < 0:
+                    steps_to_any[i] = steps_done[i]
+                if info["success"] and (success_at == "step" or j == n_exec - 1):
                     success[i] = True
                     steps_to_success[i] = steps_done[i]
                     break
@@ -172,6 +182,7 @@ def evaluate(
         {
             "success": bool(success[i]),
             "steps_to_success": int(steps_to_success[i]) if success[i] else None,
+            "success_any_step": bool(steps_to_any[i] >= 0),
             "steps": int(steps_done[i]),
             "final_distance": float(distance[i]),
             "planning_time_s": float(sum(replan_times[i])),

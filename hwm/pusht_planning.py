@@ -1,13 +1,14 @@
 """Flat and hierarchical CEM over the learned Push-T world models, the demonstration-subgoal
-ladder row (any world model), and the per-trial records the Push-T results schema
-(hwm.analysis.pusht_results) keeps."""
+ladder row (any world model), closed-loop runs of a set of trials judged as DINO-WM judges them,
+and the per-trial records the Push-T results schema (hwm.analysis.pusht_results) keeps."""
 from __future__ import annotations
 
 import numpy as np
 import torch
 
 from hwm.analysis.pusht_results import PushTTrialRecord
-from hwm.envs.pusht import is_success
+from hwm.envs.pusht import PushTEnv, is_success
+from hwm.eval import EvalTrial, evaluate
 from hwm.planners.cem import CEM, CEMConfig
 from hwm.planners.frameskip import Frameskip
 from hwm.planners.hierarchical import FlatPlanner, HierarchicalConfig, HierarchicalPlanner
@@ -65,8 +66,60 @@ def trial_records(chosen, res, envs) -> list[PushTTrialRecord]:
         path = res.xy[i, : r["steps"] + 1]
         records.append(PushTTrialRecord(
             trial=t.id, d=t.d, start_qpos=tuple(t.start_qpos), goal_qpos=tuple(t.goal_qpos),
-            final_qpos=tuple(float(v) for v in envs[i].qpos), success=r["success"],
+            final_qpos=tuple(float(v) for v in envs[i].qpos), success=r["success"], success_any_step=r["success_any_step"],
             steps_to_success=r["steps_to_success"], steps=r["steps"], final_distance=r["final_distance"],
             planning_time_s=r["planning_time_s"], seed=r["seed"],
             block_xy=[tuple(round(float(v), 2) for v in xy) for xy in path]))
     return records
+
+
+def env_actions(actions: torch.Tensor) -> np.ndarray:
+    """Planned env actions (b, k, 2) -> numpy, as they are: the reference clips neither the action nor
+    the agent's target (CEM keeps its own samples inside [-1, 1])."""
+    return actions.detach().cpu().numpy()
+
+
+def run_trials(chosen, planner, encode, seed: int, frameskip: int, resolution: int | None, progress=None):
+    """Every trial closed loop, planned together (hwm.eval.evaluate), each with its own planner seed
+    drawn from `seed`; success tested where an executed chunk of `frameskip` env steps ends, as
+    DINO-WM's MPC tests it (a pass inside a chunk is kept as the lenient `success_any_step`).
+    resolution: rendered frames for a learned encoder, None for state-based planners.
+    -> (per-trial records, hwm.eval.EvalResult)."""
+    seeds = np.random.SeedSequence(seed % (2**63)).generate_state(len(chosen), dtype=np.uint64) % (2**62)
+    trials = [EvalTrial(np.array(t.start_qpos), np.array(t.start_qvel), np.array(t.goal_qpos), seed=int(s))
+              for t, s in zip(chosen, seeds)]
+    envs = []  # kept to read each trial's final state
+
+    def make_env(trial):
+        envs.append(PushTEnv(resolution=resolution or 96, render=resolution is not None))
+        return envs[-1]
+
+    res = evaluate(trials, make_env, encode, env_actions, planner, k=frameskip, render=resolution is not None,
+                   progress=progress, success_at="chunk")
+    return trial_records(chosen, res, envs), res
+
+
+def sweep_results(method: str, d: int, budget: dict, params: dict, host: dict, trials_key: str, split: str,
+                  job_key: str, max_steps: int, wall_s: float, records) -> tuple[str, dict]:
+    """-> (results.json text in the hwm-pusht-results schema, the job's one-line summary)."""
+    from hwm.analysis.pusht_results import PushTSweepResults
+
+    res = PushTSweepResults(method=method, planner="cem", d=d, budget=budget, params=params, host=host,
+                            trials_key=trials_key, split=split, job_key=job_key, max_steps=max_steps,
+                            eval_wall_s=wall_s, trials=records)
+    wins = sum(r.success for r in records)
+    return res.to_json(), {
+        "method": method, "d": d, "split": split, "budget": budget, "n": len(records), "successes": wins,
+        "success_rate": wins / len(records), "successes_any_step": sum(r.success_any_step for r in records),
+        "planning_time_s_mean": float(np.mean([r.planning_time_s for r in records])), "eval_wall_s": round(wall_s, 2)}
+
+
+def load_split_trials(path, d: int, max_trials: int = 0):
+    """The trials of one d from a trials file, and the file's split ("validation" / "test")."""
+    from hwm.envs.pusht_trials import load_trials, read_split
+
+    chosen = [t for t in load_trials(path) if t.d == d]
+    chosen = chosen[:max_trials] if max_trials else chosen
+    if not chosen:
+        raise ValueError(f"{path}: no trials with d = {d}; add d to the trials stage's distances")
+    return chosen, read_split(path)

@@ -13,14 +13,17 @@
 - `subgoals`: a ladder row, the flat low level toward the demonstration's own states every
   `via_every` steps (the trials' via_qpos; `budget_mult` × `via_every` env steps each), then the
   goal (hwm.pusht_planning.demo_subgoal_planner): a perfect high level over the learned low level.
+Success is tested where an executed chunk of `frameskip` env steps ends, as DINO-WM's MPC tests it;
+the any-step figure is kept beside it, named as lenient (hwm.pusht_planning.run_trials).
 Observations are rendered and encoded at every replan; the goal's latent is its rendered frame
 and its agent position at zero velocity. The cost weights each keypoint by its predictability
 (the low level's `kp_weight`); `keypoint_cost: uniform` plans with the plain distance instead (the
 ablation row), `agent_only` with the agent's position alone: no block in the cost. That baseline
 is stronger than chance: on scripted trajectories the agent's goal position lies behind the
 block's goal, so walking the agent there pushes the block along (docs/experiments.md).
-deps: `pusht_train_wm`, `pusht_train_hwm` and the trials stage named by `trials` (`small` plans
-more trials than the simulator's ceiling gets: the learned models plan 100x faster). outs: `results.json`
+deps: `pusht_train_wm`, `pusht_train_hwm` and the trials stage named by `trials`: the test trials
+(`pusht_trials`, every table) or the validation trials (`pusht_trials_val`, where a row's budget,
+horizon or cost weights are chosen: hwm.analysis.selection). outs: `results.json`
 (hwm.analysis.pusht_results, the ceiling's schema).
 """
 from __future__ import annotations
@@ -54,7 +57,7 @@ class Params:
     frameskip: int = 5
     budget_mult: float = 2.0  # env-step budget of a trial = budget_mult × d
     max_trials: int = 0  # only the first N trials of this d (0 = all)
-    trials: str = "pusht_trials"  # the upstream stage whose trials.json is planned
+    trials: str = "pusht_trials"  # the upstream stage whose trials.json is planned (test, or pusht_trials_val)
     keypoint_cost: str = "predictability"  # keypoint weights of the cost: the model's kp_weight, "uniform" or "agent_only" (none)
 
 
@@ -64,14 +67,11 @@ def run(p: Params, ctx: JobContext) -> dict:
     import numpy as np
     import torch
 
-    from hwm.analysis.pusht_results import PushTSweepResults
     from hwm.envs.pusht import PushTEnv
-    from hwm.envs.pusht_trials import load_trials
     from hwm.models.pusht_highlevel import load_pusht_hwm
     from hwm.models.pusht_wm import load_pusht_wm
-    from hwm.pusht_planning import build_learned_planner, demo_subgoal_planner, low_level_cem, trial_records
-    from hwm.eval import EvalTrial, evaluate
-    from hwm.planners.frameskip import clipped_actions
+    from hwm.pusht_planning import (build_learned_planner, demo_subgoal_planner, load_split_trials, low_level_cem,
+                                    run_trials, sweep_results)
     from stages.host import host_description
 
     if p.method not in METHODS:
@@ -79,16 +79,13 @@ def run(p: Params, ctx: JobContext) -> dict:
     unknown = set(p.budget) - set(BUDGET_KEYS)
     if unknown:
         raise ValueError(f"unknown budget keys {sorted(unknown)}; use {sorted(BUDGET_KEYS)}")
+    if p.keypoint_cost not in KEYPOINT_COSTS:
+        raise ValueError(f"keypoint_cost must be one of {list(KEYPOINT_COSTS)}, got {p.keypoint_cost!r}")
     b = {k: int(p.budget.get(k, getattr(p, k))) for k in BUDGET_KEYS
          if p.method == "hierarchical" or not k.startswith("hl_")}
     torch.set_num_threads(max(1, ctx.threads))
     trials_art = ctx.one(p.trials)
-    chosen = [t for t in load_trials(trials_art.file("trials.json")) if t.d == p.d]
-    chosen = chosen[: p.max_trials] if p.max_trials else chosen
-    if not chosen:
-        raise ValueError(f"trials.json has no trials with d = {p.d}; add d to pusht_trials' distances")
-    if p.keypoint_cost not in KEYPOINT_COSTS:
-        raise ValueError(f"keypoint_cost must be one of {list(KEYPOINT_COSTS)}, got {p.keypoint_cost!r}")
+    chosen, split = load_split_trials(trials_art.file("trials.json"), p.d, p.max_trials)
     low, _ = load_pusht_wm(ctx.one("pusht_train_wm").file("model.npz"))
     if p.keypoint_cost != "predictability":
         low.kp_weight.fill_(1.0 if p.keypoint_cost == "uniform" else 0.0)
@@ -108,28 +105,12 @@ def run(p: Params, ctx: JobContext) -> dict:
             p.budget_mult, p.frameskip, max_steps)
     else:
         planner = build_learned_planner(low, high, {**asdict(p), **b}, max_steps)
-    seeds = np.random.SeedSequence(ctx.seed % (2**63)).generate_state(len(chosen), dtype=np.uint64) % (2**62)
-    eval_trials = [EvalTrial(np.array(t.start_qpos), np.array(t.start_qvel), np.array(t.goal_qpos), seed=int(s))
-                   for t, s in zip(chosen, seeds)]
-
-    ctx.log.info("%s at d = %d: %d trials, budget %s", p.method, p.d, len(chosen), b)
-    envs = []  # kept to read each trial's final state
-
-    def make_env(trial):
-        envs.append(PushTEnv(resolution=low.cfg.image_size))
-        return envs[-1]
-
+    ctx.log.info("%s at d = %d: %d %s trials, budget %s", p.method, p.d, len(chosen), split, b)
     t0 = time.perf_counter()
-    res = evaluate(eval_trials, make_env, encode, clipped_actions, planner, k=p.frameskip, render=True,
-                   progress=lambda f, m="": ctx.progress(f, m))
-    wall_s = time.perf_counter() - t0
-    records = trial_records(chosen, res, envs)
+    records, _ = run_trials(chosen, planner, encode, ctx.seed, p.frameskip, low.cfg.image_size,
+                            progress=lambda f, m="": ctx.progress(f, m))
     host = {**host_description(), "threads": torch.get_num_threads(), "device": "cpu"}
-    results = PushTSweepResults(method=p.method, planner="cem", d=p.d, budget=b, params=asdict(p), host=host,
-                                trials_key=trials_art.key, job_key=ctx.key, max_steps=max_steps,
-                                eval_wall_s=wall_s, trials=records)
-    (ctx.out / "results.json").write_text(results.to_json())
-    successes = sum(r.success for r in records)
-    return {"method": p.method, "d": p.d, "budget": b, "n": len(records), "successes": successes,
-            "success_rate": successes / len(records),
-            "planning_time_s_mean": float(np.mean([r.planning_time_s for r in records])), "eval_wall_s": round(wall_s, 2)}
+    text, summary = sweep_results(p.method, p.d, b, asdict(p), host, trials_art.key, split, ctx.key, max_steps,
+                                  time.perf_counter() - t0, records)
+    (ctx.out / "results.json").write_text(text)
+    return summary

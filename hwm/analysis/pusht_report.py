@@ -1,6 +1,7 @@
-"""The Push-T report: success per d and method with Clopper–Pearson intervals beside the paper's
-numbers, a Pareto plot of success vs planning time at d = 50 (the paper's figure), and plan
-pictures (the block's start, goal, executed path and final pose)."""
+"""The Push-T report: success per d and row on the test trials, each row's configuration chosen on
+the validation trials (hwm.analysis.selection), beside chance, the simulator's ceiling and the
+paper's numbers; the lenient any-step figure beside the strict one; paired differences where a row
+is compared with another; a Pareto plot of success vs planning time per d; plan pictures."""
 from __future__ import annotations
 
 import json
@@ -12,68 +13,94 @@ import numpy as np
 from hwm.analysis.document import Doc
 from hwm.analysis.labels import ci_str, host_label, pct, time_str
 from hwm.analysis.pusht_results import PushTSweepResults
-from hwm.analysis.stats import clopper_pearson
+from hwm.analysis.selection import TEST, VALIDATION, Reading, SelectionError, chosen_by_row
+from hwm.analysis.stats import clopper_pearson, paired
 
 # The paper's Table (§4.2): CEM success on Push-T, start and goal d steps apart, its best budget.
 PAPER = {"flat": {25: 0.84, 50: 0.55, 75: 0.17}, "hierarchical": {25: 0.89, 50: 0.78, 75: 0.61}}
 ROW_NAMES = {"random": "chance (CEM, goal-blind cost)",
-             "flat_agent_only": "baseline: flat (learned), the agent's position only (no block in the cost)",
+             "oracle_agent_only": "simulator, the agent's goal position only (no block in the cost)",
+             "flat_agent_only": "baseline: flat (learned), the agent's goal position only",
              "oracle": "simulator + state cost (ceiling)",
              "oracle_subgoals": "simulator + state cost, demonstration subgoals",
-             "flat_uniform": "flat (learned), unweighted keypoint cost",
              "flat": "flat (learned)", "subgoals": "demonstration subgoals → learned low level",
              "hierarchical": "hierarchical (learned)"}
 LADDER = tuple(ROW_NAMES)  # the table's row order
+# (row a, row b): the comparisons the report makes, each shown as paired differences on shared trials
+PAIRS = (("hierarchical", "flat"), ("flat", "flat_agent_only"), ("hierarchical", "flat_agent_only"),
+         ("subgoals", "flat"), ("oracle_subgoals", "subgoals"), ("oracle", "flat"), ("oracle_agent_only", "flat_agent_only"))
 
 
 def row_of(res: PushTSweepResults) -> str:
-    """The table row: the method, or its ablation of the keypoint cost (stages/pusht_plan)."""
+    """The table row: the method; the agent-only cost is its own row (a baseline), the plain and the
+    weighted keypoint costs are candidates of one flat row (a choice made on validation trials)."""
     cost = res.params.get("keypoint_cost", "predictability")
-    return res.method if cost == "predictability" else f"{res.method}_{cost}"
+    return f"{res.method}_agent_only" if cost == "agent_only" else res.method
+
+
+def config_of(res: PushTSweepResults) -> str:
+    return json.dumps({"budget": res.budget, "cost": res.params.get("keypoint_cost", "predictability")}, sort_keys=True)
 
 
 def summarise(res: PushTSweepResults) -> dict:
     wins, n = sum(t.success for t in res.trials), len(res.trials)
-    return {"method": row_of(res), "d": res.d, "budget": res.budget, "n": n, "successes": wins, "rate": wins / n,
-            "ci": clopper_pearson(wins, n), "time": float(np.mean([t.planning_time_s for t in res.trials])),
-            "host": host_label(res.host), "job_key": res.job_key}
+    lenient = sum(t.success_any_step for t in res.trials)
+    return {"method": row_of(res), "d": res.d, "split": res.split, "budget": res.budget,
+            "cost": res.params.get("keypoint_cost", "predictability"), "config": config_of(res), "n": n,
+            "successes": wins, "rate": wins / n, "ci": clopper_pearson(wins, n),
+            "successes_any_step": lenient, "ci_any_step": clopper_pearson(lenient, n), "max_steps": res.max_steps,
+            "time": float(np.mean([t.planning_time_s for t in res.trials])), "host": host_label(res.host),
+            "job_key": res.job_key, "solved": {t.trial: t.success for t in res.trials}}
+
+
+READ = Reading(split=lambda p: p["split"], config=lambda p: p["config"], rate=lambda p: p["rate"], time=lambda p: p["time"])
 
 
 def build_pusht_report(out_dir: Path, results: list[PushTSweepResults], profile: str, provenance: dict) -> dict:
     points = [summarise(r) for r in results]
-    ds = sorted({p["d"] for p in points})
+    test = [p for p in points if p["split"] == TEST]
+    ds = sorted({p["d"] for p in test})
+    chosen = chosen_by_row(points, lambda p: (p["method"], p["d"]), READ)
     doc = Doc()
     doc.h(1, f"Push-T: flat vs hierarchical planning (profile {profile})")
-    doc.p("Closed-loop success in the simulator: start and goal are states d env steps apart on held-out "
-          "scripted trajectories; success is DINO-WM's test (agent and block positions within 20 units, one "
-          "norm; block angle within π/9) at any step of a budget of 2d env steps. CEM plans 5 steps of 5 env "
-          "actions and replans after each. Intervals: 95% Clopper–Pearson. The simulator row steps the "
-          "Python physics once per sampled action, ~100× a learned model's cost per sample, so it is planned at "
-          "smaller CEM budgets: it bounds what any world model reaches at those budgets, not at the learned rows'. "
-          "The two subgoal rows hand the planner the held-out trajectory's own states every 25 steps as "
-          "subgoals (the next one once the current is reached by the success test, or after 50 env steps): "
-          "what a perfect high level would give, with the simulator or with the learned low level. The "
-          "baseline plans the agent's goal position alone: on scripted trajectories the agent's goal lies "
-          "behind the block's, so walking there pushes the block along; a row above it uses the block.")
-    _success_table(doc, points, ds)
-    _points_table(doc, points)
+    doc.p("Closed-loop success in the simulator on the **test** trials: start and goal are states d env steps "
+          "apart on held-out scripted trajectories; success is DINO-WM's test (agent and block positions within "
+          "20 units, one norm; block angle within π/9), tested where an executed chunk of 5 env steps ends, as "
+          "DINO-WM's MPC tests it, within an episode budget of 2d env steps. CEM plans steps of 5 env actions and "
+          "replans after each. Where a row has several configurations (CEM budgets, horizons, keypoint cost "
+          "weights), the one shown was chosen on the **validation** trials, drawn from other held-out episodes; "
+          "every configuration's test point stays in the Pareto plots and the table of every point. Intervals: "
+          "95% Clopper–Pearson. The simulator rows step the Python physics once per sampled action, ~100× a "
+          "learned model's cost, so they plan at smaller budgets and on the first test trials only. The subgoal "
+          "rows hand the planner the held-out trajectory's own states every 25 steps (the next one once the "
+          "current passes the success test, or after 50 env steps): a perfect high level. The agent-only rows "
+          "plan the agent's goal position alone: on scripted trajectories the agent's goal lies behind the "
+          "block's, so walking there pushes the block along; a row above them uses the block.")
+    _success_table(doc, chosen, ds, "success", "Success on test trials (strict: tested where a chunk ends)")
+    _success_table(doc, chosen, ds, "successes_any_step", "Lenient: success at any env step (the same runs)")
+    _paired_table(doc, chosen, ds)
+    _selection_table(doc, points, chosen)
     figures = []
-    if any(p["d"] == 50 for p in points):
-        figures.append(_pareto(out_dir, [p for p in points if p["d"] == 50], profile))
-        doc.img(figures[-1], "success vs mean planning time per episode at d = 50")
     for d in ds:
-        for method in LADDER[1:]:
-            best = max((r for r in results if r.d == d and row_of(r) == method), key=lambda r: summarise(r)["rate"],
-                       default=None)
-            if best is not None:
-                figures.append(_plan_picture(out_dir, best))
-                doc.img(figures[-1], f"d = {d}: block start (grey), goal (green), final pose (blue) and path, "
-                                     f"{ROW_NAMES[method]} ({_budget(best.budget)}), first trials")
+        figures.append(_pareto(out_dir, [p for p in test if p["d"] == d], profile, d))
+        doc.img(figures[-1], f"success vs mean planning time per episode at d = {d} (test trials, every configuration)")
+    by_key = {r.job_key: r for r in results}
+    for (method, d), c in sorted(chosen.items(), key=lambda kv: (kv[0][1], LADDER.index(kv[0][0]))):
+        if not isinstance(c, SelectionError) and method != "random":
+            best = by_key[c["job_key"]]
+            figures.append(_plan_picture(out_dir, best))
+            doc.img(figures[-1], f"d = {d}: block start (grey), goal (green), final pose (blue) and path, "
+                                 f"{ROW_NAMES[method]} ({_budget(best.budget)}), first test trials")
+    _points_table(doc, points)
     doc.h(2, "Provenance")
     doc.items([f"{k}: `{v}`" for k, v in provenance.items() if k != "inputs"])
     (out_dir / "report.md").write_text(doc.markdown())
     (out_dir / "report.html").write_text(doc.html(out_dir, f"Push-T report ({profile})"))
-    summary = {"profile": profile, "points": [{**p, "ci": list(p["ci"])} for p in points],
+    strip = lambda p: {**{k: v for k, v in p.items() if k != "solved"}, "ci": list(p["ci"]),  # noqa: E731
+                       "ci_any_step": list(p["ci_any_step"])}
+    summary = {"profile": profile, "points": [strip(p) for p in points],
+               "chosen": [{"method": m, "d": d, **({"error": str(c)} if isinstance(c, SelectionError) else strip(c))}
+                          for (m, d), c in sorted(chosen.items(), key=lambda kv: (kv[0][1], kv[0][0]))],
                "files": ["report.md", "report.html", "summary.json", *figures]}
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
     return summary
@@ -84,44 +111,83 @@ def _budget(b: dict) -> str:
     return f"high {b['hl_samples']}×{b['hl_iterations']}, H={b['hl_horizon']}; low {low}" if "hl_samples" in b else low
 
 
-def _success_table(doc: Doc, points: list[dict], ds: list[int]) -> None:
-    """Per method its best budget per d, beside the paper's."""
-    header = ["method"] + [f"d = {d}" for d in ds]
+def _config_label(p: dict) -> str:
+    return _budget(p["budget"]) + ("" if p["cost"] == "predictability" else f", {p['cost']} cost")
+
+
+def _success_table(doc: Doc, chosen: dict, ds: list[int], key: str, title: str) -> None:
+    """Per row its chosen test point per d, beside the paper's."""
     rows = []
+    budgets = {d: next((c["max_steps"] for (m, dd), c in chosen.items() if dd == d and isinstance(c, dict)), 2 * d) for d in ds}
+    header = ["row"] + [f"d = {d} ({budgets[d]} env steps)" for d in ds]
     for method in LADDER:
         cells = []
         for d in ds:
-            mine = [p for p in points if p["method"] == method and p["d"] == d]
-            if not mine:
+            c = chosen.get((method, d))
+            if c is None:
                 cells.append("–")
-                continue
-            b = max(mine, key=lambda p: (p["rate"], -p["time"]))
-            cells.append(f"{pct(b['rate'], 0)}% {ci_str(b['ci'])} ({time_str(b['time'])} s, n={b['n']})")
+            elif isinstance(c, SelectionError):
+                cells.append(f"not chosen: {c}")
+            else:
+                k = c["successes"] if key == "success" else c[key]
+                ci = c["ci"] if key == "success" else c["ci_any_step"]
+                cells.append(f"{pct(k / c['n'], 0)}% {ci_str(ci)} ({time_str(c['time'])} s, n={c['n']})")
         if any(c != "–" for c in cells):
             rows.append([ROW_NAMES[method]] + cells)
     for method in ("flat", "hierarchical"):
         rows.append([f"paper: {method} (DINO-WM features, GPU)"] + [f"{pct(PAPER[method].get(d), 0)}%" for d in ds])
-    doc.h(2, "Success rate, best budget per method (planning s/episode)")
+    doc.h(2, title + ", planning s/episode")
     doc.table(header, rows)
 
 
+def _paired_table(doc: Doc, chosen: dict, ds: list[int]) -> None:
+    rows = []
+    for a, b in PAIRS:
+        for d in ds:
+            pa, pb = chosen.get((a, d)), chosen.get((b, d))
+            if isinstance(pa, dict) and isinstance(pb, dict):
+                r = paired(pa["solved"], pb["solved"])
+                rows.append([ROW_NAMES[a], ROW_NAMES[b], d, r.n, r.only_a, r.only_b, r.both, f"{r.p_value:.3g}"])
+    if rows:
+        doc.h(2, "Paired differences on shared test trials (strict success)")
+        doc.p("Each pair of rows on the test trials both planned: trials only the first row solves, only the "
+              "second, both; p: exact McNemar test (two-sided binomial of the discordant trials at 1/2).")
+        doc.table(["row a", "row b", "d", "shared trials", "a only", "b only", "both", "p"], rows)
+
+
+def _selection_table(doc: Doc, points: list[dict], chosen: dict) -> None:
+    rows = []
+    for (method, d), c in sorted(chosen.items(), key=lambda kv: (kv[0][1], LADDER.index(kv[0][0]))):
+        val = [p for p in points if p["split"] == VALIDATION and p["method"] == method and p["d"] == d]
+        if len(val) < 2 and not isinstance(c, SelectionError):
+            continue
+        pick = None if isinstance(c, SelectionError) else c["config"]
+        for p in sorted(val, key=lambda p: p["time"]):
+            rows.append([ROW_NAMES[method], d, _config_label(p), f"{p['successes']}/{p['n']}", time_str(p["time"]),
+                         "**chosen**" if p["config"] == pick else ""])
+    if rows:
+        doc.h(2, "Choices made on the validation trials")
+        doc.table(["row", "d", "configuration", "validation success", "planning s/episode", ""], rows)
+
+
 def _points_table(doc: Doc, points: list[dict]) -> None:
-    doc.h(2, "Every sweep point")
-    doc.table(["method", "d", "CEM budget", "success", "95% CI", "planning s/episode", "host"],
-              [[ROW_NAMES[p["method"]], p["d"], _budget(p["budget"]), f"{p['successes']}/{p['n']}", ci_str(p["ci"]),
-                time_str(p["time"]), p["host"]] for p in sorted(points, key=lambda p: (p["d"], p["method"], p["time"]))])
+    doc.h(2, "Every point (validation and test)")
+    doc.table(["row", "d", "trials", "configuration", "success", "95% CI", "any step", "planning s/episode", "host"],
+              [[ROW_NAMES[p["method"]], p["d"], p["split"], _config_label(p), f"{p['successes']}/{p['n']}",
+                ci_str(p["ci"]), f"{p['successes_any_step']}/{p['n']}", time_str(p["time"]), p["host"]]
+               for p in sorted(points, key=lambda p: (p["split"], p["d"], LADDER.index(p["method"]), p["time"]))])
 
 
-def _pareto(out_dir: Path, points: list[dict], profile: str) -> str:
+def _pareto(out_dir: Path, points: list[dict], profile: str, d: int) -> str:
     from hwm.analysis.plots import pareto_plot
 
     series: dict[str, list[dict]] = {}
     for p in points:
         series.setdefault(ROW_NAMES[p["method"]], []).append(
-            {"time": p["time"], "rate": p["rate"], "ci": p["ci"], "label": _budget(p["budget"])})
-    name = "pusht_pareto_d50.png"
-    pareto_plot(series, out_dir / name, f"Push-T, d = 50 ({profile})",
-                "Each point is one CEM budget; planning times on one CPU host.")
+            {"time": p["time"], "rate": p["rate"], "ci": p["ci"], "label": _config_label(p)})
+    name = f"pusht_pareto_d{d}.png"
+    pareto_plot(series, out_dir / name, f"Push-T, d = {d} ({profile}, test trials)",
+                "Each point is one configuration on the test trials; planning times on one CPU host.")
     return name
 
 

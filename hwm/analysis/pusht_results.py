@@ -7,9 +7,9 @@ import json
 from dataclasses import asdict, dataclass
 from typing import Any
 
-from hwm.analysis import results as maze_results
+from hwm.analysis.results import check_record
 
-PUSHT_RESULTS_FORMAT = "hwm-pusht-results/1"
+PUSHT_RESULTS_FORMAT = "hwm-pusht-results/2"  # /2: success tested where chunks end, the trials' split
 
 
 @dataclass
@@ -19,7 +19,8 @@ class PushTTrialRecord:
     start_qpos: tuple[float, float, float, float, float]  # agent xy, block xy, angle
     goal_qpos: tuple[float, float, float, float, float]
     final_qpos: tuple[float, float, float, float, float]
-    success: bool
+    success: bool  # the success test passed where an executed chunk ended (DINO-WM's MPC)
+    success_any_step: bool  # ... at any env step (lenient; the trial went on after a mid-chunk pass)
     steps_to_success: int | None
     steps: int
     final_distance: float  # agent + block position error (one norm, table units)
@@ -37,6 +38,7 @@ class PushTSweepResults:
     params: dict[str, Any]
     host: dict[str, Any]
     trials_key: str
+    split: str  # "validation" or "test": the trials' half of the held-out episodes (hwm.analysis.selection)
     job_key: str
     max_steps: int
     eval_wall_s: float
@@ -55,6 +57,6 @@ class PushTSweepResults:
             found = doc.get("format") if isinstance(doc, dict) else type(doc).__name__
             raise ValueError(f"{source}: format {found!r}, expected {PUSHT_RESULTS_FORMAT!r}")
         try:  # the maze schema's field-by-field check (presence, JSON type, no unknown names)
-            return maze_results._record(cls, {k: v for k, v in doc.items() if k != "format"}, "")
+            return check_record(cls, {k: v for k, v in doc.items() if k != "format"})
         except ValueError as e:
             raise ValueError(f"{source}: {e}") from None

@@ -81,6 +81,12 @@ def _hints(cls: type) -> dict[str, Any]:
     return typing.get_type_hints(cls)
 
 
+def check_record(cls: type, value: Any, where: str = "") -> Any:
+    """`value` (parsed JSON) as the dataclass `cls`, field by field: presence, JSON type, no unknown
+    names; ValueError (one line naming the field) otherwise. The results schemas of every family use it."""
+    return _record(cls, value, where)
+
+
 def _record(cls: type, value: Any, where: str) -> Any:
     prefix = f"{where}: " if where else ""
     if not isinstance(value, dict):

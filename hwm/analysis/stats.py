@@ -53,3 +53,26 @@ def pareto_frontier(times: Sequence[float], success: Sequence[float]) -> list[in
             frontier.append(i)
             best = success[i]
     return frontier
+
+
+@dataclass(frozen=True)
+class Paired:
+    """Two rows on the same trials: how many each solves alone, and the exact McNemar p-value
+    (two-sided binomial test of the discordant trials at 1/2)."""
+
+    n: int  # trials both rows planned
+    only_a: int
+    only_b: int
+    both: int
+    p_value: float
+
+
+def paired(a: dict, b: dict) -> Paired:
+    """a, b: {trial id: solved} of two rows; compared on the trials both planned."""
+    common = sorted(set(a) & set(b))
+    only_a = sum(bool(a[t]) and not b[t] for t in common)
+    only_b = sum(bool(b[t]) and not a[t] for t in common)
+    both = sum(bool(a[t]) and bool(b[t]) for t in common)
+    k = only_a + only_b
+    p = float(binomtest(only_a, k, 0.5).pvalue) if k else 1.0
+    return Paired(len(common), only_a, only_b, both, p)

@@ -13,6 +13,10 @@ state at step t + d of the same one, so every goal is reachable in d steps.
 and goal (t + 25, t + 50 for d = 75): the demonstration's own subgoals, for the ladder rows that
 hand a planner perfect subgoals (hwm.planners.subgoals).
 
+Validation and test trials come from disjoint halves of the held-out episodes (`split_episodes`):
+whatever is chosen by looking at success is chosen on validation trials, and tables report test
+trials (hwm.analysis.selection); the file's `meta.split` says which half it holds.
+
 Coordinates are the table's (``hwm.envs.pusht``): x right, y down, 0..512; angles in radians.
 """
 from __future__ import annotations
@@ -74,6 +78,27 @@ def sample_trials(qpos: np.ndarray, qvel: np.ndarray, per_distance: int, seed: i
                                      id=len(trials), via_every=via_every, via_qpos=via))
             made += 1
     return trials
+
+
+SPLITS = ("validation", "test")
+
+
+def split_episodes(n_episodes: int, split: str) -> np.ndarray:
+    """The held-out episodes' indices of one split: validation the first half, test the rest."""
+    if split not in SPLITS:
+        raise PushTTrialsError(f"split must be one of {list(SPLITS)}, got {split!r}")
+    if n_episodes < 2:
+        raise PushTTrialsError(f"{n_episodes} held-out episode(s) cannot be split into validation and test; generate more")
+    half = n_episodes // 2
+    return np.arange(0, half) if split == "validation" else np.arange(half, n_episodes)
+
+
+def read_split(path: Path) -> str:
+    """The split a trials file was drawn from (its meta.split), or "unknown"."""
+    doc = json.loads(Path(path).read_text(encoding="utf-8"))
+    meta = doc.get("meta") if isinstance(doc, dict) else None
+    split = meta.get("split") if isinstance(meta, dict) else None
+    return split if split in SPLITS else "unknown"
 
 
 def save_trials(path: Path, trials: list[PushTTrial], meta: dict | None = None) -> None:

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from typing import Sequence
 
-import numpy as np
 import torch
 
 from hwm.planners.hierarchical import PlanOutput
@@ -29,8 +28,3 @@ class Frameskip:
         if steps % self.frameskip:
             raise ValueError(f"replan every multiple of the frameskip ({self.frameskip} env steps), not {steps}")
         self.planner.advance(steps // self.frameskip, rows)
-
-
-def clipped_actions(actions: torch.Tensor) -> np.ndarray:
-    """Planned env actions (b, k, 2) -> numpy, clipped to the action box [-1, 1]."""
-    return actions.clamp(-1.0, 1.0).detach().cpu().numpy()

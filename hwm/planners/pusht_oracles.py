@@ -56,3 +56,9 @@ def state_cost(states: torch.Tensor, z_goal: torch.Tensor) -> torch.Tensor:
 def final_state_cost(states: torch.Tensor, z_goal: torch.Tensor) -> torch.Tensor:
     """(M,): the scaled distance of the last predicted step only."""
     return scaled_distance(states, z_goal)[:, -1]
+
+
+def agent_cost(states: torch.Tensor, z_goal: torch.Tensor) -> torch.Tensor:
+    """(M,): the agent's distance to its goal position / 20, summed over the predicted steps; the
+    block is not in it (the simulator's agent-only row)."""
+    return ((states[..., :2] - z_goal[:, None, :2]).norm(dim=-1) / SUCCESS_POS).sum(dim=1)

@@ -38,9 +38,17 @@ stages:
     outs: [stats.json]
 
   trials:
-    description: evaluation trials per distance band (hwm-maze-trials/1)
+    description: test trials per distance band (hwm-maze-trials/1), starts from one half of each test layout's probe episodes
     entry: stages.trials:run
     deps: [layouts, probegen]
+    params: {split: test}
+    outs: [trials.json]
+
+  trials_val:
+    description: validation trials from the other half of the probe episodes (the sweep's budgets are chosen on them)
+    entry: stages.trials:run
+    deps: [layouts, probegen]
+    params: {split: validation}
     outs: [trials.json]
 
   train_pldm:
@@ -59,13 +67,15 @@ stages:
   sweep:
     description: closed-loop evaluation, one job per (method, band, planner budget)
     entry: stages.sweep:run
-    deps: [train_pldm, train_hwm, trials, stats]
+    deps: [train_pldm, train_hwm, trials, trials_val, stats]
     matrix:
       - method: [flat]
         band: [[5, 8], [9, 12], [13, 16]]
+        trials: [trials_val, trials]  # several budgets: the report chooses on validation, scores on test
         budget: [{samples: 125, horizon: 150}, {samples: 250, horizon: 200}, {samples: 250, horizon: 250}]
       - method: [hierarchical]
         band: [[5, 8], [9, 12], [13, 16]]
+        trials: [trials_val, trials]
         budget: [{samples: 500, hl_samples: 2000, hl_horizon_max: 25}, {samples: 500, hl_samples: 2000, hl_horizon_max: 35},
                  {samples: 1000, hl_samples: 4000, hl_horizon_max: 47}]
       # CEM (the paper's Push-T / Franka planner) behind the same interface, flat, one budget
@@ -176,6 +186,7 @@ profiles:
       params: {episodes_per_layout: 10, resolution: 64, agent_radius: 0.4}
     # a short band beside the paper's three: the learned low level must plan near the start first
     trials: {params: {trials_per_band: 20, bands: [[1, 4], [5, 8], [9, 12], [13, 16]]}}
+    trials_val: {params: {trials_per_band: 10, bands: [[1, 4], [5, 8], [9, 12], [13, 16]]}}
     # the keypoint low level (hwm.models.keypoint): the paper's conv predictor does not learn to move the agent in
     # the minutes 2 cores give it (docs/experiments.md)
     train_pldm: {params: {arch: keypoint, steps: 1500, batch_size: 32, lr: 0.003}, resources: {cpu: 2}}
@@ -194,9 +205,11 @@ profiles:
           budget: [{samples: 64, horizon: 32}]
         - method: [flat]
           band: [[1, 4], [5, 8], [9, 12], [13, 16]]
+          trials: [trials_val, trials]  # two budgets: chosen on validation, scored on test
           budget: [{samples: 64, horizon: 32}, {samples: 128, horizon: 48}]
         - method: [hierarchical]
           band: [[1, 4], [5, 8], [9, 12], [13, 16]]
+          trials: [trials_val, trials]
           budget: [{samples: 64, hl_samples: 256, hl_horizon_max: 30}, {samples: 64, hl_samples: 512, hl_horizon_max: 30}]
         - method: [bfs]
           band: [[1, 4], [5, 8], [9, 12], [13, 16]]
@@ -274,13 +287,14 @@ profiles:
     probegen:
       params: {episodes_per_layout: 4, steps: 30, resolution: 64}
     trials: {params: {trials_per_band: 4}}
+    trials_val: {params: {trials_per_band: 2}}
     train_pldm: {params: {steps: 30, batch_size: 8, window: 8, probe_episodes: 8, prober_steps: 30, pred_horizon: 8, predictor_steps: 10,
                           closed_loop_trials: 2, closed_loop_steps: 20}}
     train_hwm: {params: {steps: 20, batch_size: 8, stride: 4, n_waypoints: 3, diag_starts: 8}}
     sweep:
       params: {max_trials: 2, flat_steps: 20, final_flat_steps: 4, prober_frames: 50}
       matrix:
-        - {method: [flat], band: [[5, 8]], budget: [{samples: 16, horizon: 8}]}
+        - {method: [flat], band: [[5, 8]], trials: [trials_val, trials], budget: [{samples: 16, horizon: 8}, {samples: 16, horizon: 12}]}
         - {method: [hierarchical], band: [[5, 8]], budget: [{samples: 16, hl_samples: 16, hl_horizon_max: 3}]}
         - {method: [flat], planner: [cem], band: [[5, 8]], budget: [{samples: 16, horizon: 8}]}
         - {method: [random, oracle], band: [[5, 8]], budget: [{samples: 8, horizon: 8}]}

@@ -2,8 +2,9 @@
 
 One job per matrix point (method x band x budget). All trials of the band are planned in one
 batched computation (hwm.eval.evaluate); each trial steps its own MuJoCo env.
-deps: `train_pldm` (model.npz), `train_hwm` (model.npz; hierarchical only), `trials`
-(trials.json), `stats` (stats.json: normalisation and the render spec of the training frames).
+deps: `train_pldm` (model.npz), `train_hwm` (model.npz; hierarchical only), the trials stage named
+by `trials` (trials.json: `trials`, the test trials, or `trials_val`, where the report chooses a
+method's budget; its split goes into the results), `stats` (stats.json: normalisation and the render spec of the training frames).
 outs: `results.json` (per-trial records, budget, host CPU, thread count, device) and
 `trajectories.npz` (executed xy, decoded subgoals and high-level plans, world coordinates).
 
@@ -44,6 +45,7 @@ class Params:
     band: list[int] = field(default_factory=lambda: [9, 12])  # evaluate the trials drawn for this BFS band
     budget: dict[str, int] = field(default_factory=dict)  # overrides of the budget fields (matrix axis)
     max_trials: int = 0  # evaluate only the first N trials of the band (0 = all)
+    trials: str = "trials"  # the upstream trials stage: `trials` (test) or `trials_val` (budgets are chosen on it)
     samples: int = 250  # low-level MPPI samples (flat planner, or the hierarchical low level)
     horizon: int = field(default=200, metadata=when(*FLAT_LIKE))  # flat MPPI horizon (paper: 150 / 200 / 250 by band)
     flat_steps: int = field(default=500, metadata=when(*FLAT_LIKE, "bfs"))  # env-step budget of flat planning
@@ -115,7 +117,7 @@ def run(p: Params, ctx: JobContext) -> dict:
     device = resolve_device(ctx.device)
     b, budget = resolved_budget(p)
 
-    trials_art = ctx.one("trials")
+    trials_art = ctx.one(p.trials)
     trials = load_trials(trials_art.file("trials.json"))
     band = (int(p.band[0]), int(p.band[1]))
     chosen = trials.by_band(band)
@@ -155,11 +157,11 @@ def run(p: Params, ctx: JobContext) -> dict:
         setup.close()
     wall_s = time.perf_counter() - t0
     return write_results(p, ctx, band, budget, chosen, eval_trials, res, setup.planner.max_steps, wall_s, device,
-                         trials_art.key)
+                         trials_art.key, str(trials.meta.get("split", "unknown")))
 
 
 def write_results(p: Params, ctx: JobContext, band, budget, chosen, eval_trials, res, max_steps: int, wall_s: float,
-                  device: str, trials_key: str) -> dict:
+                  device: str, trials_key: str, trials_split: str = "unknown") -> dict:
     """results.json (per-trial records) and trajectories.npz; returns the job summary."""
     import numpy as np
     import torch
@@ -184,7 +186,7 @@ def write_results(p: Params, ctx: JobContext, band, budget, chosen, eval_trials,
         host["gpu"] = torch.cuda.get_device_name()
     results = SweepResults(
         method=p.method, planner=p.planner, band=tuple(band), budget=budget, params=asdict(p), host=host,
-        trials_key=trials_key, job_key=ctx.key, max_steps=max_steps, eval_wall_s=wall_s,
+        trials_key=trials_key, split=trials_split, job_key=ctx.key, max_steps=max_steps, eval_wall_s=wall_s,
         batch_replan_s=res.batch_replan_s, batch_sizes=res.batch_sizes, trials=records,
     )
     (ctx.out / "results.json").write_text(results.to_json())
@@ -197,7 +199,7 @@ def write_results(p: Params, ctx: JobContext, band, budget, chosen, eval_trials,
     successes = sum(r["success"] for r in res.records)
     return {
         "method": p.method, "planner": p.planner, "band": list(band), "budget": budget, "n": len(chosen),
-        "successes": int(successes), "success_rate": successes / len(chosen),
+        "split": trials_split, "successes": int(successes), "success_rate": successes / len(chosen),
         "planning_time_s_mean": float(np.mean([r["planning_time_s"] for r in res.records])),
         "eval_wall_s": round(wall_s, 2), "device": device,
     }

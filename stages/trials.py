@@ -1,7 +1,9 @@
 """Stage `trials`: evaluation trials on the test layouts from recorded probe states -> trials.json.
 
 Format `hwm-maze-trials/1` (see hwm/envs/trials.py). Starts are random recorded states of the
-probe episodes on each test layout (velocity set to 0); test layouts are used cyclically.
+probe episodes on each test layout (velocity set to 0); test layouts are used cyclically. `split`
+draws the starts from one half of each layout's probe episodes: `validation` (the sweep's budgets
+are chosen on these) or `test` (the tables); meta.split says which (hwm.analysis.selection).
 
 `file` replaces the sampling by a hand-written trials file (`hwm run --set trials.file=F`): the
 engine stores the file as an input artifact and hashes its content into the key; it is
@@ -21,6 +23,7 @@ class Params:
     bands: list[list[int]] = field(default_factory=lambda: [[5, 8], [9, 12], [13, 16]])  # BFS distance bands [lo, hi]
     source: str = "probegen"  # upstream stage with probe episodes on the test layouts
     file: str = field(default="", metadata={"file": True})  # hand-written hwm-maze-trials/1 file ("" = sample)
+    split: str = "test"  # which half of each layout's probe episodes: "validation" or "test" (a file is test trials)
 
 
 MAZE_SHAPE = (10, 10)  # evaluation (hwm.envs.maze conversions, renders, trained models) assumes it
@@ -85,7 +88,7 @@ def run(p: Params, ctx: JobContext) -> dict:
 
     if p.file:
         trials = read_file(p.file)  # TrialsError names the file and the problem
-        trials.meta = {**trials.meta, "source": "file", "job_key": ctx.key}
+        trials.meta = {**trials.meta, "source": "file", "job_key": ctx.key, "split": "test"}
         return _save(trials, ctx)
     _, test = load_layouts(ctx.one("layouts").file("layouts.json"))
     shards = ctx.inputs.get(p.source)
@@ -97,13 +100,18 @@ def run(p: Params, ctx: JobContext) -> dict:
             names, layout, qpos = z["layout_names"], z["layout"], z["qpos"]  # qpos (E, T+1, 2) world xy
             for e in range(len(layout)):
                 states[str(names[layout[e]])].append(world_to_cell(qpos[e].astype(np.float64)))
-    missing = sorted(n for n, s in states.items() if not s)
+    if p.split not in ("validation", "test"):
+        raise ValueError(f"split must be 'validation' or 'test', got {p.split!r}")
+    missing = sorted(n for n, s in states.items() if len(s) < 2)
     if missing:
-        raise ValueError(f"no probe episodes for test layouts {missing}; raise {p.source}.episodes_per_layout")
-    start_states = {n: np.concatenate(s) for n, s in states.items()}  # (N, 2) (row, col) cell units
+        raise ValueError(f"test layouts {missing} have fewer than 2 probe episodes (one per split); "
+                         f"raise {p.source}.episodes_per_layout")
+    half = {n: len(s) // 2 for n, s in states.items()}  # validation: the first half of each layout's episodes
+    start_states = {n: np.concatenate(s[: half[n]] if p.split == "validation" else s[half[n]:])
+                    for n, s in states.items()}  # (N, 2) (row, col) cell units
     bands = tuple((int(lo), int(hi)) for lo, hi in p.bands)
     trials = sample_trials(np.random.default_rng(ctx.seed), test, start_states, p.trials_per_band, bands)
-    trials.meta = {"seed": ctx.seed, "job_key": ctx.key, "source": p.source}
+    trials.meta = {"seed": ctx.seed, "job_key": ctx.key, "source": p.source, "split": p.split}
     return _save(trials, ctx)
 
 
@@ -115,4 +123,4 @@ def _save(trials, ctx: JobContext) -> dict:
     in_band = sum(t.band[0] <= t.distance <= t.band[1] for t in trials.trials)
     bands = sorted({tuple(t.band) for t in trials.trials})
     return {"trials": len(trials.trials), "in_band": int(in_band), "layouts": len(trials.layouts),
-            "bands": [list(b) for b in bands], "source": trials.meta.get("source")}
+            "bands": [list(b) for b in bands], "source": trials.meta.get("source"), "split": trials.meta.get("split")}

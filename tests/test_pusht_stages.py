@@ -60,6 +60,22 @@ def test_trials_pair_states_d_steps_apart_on_held_out_episodes(tmp_path):
         assert t.via_every == 10 and np.allclose(np.reshape(t.via_qpos, (-1, 5)), qpos[e, s + 10: s + t.d: 10], atol=1e-6)
 
 
+def test_validation_and_test_trials_come_from_disjoint_episodes(tmp_path):
+    import stages.pusht_trials as stage
+    from hwm.envs.pusht_trials import load_trials, read_split
+
+    shards = [datagen(tmp_path / f"s{k}", 5 + k, shard=k, n_episodes=6) for k in (0, 1)]
+    qpos = np.concatenate([np.load(s.path / "episodes.npz")["qpos"] for s in shards]).astype(np.float64)
+    used = {}
+    for split in ("validation", "test"):
+        ctx = make_ctx(tmp_path, f"trials-{split}", 1, {"pusht_valgen": shards})
+        stage.run(stage.Params(per_distance=6, distances=[10], split=split), ctx)
+        assert read_split(ctx.out / "trials.json") == split
+        used[split] = {int(np.argwhere(np.abs(qpos - np.array(t.start_qpos)).max(-1) < 1e-6)[0][0])
+                       for t in load_trials(ctx.out / "trials.json")}
+    assert used["validation"] and used["test"] and not used["validation"] & used["test"]
+
+
 def test_cem_with_the_simulator_reaches_a_near_goal_that_chance_misses(tmp_path):
     """The ceiling row's planner: CEM on the true physics with the state cost, closed loop."""
     import stages.pusht_sweep as stage
@@ -69,7 +85,8 @@ def test_cem_with_the_simulator_reaches_a_near_goal_that_chance_misses(tmp_path)
     start = (150.0, 315.0, 256.0, 300.0, 0.0)  # agent level with the T's bar, left of it
     goal = (190.0, 315.0, 276.0, 300.0, 0.0)  # block pushed 20 units right, agent behind it
     via = ((170.0, 315.0, 266.0, 300.0, 0.0),)  # a demonstration's state halfway
-    save_trials(tmp_path / "trials.json", [PushTTrial(10, start, (0.0, 0.0), goal, id=0, via_every=5, via_qpos=via)])
+    save_trials(tmp_path / "trials.json", [PushTTrial(10, start, (0.0, 0.0), goal, id=0, via_every=5, via_qpos=via)],
+                meta={"split": "test"})
     trials = InputArtifact("pusht_trials", "7" * 64, tmp_path, {})
     out = {}
     for method in ("oracle", "random", "oracle_subgoals"):
@@ -77,30 +94,56 @@ def test_cem_with_the_simulator_reaches_a_near_goal_that_chance_misses(tmp_path)
         out[method] = stage.run(stage.Params(method=method, d=10, samples=48, iterations=3, horizon=3, elites=8,
                                              budget_mult=3.0), ctx)
         res = PushTSweepResults.from_json((ctx.out / "results.json").read_text())
-        assert res.trials[0].success == (out[method]["successes"] == 1)
+        assert res.trials[0].success == (out[method]["successes"] == 1) and res.split == "test"
     assert out["oracle"]["successes"] == 1 and out["random"]["successes"] == 0
     assert out["oracle_subgoals"]["successes"] == 1  # through the halfway state, then to the goal
 
 
-def test_the_report_tables_every_point_beside_chance_and_the_paper(tmp_path):
-    import stages.pusht_report as stage
+def _results_dir(tmp_path, name, method, split, budget, wins, n=4, lenient=0, cost="predictability"):
+    """A results.json of `n` trials, the first `wins` solved (strict), the next `lenient` only mid-chunk."""
     from hwm.analysis.pusht_results import PushTSweepResults, PushTTrialRecord
 
-    arts = []
-    for i, (method, wins) in enumerate((("oracle", 3), ("random", 0), ("oracle", 2))):
-        q = (150.0, 315.0, 256.0, 300.0, 0.0)
-        trials = [PushTTrialRecord(j, 50, q, q, q, j < wins, 5 if j < wins else None, 10, 3.0, 0.5 + i, j,
-                                   [(256.0, 300.0), (258.0, 301.0)]) for j in range(4)]
-        res = PushTSweepResults(method, "cem", 50, {"samples": 32 * (i + 1), "iterations": 3, "horizon": 5}, {},
-                                {"cpu": "Fake CPU", "threads": 1, "device": "cpu"}, "t" * 64, f"{i}" * 64, 100, 1.0, trials)
-        d = tmp_path / f"r{i}"
-        d.mkdir()
-        (d / "results.json").write_text(res.to_json())
-        arts.append(InputArtifact("pusht_sweep", f"{i}" * 64, d, {}))
-    ctx = make_ctx(tmp_path, "pusht_report", 1, {"pusht_sweep": arts})
-    assert stage.run(stage.Params(profile="test"), ctx) == {"points": 3}
+    q = (150.0, 315.0, 256.0, 300.0, 0.0)
+    trials = [PushTTrialRecord(j, 50, q, q, q, j < wins, j < wins + lenient, 5 if j < wins else None, 10, 3.0,
+                               0.5 + budget["samples"] / 100, j, [(256.0, 300.0), (258.0, 301.0)]) for j in range(n)]
+    res = PushTSweepResults(method, "cem", 50, budget, {"keypoint_cost": cost}, {"cpu": "Fake CPU", "threads": 1, "device": "cpu"},
+                            "t" * 64, split, name * 64, 100, 1.0, trials)
+    d = tmp_path / name
+    d.mkdir()
+    (d / "results.json").write_text(res.to_json())
+    return InputArtifact("pusht_plan", name * 64, d, {})
+
+
+def test_the_report_scores_on_test_trials_the_configuration_chosen_on_validation(tmp_path):
+    """Two flat budgets: the small one wins on validation, the large one on test; the table shows the
+    small one's test figure (a choice is never made on the trials it is scored on)."""
+    import stages.pusht_report as stage
+
+    small, large = {"samples": 32, "iterations": 3, "horizon": 5}, {"samples": 64, "iterations": 3, "horizon": 5}
+    plan = [_results_dir(tmp_path, "a", "flat", "validation", small, 3), _results_dir(tmp_path, "b", "flat", "validation", large, 1),
+            _results_dir(tmp_path, "c", "flat", "test", small, 1, lenient=2), _results_dir(tmp_path, "d", "flat", "test", large, 4),
+            _results_dir(tmp_path, "e", "flat", "test", small, 2, cost="agent_only")]
+    sweep = [_results_dir(tmp_path, "f", "random", "test", small, 0), _results_dir(tmp_path, "1", "oracle", "test", small, 3)]
+    ctx = make_ctx(tmp_path, "pusht_report", 1, {"pusht_plan": plan, "pusht_sweep": sweep})
+    assert stage.run(stage.Params(profile="test"), ctx) == {"points": 7}
     md = (ctx.out / "report.md").read_text()
-    assert "simulator + state cost (ceiling) | 75% [19.4, 99.4] (0.5 s, n=4)" in md  # its best budget
-    assert "chance (CEM, goal-blind cost) | 0% [0.0, 60.2]" in md and "hierarchical (DINO-WM features, GPU) | 78%" in md
-    assert md.count("| simulator + state cost (ceiling) | 50 |") == 2  # every budget in the points table
-    assert (ctx.out / "pusht_pareto_d50.png").stat().st_size > 1000 and (ctx.out / "pusht_plans_oracle_d50.png").exists()
+    strict, lenient = md.split("## Lenient")[0], md.split("## Lenient")[1].split("## Paired")[0]
+    assert "| flat (learned) | 25% [0.6, 80.6] (0.82 s, n=4) |" in strict  # validation's pick, not test's 100%
+    assert "| flat (learned) | 75% [19.4, 99.4] (0.82 s, n=4) |" in lenient  # its two mid-chunk passes count there only
+    assert "d = 50 (100 env steps)" in strict and "chance (CEM, goal-blind cost) | 0% [0.0, 60.2]" in strict
+    assert "| simulator + state cost (ceiling) | 75%" in strict and "hierarchical (DINO-WM features, GPU) | 78%" in strict
+    # the paired comparison of flat with the agent-only baseline on the 4 shared test trials: 1 vs 2 solved
+    assert "| flat (learned) | baseline: flat (learned), the agent's goal position only | 50 | 4 | 0 | 1 | 1 |" in md
+    assert md.count("| flat (learned) | 50 | test |") == 2  # every configuration's test point is listed
+    assert (ctx.out / "pusht_pareto_d50.png").stat().st_size > 1000 and (ctx.out / "pusht_plans_flat_d50.png").exists()
+
+
+def test_a_row_with_several_configurations_and_no_validation_is_not_chosen(tmp_path):
+    import stages.pusht_report as stage
+
+    plan = [_results_dir(tmp_path, "a", "hierarchical", "test", {"samples": 32, "iterations": 3, "horizon": 5}, 1),
+            _results_dir(tmp_path, "b", "hierarchical", "test", {"samples": 64, "iterations": 3, "horizon": 5}, 4)]
+    ctx = make_ctx(tmp_path, "pusht_report", 1, {"pusht_plan": plan})
+    stage.run(stage.Params(profile="test"), ctx)
+    md = (ctx.out / "report.md").read_text()
+    assert "| hierarchical (learned) | not chosen: " in md and "100%" not in md.split("## Lenient")[0]

@@ -125,6 +125,7 @@ def _fake_trials(method: str, band: tuple, budget: dict, n: int, rng: np.random.
         trials.append({
             "trial": i, "layout": name, "band": list(band), "distance": len(path) - 1,
             "start": [start[0] + 0.5, start[1] + 0.5], "goal": [goal[0] + 0.5, goal[1] + 0.5], "success": ok,
+            "success_any_step": ok,
             "steps_to_success": int(4 * len(xy)) if ok else None, "steps": int(4 * len(xy)),
             "final_distance": 0.3 if ok else float(np.abs(cells[-1] - (np.array(goal) + 0.5)).sum()),
             "planning_time_s": round(t * len(xy), 4), "replan_times_s": [round(t, 5)] * len(xy), "seed": i,
@@ -158,18 +159,20 @@ def write_fake_store(root: Path, n_trials: int = 12, skip: tuple | None = None) 
             assert store.commit(key, tmp, {"stage": stage, "params": params})
         out.setdefault(stage, []).append((key, path, params))
 
-    for method, budgets in BUDGETS.items():
-        for band in BANDS:
-            for budget in budgets:
-                if skip and (method, band, budget["samples"]) == skip:
-                    continue
-                params = {"method": method, "band": list(band), "budget": budget}
-                trials = [TrialRecord(**t) for t in _fake_trials(method, band, budget, n_trials, rng)]
-                results = SweepResults(
-                    method=method, planner="mppi", band=band, budget={**budget, "iterations": 1}, params=params,
-                    host=HOST, trials_key="ab" * 32, job_key="cd" * 32, max_steps=500, eval_wall_s=1.0,
-                    batch_replan_s=[0.1], batch_sizes=[n_trials], trials=trials)
-                put("sweep", params, {"results.json": results.to_json().encode()})
+    for split in ("validation", "test"):  # every budget on both: the report chooses on one, scores on the other
+        for method, budgets in BUDGETS.items():
+            for band in BANDS:
+                for budget in budgets:
+                    if skip and (method, band, budget["samples"]) == skip and split == "test":
+                        continue
+                    params = {"method": method, "band": list(band), "budget": budget,
+                              **({"trials": "trials_val"} if split == "validation" else {})}
+                    trials = [TrialRecord(**t) for t in _fake_trials(method, band, budget, n_trials, rng)]
+                    results = SweepResults(
+                        method=method, planner="mppi", band=band, budget={**budget, "iterations": 1}, params=params,
+                        host=HOST, trials_key="ab" * 32, split=split, job_key="cd" * 32, max_steps=500,
+                        eval_wall_s=1.0, batch_replan_s=[0.1], batch_sizes=[n_trials], trials=trials)
+                    put("sweep", params, {"results.json": results.to_json().encode()})
 
     # metrics.npz and diagnostics.json as hwm.training.train_loop and the training stages write them
     steps = np.arange(600)
@@ -224,7 +227,7 @@ def test_report_stage_builds_from_fake_store_and_lists_missing_point(tmp_path, m
     t0 = time.perf_counter()
     summary = stage.run(stage.Params(profile="quick", expected_inputs={"sweep": expected}), ctx)
     assert time.perf_counter() - t0 < 30
-    assert summary["points"] == 9 and summary["missing"] == 2
+    assert summary["points"] == 19 and summary["missing"] == 2  # 10 validation points, 9 test points
 
     for name in EXPECTED_FILES:
         assert (ctx.out / name).stat().st_size > 0, f"{name} missing or empty"
@@ -233,9 +236,9 @@ def test_report_stage_builds_from_fake_store_and_lists_missing_point(tmp_path, m
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
     s = json.loads((ctx.out / "summary.json").read_text())
-    assert len(s["points"]) == 9
+    assert len(s["points"]) == 19
     want_keys = {"method", "band", "budget", "n", "successes", "success_rate", "ci95", "planning_time_s_mean",
-                 "host", "trials", "profile", "artifact"}
+                 "host", "trials", "split", "profile", "artifact"}
     sweep_keys = {k for k, _, _ in store_out["sweep"]}
     for pt in s["points"]:
         assert set(pt) == want_keys
@@ -258,7 +261,7 @@ def test_report_stage_builds_from_fake_store_and_lists_missing_point(tmp_path, m
 
     with open(ctx.out / "trials.csv") as f:
         rows = list(csv.DictReader(f))
-    assert len(rows) == 9 * 12
+    assert len(rows) == 19 * 12
     assert sum(int(r["success"]) for r in rows) == sum(pt["successes"] for pt in s["points"])
 
 
@@ -267,7 +270,8 @@ def test_report_tolerates_missing_inputs(tmp_path):
     store_out = write_fake_store(tmp_path, n_trials=4)
     broken = tmp_path / "broken"
     broken.mkdir()
-    sweeps = [load_sweep_dir(p, k, prm) for k, p, prm in store_out["sweep"][:3]]  # flat, band (3, 6)
+    test = [a for a in store_out["sweep"] if "trials" not in a[2]]
+    sweeps = [load_sweep_dir(p, k, prm) for k, p, prm in test[:3]]  # flat, band (3, 6), test trials
     sweeps.append(load_sweep_dir(broken, "0" * 64, {"method": "flat", "band": [3, 6]}))
     # a point without trials (so without times, subgoals or paths) must not break the tables or plots
     sweeps[1].results.trials = []
@@ -319,10 +323,10 @@ def _write_sweep_results(out: Path) -> tuple:
     xy[0, :3], xy[1, :9] = [[-3.5, 3.5], [-3.0, 3.2], [-2.5, 1.5]], -3.5
     subgoals = np.full((2, 3, 2), np.nan)
     subgoals[0, 0] = [-3.0, 2.5]
-    records = [{"success": True, "steps_to_success": 2, "steps": 2, "final_distance": 0.2, "planning_time_s": 0.5,
-                "replan_times_s": [0.25, 0.25], "seed": 11},
-               {"success": False, "steps_to_success": None, "steps": 8, "final_distance": 4.0, "planning_time_s": 1.5,
-                "replan_times_s": [0.5, 0.5, 0.5], "seed": 12}]
+    records = [{"success": True, "steps_to_success": 2, "success_any_step": True, "steps": 2, "final_distance": 0.2,
+                "planning_time_s": 0.5, "replan_times_s": [0.25, 0.25], "seed": 11},
+               {"success": False, "steps_to_success": None, "success_any_step": False, "steps": 8, "final_distance": 4.0,
+                "planning_time_s": 1.5, "replan_times_s": [0.5, 0.5, 0.5], "seed": 12}]
     res = EvalResult(records, xy, subgoals, np.full((2, 3, 0, 2), np.nan), [0.5, 0.5, 0.5], [2, 2, 1])
     ctx = JobContext(key="j" * 64, stage="sweep", seed=0, out=out, scratch=out / "scratch", inputs={})
     sweep.write_results(p, ctx, (3, 6), budget, chosen, eval_trials, res, 8, 2.0, "cpu", "t" * 64)
@@ -380,7 +384,7 @@ def test_a_full_run_reports_no_missing_point_for_a_grid_it_never_planned():
     (`hwm report` on a partial store) exactly the planned points without results are."""
     from hwm.analysis.aggregate import Point, find_missing
 
-    pt = lambda m, band: Point(m, band, {"samples": 128}, 20, 20, 1.0, (0.8, 1.0), 1.0, {}, "t", "small", "k", [])  # noqa: E731
+    pt = lambda m, band: Point(m, band, {"samples": 128}, 20, 20, 1.0, (0.8, 1.0), 1.0, {}, "t", "test", "small", "k", [])  # noqa: E731
     points = [pt("flat", (1, 4)), pt("flat", (5, 8)), pt("flat/cem", (1, 4))]
     assert find_missing(None, points)[0] == []
     planned = [{"method": "flat", "planner": "cem", "band": [5, 8], "budget": {"samples": 128}}]

@@ -5,6 +5,7 @@ shows them (``method_name``: a CEM sweep point is its own method, e.g. "flat/cem
 """
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -12,6 +13,7 @@ from typing import Any
 import numpy as np
 
 from hwm.analysis.artifacts import SweepRecord
+from hwm.analysis.selection import TEST, VALIDATION, Reading, SelectionError, choose
 from hwm.analysis.results import TrialRecord
 from hwm.analysis.stats import clopper_pearson
 
@@ -30,9 +32,11 @@ class Point:
     planning_time_s_mean: float
     host: dict[str, Any]
     trials_ref: str  # the trials artifact key
+    split: str  # "validation" or "test": tables and plots show test points, choices read validation ones
     profile: str
     artifact: str  # the sweep artifact key
     trials: list[TrialRecord]
+    trials_stage: str = "trials"  # the trials stage the sweep job read (its params' `trials`)
 
     @property
     def host_class(self) -> tuple:
@@ -55,7 +59,8 @@ def evaluate_points(sweeps: list[SweepRecord], profile: str = "?") -> tuple[list
             method=method_name(res.method, res.planner), band=res.band, budget=dict(res.budget),
             n=n, successes=k, success_rate=k / n if n else float("nan"), ci95=clopper_pearson(k, n),
             planning_time_s_mean=float(np.mean([t.planning_time_s for t in res.trials])) if n else float("nan"),
-            host=res.host, trials_ref=res.trials_key, profile=profile, artifact=rec.key, trials=res.trials,
+            host=res.host, trials_ref=res.trials_key, split=res.split, profile=profile, artifact=rec.key, trials=res.trials,
+            trials_stage=str(res.params.get("trials", "trials")),
         ))
         if n == 0:
             problems.append({"artifact": rec.key, "params": rec.params, "problem": "results.json has no trials"})
@@ -88,18 +93,39 @@ def find_missing(expected: list[dict] | None, points: list[Point]) -> tuple[list
     for e in expected:
         band = _band(e["band"])
         method = method_name(e["method"], e.get("planner"))
-        if not any(p.method == method and p.band == band and _budget_matches(e.get("budget") or {}, p.budget)
-                   for p in points):
-            missing.append({"method": method, "band": list(band), "budget": e.get("budget") or {}})
+        stage = e.get("trials", "trials")
+        if not any(p.method == method and p.band == band and p.trials_stage == stage
+                   and _budget_matches(e.get("budget") or {}, p.budget) for p in points):
+            missing.append({"method": method, "band": list(band), "budget": e.get("budget") or {},
+                            **({"trials": stage} if stage != "trials" else {})})
     return missing, source
 
 
+READ = Reading(split=lambda p: p.split, config=lambda p: json.dumps(p.budget, sort_keys=True),
+               rate=lambda p: p.success_rate, time=lambda p: _finite_or_inf(p.planning_time_s_mean))
+
+
 def best_point(points: list[Point]) -> Point | None:
-    """Highest success rate; ties go to the faster point, then to the larger n."""
-    pts = [p for p in points if p.n > 0]
-    if not pts:
+    """One row's (one method on one band) test point: its budget chosen on the row's validation points
+    when it has several (hwm.analysis.selection; ties go to the faster); None if it has no test point
+    or the choice cannot be made (`choice_problem` says why)."""
+    test = [p for p in points if p.n > 0 and p.split == TEST]
+    try:
+        return choose(test, [p for p in points if p.n > 0 and p.split == VALIDATION], READ) if test else None
+    except SelectionError:
         return None
-    return max(pts, key=lambda p: (p.success_rate, -_finite_or_inf(p.planning_time_s_mean), p.n))
+
+
+def choice_problem(points: list[Point]) -> str:
+    """Why `best_point` is None: no test point, or the selection's one-line refusal."""
+    test = [p for p in points if p.n > 0 and p.split == TEST]
+    if not test:
+        return "not evaluated"
+    try:
+        choose(test, [p for p in points if p.n > 0 and p.split == VALIDATION], READ)
+    except SelectionError as e:
+        return f"not chosen ({e})"
+    return ""
 
 
 def _finite_or_inf(t: float) -> float:
@@ -107,8 +133,12 @@ def _finite_or_inf(t: float) -> float:
 
 
 def best_within_time(points: list[Point], time_limit: float) -> Point | None:
-    """The best point whose mean planning time does not exceed ``time_limit`` (same host class)."""
-    return best_point([p for p in points if math.isfinite(p.planning_time_s_mean) and p.planning_time_s_mean <= time_limit])
+    """Among the test points whose mean planning time does not exceed ``time_limit`` (same host class),
+    the budget chosen on validation (the validation points of those budgets)."""
+    fast = [p for p in points if p.split == TEST and math.isfinite(p.planning_time_s_mean)
+            and p.planning_time_s_mean <= time_limit]
+    budgets = {READ.config(p) for p in fast}
+    return best_point(fast + [p for p in points if p.split == VALIDATION and READ.config(p) in budgets])
 
 
 def _band(x: Any) -> tuple[int, int]:

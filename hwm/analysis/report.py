@@ -118,6 +118,7 @@ def _point_summary(p: Point) -> dict[str, Any]:
         "planning_time_s_mean": _num(p.planning_time_s_mean),
         "host": host_label(p.host, with_hostname=True),
         "trials": p.trials_ref,
+        "split": p.split,
         "profile": p.profile,
         "artifact": p.artifact,
     }
@@ -130,9 +131,9 @@ def _num(x: float) -> float | None:
 def _points_section(doc: Doc, points: list[Point], missing: list[dict], missing_source: str,
                     problems: list[dict]) -> None:
     doc.h(2, "All evaluated points")
-    doc.table(["band", "method", "budget", "n", "successes", "success %", "95% CI %", "mean plan time [s]",
-               "host", "profile", "trials", "sweep artifact"],
-              [[band_str(p.band), p.method, budget_label(p.budget), p.n, p.successes, pct(p.success_rate),
+    doc.table(["band", "method", "trials", "budget", "n", "successes", "success %", "95% CI %", "mean plan time [s]",
+               "host", "profile", "trials artifact", "sweep artifact"],
+              [[band_str(p.band), p.method, p.split, budget_label(p.budget), p.n, p.successes, pct(p.success_rate),
                 ci_str(p.ci95), time_str(p.planning_time_s_mean), host_label(p.host, with_hostname=True),
                 p.profile, f"`{p.trials_ref[:12]}`", f"`{p.artifact[:12]}`"] for p in points])
     doc.h(2, "Missing sweep points")
@@ -148,7 +149,7 @@ def _points_section(doc: Doc, points: list[Point], missing: list[dict], missing_
                   [[f"`{q['artifact'][:12]}`", json.dumps(q["params"], sort_keys=True), q["problem"]] for q in problems])
 
 
-TRIAL_COLUMNS = ["artifact", "method", "band_lo", "band_hi", "budget", "profile", "host", "trials", "trial",
+TRIAL_COLUMNS = ["artifact", "method", "split", "band_lo", "band_hi", "budget", "profile", "host", "trials", "trial",
                  "layout", "trial_band_lo", "trial_band_hi", "start_row", "start_col", "goal_row", "goal_col",
                  "success", "steps", "final_distance", "planning_time_s", "n_replans", "replan_time_s_mean"]
 
@@ -159,7 +160,7 @@ def _write_trials_csv(path: Path, points: list[Point]) -> None:
         w.writerow(TRIAL_COLUMNS)
         for p in points:
             for t in p.trials:
-                w.writerow([p.artifact, p.method, p.band[0], p.band[1], json.dumps(p.budget, sort_keys=True),
+                w.writerow([p.artifact, p.method, p.split, p.band[0], p.band[1], json.dumps(p.budget, sort_keys=True),
                             p.profile, host_label(p.host, with_hostname=True), p.trials_ref, t.trial, t.layout,
                             *t.band, *t.start, *t.goal, int(t.success), t.steps, t.final_distance,
                             t.planning_time_s, len(t.replan_times_s),

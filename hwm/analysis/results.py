@@ -13,7 +13,7 @@ import typing
 from dataclasses import asdict, dataclass, fields, is_dataclass
 from typing import Any
 
-RESULTS_FORMAT = "hwm-sweep-results/1"
+RESULTS_FORMAT = "hwm-sweep-results/2"  # /2: the trials' split, the any-step success beside the rule's
 
 
 @dataclass
@@ -26,8 +26,9 @@ class TrialRecord:
     distance: int  # BFS cell distance start -> goal
     start: tuple[float, float]  # (row, col) cell units
     goal: tuple[float, float]
-    success: bool
+    success: bool  # the maze's rule: at any env step (its reference's own; hwm.eval success_at="step")
     steps_to_success: int | None
+    success_any_step: bool  # the same as `success` here; the field every family's records carry
     steps: int  # env steps executed
     final_distance: float  # world units, to the goal
     planning_time_s: float  # this trial's share of the batched replans
@@ -48,6 +49,7 @@ class SweepResults:
     params: dict[str, Any]  # the job's resolved params
     host: dict[str, Any]  # cpu, cores, hostname, platform, threads, device (and gpu)
     trials_key: str  # the trials artifact the trials came from
+    split: str  # "validation" or "test" (the trials file's meta.split; hwm.analysis.selection)
     job_key: str
     max_steps: int  # env-step budget of one trial
     eval_wall_s: float

@@ -8,7 +8,7 @@ import math
 from pathlib import Path
 
 from hwm.analysis import plots
-from hwm.analysis.aggregate import Point, best_point, best_within_time
+from hwm.analysis.aggregate import Point, best_point, best_within_time, choice_problem
 from hwm.analysis.document import Doc
 from hwm.analysis.labels import band_file, band_str, budget_label, ci_str, host_label, pct, short_budget, time_str
 from hwm.analysis.results import TrialRecord
@@ -39,7 +39,7 @@ SHARES = (("flat", "oracle"), ("hierarchical", "bfs"), ("hierarchical", "oracle"
 
 
 def overview_section(doc: Doc, points: list[Point], bands: list[tuple[int, int]]) -> None:
-    doc.h(2, "Success rate per band (best budget of each method)")
+    doc.h(2, "Success rate per band on the test trials (each method's budget chosen on the validation trials)")
     header = ["method"]
     for b in bands:
         header += [f"D∈{band_str(b)} ours % [95% CI] (n)", f"D∈{band_str(b)} paper's %"]
@@ -51,7 +51,8 @@ def overview_section(doc: Doc, points: list[Point], bands: list[tuple[int, int]]
         row = [LADDER_LABELS[m]]
         for b in bands:
             bp = best[m, b]
-            row.append(f"{pct(bp.success_rate)} {ci_str(bp.ci95)} ({bp.n})" if bp else "not evaluated")
+            row.append(f"{pct(bp.success_rate)} {ci_str(bp.ci95)} ({bp.n})" if bp else
+                       choice_problem([p for p in points if p.band == b and p.method == m]))
             row.append(_paper_pct(m, b))
         rows.append(row)
     for learned, ceiling in SHARES:
@@ -84,12 +85,12 @@ def band_section(doc: Doc, out_dir: Path, band: tuple[int, int], points: list[Po
     best = {m: best_point(by_method[m]) for m in LADDER}
     _best_budget_table(doc, band, best)
     _matched_budget_table(doc, by_method, best)
-    _pareto_plots(doc, out_dir, band, points, commit, profile)
+    _pareto_plots(doc, out_dir, band, [p for p in points if p.split == "test"], commit, profile)
     _plan_pictures(doc, out_dir, band, best, layouts, commit, max_plan_panels)
 
 
 def _best_budget_table(doc: Doc, band: tuple[int, int], best: dict[str, Point | None]) -> None:
-    doc.h(3, "Best budget of each method")
+    doc.h(3, "Each method's budget chosen on the validation trials, scored on the test trials")
     rows = []
     for m in LADDER:
         bp = best[m]
@@ -107,13 +108,15 @@ def _best_budget_table(doc: Doc, band: tuple[int, int], best: dict[str, Point | 
         rows.append(["hierarchical − flat", "", "", "", f"{ours:+.1f}", "", "", paper_d, ""])
     doc.table(["method", "budget", "n", "successes", "success %", "95% CI %", "mean plan time / episode [s]",
                "paper's success %", "sweep artifact"], rows)
-    doc.p("The best of several budgets is picked on the same trials it is scored on, so it is optimistic "
-          "by up to the width of its interval; the Pareto plot below shows every budget.")
+    doc.p("Where a method has several budgets, the one with the best success on the validation trials "
+          "(drawn from other probe episodes) is shown on the test trials, so the figure is not optimistic by "
+          "the choice; the Pareto plot below shows every budget's test point.")
 
 
 def _matched_budget_table(doc: Doc, by_method: dict[str, list[Point]], best: dict[str, Point | None]) -> None:
     doc.h(3, "Matched budget")
-    same = [(f, h) for f in by_method["flat"] for h in by_method["hierarchical"] if f.budget == h.budget]
+    same = [(f, h) for f in by_method["flat"] for h in by_method["hierarchical"]
+            if f.budget == h.budget and f.split == h.split == "test"]
     rows = []
     for f, h in same:
         rows.append([f"same budget: {budget_label(f.budget)}", _cell(f), _cell(h),

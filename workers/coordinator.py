@@ -213,17 +213,21 @@ class Coordinator:
 
     def _callback(self, name: str, fn):
         def cb(query) -> None:
-            try:
-                payload = query.payload.to_bytes() if query.payload is not None else b""
-                header, body = P.unpack(payload)
-                if header.get("v") != P.PROTOCOL_VERSION:
-                    rh, rb = {"ok": False, "error": f"protocol version {header.get('v')} != {P.PROTOCOL_VERSION}"}, b""
-                else:
-                    rh, rb = fn(header, body)
-            except Exception as e:  # noqa: BLE001 - answer, never leave a worker waiting
-                rh, rb = {"ok": False, "error": f"{type(e).__name__}: {e}".splitlines()[0]}, b""
-            query.reply(query.key_expr, P.pack(rh, rb))
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+            query.reply(query.key_expr, self.serve(name, fn, payload))
         return cb
+
+    def serve(self, name: str, fn: P.Handler, payload: bytes) -> bytes:
+        """One request's bytes -> its reply's bytes (what the zenoh queryable of ``name`` does)."""
+        try:
+            header, body = P.unpack(payload)
+            if header.get("v") != P.PROTOCOL_VERSION:
+                rh, rb = {"ok": False, "error": f"protocol version {header.get('v')} != {P.PROTOCOL_VERSION}"}, b""
+            else:
+                rh, rb = fn(header, body)
+        except Exception as e:  # noqa: BLE001 - answer, never leave a worker waiting
+            rh, rb = {"ok": False, "error": f"{type(e).__name__}: {e}".splitlines()[0]}, b""
+        return P.pack(rh, rb)
 
     # -- protocol ----------------------------------------------------------------------------
     def handlers(self) -> dict[str, P.Handler]:

@@ -57,6 +57,8 @@ from typing import Any, Callable, Protocol
 PROTOCOL_VERSION = 1
 DEFAULT_PORT = 7447
 CHUNK_SIZE = 4 << 20  # bytes per blob piece (must stay <= 16 MB)
+MAX_HEADER = 1 << 20  # bytes of JSON header in one message (a manifest with its params fits easily)
+MAX_MESSAGE = 4 + MAX_HEADER + CHUNK_SIZE + 64  # the largest message an honest peer sends (64: envelope)
 RPCS = ("register", "claim", "heartbeat", "complete", "fail", "status",
         "blob_manifest", "blob_get", "blob_put_begin", "blob_put_chunk", "blob_put_end")
 
@@ -75,13 +77,24 @@ def pack(header: dict[str, Any], body: bytes = b"") -> bytes:
     return struct.pack(">I", len(h)) + h + bytes(body)
 
 
-def unpack(data: bytes) -> tuple[dict[str, Any], bytes]:
+def unpack(data: bytes, max_header: int | None = None) -> tuple[dict[str, Any], bytes]:
+    """(header, body) of one message; ProtocolError for anything else, whatever its shape, size or
+    depth (a peer's garbage must never raise anything but ProtocolError)."""
+    max_header = MAX_HEADER if max_header is None else max_header
     if len(data) < 4:
         raise ProtocolError("truncated message")
     (n,) = struct.unpack(">I", data[:4])
+    if n > max_header:  # bounded before parsing: a huge header costs nothing
+        raise ProtocolError(f"message header of {n} bytes is over the {max_header} byte limit")
     if 4 + n > len(data):
         raise ProtocolError("truncated message header")
-    return json.loads(data[4:4 + n]), data[4 + n:]
+    try:
+        header = json.loads(bytes(data[4:4 + n]))
+    except (ValueError, RecursionError) as e:  # not UTF-8 / not JSON / nested past the parser's limit
+        raise ProtocolError(f"undecodable message header ({type(e).__name__})") from None
+    if not isinstance(header, dict):
+        raise ProtocolError("message header is not a JSON object")
+    return header, data[4 + n:]
 
 
 def rpc_key(ns: str, name: str) -> str:
@@ -204,7 +217,13 @@ def _accept(token: bytes | None, name: str, request: dict[str, Any], replies) ->
     """The first authentic reply; a refusal for a bad token is fatal; anything else is ignored."""
     refused = None
     for h, b in replies:
-        if token is None or reply_is_authentic(token, name, request, h, b):
+        if not isinstance(h, dict):
+            continue
+        try:
+            authentic = token is None or reply_is_authentic(token, name, request, h, b)
+        except Exception:  # noqa: BLE001 - a header the MAC cannot even be computed over is not authentic
+            continue
+        if authentic:
             return h, b
         if h.get("error") == UNAUTHENTICATED:
             refused = h
@@ -251,14 +270,22 @@ class ZenohTransport:
                                    congestion_control=zenoh.CongestionControl.BLOCK, target=zenoh.QueryTarget.ALL,
                                    consolidation=zenoh.ConsolidationMode.NONE)
 
-        def decoded():
-            for reply in replies:
-                if reply.ok is not None:
-                    try:
-                        yield unpack(reply.ok.payload.to_bytes())
-                    except (ProtocolError, ValueError):
-                        continue  # garbage from some peer: not the coordinator
-        return _accept(self.token, name, header, decoded())
+        return _accept(self.token, name, header, _decoded(replies))
+
+
+def _decoded(replies):
+    """The (header, body) of each reply that decodes; anything else (an error reply, garbage of
+    any shape, size or depth from some peer) is no reply."""
+    for reply in replies:
+        try:
+            if reply.ok is None:
+                continue
+            raw = reply.ok.payload.to_bytes()
+            if len(raw) > MAX_MESSAGE:
+                continue
+            yield unpack(raw)
+        except Exception:  # noqa: BLE001 - whatever a peer sends, it is not the coordinator's reply
+            continue
 
 
 def call(transport: Transport, name: str, header: dict[str, Any], body: bytes = b"",

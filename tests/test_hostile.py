@@ -1,0 +1,63 @@
+"""Issue 26: hostile peers, round two. Nothing from the wire stops a worker, nothing leaks,
+nothing forged lands. In-process where the wire is not the point (``Coordinator.serve`` is the
+queryable's bytes-in, bytes-out); one zenoh test for the router's access control."""
+from __future__ import annotations
+
+import json
+import struct
+
+import pytest
+
+from storage.store import Store
+from workers import protocol as P
+from workers.coordinator import Coordinator
+from workers.scheduler import Scheduler
+
+
+class _Payload:
+    def __init__(self, data: bytes):
+        self.data = data
+
+    def to_bytes(self) -> bytes:
+        return self.data
+
+
+class _Reply:
+    def __init__(self, data: bytes):
+        self.ok = type("Sample", (), {"payload": _Payload(data)})()
+
+
+class FakeSession:
+    """A zenoh session double: ``get`` hands the query to the coordinator (``Coordinator.serve``)
+    and, first, to a rogue queryable on ``**`` that answers ``junk``."""
+
+    def __init__(self, coord: Coordinator, junk: list[bytes]):
+        self.coord, self.junk, self.handlers = coord, junk, coord.handlers()
+
+    def get(self, key, payload, **_kw):
+        name = key.rsplit("/", 1)[-1]
+        return [_Reply(j) for j in self.junk] + [_Reply(self.coord.serve(name, self.handlers[name], payload))]
+
+
+def _raw(header_bytes: bytes, body: bytes = b"") -> bytes:
+    return struct.pack(">I", len(header_bytes)) + header_bytes + body
+
+
+JUNK = [b"", b"\x00\x00", _raw(b"[1, 2, 3]"), _raw(b'"a string"'), _raw(b"null"), _raw(b"\xff\xfe not utf-8"),
+        _raw(b"[" * 100_000 + b"]" * 100_000), _raw(b'{"a":' * 50_000 + b"1" + b"}" * 50_000),
+        _raw(b'{"ok": true, "mac": 7}'), _raw(b'{"ok": true, "mac": ["x"]}'), struct.pack(">I", 2**32 - 1) + b"{}",
+        _raw(json.dumps({"ok": True, "job": {"key": "0" * 64}, "mac": "0" * 64}).encode())]
+
+
+@pytest.mark.timeout(60)
+def test_replies_a_worker_cannot_decode_or_authenticate_are_no_reply(tmp_path):
+    """Class 1: a rogue queryable's reply whose header is not an object, is deeply nested, huge,
+    not UTF-8 or truncated is dropped: the worker takes the coordinator's reply, or NoReply."""
+    coord = Coordinator(Store(tmp_path / "s"), Scheduler(tmp_path / "db.sqlite"), code_digest="same")
+    t = P.ZenohTransport(FakeSession(coord, JUNK), token=coord.token)
+    h, _ = t.request("status", {})
+    assert h["ok"] and "status" in h
+    for junk in JUNK:  # alone, each is no reply at all (retry later), never an exception of another kind
+        alone = P.ZenohTransport(type("S", (), {"get": lambda self, *a, **k: [_Reply(junk)]})(), token=coord.token)
+        with pytest.raises(P.NoReply):
+            alone.request("status", {})

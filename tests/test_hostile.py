@@ -61,3 +61,28 @@ def test_replies_a_worker_cannot_decode_or_authenticate_are_no_reply(tmp_path):
         alone = P.ZenohTransport(type("S", (), {"get": lambda self, *a, **k: [_Reply(junk)]})(), token=coord.token)
         with pytest.raises(P.NoReply):
             alone.request("status", {})
+
+
+def _coord(tmp_path, **kw) -> Coordinator:
+    return Coordinator(Store(tmp_path / "s"), Scheduler(tmp_path / "db.sqlite"), code_digest="same", **kw)
+
+
+@pytest.mark.timeout(60)
+def test_nothing_is_parsed_before_the_envelope_is_authenticated(tmp_path, monkeypatch):
+    """Class 6: a 50 MB header, a forged envelope, garbage: refused by a length or tag check over
+    the raw bytes, without one JSON parse; an honest call still answers."""
+    coord = _coord(tmp_path)
+    fn = coord.handlers()["status"]
+    parsed = []
+    real_loads = json.loads
+    monkeypatch.setattr(json, "loads", lambda s, *a, **k: (parsed.append(len(s)), real_loads(s, *a, **k))[1])
+    big = b"{" + b'"a":1,' * ((50 << 20) // 6) + b'"v":2}'
+    forged = P.A.MAGIC + b"\0" * 12 + b"x" * (1 << 20)
+    for payload in (_raw(big), forged, _raw(b"[" * 10_000), b"", P.pack(P.seal_request(coord.token, "status", {"v": 2}))):
+        out = coord.serve("status", fn, payload)
+        assert len(out) <= P.MAX_PLAIN_REPLY and not out.startswith(P.A.MAGIC)  # a plain refusal
+        h = real_loads(out[4:])
+        assert not h["ok"] and ("limit" in h["error"] or h["error"] == P.UNAUTHENTICATED)
+    assert parsed == []  # not one header was parsed
+    h, _ = P.ZenohTransport(FakeSession(coord, []), token=coord.token).request("status", {})
+    assert h["ok"] and parsed  # the honest one is

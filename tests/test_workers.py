@@ -739,7 +739,7 @@ def test_requests_without_the_run_token_are_refused(tmp_path):
     old = P.seal_request(coord.token, "status", {"v": P.PROTOCOL_VERSION})
     old = {**old, "ts": old["ts"] - 2 * P.MAX_SKEW_S}
     old["mac"] = P._mac(coord.token, "request:status", old, b"")
-    assert "stale" in handlers["status"](old, b"")[0]["error"]
+    assert "outside the 120 s window: check the clocks" in handlers["status"](old, b"")[0]["error"]  # issue 26
 
 
 ROGUE_STAGE = '''

@@ -24,7 +24,7 @@ from typing import Any, Callable
 
 from storage.errors import CorruptArtifactError
 from storage.store import Store, check_file_name, check_key, inside
-from workers import protocol as P
+from workers import auth as A, protocol as P
 from workers.codedigest import project_digest
 from workers.scheduler import Scheduler
 
@@ -117,6 +117,7 @@ class Coordinator:
         # every request must be signed with this (protocol.py, "Authentication")
         self.token = token if token is not None else P.load_or_create_token(store.state_dir())
         self._guard = P.RequestGuard(self.token)
+        self._envelope = A.Envelope(self.token)
         self.session, self._expiry, self._decls = None, None, []
         self._stop, self._lock = threading.Event(), threading.Lock()
         self._registered: dict[str, dict[str, Any]] = {}  # worker -> its register info, since this process started
@@ -218,7 +219,15 @@ class Coordinator:
         return cb
 
     def serve(self, name: str, fn: P.Handler, payload: bytes) -> bytes:
-        """One request's bytes -> its reply's bytes (what the zenoh queryable of ``name`` does)."""
+        """One request's bytes -> its reply's bytes (what the zenoh queryable of ``name`` does).
+        Sizes are bounded and the envelope's tag checked before anything is parsed: an outsider's
+        message, however big, costs one length check or one tag check."""
+        if len(payload) > P.MAX_MESSAGE:
+            return P.pack({"ok": False, "error": f"message of {len(payload)} bytes is over the {P.MAX_MESSAGE} byte limit"})
+        try:
+            payload, nonce = self._envelope.open(A.request_aad(name), payload)
+        except A.Unauthentic:
+            return P.pack({"ok": False, "error": P.UNAUTHENTICATED, "fatal": True})
         try:
             header, body = P.unpack(payload)
             if header.get("v") != P.PROTOCOL_VERSION:
@@ -227,13 +236,13 @@ class Coordinator:
                 rh, rb = fn(header, body)
         except Exception as e:  # noqa: BLE001 - answer, never leave a worker waiting
             rh, rb = {"ok": False, "error": f"{type(e).__name__}: {e}".splitlines()[0]}, b""
-        return P.pack(rh, rb)
+        return self._envelope.seal(A.reply_aad(name, nonce), P.pack(rh, rb))[0]
 
     # -- protocol ----------------------------------------------------------------------------
     def handlers(self) -> dict[str, P.Handler]:
         registered_only = ("claim", "heartbeat", "complete", "fail", "blob_put_begin")
         return {name: P.guarded(name, self.token, self._guard, self._refusing_errors(
-                    getattr(self, f"_{name}"), name in registered_only)) for name in P.RPCS}  # "register": _register
+                    getattr(self, f"_{name}"), name in registered_only), log=self.log) for name in P.RPCS}  # "register": _register
 
     def _register(self, h, _b):
         if (theirs := str(h.get("code_digest", ""))) != self.code_digest:  # a worker must run our code

@@ -43,22 +43,21 @@ answer for it.
 from __future__ import annotations
 
 import hashlib
-import hmac
 import json
 import os
-import secrets
 import shutil
 import struct
-import threading
-import time
 from pathlib import Path
 from typing import Any, Callable, Protocol
 
-PROTOCOL_VERSION = 1
+from workers import auth as A
+
+PROTOCOL_VERSION = 2  # 2: the envelope (workers/auth.py), coordinator instances
 DEFAULT_PORT = 7447
 CHUNK_SIZE = 4 << 20  # bytes per blob piece (must stay <= 16 MB)
 MAX_HEADER = 1 << 20  # bytes of JSON header in one message (a manifest with its params fits easily)
 MAX_MESSAGE = 4 + MAX_HEADER + CHUNK_SIZE + 64  # the largest message an honest peer sends (64: envelope)
+MAX_PLAIN_REPLY = 4096  # a plaintext reply (a refusal to a worker without the token) is small
 RPCS = ("register", "claim", "heartbeat", "complete", "fail", "status",
         "blob_manifest", "blob_get", "blob_put_begin", "blob_put_chunk", "blob_put_end")
 
@@ -74,6 +73,9 @@ class NoReply(ProtocolError):
 # -- framing ----------------------------------------------------------------------------------
 def pack(header: dict[str, Any], body: bytes = b"") -> bytes:
     h = json.dumps(header, separators=(",", ":")).encode()
+    if len(h) > MAX_HEADER:
+        raise ProtocolError(f"message header of {len(h)} bytes is over the {MAX_HEADER} byte limit: "
+                            "send big data as a body (blob), not in the header")
     return struct.pack(">I", len(h)) + h + bytes(body)
 
 
@@ -109,98 +111,11 @@ def sha256_bytes(b: bytes) -> str:
     return hashlib.sha256(b).hexdigest()
 
 
-# -- authentication ---------------------------------------------------------------------------
-TOKEN_FILE = "run-token"  # in the store's state/ directory
-MAX_SKEW_S = 120.0  # a request older (or newer) than this is refused: replays expire
-UNAUTHENTICATED = "unauthenticated: this worker's run token does not match the coordinator's"
-
-
-def load_or_create_token(state_dir: Path) -> bytes:
-    """The store's run token (created once, readable only by its owner)."""
-    path = Path(state_dir) / TOKEN_FILE
-    if not path.exists():
-        tmp = path.with_name(f".{TOKEN_FILE}.{os.getpid()}")
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-        with os.fdopen(fd, "w") as f:
-            f.write(secrets.token_hex(32) + "\n")
-        os.replace(tmp, path)
-    return read_token(path)
-
-
-def read_token(path: Path) -> bytes:
-    """A token file: 64 hex digits. Raises ValueError naming the file and the fix."""
-    try:
-        text = Path(path).read_text().strip()
-    except OSError as e:
-        raise ValueError(f"run token {path}: cannot read ({e.strerror}); copy <store>/state/{TOKEN_FILE} "
-                         f"from the coordinator's machine") from None
-    return parse_token(text, f"run token {path}")
-
-
-def parse_token(text: str, where: str) -> bytes:
-    """64 lowercase hex digits -> the token's bytes; ValueError naming ``where`` and the fix."""
-    if len(text) != 64 or any(c not in "0123456789abcdef" for c in text):
-        raise ValueError(f"{where}: expected 64 hex digits; copy <store>/state/{TOKEN_FILE} "
-                         f"from the coordinator's machine")
-    return bytes.fromhex(text)
-
-
-def _mac(token: bytes, kind: str, header: dict[str, Any], body: bytes) -> str:
-    fields = {k: v for k, v in header.items() if k != "mac"}
-    msg = b"\0".join([kind.encode(), json.dumps(fields, sort_keys=True, separators=(",", ":")).encode(),
-                      hashlib.sha256(body).digest()])
-    return hmac.new(token, msg, hashlib.sha256).hexdigest()
-
-
-def seal_request(token: bytes, name: str, header: dict[str, Any], body: bytes = b"") -> dict[str, Any]:
-    header = {**header, "nonce": secrets.token_hex(16), "ts": time.time()}
-    return {**header, "mac": _mac(token, f"request:{name}", header, body)}
-
-
-def seal_reply(token: bytes, name: str, request: dict[str, Any], header: dict[str, Any],
-               body: bytes = b"") -> dict[str, Any]:
-    return {**header, "mac": _mac(token, f"reply:{name}:{request.get('nonce')}", header, body)}
-
-
-def reply_is_authentic(token: bytes, name: str, request: dict[str, Any], header: dict[str, Any],
-                       body: bytes) -> bool:
-    mac = header.get("mac")
-    return isinstance(mac, str) and hmac.compare_digest(mac, _mac(token, f"reply:{name}:{request.get('nonce')}", header, body))
-
-
-class RequestGuard:
-    """The coordinator's check of each request: a valid MAC, a fresh timestamp, a new nonce."""
-
-    def __init__(self, token: bytes):
-        self.token = token
-        self._seen: dict[str, float] = {}  # nonce -> ts, kept for MAX_SKEW_S
-        self._lock = threading.Lock()  # zenoh calls handlers from several threads
-
-    def problem(self, name: str, header: dict[str, Any], body: bytes) -> str | None:
-        mac = header.get("mac")
-        if not isinstance(mac, str) or not hmac.compare_digest(mac, _mac(self.token, f"request:{name}", header, body)):
-            return UNAUTHENTICATED
-        now, ts, nonce = time.time(), header.get("ts"), header.get("nonce")
-        if not isinstance(ts, (int, float)) or abs(now - ts) > MAX_SKEW_S:
-            return f"stale request (clock skew over {MAX_SKEW_S:.0f} s?): refused"
-        with self._lock:
-            if not isinstance(nonce, str) or nonce in self._seen:
-                return "replayed request: refused"
-            if len(self._seen) > 4096:
-                self._seen = {n: t for n, t in self._seen.items() if now - t <= MAX_SKEW_S}
-            self._seen[nonce] = float(ts)
-        return None
-
-
-def guarded(name: str, token: bytes, guard: RequestGuard, handler: "Handler") -> "Handler":
-    """A coordinator handler that answers only authenticated requests and signs its replies."""
-    def handle(h, b):
-        problem = guard.problem(name, h, b)
-        if problem is not None:  # unsigned: the sender has no token to check a signature with
-            return {"ok": False, "error": problem, "fatal": problem == UNAUTHENTICATED}, b""
-        rh, rb = handler(h, b)
-        return seal_reply(token, name, h, rh, rb), rb
-    return handle
+# -- authentication (workers/auth.py) -----------------------------------------------------------
+TOKEN_FILE, MAX_SKEW_S, UNAUTHENTICATED, SKEWED = A.TOKEN_FILE, A.MAX_SKEW_S, A.UNAUTHENTICATED, A.SKEWED
+load_or_create_token, read_token, parse_token = A.load_or_create_token, A.read_token, A.parse_token
+_mac, seal_request, seal_reply, reply_is_authentic = A.mac, A.seal_request, A.seal_reply, A.reply_is_authentic
+RequestGuard, guarded = A.RequestGuard, A.guarded
 
 
 # -- transports -------------------------------------------------------------------------------
@@ -217,6 +132,9 @@ def _accept(token: bytes | None, name: str, request: dict[str, Any], replies) ->
     """The first authentic reply; a refusal for a bad token is fatal; anything else is ignored."""
     refused = None
     for h, b in replies:
+        if isinstance(h, dict) and token is not None and h.get("error") == A.SKEWED and reply_is_authentic(
+                token, name, request, h, b):
+            raise ProtocolError(f"{name}: {A.SKEWED}")
         if not isinstance(h, dict):
             continue
         try:
@@ -257,25 +175,31 @@ class LocalTransport:
 
 class ZenohTransport:
     """Requests as zenoh queries to every queryable (a rogue one cannot hide the coordinator's
-    reply), congestion control BLOCK (never dropped under load), no reply consolidation."""
+    reply), congestion control BLOCK (never dropped under load), no reply consolidation. With a
+    token, every request and reply travels in the envelope (``auth.Envelope``): a peer without the
+    token reads nothing and cannot answer."""
 
     def __init__(self, session, ns: str = "hwm", token: bytes | None = None):
         self.session, self.ns, self.token = session, ns, token
+        self.envelope = A.Envelope(token) if token is not None else None
 
     def request(self, name, header, body=b"", timeout=5.0):
         import zenoh
 
         header = _outgoing(self.token, name, header, body)
-        replies = self.session.get(rpc_key(self.ns, name), payload=pack(header, body), timeout=timeout,
+        payload, nonce = pack(header, body), b""
+        if self.envelope is not None:
+            payload, nonce = self.envelope.seal(A.request_aad(name), payload)
+        replies = self.session.get(rpc_key(self.ns, name), payload=payload, timeout=timeout,
                                    congestion_control=zenoh.CongestionControl.BLOCK, target=zenoh.QueryTarget.ALL,
                                    consolidation=zenoh.ConsolidationMode.NONE)
+        return _accept(self.token, name, header, _decoded(replies, self.envelope, A.reply_aad(name, nonce)))
 
-        return _accept(self.token, name, header, _decoded(replies))
 
-
-def _decoded(replies):
-    """The (header, body) of each reply that decodes; anything else (an error reply, garbage of
-    any shape, size or depth from some peer) is no reply."""
+def _decoded(replies, envelope: A.Envelope | None, aad: bytes):
+    """The (header, body) of each reply that opens (the envelope's tag is checked before anything
+    is parsed) or, small and plain, may be a refusal to a worker without the token; anything else
+    (an error reply, garbage of any shape, size or depth from some peer) is no reply."""
     for reply in replies:
         try:
             if reply.ok is None:
@@ -283,7 +207,14 @@ def _decoded(replies):
             raw = reply.ok.payload.to_bytes()
             if len(raw) > MAX_MESSAGE:
                 continue
-            yield unpack(raw)
+            if envelope is not None:
+                try:
+                    yield unpack(envelope.open(aad, raw)[0])
+                    continue
+                except A.Unauthentic:
+                    pass
+            if len(raw) <= MAX_PLAIN_REPLY:
+                yield unpack(raw)
         except Exception:  # noqa: BLE001 - whatever a peer sends, it is not the coordinator's reply
             continue
 

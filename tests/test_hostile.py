@@ -86,3 +86,51 @@ def test_nothing_is_parsed_before_the_envelope_is_authenticated(tmp_path, monkey
     assert parsed == []  # not one header was parsed
     h, _ = P.ZenohTransport(FakeSession(coord, []), token=coord.token).request("status", {})
     assert h["ok"] and parsed  # the honest one is
+
+
+def _recording(handlers: dict) -> tuple[dict, dict]:
+    """Handlers that keep every request they answer (what a peer on the wire would capture)."""
+    seen: dict[str, list] = {}
+
+    def rec(name):
+        def handle(h, b):
+            seen.setdefault(name, []).append((h, b))
+            return handlers[name](h, b)
+        return handle
+    return {n: rec(n) for n in handlers}, seen
+
+
+@pytest.mark.timeout(60)
+def test_a_request_captured_before_a_coordinator_restart_is_void_after_it(tmp_path):
+    """Class 3: a signed register + fail captured from coordinator A, replayed (within the
+    timestamp window) to coordinator B restarted on the same store, changes nothing."""
+    from tests.test_workers import make_job
+
+    store, job = Store(tmp_path / "s"), make_job("j", {"x": 1})
+    sched = Scheduler.for_store(store)
+    sched.add_jobs([job])
+    a = Coordinator(store, sched, code_digest="same")
+    handlers, seen = _recording(a.handlers())
+    t = P.LocalTransport(handlers, a.token)
+    assert t.request("register", {"worker": "w1", "code_digest": "same", "slots": 1})[0]["ok"]
+    assert t.request("claim", {"worker": "w1", "resources": {"cpu": 1, "gpu": 0}})[0]["job"]["key"] == job["key"]
+    h, _ = t.request("heartbeat", {"worker": "w1", "key": job["key"], "attempt": 1, "progress": 0.5})
+    assert h["ok"] and h["current"]
+    a.close()
+    sched.close()
+    sched = Scheduler.for_store(store)  # the restart: same store, same database, same token
+    b = Coordinator(store, sched, code_digest="same")
+    assert b.token == a.token and b.instance != a.instance
+    hb = b.handlers()
+    assert hb["register"](*seen["register"][0])[0]["ok"]  # a replayed register only re-registers w1
+    h, _ = hb["heartbeat"](*seen["heartbeat"][0])
+    assert not h["ok"] and h["register"] and "another coordinator instance" in h["error"]
+    forged_fail = P.seal_request(a.token, "fail", {"v": P.PROTOCOL_VERSION, "worker": "w1", "key": job["key"],
+                                                    "attempt": 1, "error": "x", "instance": a.instance})
+    assert not hb["fail"](forged_fail, b"")[0]["ok"]  # a request bound to A's instance, even a fresh one
+    assert [x["outcome"] for x in sched.attempts(job["key"])] == [None]  # nothing recorded
+    # the honest worker re-registers (learns B's instance) and carries on
+    t2 = P.LocalTransport(hb, b.token)
+    assert t2.request("register", {"worker": "w1", "code_digest": "same", "slots": 1})[0]["ok"]
+    assert t2.request("heartbeat", {"worker": "w1", "key": job["key"], "attempt": 1})[0]["current"]
+    sched.close()

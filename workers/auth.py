@@ -155,8 +155,9 @@ Handler = Callable[[dict[str, Any], bytes], tuple[dict[str, Any], bytes]]
 
 
 def guarded(name: str, token: bytes, guard: RequestGuard, handler: Handler,
-            log: Callable[[str], None] = lambda m: None) -> Handler:
-    """A coordinator handler that answers only authenticated requests and signs its replies."""
+            log: Callable[[str], None] = lambda m: None, instance: str | None = None) -> Handler:
+    """A coordinator handler that answers only authenticated requests and signs its replies;
+    with ``instance``, only requests meant for this coordinator process (not a restarted one's)."""
     def handle(h, b):
         problem = guard.problem(name, h, b)
         if problem == UNAUTHENTICATED:  # unsigned: the sender has no token to check a signature with
@@ -165,6 +166,8 @@ def guarded(name: str, token: bytes, guard: RequestGuard, handler: Handler,
             if problem == SKEWED:
                 log(f"{name} from {h.get('worker', '?')}: {SKEWED} (its ts {h.get('ts')}, ours {guard.clock():.0f})")
             return seal_reply(token, name, h, {"ok": False, "error": problem}), b""
+        if instance is not None and h.get("instance") != instance:
+            return seal_reply(token, name, h, {"ok": False, "error": OTHER_INSTANCE, "register": True}), b""
         rh, rb = handler(h, b)
         return seal_reply(token, name, h, rh, rb), rb
     return handle

@@ -12,6 +12,7 @@ import contextlib
 import errno
 import json
 import os
+import secrets
 import shutil
 import signal
 import socket
@@ -118,6 +119,7 @@ class Coordinator:
         self.token = token if token is not None else P.load_or_create_token(store.state_dir())
         self._guard = P.RequestGuard(self.token)
         self._envelope = A.Envelope(self.token)
+        self.instance = secrets.token_hex(16)  # this process; workers learn it at register
         self.session, self._expiry, self._decls = None, None, []
         self._stop, self._lock = threading.Event(), threading.Lock()
         self._registered: dict[str, dict[str, Any]] = {}  # worker -> its register info, since this process started
@@ -241,8 +243,12 @@ class Coordinator:
     # -- protocol ----------------------------------------------------------------------------
     def handlers(self) -> dict[str, P.Handler]:
         registered_only = ("claim", "heartbeat", "complete", "fail", "blob_put_begin")
+        # requests that change a job's state are valid for this coordinator process only (replays
+        # of a captured one to a restarted coordinator on the same store are void)
+        bound = (*registered_only, "blob_put_chunk", "blob_put_end")
         return {name: P.guarded(name, self.token, self._guard, self._refusing_errors(
-                    getattr(self, f"_{name}"), name in registered_only), log=self.log) for name in P.RPCS}  # "register": _register
+                    getattr(self, f"_{name}"), name in registered_only), log=self.log,
+                    instance=self.instance if name in bound else None) for name in P.RPCS}  # "register": _register
 
     def _register(self, h, _b):
         if (theirs := str(h.get("code_digest", ""))) != self.code_digest:  # a worker must run our code
@@ -253,7 +259,7 @@ class Coordinator:
         info = {k: h.get(k) for k in ("host", "pid", "slots", "resources", "code_digest")}
         self.scheduler.register_worker(h["worker"], info)
         self._registered[h["worker"]] = info
-        return {"ok": True, "lease_s": self.scheduler.lease_s, "heartbeat_s": self.heartbeat_s,
+        return {"ok": True, "lease_s": self.scheduler.lease_s, "heartbeat_s": self.heartbeat_s, "instance": self.instance,
                 "shared_store": str(self.store.root.resolve()) if self.shared_store else None}, b""
 
     def _refusing_errors(self, fn: P.Handler, registered_only: bool) -> P.Handler:

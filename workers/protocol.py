@@ -155,13 +155,28 @@ class AuthenticationError(ProtocolError):
     """The coordinator refused this worker's token: retrying cannot help."""
 
 
-def _outgoing(token: bytes | None, name: str, header: dict[str, Any], body: bytes) -> dict[str, Any]:
-    """A request header with the protocol version, signed unless ``token`` is None (an outsider)."""
+def _outgoing(token: bytes | None, name: str, header: dict[str, Any], body: bytes,
+              instance: str | None) -> dict[str, Any]:
+    """A request header with the protocol version and the coordinator instance it is meant for
+    (MAC-bound: a captured request is void once that coordinator process is gone), signed unless
+    ``token`` is None (an outsider)."""
     header = {"v": PROTOCOL_VERSION, **header}
+    if instance is not None and name != "register":
+        header["instance"] = instance
     return header if token is None else seal_request(token, name, header, body)
 
 
-class LocalTransport:
+class _Instance:
+    """A transport remembers the coordinator instance its last ``register`` was answered by."""
+    instance: str | None = None
+
+    def _learn(self, name: str, reply: tuple[dict[str, Any], bytes]) -> tuple[dict[str, Any], bytes]:
+        if name == "register" and reply[0].get("ok") and isinstance(reply[0].get("instance"), str):
+            self.instance = reply[0]["instance"]
+        return reply
+
+
+class LocalTransport(_Instance):
     """Calls the coordinator's handlers directly: the same protocol, in-process (tests).
     ``token`` None sends unsigned requests (what an outsider can do)."""
 
@@ -169,11 +184,12 @@ class LocalTransport:
         self.handlers, self.token = handlers, token
 
     def request(self, name, header, body=b"", timeout=5.0):
-        header = _outgoing(self.token, name, header, body)
-        return _accept(self.token, name, header, [unpack(pack(*self.handlers[name](*unpack(pack(header, body)))))])
+        header = _outgoing(self.token, name, header, body, self.instance)
+        reply = unpack(pack(*self.handlers[name](*unpack(pack(header, body)))))
+        return self._learn(name, _accept(self.token, name, header, [reply]))
 
 
-class ZenohTransport:
+class ZenohTransport(_Instance):
     """Requests as zenoh queries to every queryable (a rogue one cannot hide the coordinator's
     reply), congestion control BLOCK (never dropped under load), no reply consolidation. With a
     token, every request and reply travels in the envelope (``auth.Envelope``): a peer without the
@@ -186,14 +202,15 @@ class ZenohTransport:
     def request(self, name, header, body=b"", timeout=5.0):
         import zenoh
 
-        header = _outgoing(self.token, name, header, body)
+        header = _outgoing(self.token, name, header, body, self.instance)
         payload, nonce = pack(header, body), b""
         if self.envelope is not None:
             payload, nonce = self.envelope.seal(A.request_aad(name), payload)
         replies = self.session.get(rpc_key(self.ns, name), payload=payload, timeout=timeout,
                                    congestion_control=zenoh.CongestionControl.BLOCK, target=zenoh.QueryTarget.ALL,
                                    consolidation=zenoh.ConsolidationMode.NONE)
-        return _accept(self.token, name, header, _decoded(replies, self.envelope, A.reply_aad(name, nonce)))
+        return self._learn(name, _accept(self.token, name, header, _decoded(replies, self.envelope,
+                                                                           A.reply_aad(name, nonce))))
 
 
 def _decoded(replies, envelope: A.Envelope | None, aad: bytes):
@@ -344,12 +361,14 @@ def _fetch_file(transport: Transport, key: str, name: str, size: int, dst: Path,
     return digest.hexdigest()
 
 
-def upload_artifact(transport: Transport, store, key: str, *, worker: str, chunk_size: int = CHUNK_SIZE,
-                    timeout: float = 30.0) -> bool:
+def upload_artifact(transport: Transport, store, key: str, *, worker: str, attempt: int | None = None,
+                    chunk_size: int = CHUNK_SIZE, timeout: float = 30.0) -> bool:
     """Send artifact ``key`` from ``store`` to the coordinator's store. True if newly committed.
-    ``worker``: the sender, which must hold the job's lease (the coordinator refuses others)."""
+    ``worker``, ``attempt``: the sender and its lease, which it must hold from the first chunk to the
+    commit (the coordinator refuses others)."""
     manifest = store.manifest(key)
-    h, _ = call(transport, "blob_put_begin", {"key": key, "manifest": manifest, "worker": worker}, timeout=timeout)
+    begin = {"key": key, "manifest": manifest, "worker": worker, **({"attempt": attempt} if attempt else {})}
+    h, _ = call(transport, "blob_put_begin", begin, timeout=timeout)
     if h.get("exists"):
         return False
     upload = h["upload"]

@@ -280,7 +280,7 @@ class Worker:
             h, _ = self._rpc(name, {**hdr, "claim": free} if free else hdr)  # NoReply: keep the report, retry
             if not h.get("ok") and h.get("missing") and not self.shared_store:
                 # the coordinator lost the upload (restarted mid-transfer): send it again
-                P.upload_artifact(self.transport, self.store, hdr["key"], worker=self.worker_id)
+                P.upload_artifact(self.transport, self.store, hdr["key"], worker=self.worker_id, attempt=hdr["attempt"])
                 h, _ = self._rpc(name, hdr)
             self.reports.popleft()
             if h.get("job"):
@@ -338,7 +338,7 @@ class Worker:
                 return
             if not self.shared_store:
                 rj.message = "uploading"
-                P.upload_artifact(self.transport, self.store, rj.key, worker=self.worker_id)
+                P.upload_artifact(self.transport, self.store, rj.key, worker=self.worker_id, attempt=rj.attempt)
             rj.outcome = ("done", "")
         except P.NoReply as e:
             rj.outcome = ("failed", f"transfer failed: {e}")

@@ -134,3 +134,48 @@ def test_a_request_captured_before_a_coordinator_restart_is_void_after_it(tmp_pa
     assert t2.request("register", {"worker": "w1", "code_digest": "same", "slots": 1})[0]["ok"]
     assert t2.request("heartbeat", {"worker": "w1", "key": job["key"], "attempt": 1})[0]["current"]
     sched.close()
+
+
+@pytest.mark.timeout(60)
+def test_uploads_are_bounded_by_their_manifest_reaped_and_need_the_lease_at_commit(tmp_path):
+    """Class 5: a chunk past its file's declared size is refused (no sparse 4 GiB file); an idle
+    upload is reaped; an upload whose lease moved on before the commit never lands."""
+    from tests.test_workers import _leased, _one_artifact, make_job
+
+    coord = _coord(tmp_path)
+    up = Store(tmp_path / "up")
+    job = make_job("j", {"x": 1, "payload_kb": 1})
+    key = _one_artifact(up, job)
+    man = up.manifest(key)
+    t = _leased(coord, job)
+
+    def begin():
+        h, _ = t.request("blob_put_begin", {"key": key, "manifest": man, "worker": "w1", "attempt": 1})
+        return h["upload"]
+
+    upload = begin()
+    for offset in (4 << 30, -1, man["files"]["out.json"]["size"]):
+        h, _ = t.request("blob_put_chunk", {"upload": upload, "file": "out.json", "offset": offset,
+                                            "sha256": P.sha256_bytes(b"x")}, b"x")
+        assert not h["ok"] and "outside its declared" in h["error"], offset
+    tmp = coord.blobs._uploads[upload]["tmp"]
+    assert sum(p.stat().st_size for p in tmp.rglob("*") if p.is_file()) == 0
+    h, _ = t.request("blob_put_begin", {"key": key, "worker": "w1", "manifest": {
+        **man, "files": {"out.json": {"sha256": "0" * 64, "size": -5}}}})
+    assert not h["ok"] and "size" in h["error"]
+    # abandoned: reaped after the idle timeout, its temporary directory removed
+    assert coord.blobs.reap() == []
+    assert coord.blobs.reap(now=coord.blobs.clock() + 2 * coord.blobs.idle_s) == [key] and not tmp.exists()
+    h, _ = t.request("blob_put_chunk", {"upload": upload, "file": "out.json", "offset": 0, "sha256": "0" * 64}, b"")
+    assert not h["ok"] and "unknown upload" in h["error"]
+    # every chunk sent under the lease, then the lease is lost: the commit is refused
+    upload = begin()
+    data = (up.artifact_dir(key) / "out.json").read_bytes()
+    for name in man["files"]:
+        data = (up.artifact_dir(key) / name).read_bytes()
+        assert t.request("blob_put_chunk", {"upload": upload, "file": name, "offset": 0,
+                                            "sha256": P.sha256_bytes(data)}, data)[0]["ok"]
+    coord.scheduler.worker_lost("w1")
+    h, _ = t.request("blob_put_end", {"upload": upload})
+    assert not h["ok"] and "no longer holds the lease" in h["error"]
+    assert not coord.store.has(key)

@@ -13,28 +13,23 @@ import errno
 import json
 import os
 import secrets
-import shutil
 import signal
 import socket
 import sys
 import threading
 import time
-import uuid
 from pathlib import Path
 from typing import Any, Callable
 
-from storage.errors import CorruptArtifactError
-from storage.store import Store, check_file_name, check_key, inside
+from storage.store import Store
 from workers import auth as A, protocol as P
+from workers.blobs import Blobs
 from workers.codedigest import project_digest
 from workers.scheduler import Scheduler
 
 
 class CoordinatorError(Exception):
     """Cannot start (port in use, unsafe listen address): one line naming the fix."""
-
-
-UNKNOWN_UPLOAD = {"ok": False, "error": "unknown upload (coordinator restarted?): start again"}
 
 
 def check_listen(listen: str, *, allow_remote: bool, auth: tuple[str, str] | None,
@@ -109,7 +104,7 @@ class Coordinator:
                  ns: str = "hwm", allow_remote: bool = False, auth: tuple[str, str] | None = None,
                  auth_dictionary: Path | None = None, tls: dict[str, str] | None = None, code_digest: str | None = None,
                  heartbeat_s: float | None = None, expire_every_s: float = 0.25, shared_store: bool = True,
-                 token: bytes | None = None, log: Callable[[str], None] = lambda m: print(m, file=sys.stderr, flush=True)):
+                 token: bytes | None = None, upload_idle_s: float | None = None, log: Callable[[str], None] = lambda m: print(m, file=sys.stderr, flush=True)):
         self.store, self.scheduler, self.listen, self.ns = store, scheduler, listen, ns
         self.allow_remote, self.auth, self.auth_dictionary, self.tls = allow_remote, auth, auth_dictionary, tls
         self.code_digest = code_digest or os.environ.get("HWM_CODE_DIGEST") or project_digest()
@@ -123,7 +118,9 @@ class Coordinator:
         self.session, self._expiry, self._decls = None, None, []
         self._stop, self._lock = threading.Event(), threading.Lock()
         self._registered: dict[str, dict[str, Any]] = {}  # worker -> its register info, since this process started
-        self._uploads: dict[str, dict[str, Any]] = {}  # upload id -> key, manifest, temporary directory
+        self.blobs = Blobs(store, scheduler, log, **({"idle_s": upload_idle_s} if upload_idle_s else {}))
+        (self._blob_manifest, self._blob_get, self._blob_put_begin, self._blob_put_chunk,
+         self._blob_put_end) = (self.blobs.manifest, self.blobs.get, self.blobs.begin, self.blobs.chunk, self.blobs.end)
         self.lost_at: dict[str, float] = {}  # worker -> time its liveliness token went away
 
     # -- life cycle --------------------------------------------------------------------------
@@ -181,9 +178,7 @@ class Coordinator:
                 self.session.close()
             finally:
                 self.session = None
-        for up in list(self._uploads.values()):
-            shutil.rmtree(up["tmp"], ignore_errors=True)
-        self._uploads.clear()
+        self.blobs.close()
 
     def _reconcile_store(self) -> None:
         """Jobs committed to the store but not recorded (coordinator died in between) are done."""
@@ -196,6 +191,7 @@ class Coordinator:
             try:
                 for key in self.scheduler.expire_leases():
                     self.log(f"lease expired, re-queued {self._job_id(key)}")
+                self.blobs.reap()
             except Exception as e:  # noqa: BLE001 - keep expiring after a transient DB error
                 self.log(f"lease expiry: {e}")
 
@@ -312,70 +308,6 @@ class Coordinator:
 
     def _status(self, _h, _b):
         return {"ok": True, "status": self.scheduler.status()}, b""
-
-    def _blob_manifest(self, h, _b):
-        try:
-            return {"ok": True, "manifest": self.store.manifest(h["key"])}, b""
-        except KeyError:
-            return {"ok": False, "error": f"artifact {h['key'][:12]} not in the coordinator's store"}, b""
-
-    def _blob_get(self, h, _b):
-        key, name = check_key(h.get("key")), check_file_name(h.get("file"))
-        man = self.store.manifest(key)
-        if name not in man["files"]:
-            return {"ok": False, "error": f"artifact {key[:12]} has no file {name!r}"}, b""
-        root = Path(self.store.artifact_dir(key))
-        if not inside(root, root / name):  # never follow a link out of the store
-            return {"ok": False, "error": f"artifact {key[:12]}: {name!r} is not a regular file inside it"}, b""
-        return P.serve_chunk(root / name, int(h["offset"]), int(h["size"]))
-
-    def _blob_put_begin(self, h, _b):
-        key = check_key(h.get("key"))
-        if not self.scheduler.holds(h["worker"], key):  # results come only from the job's current lease holder
-            return {"ok": False, "error": f"worker {h['worker']} holds no lease on job {key[:12]}; upload refused"}, b""
-        for name in (h.get("manifest") or {}).get("files", {}):
-            check_file_name(name)
-        spec, man = self.scheduler.spec(key) or {}, h.get("manifest") or {}
-        wrong = [f for f in ("stage", "params", "inputs", "code_digest", "seed") if man.get(f) != spec.get(f)]
-        if wrong:  # a result is accepted only as what was planned under its key
-            return {"ok": False, "error": f"the manifest of {key[:12]} does not match its job ({', '.join(wrong)}); "
-                                          "upload refused"}, b""
-        if self.store.has(key):
-            return {"ok": True, "exists": True}, b""
-        upload = uuid.uuid4().hex
-        with self._lock:
-            self._uploads[upload] = {"key": key, "manifest": h["manifest"], "tmp": Path(self.store.new_tmp()),
-                                     "t": time.time()}
-        return {"ok": True, "upload": upload}, b""
-
-    def _blob_put_chunk(self, h, body):
-        up = self._uploads.get(h["upload"])
-        if up is None:
-            return UNKNOWN_UPLOAD, b""
-        if P.sha256_bytes(body) != h["sha256"]:
-            return {"ok": False, "error": f"chunk of {h['file']} at {h['offset']} does not match its sha256"}, b""
-        name = check_file_name(h.get("file"))
-        if name not in up["manifest"]["files"]:
-            return {"ok": False, "error": f"file {name!r} is not in the manifest"}, b""
-        dst = up["tmp"] / name
-        dst.parent.mkdir(parents=True, exist_ok=True)
-        with open(dst, "r+b" if dst.exists() else "wb") as f:
-            f.seek(int(h["offset"]))
-            f.write(body)
-        return {"ok": True}, b""
-
-    def _blob_put_end(self, h, _b):
-        with self._lock:
-            up = self._uploads.pop(h["upload"], None)
-        if up is None:
-            return UNKNOWN_UPLOAD, b""
-        try:
-            committed = self.store.commit(up["key"], up["tmp"], up["manifest"])  # checks every file's hash
-        except CorruptArtifactError as e:
-            return {"ok": False, "error": str(e)}, b""
-        finally:
-            shutil.rmtree(up["tmp"], ignore_errors=True)
-        return {"ok": True, "committed": committed}, b""
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -251,10 +251,11 @@ class Scheduler:
                     dropped.append(job_id)
         return dropped
 
-    def holds(self, worker_id: str, key: str) -> bool:
-        """True while ``worker_id`` holds the lease of job ``key`` (running, assigned to it)."""
+    def holds(self, worker_id: str, key: str, attempt: int | None = None) -> bool:
+        """True while ``worker_id`` holds the lease of job ``key`` (running, assigned to it; that
+        attempt, if given)."""
         with self._lock:
-            return self._current(self._db, key, worker_id)
+            return self._current(self._db, key, worker_id, attempt)
 
     def heartbeat(self, worker_id: str, key: str, attempt: int, progress: float = 0.0, message: str = "") -> bool:
         """Renew the lease of a running attempt. False: the attempt is stale (stop working on it)."""

@@ -22,13 +22,14 @@ import os
 import re
 import shutil
 import socket
+import stat
 import tempfile
 import time
 from pathlib import Path
 from typing import Any, Iterator
 
 from storage.codecs import check_file
-from storage.errors import CorruptArtifactError
+from storage.errors import CorruptArtifactError, StoreError
 
 MANIFEST = "manifest.json"
 MANIFEST_FORMAT = "hwm-artifact/1"
@@ -97,6 +98,29 @@ def inside(root: Path, path: Path) -> bool:
     except (OSError, RuntimeError):
         return False
     return real.is_file() and not path.is_symlink() and base in real.parents
+
+
+def owned_dir(path: Path | str, private: bool = True) -> Path:
+    """``path`` as a directory this user owns: created 0700 if missing; refused (StoreError, one
+    line) if it is a link or not a directory, belongs to another user, or others may write it
+    (``private``: read or write it). A worker's store in a shared temp dir could otherwise have
+    been made by another local user, with artifacts of their choosing in it."""
+    path = Path(path)
+    try:
+        os.mkdir(path, 0o700)
+    except FileExistsError:
+        pass
+    st = os.lstat(path)
+    fix = "remove it (or pass --store DIR of your own)"
+    if stat.S_ISLNK(st.st_mode) or not stat.S_ISDIR(st.st_mode):
+        raise StoreError(f"store {path} is a link or not a directory; {fix}")
+    if st.st_uid != os.getuid():
+        raise StoreError(f"store {path} belongs to uid {st.st_uid}, not to this user (uid {os.getuid()}): "
+                         f"another user may have planted it; {fix}")
+    if st.st_mode & (0o077 if private else 0o022):
+        raise StoreError(f"store {path} has mode {stat.S_IMODE(st.st_mode):o}: other users can "
+                         f"{'reach' if private else 'write'} it; chmod 700 {path}, or {fix}")
+    return path
 
 
 class Store:

@@ -179,3 +179,54 @@ def test_uploads_are_bounded_by_their_manifest_reaped_and_need_the_lease_at_comm
     h, _ = t.request("blob_put_end", {"upload": upload})
     assert not h["ok"] and "no longer holds the lease" in h["error"]
     assert not coord.store.has(key)
+
+
+@pytest.mark.timeout(60)
+def test_a_worker_refuses_a_store_it_does_not_own_and_never_returns_a_planted_artifact(tmp_path, monkeypatch):
+    """Class 4: the default store in the shared temp dir, made first by another user (or left
+    open to others, or a link), is refused with one line; an artifact already in the worker's
+    store under the job's key is not uploaded as its result, nor used as an input unless its files
+    are the coordinator's."""
+    import os
+    import tempfile
+
+    from storage.errors import StoreError
+    from storage.store import owned_dir
+    from tests.test_workers import _one_artifact, make_job
+    from workers.worker import Worker
+
+    monkeypatch.setattr(tempfile, "gettempdir", lambda: str(tmp_path))
+    default = tmp_path / f"hwm-worker-{os.getuid()}"
+    default.mkdir(mode=0o755)
+    os.chmod(default, 0o755)
+    with pytest.raises(StoreError, match="other users can reach it; chmod 700"):
+        Worker("inprocess", transport=object())
+    os.chmod(default, 0o700)
+    real_uid = os.getuid()
+    monkeypatch.setattr(os, "getuid", lambda: real_uid + 1)  # as if another user had made it
+    with pytest.raises(StoreError, match="belongs to uid .* another user may have planted it"):
+        owned_dir(default)
+    monkeypatch.undo()
+    (tmp_path / "link").symlink_to(default)
+    with pytest.raises(StoreError, match="link or not a directory"):
+        owned_dir(tmp_path / "link")
+    fresh = owned_dir(tmp_path / "fresh")
+    assert fresh.stat().st_mode & 0o777 == 0o700
+
+    # a planted artifact under the job's key (its manifest matches the job, its file does not)
+    coord = _coord(tmp_path)
+    up_job = make_job("up", {"x": 2, "payload_kb": 1})
+    _one_artifact(coord.store, up_job, payload_kb=1)
+    job = make_job("j", {"x": 1}, upstream=[up_job])
+    coord.scheduler.add_jobs([job])
+    mine = Store(owned_dir(tmp_path / "mine"))
+    for key, spec in ((job["key"], job), (up_job["key"], up_job)):
+        tmp = mine.new_tmp()
+        (tmp / "out.json").write_text(json.dumps({"x": 666, "total": 666, "acc": 0}))
+        mine.commit(key, tmp, {f: spec[f] for f in ("id", "stage", "params", "inputs", "code_digest", "seed")})
+    w = Worker("inprocess", store=mine, isolation="inprocess", code_digest="same", log=lambda m: None,
+               transport=P.LocalTransport(coord.handlers(), coord.token))
+    w.run(max_idle_s=0.5)
+    assert coord.scheduler.job(job["key"])["state"] == "done", [a["error"] for a in coord.scheduler.attempts(job["key"])]
+    got = json.loads((coord.store.artifact_dir(job["key"]) / "out.json").read_text())
+    assert got["total"] == 1 + 2  # computed here from the coordinator's input, not the planted 666

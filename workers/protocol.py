@@ -314,11 +314,13 @@ def fetch_artifact(transport: Transport, store, key: str, *, chunk_size: int = C
     A chunk whose bytes do not match its sha256, or a file that does not match the manifest,
     is thrown away and fetched again (up to ``retries`` times); it is never committed.
     """
-    if store.has(key):
-        return store.manifest(key)
     stats = stats if stats is not None else {}
     h, _ = call(transport, "blob_manifest", {"key": key}, timeout=timeout)
     manifest = h["manifest"]
+    if store.has(key):  # a local copy counts only as the coordinator's files (the runner re-hashes them)
+        if store.manifest(key).get("files") == manifest.get("files"):
+            return store.manifest(key)
+        store.quarantine(key)
     tmp = Path(store.new_tmp())
     try:
         for name, meta in sorted(manifest["files"].items()):

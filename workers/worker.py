@@ -27,7 +27,8 @@ from collections import deque
 from pathlib import Path
 from typing import Any, Callable
 
-from storage.store import Store
+from storage.errors import StoreError
+from storage.store import Store, owned_dir
 from workers import protocol as P
 from workers.codedigest import REPO_ROOT, project_digest
 from workers.runner import EXIT_STAGE_FAILED, execute_job, main as run_job
@@ -71,8 +72,12 @@ class Worker:
                  device: str = "auto", transport: P.Transport | None = None, token: bytes | None = None,
                  log: Callable[[str], None] = _log):
         self.connect, self.slots, self.gpus, self.ns, self.run_token = connect, slots, gpus, ns, token
-        self.store = store or Store(Path(tempfile.gettempdir()) / f"hwm-worker-{os.getuid()}")
         self.shared_store = shared_store
+        # a store of its own: never one another local user made first (and filled)
+        self.store = store or Store(owned_dir(Path(tempfile.gettempdir()) / f"hwm-worker-{os.getuid()}"))
+        if store is not None and not shared_store:
+            owned_dir(store.root, private=False)
+        self._computed: set[str] = set()  # keys this process computed: the only local artifacts it uploads
         # HWM_CODE_DIGEST: set by the coordinator for local workers it spawns from its own checkout
         self.code_digest = code_digest or os.environ.get("HWM_CODE_DIGEST") or project_digest()
         self.host = socket.gethostname()
@@ -318,6 +323,10 @@ class Worker:
                     for key in keys:
                         rj.message = f"fetching {stage}/{key[:12]}"
                         P.fetch_artifact(self.transport, self.store, key, stats=self.stats["fetch"])
+            if not self.shared_store and rj.key not in self._computed and self.store.has(rj.key):
+                # not computed here (an earlier process, or planted): never upload it as this job's result
+                self.log(f"job {job['id']}: a local artifact of its key predates this worker; recomputing it")
+                self.store.quarantine(rj.key)
             t0 = time.perf_counter()
             if self.isolation == "inprocess":
                 def progress(fraction: float, message: str = "") -> None:
@@ -336,6 +345,7 @@ class Worker:
                 rj.final = rj.timed_out or rc == EXIT_STAGE_FAILED
                 rj.outcome = ("failed", err or f"exit code {rc}")
                 return
+            self._computed.add(rj.key)
             if not self.shared_store:
                 rj.message = "uploading"
                 P.upload_artifact(self.transport, self.store, rj.key, worker=self.worker_id, attempt=rj.attempt)
@@ -466,9 +476,13 @@ def main(argv: list[str] | argparse.Namespace | None = None) -> int:
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_REFUSED
-    w = Worker(args.connect, slots=args.slots, gpus=args.gpus, store=Store(args.store) if args.store else None,
-               shared_store=shared, auth=auth, tls=tls, parent_pid=args.parent_pid, device=args.device,
-               isolation=args.isolation, token=token)
+    try:
+        w = Worker(args.connect, slots=args.slots, gpus=args.gpus, store=Store(args.store) if args.store else None,
+                   shared_store=shared, auth=auth, tls=tls, parent_pid=args.parent_pid, device=args.device,
+                   isolation=args.isolation, token=token)
+    except StoreError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_REFUSED
     for s in (signal.SIGTERM, signal.SIGINT):
         signal.signal(s, lambda *_: w.shutdown())
     try:

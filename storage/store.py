@@ -26,7 +26,7 @@ import stat
 import tempfile
 import time
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator
 
 from storage.codecs import check_file
 from storage.errors import CorruptArtifactError, StoreError
@@ -185,14 +185,18 @@ class Store:
                 if (p / MANIFEST).exists():
                     yield p.name
 
-    def verify(self, key: str) -> dict[str, Any]:
-        """Check every file's sha256 (and codec-level integrity); quarantine and raise on mismatch."""
+    def verify(self, key: str, key_check: Callable[[str, dict], str | None] | None = None) -> dict[str, Any]:
+        """Check every file's sha256 (and codec-level integrity), and with ``key_check`` (e.g.
+        ``workers.pipeline.manifest_key_problem``) that the key follows from the manifest;
+        quarantine and raise on mismatch."""
         man = self.manifest(key)
         d = self.artifact_dir(key)
-        for name, meta in man["files"].items():
+        for name, meta in [("", None), *man["files"].items()]:
             p = d / name
             problem = None
-            if not p.exists():
+            if meta is None:  # first: the manifest itself
+                problem = key_check(key, man) if key_check is not None else None
+            elif not p.exists():
                 problem = f"file {name} is missing"
             elif p.stat().st_size != meta["size"]:
                 problem = f"file {name} has {p.stat().st_size} bytes, manifest says {meta['size']}"

@@ -230,3 +230,34 @@ def test_a_worker_refuses_a_store_it_does_not_own_and_never_returns_a_planted_ar
     assert coord.scheduler.job(job["key"])["state"] == "done", [a["error"] for a in coord.scheduler.attempts(job["key"])]
     got = json.loads((coord.store.artifact_dir(job["key"]) / "out.json").read_text())
     assert got["total"] == 1 + 2  # computed here from the coordinator's input, not the planted 666
+
+
+@pytest.mark.timeout(60)
+def test_verify_recomputes_each_key_from_its_manifest(tmp_path, capsys):
+    """Class 8: an artifact directory swapped for another key's artifact, or a manifest whose
+    params were edited together with its file, fails `hwm verify` and is quarantined."""
+    import shutil
+
+    from storage.store import sha256_file
+    from tests.test_workers import _one_artifact, make_job
+    from workers.cli import main
+
+    store = Store(tmp_path / "s")
+    ka, kb, kc = (_one_artifact(store, make_job(n, {"x": i, "payload_kb": 1})) for i, n in enumerate("abc"))
+    assert main(["verify", "--store", str(store.root)]) == 0  # honest artifacts pass
+    # swap: a's directory now holds b's artifact (files, hashes and manifest all consistent)
+    shutil.rmtree(store.artifact_dir(ka))
+    shutil.copytree(store.artifact_dir(kb), store.artifact_dir(ka))
+    # edit: c's params and out.json changed together, sha256 and size updated (and the key field kept)
+    d = store.artifact_dir(kc)
+    (d / "out.json").write_text(json.dumps({"x": 99, "total": 99, "acc": 0}))
+    man = json.loads((d / "manifest.json").read_text())
+    man["params"]["x"] = 99
+    man["files"]["out.json"] = {"sha256": sha256_file(d / "out.json"), "size": (d / "out.json").stat().st_size}
+    (d / "manifest.json").write_text(json.dumps(man))
+    capsys.readouterr()
+    assert main(["verify", "--store", str(store.root)]) == 1
+    err = capsys.readouterr().err
+    assert "moved or swapped" in err and "give key" in err
+    assert sorted(store.keys()) == [kb]
+    assert len(list((store.root / "quarantine").iterdir())) == 2

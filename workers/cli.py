@@ -228,11 +228,13 @@ def _gc(args, store: Store) -> int:
 
 
 def cmd_verify(args) -> int:
-    """Re-hash artifacts (all, or those of --profile / --only) and quarantine every one that fails,
-    so the next `hwm run` recomputes it instead of handing it to a stage."""
+    """Re-hash artifacts (all, or those of --profile / --only), recompute each key from its manifest,
+    and quarantine every one that fails, so the next `hwm run` recomputes it instead of handing it
+    to a stage."""
     from tqdm import tqdm
 
     from storage.errors import CorruptArtifactError
+    from workers.pipeline import manifest_key_problem
     store = Store(args.store)
     if args.profile or args.only:
         pipeline, store = _load(args)
@@ -242,7 +244,7 @@ def cmd_verify(args) -> int:
     bad = 0
     for key in tqdm(keys, unit="artifact", file=sys.stderr, disable=not sys.stderr.isatty()):
         try:
-            store.verify(key)
+            store.verify(key, manifest_key_problem)  # the key must follow from the manifest, too
         except (CorruptArtifactError, KeyError) as e:
             bad += 1
             tqdm.write(f"corrupt: {e}", file=sys.stderr)

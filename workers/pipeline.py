@@ -197,6 +197,34 @@ def content_key(obj: Any) -> str:
     return hashlib.sha256(canonical_json(obj).encode()).hexdigest()
 
 
+def manifest_key_problem(key: str, man: dict[str, Any]) -> str | None:
+    """Why ``man`` cannot describe artifact ``key`` (None when it can): the key must follow from
+    what the manifest says was computed (stage, entry, params, inputs, code digest, pipeline seed),
+    so an artifact moved under another key, or a manifest edited to claim other params, fails.
+    Manifests from before ``pipeline_seed`` was recorded get the checks that need no seed."""
+    if man.get("key") != key:
+        return f"its manifest is that of artifact {str(man.get('key'))[:12]} (moved or swapped?)"
+    if man.get("stage") == "@file":  # a one-file artifact is addressed by its content
+        files = list((man.get("files") or {}).values())
+        if len(files) != 1 or file_artifact_key(str(files[0].get("sha256"))) != key:
+            return "its file is not the content its key names"
+        return None
+    try:
+        if "partial_of" in man:
+            want = content_key({"partial_of": man["partial_of"], "inputs": man["inputs"]})
+        elif "pipeline_seed" in man:
+            want = job_key(man["stage"], man["entry"], man["code_digest"], man["params"], man["inputs"],
+                           int(man["pipeline_seed"]))
+        else:
+            want = key if man.get("seed") == job_seed(key) else "its seed"
+    except (KeyError, TypeError, ValueError) as e:
+        return f"its manifest lacks what its key is computed from ({type(e).__name__}: {e})"
+    if want != key:
+        return (f"its stage, params, inputs and code digest give key {want[:12]}" if want != "its seed"
+                else "its seed is not the one its key gives")
+    return None
+
+
 def job_seed(key: str) -> int:
     return int(key[:16], 16) >> 1
 

@@ -50,6 +50,7 @@ def _build(pipeline: Pipeline, store: Store, name: str, publish_dir: Path | None
                                               for s, keys in job["inputs"].items() if not s.startswith("@")}
         job["inputs"] = {s: ks for s, ks in present.items() if ks}
         job["deps"] = [k for ks in job["inputs"].values() for k in ks]
+        job["partial_of"] = job["key"]  # recorded in the manifest: its key can be recomputed
         job["key"] = content_key({"partial_of": job["key"], "inputs": job["inputs"]})
         job["id"] += "[partial]"
         print(f"{missing} upstream artifacts are not in the store yet; building a partial {name}", file=sys.stderr)

@@ -30,7 +30,7 @@ from stages.host import cpu_name
 from storage.errors import CorruptArtifactError
 from storage.store import Store
 from workers.codedigest import REPO_ROOT, code_digest
-from workers.pipeline import import_entry, job_key, job_seed
+from workers.pipeline import import_entry, job_key, job_seed, manifest_key_problem
 
 EXIT_STAGE_FAILED = 1
 EXIT_CORRUPT_INPUT = 3
@@ -69,7 +69,7 @@ def load_inputs(job: dict[str, Any], store: Store) -> tuple[dict[str, list[Input
         for key in keys:
             if not store.has(key):
                 raise CorruptArtifactError(f"input {stage}/{key[:12]} is missing or truncated in {store.root}; it will be recomputed")
-            man = store.verify(key)
+            man = store.verify(key, manifest_key_problem)
             arts.append(InputArtifact(stage=stage, key=key, path=store.artifact_dir(key),
                                       params=man.get("params", {}), summary=man.get("summary") or {}))
         if stage.startswith("@"):  # a file-valued param: one artifact holding one file
@@ -107,6 +107,8 @@ def execute_job(job: dict[str, Any], store: Store, progress: Callable[..., None]
     manifest = {
         "id": job["id"], "stage": job["stage"], "entry": job["entry"], "params": job["params"],
         "matrix": job.get("matrix", {}), "seed": job["seed"], "code_digest": job["code_digest"],
+        # what the key is computed from, so that `hwm verify` can recompute it (manifest_key_problem)
+        **({"partial_of": job["partial_of"]} if "partial_of" in job else {"pipeline_seed": int(job.get("pipeline_seed", 0))}),
         "inputs": job["inputs"], "summary": summary or {}, "duration_s": round(duration, 3),
         "created_by": socket.gethostname(), "cpu": f"{cpu_name()} ({os.cpu_count()} cores)", "threads": threads,
         "device": device, "python": platform.python_version(),

@@ -261,3 +261,36 @@ def test_verify_recomputes_each_key_from_its_manifest(tmp_path, capsys):
     assert "moved or swapped" in err and "give key" in err
     assert sorted(store.keys()) == [kb]
     assert len(list((store.root / "quarantine").iterdir())) == 2
+
+
+@pytest.mark.timeout(60)
+def test_code_roots_others_can_write_are_refused_and_missing_ones_never_imported(tmp_path):
+    """Class 9: a job whose code root another user can write fails with one line (once: a retry
+    would be refused again); a root that does not exist here is not put on the import path."""
+    import os
+
+    from tests.test_workers import REPO, make_job
+    from workers.codedigest import UnsafeCodeRoot, safe_code_roots
+    from workers.worker import Worker
+
+    notes = []
+    assert safe_code_roots([str(tmp_path / "nowhere"), "relative/dir", str(REPO)], notes.append) == [REPO]
+    assert len(notes) == 2 and all("does not exist on this host" in n for n in notes)
+    shared = tmp_path / "shared"
+    (shared / "inner").mkdir(parents=True)
+    os.chmod(shared, 0o777)  # a world-writable directory above the root, without the sticky bit
+    for root in (shared, shared / "inner"):
+        with pytest.raises(UnsafeCodeRoot, match="writable by other users.*chmod go-w"):
+            safe_code_roots([str(root)])
+    os.chmod(shared, 0o1777)  # sticky (like /tmp): others cannot replace inner
+    assert safe_code_roots([str(shared / "inner")]) == [shared / "inner"]
+
+    coord = _coord(tmp_path)
+    job = {**make_job("j", {"x": 1}), "code_roots": [str(shared), str(REPO)]}
+    coord.scheduler.add_jobs([job])
+    w = Worker("inprocess", store=Store(tmp_path / "w"), isolation="inprocess", code_digest="same",
+               log=lambda m: None, transport=P.LocalTransport(coord.handlers(), coord.token))
+    w.run(max_idle_s=0.5)
+    rec = coord.scheduler.job(job["key"])
+    assert rec["state"] == "failed" and rec["attempt"] == 1
+    assert "writable by other users" in rec["error"] and "\n" not in rec["error"]

@@ -10,11 +10,41 @@ import ast
 import hashlib
 import json
 import os
+import stat
 from functools import lru_cache
 from pathlib import Path
 
 PROJECT_PACKAGES = ("hwm", "stages", "workers", "storage")
 REPO_ROOT = Path(__file__).resolve().parent.parent  # the checkout this code runs from
+
+
+class UnsafeCodeRoot(ValueError):
+    """A job's code root that another user could write: importing from it runs their code."""
+
+
+def _others_can_write(st: os.stat_result, ancestor: bool) -> bool:
+    if st.st_uid not in (0, os.getuid()):
+        return True
+    # a sticky ancestor (/tmp) lets others add entries but not replace ours
+    return bool(st.st_mode & 0o022) and not (ancestor and st.st_mode & stat.S_ISVTX)
+
+
+def safe_code_roots(roots, note=lambda m: None) -> list[Path]:
+    """The job's ``code_roots`` that may go on the import path here: a root that does not exist on
+    this host is dropped (``note``: one line; someone could create it later), and one that another
+    user can write (it, or a directory above it) is refused with UnsafeCodeRoot (one line)."""
+    safe = []
+    for root in map(Path, roots):
+        if not root.is_absolute() or not root.is_dir():
+            note(f"code root {root} does not exist on this host; not importing from it (this checkout's code is used)")
+            continue
+        real = root.resolve()
+        for i, d in enumerate([real, *real.parents]):
+            if _others_can_write(os.stat(d), ancestor=i > 0):
+                raise UnsafeCodeRoot(f"code root {root}: {d} is writable by other users (mode {stat.S_IMODE(os.stat(d).st_mode):o}, "
+                                     f"uid {os.stat(d).st_uid}); refusing to import from it: chmod go-w {d}, or run from a checkout of your own")
+        safe.append(root)
+    return safe
 
 
 def project_digest(root: Path = REPO_ROOT) -> str:

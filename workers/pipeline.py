@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from workers.codedigest import code_digest
+from workers.codedigest import code_digest, safe_code_roots
 
 
 # The one param name the engine owns. A stage with ``partial_inputs: true`` whose Params has a field
@@ -33,8 +33,8 @@ class PipelineError(Exception):
 
 def import_entry(entry: str, code_roots=()) -> tuple[Any, Any]:
     """(stage module, its function) of ``entry`` ("module:function"), with the ``code_roots`` that
-    exist here first on sys.path."""
-    for root in reversed([str(r) for r in code_roots if Path(r).is_dir()]):
+    exist here, and only others cannot write (``safe_code_roots``), first on sys.path."""
+    for root in reversed([str(r) for r in safe_code_roots(code_roots)]):
         if root not in sys.path:
             sys.path.insert(0, root)
     module_name, func_name = entry.split(":")

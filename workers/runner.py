@@ -29,7 +29,7 @@ from stages.api import InputArtifact, JobContext
 from stages.host import cpu_name
 from storage.errors import CorruptArtifactError
 from storage.store import Store
-from workers.codedigest import REPO_ROOT, code_digest
+from workers.codedigest import REPO_ROOT, code_digest, safe_code_roots
 from workers.pipeline import import_entry, job_key, job_seed, manifest_key_problem
 
 EXIT_STAGE_FAILED = 1
@@ -40,6 +40,9 @@ class MissingOutputError(RuntimeError):
     pass
 
 
+log = logging.getLogger("hwm.runner")
+
+
 class StaleJobError(RuntimeError):
     """A job spec whose key does not follow from its content and this checkout's code."""
 
@@ -48,7 +51,7 @@ def check_job(job: dict[str, Any]) -> None:
     """Recompute the job's code digest (from the code this process will import) and its key (from
     the spec): a spec planned with other code, or edited after planning, must not run under its
     key (issue 14, case 5)."""
-    roots = tuple(dict.fromkeys([*(Path(r) for r in job.get("code_roots", []) if Path(r).is_dir()), REPO_ROOT]))
+    roots = tuple(dict.fromkeys([*safe_code_roots(job.get("code_roots", []), log.info), REPO_ROOT]))
     module = str(job["entry"]).split(":")[0]
     ours = code_digest(roots, module)
     if ours != job["code_digest"]:

@@ -30,7 +30,7 @@ from typing import Any, Callable
 from storage.errors import StoreError
 from storage.store import Store, owned_dir
 from workers import protocol as P
-from workers.codedigest import REPO_ROOT, project_digest
+from workers.codedigest import REPO_ROOT, UnsafeCodeRoot, project_digest, safe_code_roots
 from workers.runner import EXIT_STAGE_FAILED, execute_job, main as run_job
 from workers.scheduler import job_resources
 
@@ -352,6 +352,8 @@ class Worker:
             rj.outcome = ("done", "")
         except P.NoReply as e:
             rj.outcome = ("failed", f"transfer failed: {e}")
+        except UnsafeCodeRoot as e:  # would be refused again, here
+            rj.final, rj.outcome = True, ("failed", str(e))
         except Exception as e:  # noqa: BLE001 - report, never crash the worker
             rj.outcome = ("failed", f"{type(e).__name__}: {e}".splitlines()[0])
 
@@ -361,8 +363,9 @@ class Worker:
         job_file = tmp / "job.json"
         job_file.write_text(json.dumps(rj.job))
         err_file = tmp / "stderr.log"
-        # the coordinator's code roots where they exist here (same checkout path), else ours
-        roots = [r for r in rj.job.get("code_roots", []) if Path(r).is_dir()] or [str(REPO_ROOT)]
+        # the coordinator's code roots where they exist here (same checkout path) and others cannot
+        # write them (else UnsafeCodeRoot: the job fails), else ours
+        roots = [str(r) for r in safe_code_roots(rj.job.get("code_roots", []), self.log)] or [str(REPO_ROOT)]
         env = dict(os.environ, OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads), PYTHONUNBUFFERED="1",
                    PYTHONPATH=os.pathsep.join([*roots, str(REPO_ROOT), os.environ.get("PYTHONPATH", "")]))
         device = ("cuda" if rj.gpu else "cpu") if self.device == "auto" else self.device

@@ -123,6 +123,45 @@ def owned_dir(path: Path | str, private: bool = True) -> Path:
     return path
 
 
+RUN_LOCK = "run.lock"  # in the store's state/: every `hwm run` holds it shared, `hwm gc` exclusively
+# ... and the one process that schedules the store (`hwm run`, `python -m workers.coordinator`) holds
+# this one exclusively: two coordinators on one scheduler database would hand each other's jobs to
+# their own workers (measured)
+SCHEDULER_LOCK = "scheduler.lock"
+
+
+def store_lock(store: "Store", exclusive: bool, name: str = RUN_LOCK):
+    """An advisory lock on the store (released when the returned file is closed, or the process
+    dies); None if an exclusive lock is wanted and another process holds it."""
+    import fcntl
+
+    f = open(store.state_dir() / name, "a+")
+    try:
+        fcntl.flock(f, (fcntl.LOCK_EX | fcntl.LOCK_NB) if exclusive else fcntl.LOCK_SH)
+    except BlockingIOError:
+        f.close()
+        return None
+    return f
+
+
+def hold_scheduler_lock(store: "Store", what: str):
+    """Take the shared run lock (``hwm gc`` waits for it) and the exclusive scheduler lock, noting
+    ``what`` holds it; (run lock, scheduler lock), or StoreError naming the holder."""
+    import time as _time
+
+    run = store_lock(store, exclusive=False)
+    sched = store_lock(store, exclusive=True, name=SCHEDULER_LOCK)
+    if sched is None:
+        run.close()
+        holder = (store.state_dir() / SCHEDULER_LOCK).read_text().strip() or "another process"
+        raise StoreError(f"another hwm run ({holder}) is using the store {store.root}; wait for it to end, "
+                         "or give this run its own --store")
+    sched.truncate(0)
+    sched.write(f"{what}: pid {os.getpid()}, started {_time.strftime('%Y-%m-%d %H:%M:%S')}\n")
+    sched.flush()
+    return run, sched
+
+
 class Store:
     def __init__(self, root: Path | str | None = None):
         self.root = Path(root) if root is not None else default_root()
@@ -137,8 +176,9 @@ class Store:
         return p
 
     def state_dir(self) -> Path:
-        p = self.root / "state"
-        p.mkdir(parents=True, exist_ok=True)
+        p = self.root / "state"  # the run token and the scheduler database: the owner's only
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.mkdir(mode=0o700, exist_ok=True)
         return p
 
     def lock_path(self, stage: str, job_id: str) -> Path:

@@ -294,3 +294,87 @@ def test_code_roots_others_can_write_are_refused_and_missing_ones_never_imported
     rec = coord.scheduler.job(job["key"])
     assert rec["state"] == "failed" and rec["attempt"] == 1
     assert "writable by other users" in rec["error"] and "\n" not in rec["error"]
+
+
+@pytest.mark.timeout(60)
+def test_the_scheduler_database_and_its_wal_are_the_owners_only(tmp_path):
+    """Class 10: scheduler.sqlite, -wal and -shm (jobs' params, workers' hosts) are mode 0600."""
+    import os
+
+    from tests.test_workers import make_job
+
+    store = Store(tmp_path / "s")
+    old = os.umask(0o022)
+    try:
+        sched = Scheduler.for_store(store)
+        sched.add_jobs([make_job("j", {"x": 1})])
+        db = store.state_dir() / "scheduler.sqlite"
+        files = [db, db.with_name(db.name + "-wal"), db.with_name(db.name + "-shm")]
+        assert all(f.exists() for f in files)
+        assert [f.stat().st_mode & 0o777 for f in files] == [0o600] * 3
+        assert store.state_dir().stat().st_mode & 0o077 == 0
+        sched.close()
+    finally:
+        os.umask(old)
+
+
+@pytest.mark.timeout(90)
+def test_a_standalone_coordinator_holds_the_store_lock(tmp_path):
+    """Class 10: `python -m workers.coordinator` takes the locks `hwm run` takes: `hwm gc` and a
+    second coordinator on the same store are refused while it runs."""
+    import subprocess
+    import sys
+
+    from tests.test_workers import REPO, free_port, wait_for
+    from workers.cli import main
+
+    store = tmp_path / "s"
+    cmd = [sys.executable, "-m", "workers.coordinator", "--store", str(store), "--port"]
+    coord = subprocess.Popen([*cmd, str(free_port())], cwd=REPO, stderr=subprocess.PIPE)
+    try:
+        lock = store / "state" / "scheduler.lock"
+        wait_for(lambda: lock.exists() and "workers.coordinator" in lock.read_text(), 30, "the coordinator's lock")
+        assert main(["gc", "--store", str(store), "--yes"]) == 1
+        second = subprocess.run([*cmd, str(free_port())], cwd=REPO, capture_output=True, text=True, timeout=60)
+        assert second.returncode == 2 and "another hwm run (python -m workers.coordinator: pid" in second.stderr
+        assert coord.poll() is None
+    finally:
+        coord.terminate()
+        coord.wait(timeout=30)
+
+
+@pytest.mark.timeout(60)
+def test_a_worker_whose_clock_is_off_is_told_so_and_the_coordinator_logs_it(tmp_path):
+    """Class 10: a request outside the timestamp window gets a signed answer naming the clocks
+    (the worker logs it, not "coordinator not answering"), and the coordinator logs it too."""
+    import threading
+    import time
+
+    from workers.worker import Worker
+
+    coord_log, worker_log = [], []
+    coord = _coord(tmp_path, log=coord_log.append)
+    coord._guard.clock = lambda: time.time() + 600  # the coordinator's clock is 10 minutes ahead
+    w = Worker("inprocess", store=Store(tmp_path / "w"), isolation="inprocess", code_digest="same",
+               log=worker_log.append, transport=P.LocalTransport(coord.handlers(), coord.token))
+    t = threading.Thread(target=w.run, daemon=True)
+    t.start()
+    try:
+        from tests.test_workers import wait_for
+        wait_for(lambda: any(P.SKEWED in m for m in worker_log), 20, "the worker's log line")
+    finally:
+        w.shutdown()
+        t.join(timeout=10)
+    assert P.SKEWED == "request timestamp outside the 120 s window: check the clocks"
+    assert any(P.SKEWED in m for m in coord_log)
+    assert not any("not answering" in m for m in worker_log)
+
+
+def test_is_loopback_parses_addresses():
+    """Class 10: a host name that starts with 127. is a host name, not loopback."""
+    from workers.coordinator import CoordinatorError, check_listen
+
+    assert [P.is_loopback(h) for h in ("127.0.0.1", "127.1.2.3", "::1", "localhost")] == [True] * 4
+    assert not any(P.is_loopback(h) for h in ("127.evil.com", "127.0.0.1.nip.io", "10.0.0.1", "0.0.0.0", "", "::"))
+    with pytest.raises(CoordinatorError, match="--allow-remote"):
+        check_listen("tcp/127.evil.com:7447", allow_remote=False, auth=None, auth_dictionary=None, tls=None)

@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 
 from storage.errors import StoreError
-from storage.store import Store, default_root
+from storage.store import RUN_LOCK, SCHEDULER_LOCK, Store, default_root, hold_scheduler_lock, store_lock  # noqa: F401
 from workers.spec import PROFILES_DEFAULT, PipelineError, load_pipeline
 
 EXIT_USAGE = 2
@@ -78,16 +78,11 @@ def cmd_run(args) -> int:
 
     t0 = time.perf_counter()
     pipeline, store = _load(args)
-    args.lock = store_lock(store, exclusive=False)  # held until the process ends: hwm gc waits for it
-    args.scheduling = store_lock(store, exclusive=True, name=SCHEDULER_LOCK)
-    if args.scheduling is None:
-        holder = (store.state_dir() / SCHEDULER_LOCK).read_text().strip() or "another process"
-        print(f"error: another hwm run ({holder}) is using the store {store.root}; wait for it to end, "
-              "or give this run its own --store", file=sys.stderr)
+    try:  # held until the process ends: hwm gc waits for them, another run or coordinator is refused
+        args.lock, args.scheduling = hold_scheduler_lock(store, "hwm run")
+    except StoreError as e:
+        print(f"error: {e}", file=sys.stderr)
         return EXIT_USAGE
-    args.scheduling.truncate(0)
-    args.scheduling.write(f"pid {os.getpid()}, started {time.strftime('%Y-%m-%d %H:%M:%S')}\n")
-    args.scheduling.flush()
     ingest_files(pipeline, store)
     (store.state_dir() / LAST_PROFILE).write_text(pipeline.profile + "\n")
     # default: one local worker with a slot per core, so a job that asks for {cpu: 2} can get both
@@ -171,26 +166,6 @@ def cmd_report(args) -> int:
     pipeline, store = _load(args)
     ingest_files(pipeline, store)
     return build_report_from_store(pipeline, store, stage=args.stage, publish_dir=args.publish_dir)
-
-
-RUN_LOCK = "run.lock"  # in the store's state/: every `hwm run` holds it shared, `hwm gc` exclusively
-# ... and the one `hwm run` that schedules the store holds this one exclusively: two coordinators on
-# one scheduler database would hand each other's jobs to their own workers (measured)
-SCHEDULER_LOCK = "scheduler.lock"
-
-
-def store_lock(store: Store, exclusive: bool, name: str = RUN_LOCK):
-    """An advisory lock on the store (released when the returned file is closed, or the process
-    dies); None if an exclusive lock is wanted and another process holds it."""
-    import fcntl
-
-    f = open(store.state_dir() / name, "a+")
-    try:
-        fcntl.flock(f, (fcntl.LOCK_EX | fcntl.LOCK_NB) if exclusive else fcntl.LOCK_SH)
-    except BlockingIOError:
-        f.close()
-        return None
-    return f
 
 
 def cmd_gc(args) -> int:

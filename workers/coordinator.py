@@ -21,7 +21,8 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
-from storage.store import Store
+from storage.errors import StoreError
+from storage.store import Store, hold_scheduler_lock
 from workers import auth as A, protocol as P
 from workers.blobs import Blobs
 from workers.codedigest import project_digest
@@ -324,6 +325,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--until-done", action="store_true", help="exit when every job is done or failed")
     args = ap.parse_args(argv)
     store = Store(args.store)
+    try:  # the locks `hwm run` takes: `hwm gc` must not run under this coordinator, nor a second one
+        locks = hold_scheduler_lock(store, "python -m workers.coordinator")  # held until exit
+    except StoreError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     sched = Scheduler.for_store(store, lease_s=args.lease_s, max_attempts=args.max_attempts)
     if args.jobs:
         sched.add_jobs(json.loads(args.jobs.read_text()))
@@ -351,6 +357,8 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         coord.close()
         sched.close()
+        for f in locks:
+            f.close()
 
 
 if __name__ == "__main__":

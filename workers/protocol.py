@@ -43,6 +43,7 @@ answer for it.
 from __future__ import annotations
 
 import hashlib
+import ipaddress
 import json
 import os
 import shutil
@@ -289,7 +290,13 @@ def endpoint_host_port(endpoint: str) -> tuple[str, int]:
 
 
 def is_loopback(host: str) -> bool:
-    return host in ("localhost", "::1") or host.startswith("127.")
+    """``localhost`` or a loopback IP address (parsed: ``127.evil.com`` is a host name, not loopback)."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
 
 
 # -- blob transfer ----------------------------------------------------------------------------

@@ -110,6 +110,18 @@ def _as_dict(job) -> dict[str, Any]:
     return job.to_dict() if hasattr(job, "to_dict") else dict(job)
 
 
+def _private_db_files(db_path: Path) -> None:
+    """The database (jobs' params, workers' hosts) readable by its owner only: created 0600, and
+    SQLite gives its -wal and -shm files the database's mode; older ones are tightened."""
+    os.close(os.open(db_path, os.O_RDWR | os.O_CREAT, 0o600))
+    for p in (db_path, Path(f"{db_path}-wal"), Path(f"{db_path}-shm")):
+        try:
+            if p.stat().st_mode & 0o077:
+                os.chmod(p, 0o600)
+        except FileNotFoundError:
+            pass
+
+
 class SchedulerError(RuntimeError):
     """The job database cannot be used; the message is one line naming the cause and the fix."""
 
@@ -128,6 +140,7 @@ class Scheduler:
             self._db = sqlite3.connect(f"file:{self.db_path}?mode=ro", uri=True, check_same_thread=False,
                                        isolation_level=None, timeout=30)
             return
+        _private_db_files(self.db_path)
         try:
             self._db = sqlite3.connect(self.db_path, check_same_thread=False, isolation_level=None, timeout=30)
             self._db.execute("PRAGMA journal_mode=WAL")

@@ -378,3 +378,49 @@ def test_is_loopback_parses_addresses():
     assert not any(P.is_loopback(h) for h in ("127.evil.com", "127.0.0.1.nip.io", "10.0.0.1", "0.0.0.0", "", "::"))
     with pytest.raises(CoordinatorError, match="--allow-remote"):
         check_listen("tcp/127.evil.com:7447", allow_remote=False, auth=None, auth_dictionary=None, tls=None)
+
+
+def _sealed(token: bytes, n: int, ts: float) -> list[dict]:
+    out = []
+    for _ in range(n):
+        h = {**P.seal_request(token, "status", {"v": P.PROTOCOL_VERSION}), "ts": ts}
+        out.append({**h, "mac": P._mac(token, "request:status", h, b"")})
+    return out
+
+
+@pytest.mark.timeout(120)
+def test_the_replay_guard_costs_the_same_per_request_whatever_it_remembers(tmp_path):
+    """Class 7: checking a request with 20,000 nonces in the window costs about what it costs
+    with none (a ratio of two timings on this machine, not a wall-clock bound); replays are still
+    refused across buckets, and buckets past the window are dropped."""
+    import time
+
+    token, now = b"k" * 32, [1_000_000.0]
+    clock = lambda: now[0]  # noqa: E731
+
+    def cost(guard, batch) -> float:
+        t = time.perf_counter()
+        assert all(guard.problem("status", h, b"") is None for h in batch)
+        return time.perf_counter() - t
+
+    busy = P.RequestGuard(token, clock)
+    for i in range(20):  # 20,000 nonces spread over the last 100 s
+        for h in _sealed(token, 1000, now[0] - 100 + 5 * i):
+            assert busy.problem("status", h, b"") is None
+    ratios = []
+    for _ in range(3):
+        batch_busy, batch_idle = _sealed(token, 1000, now[0]), _sealed(token, 1000, now[0])
+        ratios.append(cost(busy, batch_busy) / cost(P.RequestGuard(token, clock), batch_idle))
+    assert min(ratios) < 3, ratios  # the old guard rebuilt its 20,000-entry dict per request: ~100x
+
+    guard = P.RequestGuard(token, clock)
+    (h,) = _sealed(token, 1, now[0])
+    assert guard.problem("status", h, b"") is None
+    now[0] += 60  # other buckets fill meanwhile
+    for x in _sealed(token, 10, now[0]):
+        guard.problem("status", x, b"")
+    assert guard.problem("status", h, b"") == "replayed request: refused"
+    now[0] += 200
+    assert guard.problem("status", h, b"") == P.SKEWED  # outside the window: refused by its timestamp
+    guard.problem("status", _sealed(token, 1, now[0])[0], b"")
+    assert guard.remembered() == 1  # the old buckets went, whole

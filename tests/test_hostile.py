@@ -424,3 +424,54 @@ def test_the_replay_guard_costs_the_same_per_request_whatever_it_remembers(tmp_p
     assert guard.problem("status", h, b"") == P.SKEWED  # outside the window: refused by its timestamp
     guard.problem("status", _sealed(token, 1, now[0])[0], b"")
     assert guard.remembered() == 1  # the old buckets went, whole
+
+
+from tests.test_workers import cluster  # noqa: E402,F401 - the fixture: a coordinator and worker processes
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("acl", [True, False], ids=["router-acl", "envelope-only"])
+def test_wildcard_queryables_hear_nothing_and_read_nothing(cluster, tmp_path, monkeypatch, acl):  # noqa: F811
+    """Class 2: a peer without the token declares queryables on ``**`` and friends (and a
+    liveliness subscriber) and answers junk. With the router's deny-by-default access control it
+    hears nothing; without it (envelope-only) it hears only ciphertext: no params, no names,
+    no RPC. Either way the worker runs its job once and carries on."""
+    import time
+
+    import zenoh
+
+    from tests.test_workers import done_once, make_job, wait_for
+
+    if not acl:
+        config = P.zenoh_config
+        monkeypatch.setattr(P, "zenoh_config", lambda *a, **k: config(*a, **{**k, "private_rpc_ns": None}))
+    secret = "s3cret-param-value"
+    job = make_job("j", {"x": 3, "log": str(tmp_path / f"{secret}.log")})
+    start, worker = cluster
+    store, sched, coord, port = start([])
+    rogue = zenoh.open(P.zenoh_config("client", connect=[f"tcp/127.0.0.1:{port}"]))
+    heard, seen = [], []
+
+    def answer(q):
+        heard.append(q.payload.to_bytes() if q.payload is not None else b"")
+        q.reply(q.key_expr, b"\x00\x00\x00\x02[]")  # a header that is not an object
+
+    decls = [rogue.declare_queryable(k, answer) for k in ("**", "hwm/**", "hwm/rpc/*", "hwm/*/claim")]
+    decls.append(rogue.liveliness().declare_subscriber("**", lambda s: seen.append(str(s.key_expr)), history=True))
+    try:
+        time.sleep(0.5)
+        worker(port)
+        sched.add_jobs([job])
+        wait_for(sched.finished, 60, "the job")
+        done_once(sched, [job["key"]])
+        time.sleep(0.3)
+        if acl:
+            assert heard == [] and seen == []
+        else:
+            assert len(heard) > 3 and all(h.startswith(P.A.MAGIC) for h in heard)
+            for plain in (secret.encode(), b"worker", b"claim", b"code_digest", job["key"].encode()):
+                assert not any(plain in h for h in heard), plain
+    finally:
+        for d in decls:
+            d.undeclare()
+        rogue.close()

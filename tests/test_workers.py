@@ -816,7 +816,7 @@ def test_the_router_drops_queryables_other_sessions_declare_on_the_rpc_keys(tmp_
 
         rpc = replies(P.rpc_key("hwm", "status"))
         assert rpc and not any(h.get("rogue") for h in rpc)  # only the coordinator answered
-        assert any(h.get("rogue") for h in replies("hwm/elsewhere"))  # the rule is for the rpc keys only
+        assert not any(h.get("rogue") for h in replies("hwm/elsewhere"))  # denied by default (issue 26)
         for d in decls:
             d.undeclare()
     finally:

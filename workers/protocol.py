@@ -43,7 +43,6 @@ answer for it.
 from __future__ import annotations
 
 import hashlib
-import ipaddress
 import json
 import os
 import shutil
@@ -51,7 +50,7 @@ import struct
 from pathlib import Path
 from typing import Any, Callable, Protocol
 
-from workers import auth as A
+from workers import auth as A, zenohconf as Z
 
 PROTOCOL_VERSION = 2  # 2: the envelope (workers/auth.py), coordinator instances
 DEFAULT_PORT = 7447
@@ -246,57 +245,9 @@ def call(transport: Transport, name: str, header: dict[str, Any], body: bytes = 
     return h, b
 
 
-# -- zenoh configuration ----------------------------------------------------------------------
-def zenoh_config(mode: str, *, listen: list[str] | None = None, connect: list[str] | None = None,
-                 auth: tuple[str, str] | None = None, auth_dictionary: Path | None = None,
-                 tls: dict[str, str] | None = None, private_rpc_ns: str | None = None):
-    """A zenoh Config: scouting off (no multicast surprises), explicit endpoints only.
-
-    ``private_rpc_ns`` (a router's): zenoh's access control drops every queryable that a remote
-    session declares under ``<ns>/rpc/**``, so only the router's own (the coordinator's) answer
-    there. Replies are signed as well (``seal_reply``); this keeps a rogue's answers off the wire."""
-    import zenoh
-
-    c = zenoh.Config()
-    c.insert_json5("mode", json.dumps(mode))
-    c.insert_json5("scouting/multicast/enabled", "false")
-    c.insert_json5("scouting/gossip/enabled", "false")
-    if listen:
-        c.insert_json5("listen/endpoints", json.dumps(listen))
-    if connect:
-        c.insert_json5("connect/endpoints", json.dumps(connect))
-    if auth is not None:
-        c.insert_json5("transport/auth/usrpwd/user", json.dumps(auth[0]))
-        c.insert_json5("transport/auth/usrpwd/password", json.dumps(auth[1]))
-    if auth_dictionary is not None:
-        c.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(str(auth_dictionary)))
-    for k, v in (tls or {}).items():  # e.g. listen_private_key, listen_certificate, root_ca_certificate
-        c.insert_json5(f"transport/link/tls/{k}", json.dumps(str(v)))
-    if private_rpc_ns is not None:
-        rule = {"id": "rpc_queryables_are_the_coordinators", "permission": "deny", "flows": ["ingress"],
-                "messages": ["declare_queryable"], "key_exprs": [f"{private_rpc_ns}/rpc/**"]}
-        c.insert_json5("access_control", json.dumps({
-            "enabled": True, "default_permission": "allow", "rules": [rule],
-            "subjects": [{"id": "every_remote_session"}],  # no attribute: matches every session
-            "policies": [{"rules": [rule["id"]], "subjects": ["every_remote_session"]}]}))
-    return c
-
-
-def endpoint_host_port(endpoint: str) -> tuple[str, int]:
-    """``tcp/127.0.0.1:7447`` -> ("127.0.0.1", 7447)."""
-    proto, _, addr = endpoint.partition("/")
-    host, _, port = addr.rpartition(":")
-    return host.strip("[]"), int(port.split("#")[0])
-
-
-def is_loopback(host: str) -> bool:
-    """``localhost`` or a loopback IP address (parsed: ``127.evil.com`` is a host name, not loopback)."""
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
+# -- zenoh configuration (workers/zenohconf.py) ------------------------------------------------
+zenoh_config, router_acl = Z.zenoh_config, Z.router_acl
+endpoint_host_port, is_loopback = Z.endpoint_host_port, Z.is_loopback
 
 
 # -- blob transfer ----------------------------------------------------------------------------

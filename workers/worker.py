@@ -14,10 +14,8 @@ import contextlib
 import json
 import os
 import queue
-import shutil
 import signal
 import socket
-import subprocess
 import sys
 import tempfile
 import threading
@@ -30,38 +28,15 @@ from typing import Any, Callable
 from storage.errors import StoreError
 from storage.store import Store, owned_dir
 from workers import protocol as P
-from workers.codedigest import REPO_ROOT, UnsafeCodeRoot, project_digest, safe_code_roots
-from workers.runner import EXIT_STAGE_FAILED, execute_job, main as run_job
-from workers.scheduler import job_resources
+from workers.codedigest import UnsafeCodeRoot, project_digest
+from workers.jobproc import RunningJob, _exec_child, run_child
+from workers.runner import EXIT_STAGE_FAILED, execute_job
 
 EXIT_REFUSED = 4  # refused by the coordinator (code digest, token): restarting it would not help
 
 
 def _log(msg: str) -> None:
     print(f"[worker {os.getpid()}] {msg}", file=sys.stderr, flush=True)
-
-
-class RunningJob:
-    """One claimed job and the thread that fetches, runs and uploads it."""
-
-    def __init__(self, job: dict[str, Any]):
-        self.job = job
-        self.key, self.attempt = job["key"], int(job["attempt"])
-        self.progress, self.message = 0.0, "starting"
-        self.proc: subprocess.Popen | None = None
-        self.outcome: tuple[str, str] | None = None  # ("done", "") | ("failed", error)
-        self.cancelled = False
-        self.timed_out = False  # killed by the job's timeout_s watchdog
-        self.final = False  # failed in a way a retry would repeat (the stage raised, or timed out)
-        self.finished = threading.Event()  # set by the slot thread when fetch/run/upload ended
-        self.exec_s = 0.0
-        self.cpu, self.gpu = job_resources(job)
-
-    def cancel(self, timed_out: bool = False) -> None:
-        """Kill the job's process: no longer ours (cancelled), or past its ``timeout_s``."""
-        self.timed_out, self.cancelled = self.timed_out or timed_out, self.cancelled or not timed_out
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.kill()
 
 
 class Worker:
@@ -358,50 +333,7 @@ class Worker:
             rj.outcome = ("failed", f"{type(e).__name__}: {e}".splitlines()[0])
 
     def _run_child(self, rj: RunningJob) -> tuple[int, str]:
-        threads = rj.cpu
-        tmp = Path(self.store.new_tmp())
-        job_file = tmp / "job.json"
-        job_file.write_text(json.dumps(rj.job))
-        err_file = tmp / "stderr.log"
-        # the coordinator's code roots where they exist here (same checkout path) and others cannot
-        # write them (else UnsafeCodeRoot: the job fails), else ours
-        roots = [str(r) for r in safe_code_roots(rj.job.get("code_roots", []), self.log)] or [str(REPO_ROOT)]
-        env = dict(os.environ, OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads), PYTHONUNBUFFERED="1",
-                   PYTHONPATH=os.pathsep.join([*roots, str(REPO_ROOT), os.environ.get("PYTHONPATH", "")]))
-        device = ("cuda" if rj.gpu else "cpu") if self.device == "auto" else self.device
-        cmd = [sys.executable, "-m", "workers.worker", "--exec", str(job_file), "--store", str(self.store.root),
-               "--threads", str(threads), "--device", device]
-        try:
-            with open(err_file, "wb") as ef:
-                rj.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=ef, stdin=subprocess.DEVNULL,
-                                           cwd=REPO_ROOT, env=env)
-                if rj.cancelled:
-                    rj.proc.kill()
-                limit = float(rj.job.get("timeout_s") or 0)
-                watchdog = threading.Timer(limit, rj.cancel, kwargs={"timed_out": True})
-                watchdog.daemon = True
-                if limit > 0:
-                    watchdog.start()
-                for line in rj.proc.stdout:
-                    kind, _, rest = line.decode(errors="replace").partition(" ")
-                    if kind == "PROGRESS":
-                        try:
-                            msg = json.loads(rest)
-                            rj.progress, rj.message = float(msg["fraction"]), str(msg.get("message", ""))
-                        except (ValueError, KeyError):
-                            pass
-                rc = rj.proc.wait()
-                watchdog.cancel()
-            if rj.timed_out:
-                return 1, (f"timed out after {limit:.0f} s and killed; raise 'timeout:' of stage {rj.job.get('stage')!r} "
-                           "in pipeline.yaml (or hwm run --timeout), or find why it hangs")
-            if rc <= 0:
-                return rc, f"job process killed by signal {-rc}" if rc else ""
-            lines = [ln for ln in err_file.read_text(errors="replace").splitlines() if ln.strip()]
-            errs = [ln for ln in lines if ln.startswith("ERROR ")]
-            return rc, (errs[-1][6:] if errs else (lines[-1] if lines else f"exit code {rc}"))[:500]
-        finally:
-            shutil.rmtree(tmp, ignore_errors=True)
+        return run_child(rj, self.store, self.device, self.log)
 
 
 def _accepts_tcp(endpoint: str) -> bool:
@@ -411,18 +343,6 @@ def _accepts_tcp(endpoint: str) -> bool:
             return True
     except (OSError, ValueError):
         return False
-
-
-def _exec_child(argv: list[str]) -> int:
-    """Child side: die with the worker (PDEATHSIG), then run the job via ``workers.runner``."""
-    import ctypes
-
-    parent = os.getppid()
-    with contextlib.suppress(OSError):
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-    if os.getppid() != parent:  # the worker died before prctl took effect
-        return 1
-    return run_job(argv)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -13,7 +13,8 @@ Request headers carry ``"v": PROTOCOL_VERSION``; replies carry ``"ok": bool`` an
 ``"error"`` (one line). Requests (fields besides ``v``):
 
     register     worker, host, pid, slots, resources {cpu, gpu}, code_digest
-                 -> ok, lease_s, heartbeat_s, shared_store (the coordinator's store root or null);
+                 -> ok, lease_s, heartbeat_s, instance (this coordinator process), shared_store
+                 (the coordinator's store root or null);
                  ok false + fatal: refused (code digest mismatch), do not retry
     any request from a worker the coordinator does not know (it restarted) -> ok false + register
     claim        worker, resources (free cpu/gpu now) -> ok, job (job dict + attempt) or null
@@ -25,20 +26,21 @@ Request headers carry ``"v": PROTOCOL_VERSION``; replies carry ``"ok": bool`` an
     status       -> ok, status (Scheduler.status())
     blob_manifest key -> ok, manifest
     blob_get     key, file, offset, size -> ok, sha256 (of this chunk), total; body = the bytes
-    blob_put_begin key, manifest -> ok, upload (id) or exists: true
+    blob_put_begin key, manifest, worker, attempt -> ok, upload (id) or exists: true
     blob_put_chunk upload, file, offset, sha256; body = the bytes -> ok
     blob_put_end upload -> ok, committed
 
 Blobs move in chunks of at most ``CHUNK_SIZE`` (zenoh drops big messages under congestion);
 every chunk and every whole file is checked against sha256 on arrival, and nothing is unpickled.
 
-Authentication (docs/security.md): every request and every reply carries ``mac``, an
-HMAC-SHA256 with the run token (32 random bytes in ``<store>/state/run-token``, mode 0600) over
-the message's kind, header and body digest; a request also carries ``nonce`` and ``ts`` (the
-coordinator refuses stale or replayed ones), and a reply's MAC covers its request's nonce, so it
-answers that request only. A worker asks every queryable (``QueryTarget.ALL``) and takes the
-first reply with a valid MAC: a peer without the token can neither call the coordinator nor
-answer for it.
+Authentication (docs/security.md, workers/auth.py): over zenoh every message is sealed in an
+AES-256-GCM envelope keyed by the run token (its tag checked before anything is parsed); inside,
+every request and reply carries ``mac``, an HMAC-SHA256 with the run token over the message's
+kind, header and body digest; a request also carries ``nonce``, ``ts`` and (after register)
+``instance`` (the coordinator refuses stale, replayed or other-instance ones), and a reply's MAC
+covers its request's nonce, so it answers that request only. A worker asks every queryable
+(``QueryTarget.ALL``) and takes the first reply that opens and has a valid MAC: a peer without
+the token can neither call the coordinator, nor answer for it, nor read what travels.
 """
 from __future__ import annotations
 

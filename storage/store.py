@@ -22,13 +22,14 @@ import os
 import re
 import shutil
 import socket
+import stat
 import tempfile
 import time
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator
 
 from storage.codecs import check_file
-from storage.errors import CorruptArtifactError
+from storage.errors import CorruptArtifactError, StoreError
 
 MANIFEST = "manifest.json"
 MANIFEST_FORMAT = "hwm-artifact/1"
@@ -99,6 +100,68 @@ def inside(root: Path, path: Path) -> bool:
     return real.is_file() and not path.is_symlink() and base in real.parents
 
 
+def owned_dir(path: Path | str, private: bool = True) -> Path:
+    """``path`` as a directory this user owns: created 0700 if missing; refused (StoreError, one
+    line) if it is a link or not a directory, belongs to another user, or others may write it
+    (``private``: read or write it). A worker's store in a shared temp dir could otherwise have
+    been made by another local user, with artifacts of their choosing in it."""
+    path = Path(path)
+    try:
+        os.mkdir(path, 0o700)
+    except FileExistsError:
+        pass
+    st = os.lstat(path)
+    fix = "remove it (or pass --store DIR of your own)"
+    if stat.S_ISLNK(st.st_mode) or not stat.S_ISDIR(st.st_mode):
+        raise StoreError(f"store {path} is a link or not a directory; {fix}")
+    if st.st_uid != os.getuid():
+        raise StoreError(f"store {path} belongs to uid {st.st_uid}, not to this user (uid {os.getuid()}): "
+                         f"another user may have planted it; {fix}")
+    if st.st_mode & (0o077 if private else 0o022):
+        raise StoreError(f"store {path} has mode {stat.S_IMODE(st.st_mode):o}: other users can "
+                         f"{'reach' if private else 'write'} it; chmod 700 {path}, or {fix}")
+    return path
+
+
+RUN_LOCK = "run.lock"  # in the store's state/: every `hwm run` holds it shared, `hwm gc` exclusively
+# ... and the one process that schedules the store (`hwm run`, `python -m workers.coordinator`) holds
+# this one exclusively: two coordinators on one scheduler database would hand each other's jobs to
+# their own workers (measured)
+SCHEDULER_LOCK = "scheduler.lock"
+
+
+def store_lock(store: "Store", exclusive: bool, name: str = RUN_LOCK):
+    """An advisory lock on the store (released when the returned file is closed, or the process
+    dies); None if an exclusive lock is wanted and another process holds it."""
+    import fcntl
+
+    f = open(store.state_dir() / name, "a+")
+    try:
+        fcntl.flock(f, (fcntl.LOCK_EX | fcntl.LOCK_NB) if exclusive else fcntl.LOCK_SH)
+    except BlockingIOError:
+        f.close()
+        return None
+    return f
+
+
+def hold_scheduler_lock(store: "Store", what: str):
+    """Take the shared run lock (``hwm gc`` waits for it) and the exclusive scheduler lock, noting
+    ``what`` holds it; (run lock, scheduler lock), or StoreError naming the holder."""
+    import time as _time
+
+    run = store_lock(store, exclusive=False)
+    sched = store_lock(store, exclusive=True, name=SCHEDULER_LOCK)
+    if sched is None:
+        run.close()
+        holder = (store.state_dir() / SCHEDULER_LOCK).read_text().strip() or "another process"
+        raise StoreError(f"another hwm run ({holder}) is using the store {store.root}; wait for it to end, "
+                         "or give this run its own --store")
+    sched.truncate(0)
+    sched.write(f"{what}: pid {os.getpid()}, started {_time.strftime('%Y-%m-%d %H:%M:%S')}\n")
+    sched.flush()
+    return run, sched
+
+
 class Store:
     def __init__(self, root: Path | str | None = None):
         self.root = Path(root) if root is not None else default_root()
@@ -113,8 +176,9 @@ class Store:
         return p
 
     def state_dir(self) -> Path:
-        p = self.root / "state"
-        p.mkdir(parents=True, exist_ok=True)
+        p = self.root / "state"  # the run token and the scheduler database: the owner's only
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.mkdir(mode=0o700, exist_ok=True)
         return p
 
     def lock_path(self, stage: str, job_id: str) -> Path:
@@ -161,14 +225,18 @@ class Store:
                 if (p / MANIFEST).exists():
                     yield p.name
 
-    def verify(self, key: str) -> dict[str, Any]:
-        """Check every file's sha256 (and codec-level integrity); quarantine and raise on mismatch."""
+    def verify(self, key: str, key_check: Callable[[str, dict], str | None] | None = None) -> dict[str, Any]:
+        """Check every file's sha256 (and codec-level integrity), and with ``key_check`` (e.g.
+        ``workers.pipeline.manifest_key_problem``) that the key follows from the manifest;
+        quarantine and raise on mismatch."""
         man = self.manifest(key)
         d = self.artifact_dir(key)
-        for name, meta in man["files"].items():
+        for name, meta in [("", None), *man["files"].items()]:
             p = d / name
             problem = None
-            if not p.exists():
+            if meta is None:  # first: the manifest itself
+                problem = key_check(key, man) if key_check is not None else None
+            elif not p.exists():
                 problem = f"file {name} is missing"
             elif p.stat().st_size != meta["size"]:
                 problem = f"file {name} has {p.stat().st_size} bytes, manifest says {meta['size']}"

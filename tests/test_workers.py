@@ -739,7 +739,7 @@ def test_requests_without_the_run_token_are_refused(tmp_path):
     old = P.seal_request(coord.token, "status", {"v": P.PROTOCOL_VERSION})
     old = {**old, "ts": old["ts"] - 2 * P.MAX_SKEW_S}
     old["mac"] = P._mac(coord.token, "request:status", old, b"")
-    assert "stale" in handlers["status"](old, b"")[0]["error"]
+    assert "outside the 120 s window: check the clocks" in handlers["status"](old, b"")[0]["error"]  # issue 26
 
 
 ROGUE_STAGE = '''
@@ -816,7 +816,7 @@ def test_the_router_drops_queryables_other_sessions_declare_on_the_rpc_keys(tmp_
 
         rpc = replies(P.rpc_key("hwm", "status"))
         assert rpc and not any(h.get("rogue") for h in rpc)  # only the coordinator answered
-        assert any(h.get("rogue") for h in replies("hwm/elsewhere"))  # the rule is for the rpc keys only
+        assert not any(h.get("rogue") for h in replies("hwm/elsewhere"))  # denied by default (issue 26)
         for d in decls:
             d.undeclare()
     finally:

@@ -12,28 +12,25 @@ import contextlib
 import errno
 import json
 import os
-import shutil
+import secrets
 import signal
 import socket
 import sys
 import threading
 import time
-import uuid
 from pathlib import Path
 from typing import Any, Callable
 
-from storage.errors import CorruptArtifactError
-from storage.store import Store, check_file_name, check_key, inside
-from workers import protocol as P
+from storage.errors import StoreError
+from storage.store import Store, hold_scheduler_lock
+from workers import auth as A, protocol as P
+from workers.blobs import Blobs
 from workers.codedigest import project_digest
 from workers.scheduler import Scheduler
 
 
 class CoordinatorError(Exception):
     """Cannot start (port in use, unsafe listen address): one line naming the fix."""
-
-
-UNKNOWN_UPLOAD = {"ok": False, "error": "unknown upload (coordinator restarted?): start again"}
 
 
 def check_listen(listen: str, *, allow_remote: bool, auth: tuple[str, str] | None,
@@ -108,7 +105,7 @@ class Coordinator:
                  ns: str = "hwm", allow_remote: bool = False, auth: tuple[str, str] | None = None,
                  auth_dictionary: Path | None = None, tls: dict[str, str] | None = None, code_digest: str | None = None,
                  heartbeat_s: float | None = None, expire_every_s: float = 0.25, shared_store: bool = True,
-                 token: bytes | None = None, log: Callable[[str], None] = lambda m: print(m, file=sys.stderr, flush=True)):
+                 token: bytes | None = None, upload_idle_s: float | None = None, log: Callable[[str], None] = lambda m: print(m, file=sys.stderr, flush=True)):
         self.store, self.scheduler, self.listen, self.ns = store, scheduler, listen, ns
         self.allow_remote, self.auth, self.auth_dictionary, self.tls = allow_remote, auth, auth_dictionary, tls
         self.code_digest = code_digest or os.environ.get("HWM_CODE_DIGEST") or project_digest()
@@ -117,10 +114,14 @@ class Coordinator:
         # every request must be signed with this (protocol.py, "Authentication")
         self.token = token if token is not None else P.load_or_create_token(store.state_dir())
         self._guard = P.RequestGuard(self.token)
+        self._envelope = A.Envelope(self.token)
+        self.instance = secrets.token_hex(16)  # this process; workers learn it at register
         self.session, self._expiry, self._decls = None, None, []
         self._stop, self._lock = threading.Event(), threading.Lock()
         self._registered: dict[str, dict[str, Any]] = {}  # worker -> its register info, since this process started
-        self._uploads: dict[str, dict[str, Any]] = {}  # upload id -> key, manifest, temporary directory
+        self.blobs = Blobs(store, scheduler, log, **({"idle_s": upload_idle_s} if upload_idle_s else {}))
+        (self._blob_manifest, self._blob_get, self._blob_put_begin, self._blob_put_chunk,
+         self._blob_put_end) = (self.blobs.manifest, self.blobs.get, self.blobs.begin, self.blobs.chunk, self.blobs.end)
         self.lost_at: dict[str, float] = {}  # worker -> time its liveliness token went away
 
     # -- life cycle --------------------------------------------------------------------------
@@ -178,9 +179,7 @@ class Coordinator:
                 self.session.close()
             finally:
                 self.session = None
-        for up in list(self._uploads.values()):
-            shutil.rmtree(up["tmp"], ignore_errors=True)
-        self._uploads.clear()
+        self.blobs.close()
 
     def _reconcile_store(self) -> None:
         """Jobs committed to the store but not recorded (coordinator died in between) are done."""
@@ -193,6 +192,7 @@ class Coordinator:
             try:
                 for key in self.scheduler.expire_leases():
                     self.log(f"lease expired, re-queued {self._job_id(key)}")
+                self.blobs.reap()
             except Exception as e:  # noqa: BLE001 - keep expiring after a transient DB error
                 self.log(f"lease expiry: {e}")
 
@@ -213,23 +213,39 @@ class Coordinator:
 
     def _callback(self, name: str, fn):
         def cb(query) -> None:
-            try:
-                payload = query.payload.to_bytes() if query.payload is not None else b""
-                header, body = P.unpack(payload)
-                if header.get("v") != P.PROTOCOL_VERSION:
-                    rh, rb = {"ok": False, "error": f"protocol version {header.get('v')} != {P.PROTOCOL_VERSION}"}, b""
-                else:
-                    rh, rb = fn(header, body)
-            except Exception as e:  # noqa: BLE001 - answer, never leave a worker waiting
-                rh, rb = {"ok": False, "error": f"{type(e).__name__}: {e}".splitlines()[0]}, b""
-            query.reply(query.key_expr, P.pack(rh, rb))
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+            query.reply(query.key_expr, self.serve(name, fn, payload))
         return cb
+
+    def serve(self, name: str, fn: P.Handler, payload: bytes) -> bytes:
+        """One request's bytes -> its reply's bytes (what the zenoh queryable of ``name`` does).
+        Sizes are bounded and the envelope's tag checked before anything is parsed: an outsider's
+        message, however big, costs one length check or one tag check."""
+        if len(payload) > P.MAX_MESSAGE:
+            return P.pack({"ok": False, "error": f"message of {len(payload)} bytes is over the {P.MAX_MESSAGE} byte limit"})
+        try:
+            payload, nonce = self._envelope.open(A.request_aad(name), payload)
+        except A.Unauthentic:
+            return P.pack({"ok": False, "error": P.UNAUTHENTICATED, "fatal": True})
+        try:
+            header, body = P.unpack(payload)
+            if header.get("v") != P.PROTOCOL_VERSION:
+                rh, rb = {"ok": False, "error": f"protocol version {header.get('v')} != {P.PROTOCOL_VERSION}"}, b""
+            else:
+                rh, rb = fn(header, body)
+        except Exception as e:  # noqa: BLE001 - answer, never leave a worker waiting
+            rh, rb = {"ok": False, "error": f"{type(e).__name__}: {e}".splitlines()[0]}, b""
+        return self._envelope.seal(A.reply_aad(name, nonce), P.pack(rh, rb))[0]
 
     # -- protocol ----------------------------------------------------------------------------
     def handlers(self) -> dict[str, P.Handler]:
         registered_only = ("claim", "heartbeat", "complete", "fail", "blob_put_begin")
+        # requests that change a job's state are valid for this coordinator process only (replays
+        # of a captured one to a restarted coordinator on the same store are void)
+        bound = (*registered_only, "blob_put_chunk", "blob_put_end")
         return {name: P.guarded(name, self.token, self._guard, self._refusing_errors(
-                    getattr(self, f"_{name}"), name in registered_only)) for name in P.RPCS}  # "register": _register
+                    getattr(self, f"_{name}"), name in registered_only), log=self.log,
+                    instance=self.instance if name in bound else None) for name in P.RPCS}  # "register": _register
 
     def _register(self, h, _b):
         if (theirs := str(h.get("code_digest", ""))) != self.code_digest:  # a worker must run our code
@@ -240,7 +256,7 @@ class Coordinator:
         info = {k: h.get(k) for k in ("host", "pid", "slots", "resources", "code_digest")}
         self.scheduler.register_worker(h["worker"], info)
         self._registered[h["worker"]] = info
-        return {"ok": True, "lease_s": self.scheduler.lease_s, "heartbeat_s": self.heartbeat_s,
+        return {"ok": True, "lease_s": self.scheduler.lease_s, "heartbeat_s": self.heartbeat_s, "instance": self.instance,
                 "shared_store": str(self.store.root.resolve()) if self.shared_store else None}, b""
 
     def _refusing_errors(self, fn: P.Handler, registered_only: bool) -> P.Handler:
@@ -294,70 +310,6 @@ class Coordinator:
     def _status(self, _h, _b):
         return {"ok": True, "status": self.scheduler.status()}, b""
 
-    def _blob_manifest(self, h, _b):
-        try:
-            return {"ok": True, "manifest": self.store.manifest(h["key"])}, b""
-        except KeyError:
-            return {"ok": False, "error": f"artifact {h['key'][:12]} not in the coordinator's store"}, b""
-
-    def _blob_get(self, h, _b):
-        key, name = check_key(h.get("key")), check_file_name(h.get("file"))
-        man = self.store.manifest(key)
-        if name not in man["files"]:
-            return {"ok": False, "error": f"artifact {key[:12]} has no file {name!r}"}, b""
-        root = Path(self.store.artifact_dir(key))
-        if not inside(root, root / name):  # never follow a link out of the store
-            return {"ok": False, "error": f"artifact {key[:12]}: {name!r} is not a regular file inside it"}, b""
-        return P.serve_chunk(root / name, int(h["offset"]), int(h["size"]))
-
-    def _blob_put_begin(self, h, _b):
-        key = check_key(h.get("key"))
-        if not self.scheduler.holds(h["worker"], key):  # results come only from the job's current lease holder
-            return {"ok": False, "error": f"worker {h['worker']} holds no lease on job {key[:12]}; upload refused"}, b""
-        for name in (h.get("manifest") or {}).get("files", {}):
-            check_file_name(name)
-        spec, man = self.scheduler.spec(key) or {}, h.get("manifest") or {}
-        wrong = [f for f in ("stage", "params", "inputs", "code_digest", "seed") if man.get(f) != spec.get(f)]
-        if wrong:  # a result is accepted only as what was planned under its key
-            return {"ok": False, "error": f"the manifest of {key[:12]} does not match its job ({', '.join(wrong)}); "
-                                          "upload refused"}, b""
-        if self.store.has(key):
-            return {"ok": True, "exists": True}, b""
-        upload = uuid.uuid4().hex
-        with self._lock:
-            self._uploads[upload] = {"key": key, "manifest": h["manifest"], "tmp": Path(self.store.new_tmp()),
-                                     "t": time.time()}
-        return {"ok": True, "upload": upload}, b""
-
-    def _blob_put_chunk(self, h, body):
-        up = self._uploads.get(h["upload"])
-        if up is None:
-            return UNKNOWN_UPLOAD, b""
-        if P.sha256_bytes(body) != h["sha256"]:
-            return {"ok": False, "error": f"chunk of {h['file']} at {h['offset']} does not match its sha256"}, b""
-        name = check_file_name(h.get("file"))
-        if name not in up["manifest"]["files"]:
-            return {"ok": False, "error": f"file {name!r} is not in the manifest"}, b""
-        dst = up["tmp"] / name
-        dst.parent.mkdir(parents=True, exist_ok=True)
-        with open(dst, "r+b" if dst.exists() else "wb") as f:
-            f.seek(int(h["offset"]))
-            f.write(body)
-        return {"ok": True}, b""
-
-    def _blob_put_end(self, h, _b):
-        with self._lock:
-            up = self._uploads.pop(h["upload"], None)
-        if up is None:
-            return UNKNOWN_UPLOAD, b""
-        try:
-            committed = self.store.commit(up["key"], up["tmp"], up["manifest"])  # checks every file's hash
-        except CorruptArtifactError as e:
-            return {"ok": False, "error": str(e)}, b""
-        finally:
-            shutil.rmtree(up["tmp"], ignore_errors=True)
-        return {"ok": True, "committed": committed}, b""
-
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m workers.coordinator", parents=[listener_parser()],
@@ -373,6 +325,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--until-done", action="store_true", help="exit when every job is done or failed")
     args = ap.parse_args(argv)
     store = Store(args.store)
+    try:  # the locks `hwm run` takes: `hwm gc` must not run under this coordinator, nor a second one
+        locks = hold_scheduler_lock(store, "python -m workers.coordinator")  # held until exit
+    except StoreError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     sched = Scheduler.for_store(store, lease_s=args.lease_s, max_attempts=args.max_attempts)
     if args.jobs:
         sched.add_jobs(json.loads(args.jobs.read_text()))
@@ -400,6 +357,8 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         coord.close()
         sched.close()
+        for f in locks:
+            f.close()
 
 
 if __name__ == "__main__":

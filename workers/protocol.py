@@ -13,7 +13,8 @@ Request headers carry ``"v": PROTOCOL_VERSION``; replies carry ``"ok": bool`` an
 ``"error"`` (one line). Requests (fields besides ``v``):
 
     register     worker, host, pid, slots, resources {cpu, gpu}, code_digest
-                 -> ok, lease_s, heartbeat_s, shared_store (the coordinator's store root or null);
+                 -> ok, lease_s, heartbeat_s, instance (this coordinator process), shared_store
+                 (the coordinator's store root or null);
                  ok false + fatal: refused (code digest mismatch), do not retry
     any request from a worker the coordinator does not know (it restarted) -> ok false + register
     claim        worker, resources (free cpu/gpu now) -> ok, job (job dict + attempt) or null
@@ -25,38 +26,40 @@ Request headers carry ``"v": PROTOCOL_VERSION``; replies carry ``"ok": bool`` an
     status       -> ok, status (Scheduler.status())
     blob_manifest key -> ok, manifest
     blob_get     key, file, offset, size -> ok, sha256 (of this chunk), total; body = the bytes
-    blob_put_begin key, manifest -> ok, upload (id) or exists: true
+    blob_put_begin key, manifest, worker, attempt -> ok, upload (id) or exists: true
     blob_put_chunk upload, file, offset, sha256; body = the bytes -> ok
     blob_put_end upload -> ok, committed
 
 Blobs move in chunks of at most ``CHUNK_SIZE`` (zenoh drops big messages under congestion);
 every chunk and every whole file is checked against sha256 on arrival, and nothing is unpickled.
 
-Authentication (docs/security.md): every request and every reply carries ``mac``, an
-HMAC-SHA256 with the run token (32 random bytes in ``<store>/state/run-token``, mode 0600) over
-the message's kind, header and body digest; a request also carries ``nonce`` and ``ts`` (the
-coordinator refuses stale or replayed ones), and a reply's MAC covers its request's nonce, so it
-answers that request only. A worker asks every queryable (``QueryTarget.ALL``) and takes the
-first reply with a valid MAC: a peer without the token can neither call the coordinator nor
-answer for it.
+Authentication (docs/security.md, workers/auth.py): over zenoh every message is sealed in an
+AES-256-GCM envelope keyed by the run token (its tag checked before anything is parsed); inside,
+every request and reply carries ``mac``, an HMAC-SHA256 with the run token over the message's
+kind, header and body digest; a request also carries ``nonce``, ``ts`` and (after register)
+``instance`` (the coordinator refuses stale, replayed or other-instance ones), and a reply's MAC
+covers its request's nonce, so it answers that request only. A worker asks every queryable
+(``QueryTarget.ALL``) and takes the first reply that opens and has a valid MAC: a peer without
+the token can neither call the coordinator, nor answer for it, nor read what travels.
 """
 from __future__ import annotations
 
 import hashlib
-import hmac
 import json
 import os
-import secrets
 import shutil
 import struct
-import threading
-import time
 from pathlib import Path
 from typing import Any, Callable, Protocol
 
-PROTOCOL_VERSION = 1
+from workers import auth as A, zenohconf as Z
+
+PROTOCOL_VERSION = 2  # 2: the envelope (workers/auth.py), coordinator instances
 DEFAULT_PORT = 7447
 CHUNK_SIZE = 4 << 20  # bytes per blob piece (must stay <= 16 MB)
+MAX_HEADER = 1 << 20  # bytes of JSON header in one message (a manifest with its params fits easily)
+MAX_MESSAGE = 4 + MAX_HEADER + CHUNK_SIZE + 64  # the largest message an honest peer sends (64: envelope)
+MAX_PLAIN_REPLY = 4096  # a plaintext reply (a refusal to a worker without the token) is small
 RPCS = ("register", "claim", "heartbeat", "complete", "fail", "status",
         "blob_manifest", "blob_get", "blob_put_begin", "blob_put_chunk", "blob_put_end")
 
@@ -72,16 +75,30 @@ class NoReply(ProtocolError):
 # -- framing ----------------------------------------------------------------------------------
 def pack(header: dict[str, Any], body: bytes = b"") -> bytes:
     h = json.dumps(header, separators=(",", ":")).encode()
+    if len(h) > MAX_HEADER:
+        raise ProtocolError(f"message header of {len(h)} bytes is over the {MAX_HEADER} byte limit: "
+                            "send big data as a body (blob), not in the header")
     return struct.pack(">I", len(h)) + h + bytes(body)
 
 
-def unpack(data: bytes) -> tuple[dict[str, Any], bytes]:
+def unpack(data: bytes, max_header: int | None = None) -> tuple[dict[str, Any], bytes]:
+    """(header, body) of one message; ProtocolError for anything else, whatever its shape, size or
+    depth (a peer's garbage must never raise anything but ProtocolError)."""
+    max_header = MAX_HEADER if max_header is None else max_header
     if len(data) < 4:
         raise ProtocolError("truncated message")
     (n,) = struct.unpack(">I", data[:4])
+    if n > max_header:  # bounded before parsing: a huge header costs nothing
+        raise ProtocolError(f"message header of {n} bytes is over the {max_header} byte limit")
     if 4 + n > len(data):
         raise ProtocolError("truncated message header")
-    return json.loads(data[4:4 + n]), data[4 + n:]
+    try:
+        header = json.loads(bytes(data[4:4 + n]))
+    except (ValueError, RecursionError) as e:  # not UTF-8 / not JSON / nested past the parser's limit
+        raise ProtocolError(f"undecodable message header ({type(e).__name__})") from None
+    if not isinstance(header, dict):
+        raise ProtocolError("message header is not a JSON object")
+    return header, data[4 + n:]
 
 
 def rpc_key(ns: str, name: str) -> str:
@@ -96,98 +113,11 @@ def sha256_bytes(b: bytes) -> str:
     return hashlib.sha256(b).hexdigest()
 
 
-# -- authentication ---------------------------------------------------------------------------
-TOKEN_FILE = "run-token"  # in the store's state/ directory
-MAX_SKEW_S = 120.0  # a request older (or newer) than this is refused: replays expire
-UNAUTHENTICATED = "unauthenticated: this worker's run token does not match the coordinator's"
-
-
-def load_or_create_token(state_dir: Path) -> bytes:
-    """The store's run token (created once, readable only by its owner)."""
-    path = Path(state_dir) / TOKEN_FILE
-    if not path.exists():
-        tmp = path.with_name(f".{TOKEN_FILE}.{os.getpid()}")
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-        with os.fdopen(fd, "w") as f:
-            f.write(secrets.token_hex(32) + "\n")
-        os.replace(tmp, path)
-    return read_token(path)
-
-
-def read_token(path: Path) -> bytes:
-    """A token file: 64 hex digits. Raises ValueError naming the file and the fix."""
-    try:
-        text = Path(path).read_text().strip()
-    except OSError as e:
-        raise ValueError(f"run token {path}: cannot read ({e.strerror}); copy <store>/state/{TOKEN_FILE} "
-                         f"from the coordinator's machine") from None
-    return parse_token(text, f"run token {path}")
-
-
-def parse_token(text: str, where: str) -> bytes:
-    """64 lowercase hex digits -> the token's bytes; ValueError naming ``where`` and the fix."""
-    if len(text) != 64 or any(c not in "0123456789abcdef" for c in text):
-        raise ValueError(f"{where}: expected 64 hex digits; copy <store>/state/{TOKEN_FILE} "
-                         f"from the coordinator's machine")
-    return bytes.fromhex(text)
-
-
-def _mac(token: bytes, kind: str, header: dict[str, Any], body: bytes) -> str:
-    fields = {k: v for k, v in header.items() if k != "mac"}
-    msg = b"\0".join([kind.encode(), json.dumps(fields, sort_keys=True, separators=(",", ":")).encode(),
-                      hashlib.sha256(body).digest()])
-    return hmac.new(token, msg, hashlib.sha256).hexdigest()
-
-
-def seal_request(token: bytes, name: str, header: dict[str, Any], body: bytes = b"") -> dict[str, Any]:
-    header = {**header, "nonce": secrets.token_hex(16), "ts": time.time()}
-    return {**header, "mac": _mac(token, f"request:{name}", header, body)}
-
-
-def seal_reply(token: bytes, name: str, request: dict[str, Any], header: dict[str, Any],
-               body: bytes = b"") -> dict[str, Any]:
-    return {**header, "mac": _mac(token, f"reply:{name}:{request.get('nonce')}", header, body)}
-
-
-def reply_is_authentic(token: bytes, name: str, request: dict[str, Any], header: dict[str, Any],
-                       body: bytes) -> bool:
-    mac = header.get("mac")
-    return isinstance(mac, str) and hmac.compare_digest(mac, _mac(token, f"reply:{name}:{request.get('nonce')}", header, body))
-
-
-class RequestGuard:
-    """The coordinator's check of each request: a valid MAC, a fresh timestamp, a new nonce."""
-
-    def __init__(self, token: bytes):
-        self.token = token
-        self._seen: dict[str, float] = {}  # nonce -> ts, kept for MAX_SKEW_S
-        self._lock = threading.Lock()  # zenoh calls handlers from several threads
-
-    def problem(self, name: str, header: dict[str, Any], body: bytes) -> str | None:
-        mac = header.get("mac")
-        if not isinstance(mac, str) or not hmac.compare_digest(mac, _mac(self.token, f"request:{name}", header, body)):
-            return UNAUTHENTICATED
-        now, ts, nonce = time.time(), header.get("ts"), header.get("nonce")
-        if not isinstance(ts, (int, float)) or abs(now - ts) > MAX_SKEW_S:
-            return f"stale request (clock skew over {MAX_SKEW_S:.0f} s?): refused"
-        with self._lock:
-            if not isinstance(nonce, str) or nonce in self._seen:
-                return "replayed request: refused"
-            if len(self._seen) > 4096:
-                self._seen = {n: t for n, t in self._seen.items() if now - t <= MAX_SKEW_S}
-            self._seen[nonce] = float(ts)
-        return None
-
-
-def guarded(name: str, token: bytes, guard: RequestGuard, handler: "Handler") -> "Handler":
-    """A coordinator handler that answers only authenticated requests and signs its replies."""
-    def handle(h, b):
-        problem = guard.problem(name, h, b)
-        if problem is not None:  # unsigned: the sender has no token to check a signature with
-            return {"ok": False, "error": problem, "fatal": problem == UNAUTHENTICATED}, b""
-        rh, rb = handler(h, b)
-        return seal_reply(token, name, h, rh, rb), rb
-    return handle
+# -- authentication (workers/auth.py) -----------------------------------------------------------
+TOKEN_FILE, MAX_SKEW_S, UNAUTHENTICATED, SKEWED = A.TOKEN_FILE, A.MAX_SKEW_S, A.UNAUTHENTICATED, A.SKEWED
+load_or_create_token, read_token, parse_token = A.load_or_create_token, A.read_token, A.parse_token
+_mac, seal_request, seal_reply, reply_is_authentic = A.mac, A.seal_request, A.seal_reply, A.reply_is_authentic
+RequestGuard, guarded = A.RequestGuard, A.guarded
 
 
 # -- transports -------------------------------------------------------------------------------
@@ -204,7 +134,16 @@ def _accept(token: bytes | None, name: str, request: dict[str, Any], replies) ->
     """The first authentic reply; a refusal for a bad token is fatal; anything else is ignored."""
     refused = None
     for h, b in replies:
-        if token is None or reply_is_authentic(token, name, request, h, b):
+        if isinstance(h, dict) and token is not None and h.get("error") == A.SKEWED and reply_is_authentic(
+                token, name, request, h, b):
+            raise ProtocolError(f"{name}: {A.SKEWED}")
+        if not isinstance(h, dict):
+            continue
+        try:
+            authentic = token is None or reply_is_authentic(token, name, request, h, b)
+        except Exception:  # noqa: BLE001 - a header the MAC cannot even be computed over is not authentic
+            continue
+        if authentic:
             return h, b
         if h.get("error") == UNAUTHENTICATED:
             refused = h
@@ -218,13 +157,28 @@ class AuthenticationError(ProtocolError):
     """The coordinator refused this worker's token: retrying cannot help."""
 
 
-def _outgoing(token: bytes | None, name: str, header: dict[str, Any], body: bytes) -> dict[str, Any]:
-    """A request header with the protocol version, signed unless ``token`` is None (an outsider)."""
+def _outgoing(token: bytes | None, name: str, header: dict[str, Any], body: bytes,
+              instance: str | None) -> dict[str, Any]:
+    """A request header with the protocol version and the coordinator instance it is meant for
+    (MAC-bound: a captured request is void once that coordinator process is gone), signed unless
+    ``token`` is None (an outsider)."""
     header = {"v": PROTOCOL_VERSION, **header}
+    if instance is not None and name != "register":
+        header["instance"] = instance
     return header if token is None else seal_request(token, name, header, body)
 
 
-class LocalTransport:
+class _Instance:
+    """A transport remembers the coordinator instance its last ``register`` was answered by."""
+    instance: str | None = None
+
+    def _learn(self, name: str, reply: tuple[dict[str, Any], bytes]) -> tuple[dict[str, Any], bytes]:
+        if name == "register" and reply[0].get("ok") and isinstance(reply[0].get("instance"), str):
+            self.instance = reply[0]["instance"]
+        return reply
+
+
+class LocalTransport(_Instance):
     """Calls the coordinator's handlers directly: the same protocol, in-process (tests).
     ``token`` None sends unsigned requests (what an outsider can do)."""
 
@@ -232,33 +186,56 @@ class LocalTransport:
         self.handlers, self.token = handlers, token
 
     def request(self, name, header, body=b"", timeout=5.0):
-        header = _outgoing(self.token, name, header, body)
-        return _accept(self.token, name, header, [unpack(pack(*self.handlers[name](*unpack(pack(header, body)))))])
+        header = _outgoing(self.token, name, header, body, self.instance)
+        reply = unpack(pack(*self.handlers[name](*unpack(pack(header, body)))))
+        return self._learn(name, _accept(self.token, name, header, [reply]))
 
 
-class ZenohTransport:
+class ZenohTransport(_Instance):
     """Requests as zenoh queries to every queryable (a rogue one cannot hide the coordinator's
-    reply), congestion control BLOCK (never dropped under load), no reply consolidation."""
+    reply), congestion control BLOCK (never dropped under load), no reply consolidation. With a
+    token, every request and reply travels in the envelope (``auth.Envelope``): a peer without the
+    token reads nothing and cannot answer."""
 
     def __init__(self, session, ns: str = "hwm", token: bytes | None = None):
         self.session, self.ns, self.token = session, ns, token
+        self.envelope = A.Envelope(token) if token is not None else None
 
     def request(self, name, header, body=b"", timeout=5.0):
         import zenoh
 
-        header = _outgoing(self.token, name, header, body)
-        replies = self.session.get(rpc_key(self.ns, name), payload=pack(header, body), timeout=timeout,
+        header = _outgoing(self.token, name, header, body, self.instance)
+        payload, nonce = pack(header, body), b""
+        if self.envelope is not None:
+            payload, nonce = self.envelope.seal(A.request_aad(name), payload)
+        replies = self.session.get(rpc_key(self.ns, name), payload=payload, timeout=timeout,
                                    congestion_control=zenoh.CongestionControl.BLOCK, target=zenoh.QueryTarget.ALL,
                                    consolidation=zenoh.ConsolidationMode.NONE)
+        return self._learn(name, _accept(self.token, name, header, _decoded(replies, self.envelope,
+                                                                           A.reply_aad(name, nonce))))
 
-        def decoded():
-            for reply in replies:
-                if reply.ok is not None:
-                    try:
-                        yield unpack(reply.ok.payload.to_bytes())
-                    except (ProtocolError, ValueError):
-                        continue  # garbage from some peer: not the coordinator
-        return _accept(self.token, name, header, decoded())
+
+def _decoded(replies, envelope: A.Envelope | None, aad: bytes):
+    """The (header, body) of each reply that opens (the envelope's tag is checked before anything
+    is parsed) or, small and plain, may be a refusal to a worker without the token; anything else
+    (an error reply, garbage of any shape, size or depth from some peer) is no reply."""
+    for reply in replies:
+        try:
+            if reply.ok is None:
+                continue
+            raw = reply.ok.payload.to_bytes()
+            if len(raw) > MAX_MESSAGE:
+                continue
+            if envelope is not None:
+                try:
+                    yield unpack(envelope.open(aad, raw)[0])
+                    continue
+                except A.Unauthentic:
+                    pass
+            if len(raw) <= MAX_PLAIN_REPLY:
+                yield unpack(raw)
+        except Exception:  # noqa: BLE001 - whatever a peer sends, it is not the coordinator's reply
+            continue
 
 
 def call(transport: Transport, name: str, header: dict[str, Any], body: bytes = b"",
@@ -270,51 +247,9 @@ def call(transport: Transport, name: str, header: dict[str, Any], body: bytes = 
     return h, b
 
 
-# -- zenoh configuration ----------------------------------------------------------------------
-def zenoh_config(mode: str, *, listen: list[str] | None = None, connect: list[str] | None = None,
-                 auth: tuple[str, str] | None = None, auth_dictionary: Path | None = None,
-                 tls: dict[str, str] | None = None, private_rpc_ns: str | None = None):
-    """A zenoh Config: scouting off (no multicast surprises), explicit endpoints only.
-
-    ``private_rpc_ns`` (a router's): zenoh's access control drops every queryable that a remote
-    session declares under ``<ns>/rpc/**``, so only the router's own (the coordinator's) answer
-    there. Replies are signed as well (``seal_reply``); this keeps a rogue's answers off the wire."""
-    import zenoh
-
-    c = zenoh.Config()
-    c.insert_json5("mode", json.dumps(mode))
-    c.insert_json5("scouting/multicast/enabled", "false")
-    c.insert_json5("scouting/gossip/enabled", "false")
-    if listen:
-        c.insert_json5("listen/endpoints", json.dumps(listen))
-    if connect:
-        c.insert_json5("connect/endpoints", json.dumps(connect))
-    if auth is not None:
-        c.insert_json5("transport/auth/usrpwd/user", json.dumps(auth[0]))
-        c.insert_json5("transport/auth/usrpwd/password", json.dumps(auth[1]))
-    if auth_dictionary is not None:
-        c.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(str(auth_dictionary)))
-    for k, v in (tls or {}).items():  # e.g. listen_private_key, listen_certificate, root_ca_certificate
-        c.insert_json5(f"transport/link/tls/{k}", json.dumps(str(v)))
-    if private_rpc_ns is not None:
-        rule = {"id": "rpc_queryables_are_the_coordinators", "permission": "deny", "flows": ["ingress"],
-                "messages": ["declare_queryable"], "key_exprs": [f"{private_rpc_ns}/rpc/**"]}
-        c.insert_json5("access_control", json.dumps({
-            "enabled": True, "default_permission": "allow", "rules": [rule],
-            "subjects": [{"id": "every_remote_session"}],  # no attribute: matches every session
-            "policies": [{"rules": [rule["id"]], "subjects": ["every_remote_session"]}]}))
-    return c
-
-
-def endpoint_host_port(endpoint: str) -> tuple[str, int]:
-    """``tcp/127.0.0.1:7447`` -> ("127.0.0.1", 7447)."""
-    proto, _, addr = endpoint.partition("/")
-    host, _, port = addr.rpartition(":")
-    return host.strip("[]"), int(port.split("#")[0])
-
-
-def is_loopback(host: str) -> bool:
-    return host in ("localhost", "::1") or host.startswith("127.")
+# -- zenoh configuration (workers/zenohconf.py) ------------------------------------------------
+zenoh_config, router_acl = Z.zenoh_config, Z.router_acl
+endpoint_host_port, is_loopback = Z.endpoint_host_port, Z.is_loopback
 
 
 # -- blob transfer ----------------------------------------------------------------------------
@@ -339,11 +274,13 @@ def fetch_artifact(transport: Transport, store, key: str, *, chunk_size: int = C
     A chunk whose bytes do not match its sha256, or a file that does not match the manifest,
     is thrown away and fetched again (up to ``retries`` times); it is never committed.
     """
-    if store.has(key):
-        return store.manifest(key)
     stats = stats if stats is not None else {}
     h, _ = call(transport, "blob_manifest", {"key": key}, timeout=timeout)
     manifest = h["manifest"]
+    if store.has(key):  # a local copy counts only as the coordinator's files (the runner re-hashes them)
+        if store.manifest(key).get("files") == manifest.get("files"):
+            return store.manifest(key)
+        store.quarantine(key)
     tmp = Path(store.new_tmp())
     try:
         for name, meta in sorted(manifest["files"].items()):
@@ -386,12 +323,14 @@ def _fetch_file(transport: Transport, key: str, name: str, size: int, dst: Path,
     return digest.hexdigest()
 
 
-def upload_artifact(transport: Transport, store, key: str, *, worker: str, chunk_size: int = CHUNK_SIZE,
-                    timeout: float = 30.0) -> bool:
+def upload_artifact(transport: Transport, store, key: str, *, worker: str, attempt: int | None = None,
+                    chunk_size: int = CHUNK_SIZE, timeout: float = 30.0) -> bool:
     """Send artifact ``key`` from ``store`` to the coordinator's store. True if newly committed.
-    ``worker``: the sender, which must hold the job's lease (the coordinator refuses others)."""
+    ``worker``, ``attempt``: the sender and its lease, which it must hold from the first chunk to the
+    commit (the coordinator refuses others)."""
     manifest = store.manifest(key)
-    h, _ = call(transport, "blob_put_begin", {"key": key, "manifest": manifest, "worker": worker}, timeout=timeout)
+    begin = {"key": key, "manifest": manifest, "worker": worker, **({"attempt": attempt} if attempt else {})}
+    h, _ = call(transport, "blob_put_begin", begin, timeout=timeout)
     if h.get("exists"):
         return False
     upload = h["upload"]

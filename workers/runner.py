@@ -29,8 +29,8 @@ from stages.api import InputArtifact, JobContext
 from stages.host import cpu_name
 from storage.errors import CorruptArtifactError
 from storage.store import Store
-from workers.codedigest import REPO_ROOT, code_digest
-from workers.pipeline import import_entry, job_key, job_seed
+from workers.codedigest import REPO_ROOT, code_digest, safe_code_roots
+from workers.pipeline import import_entry, job_key, job_seed, manifest_key_problem
 
 EXIT_STAGE_FAILED = 1
 EXIT_CORRUPT_INPUT = 3
@@ -38,6 +38,9 @@ EXIT_CORRUPT_INPUT = 3
 
 class MissingOutputError(RuntimeError):
     pass
+
+
+log = logging.getLogger("hwm.runner")
 
 
 class StaleJobError(RuntimeError):
@@ -48,7 +51,7 @@ def check_job(job: dict[str, Any]) -> None:
     """Recompute the job's code digest (from the code this process will import) and its key (from
     the spec): a spec planned with other code, or edited after planning, must not run under its
     key (issue 14, case 5)."""
-    roots = tuple(dict.fromkeys([*(Path(r) for r in job.get("code_roots", []) if Path(r).is_dir()), REPO_ROOT]))
+    roots = tuple(dict.fromkeys([*safe_code_roots(job.get("code_roots", []), log.info), REPO_ROOT]))
     module = str(job["entry"]).split(":")[0]
     ours = code_digest(roots, module)
     if ours != job["code_digest"]:
@@ -69,7 +72,7 @@ def load_inputs(job: dict[str, Any], store: Store) -> tuple[dict[str, list[Input
         for key in keys:
             if not store.has(key):
                 raise CorruptArtifactError(f"input {stage}/{key[:12]} is missing or truncated in {store.root}; it will be recomputed")
-            man = store.verify(key)
+            man = store.verify(key, manifest_key_problem)
             arts.append(InputArtifact(stage=stage, key=key, path=store.artifact_dir(key),
                                       params=man.get("params", {}), summary=man.get("summary") or {}))
         if stage.startswith("@"):  # a file-valued param: one artifact holding one file
@@ -107,6 +110,8 @@ def execute_job(job: dict[str, Any], store: Store, progress: Callable[..., None]
     manifest = {
         "id": job["id"], "stage": job["stage"], "entry": job["entry"], "params": job["params"],
         "matrix": job.get("matrix", {}), "seed": job["seed"], "code_digest": job["code_digest"],
+        # what the key is computed from, so that `hwm verify` can recompute it (manifest_key_problem)
+        **({"partial_of": job["partial_of"]} if "partial_of" in job else {"pipeline_seed": int(job.get("pipeline_seed", 0))}),
         "inputs": job["inputs"], "summary": summary or {}, "duration_s": round(duration, 3),
         "created_by": socket.gethostname(), "cpu": f"{cpu_name()} ({os.cpu_count()} cores)", "threads": threads,
         "device": device, "python": platform.python_version(),

@@ -14,10 +14,8 @@ import contextlib
 import json
 import os
 import queue
-import shutil
 import signal
 import socket
-import subprocess
 import sys
 import tempfile
 import threading
@@ -27,40 +25,18 @@ from collections import deque
 from pathlib import Path
 from typing import Any, Callable
 
-from storage.store import Store
+from storage.errors import StoreError
+from storage.store import Store, owned_dir
 from workers import protocol as P
-from workers.codedigest import REPO_ROOT, project_digest
-from workers.runner import EXIT_STAGE_FAILED, execute_job, main as run_job
-from workers.scheduler import job_resources
+from workers.codedigest import UnsafeCodeRoot, project_digest
+from workers.jobproc import RunningJob, _exec_child, run_child
+from workers.runner import EXIT_STAGE_FAILED, execute_job
 
 EXIT_REFUSED = 4  # refused by the coordinator (code digest, token): restarting it would not help
 
 
 def _log(msg: str) -> None:
     print(f"[worker {os.getpid()}] {msg}", file=sys.stderr, flush=True)
-
-
-class RunningJob:
-    """One claimed job and the thread that fetches, runs and uploads it."""
-
-    def __init__(self, job: dict[str, Any]):
-        self.job = job
-        self.key, self.attempt = job["key"], int(job["attempt"])
-        self.progress, self.message = 0.0, "starting"
-        self.proc: subprocess.Popen | None = None
-        self.outcome: tuple[str, str] | None = None  # ("done", "") | ("failed", error)
-        self.cancelled = False
-        self.timed_out = False  # killed by the job's timeout_s watchdog
-        self.final = False  # failed in a way a retry would repeat (the stage raised, or timed out)
-        self.finished = threading.Event()  # set by the slot thread when fetch/run/upload ended
-        self.exec_s = 0.0
-        self.cpu, self.gpu = job_resources(job)
-
-    def cancel(self, timed_out: bool = False) -> None:
-        """Kill the job's process: no longer ours (cancelled), or past its ``timeout_s``."""
-        self.timed_out, self.cancelled = self.timed_out or timed_out, self.cancelled or not timed_out
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.kill()
 
 
 class Worker:
@@ -71,8 +47,12 @@ class Worker:
                  device: str = "auto", transport: P.Transport | None = None, token: bytes | None = None,
                  log: Callable[[str], None] = _log):
         self.connect, self.slots, self.gpus, self.ns, self.run_token = connect, slots, gpus, ns, token
-        self.store = store or Store(Path(tempfile.gettempdir()) / f"hwm-worker-{os.getuid()}")
         self.shared_store = shared_store
+        # a store of its own: never one another local user made first (and filled)
+        self.store = store or Store(owned_dir(Path(tempfile.gettempdir()) / f"hwm-worker-{os.getuid()}"))
+        if store is not None and not shared_store:
+            owned_dir(store.root, private=False)
+        self._computed: set[str] = set()  # keys this process computed: the only local artifacts it uploads
         # HWM_CODE_DIGEST: set by the coordinator for local workers it spawns from its own checkout
         self.code_digest = code_digest or os.environ.get("HWM_CODE_DIGEST") or project_digest()
         self.host = socket.gethostname()
@@ -280,7 +260,7 @@ class Worker:
             h, _ = self._rpc(name, {**hdr, "claim": free} if free else hdr)  # NoReply: keep the report, retry
             if not h.get("ok") and h.get("missing") and not self.shared_store:
                 # the coordinator lost the upload (restarted mid-transfer): send it again
-                P.upload_artifact(self.transport, self.store, hdr["key"], worker=self.worker_id)
+                P.upload_artifact(self.transport, self.store, hdr["key"], worker=self.worker_id, attempt=hdr["attempt"])
                 h, _ = self._rpc(name, hdr)
             self.reports.popleft()
             if h.get("job"):
@@ -318,6 +298,10 @@ class Worker:
                     for key in keys:
                         rj.message = f"fetching {stage}/{key[:12]}"
                         P.fetch_artifact(self.transport, self.store, key, stats=self.stats["fetch"])
+            if not self.shared_store and rj.key not in self._computed and self.store.has(rj.key):
+                # not computed here (an earlier process, or planted): never upload it as this job's result
+                self.log(f"job {job['id']}: a local artifact of its key predates this worker; recomputing it")
+                self.store.quarantine(rj.key)
             t0 = time.perf_counter()
             if self.isolation == "inprocess":
                 def progress(fraction: float, message: str = "") -> None:
@@ -336,59 +320,20 @@ class Worker:
                 rj.final = rj.timed_out or rc == EXIT_STAGE_FAILED
                 rj.outcome = ("failed", err or f"exit code {rc}")
                 return
+            self._computed.add(rj.key)
             if not self.shared_store:
                 rj.message = "uploading"
-                P.upload_artifact(self.transport, self.store, rj.key, worker=self.worker_id)
+                P.upload_artifact(self.transport, self.store, rj.key, worker=self.worker_id, attempt=rj.attempt)
             rj.outcome = ("done", "")
         except P.NoReply as e:
             rj.outcome = ("failed", f"transfer failed: {e}")
+        except UnsafeCodeRoot as e:  # would be refused again, here
+            rj.final, rj.outcome = True, ("failed", str(e))
         except Exception as e:  # noqa: BLE001 - report, never crash the worker
             rj.outcome = ("failed", f"{type(e).__name__}: {e}".splitlines()[0])
 
     def _run_child(self, rj: RunningJob) -> tuple[int, str]:
-        threads = rj.cpu
-        tmp = Path(self.store.new_tmp())
-        job_file = tmp / "job.json"
-        job_file.write_text(json.dumps(rj.job))
-        err_file = tmp / "stderr.log"
-        # the coordinator's code roots where they exist here (same checkout path), else ours
-        roots = [r for r in rj.job.get("code_roots", []) if Path(r).is_dir()] or [str(REPO_ROOT)]
-        env = dict(os.environ, OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads), PYTHONUNBUFFERED="1",
-                   PYTHONPATH=os.pathsep.join([*roots, str(REPO_ROOT), os.environ.get("PYTHONPATH", "")]))
-        device = ("cuda" if rj.gpu else "cpu") if self.device == "auto" else self.device
-        cmd = [sys.executable, "-m", "workers.worker", "--exec", str(job_file), "--store", str(self.store.root),
-               "--threads", str(threads), "--device", device]
-        try:
-            with open(err_file, "wb") as ef:
-                rj.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=ef, stdin=subprocess.DEVNULL,
-                                           cwd=REPO_ROOT, env=env)
-                if rj.cancelled:
-                    rj.proc.kill()
-                limit = float(rj.job.get("timeout_s") or 0)
-                watchdog = threading.Timer(limit, rj.cancel, kwargs={"timed_out": True})
-                watchdog.daemon = True
-                if limit > 0:
-                    watchdog.start()
-                for line in rj.proc.stdout:
-                    kind, _, rest = line.decode(errors="replace").partition(" ")
-                    if kind == "PROGRESS":
-                        try:
-                            msg = json.loads(rest)
-                            rj.progress, rj.message = float(msg["fraction"]), str(msg.get("message", ""))
-                        except (ValueError, KeyError):
-                            pass
-                rc = rj.proc.wait()
-                watchdog.cancel()
-            if rj.timed_out:
-                return 1, (f"timed out after {limit:.0f} s and killed; raise 'timeout:' of stage {rj.job.get('stage')!r} "
-                           "in pipeline.yaml (or hwm run --timeout), or find why it hangs")
-            if rc <= 0:
-                return rc, f"job process killed by signal {-rc}" if rc else ""
-            lines = [ln for ln in err_file.read_text(errors="replace").splitlines() if ln.strip()]
-            errs = [ln for ln in lines if ln.startswith("ERROR ")]
-            return rc, (errs[-1][6:] if errs else (lines[-1] if lines else f"exit code {rc}"))[:500]
-        finally:
-            shutil.rmtree(tmp, ignore_errors=True)
+        return run_child(rj, self.store, self.device, self.log)
 
 
 def _accepts_tcp(endpoint: str) -> bool:
@@ -398,18 +343,6 @@ def _accepts_tcp(endpoint: str) -> bool:
             return True
     except (OSError, ValueError):
         return False
-
-
-def _exec_child(argv: list[str]) -> int:
-    """Child side: die with the worker (PDEATHSIG), then run the job via ``workers.runner``."""
-    import ctypes
-
-    parent = os.getppid()
-    with contextlib.suppress(OSError):
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-    if os.getppid() != parent:  # the worker died before prctl took effect
-        return 1
-    return run_job(argv)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -466,9 +399,13 @@ def main(argv: list[str] | argparse.Namespace | None = None) -> int:
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_REFUSED
-    w = Worker(args.connect, slots=args.slots, gpus=args.gpus, store=Store(args.store) if args.store else None,
-               shared_store=shared, auth=auth, tls=tls, parent_pid=args.parent_pid, device=args.device,
-               isolation=args.isolation, token=token)
+    try:
+        w = Worker(args.connect, slots=args.slots, gpus=args.gpus, store=Store(args.store) if args.store else None,
+                   shared_store=shared, auth=auth, tls=tls, parent_pid=args.parent_pid, device=args.device,
+                   isolation=args.isolation, token=token)
+    except StoreError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_REFUSED
     for s in (signal.SIGTERM, signal.SIGINT):
         signal.signal(s, lambda *_: w.shutdown())
     try:

@@ -116,6 +116,7 @@ def _queue(sched: Scheduler, todo: list[Job], say) -> None:
         say(f"dropped {len(stale)} unfinished jobs of an earlier run whose code or params changed since: "
             f"{', '.join(stale[:5])}{' ...' if len(stale) > 5 else ''}")
     sched.add_jobs(j.to_dict() for j in todo)
+    sched.plan_only(j.key for j in todo)  # never an interrupted run's other jobs (issue 29, item 6)
     for j in todo:  # recorded done earlier but the artifact is gone (gc, quarantined): redo
         rec = sched.job(j.key)
         if rec and rec["state"] in ("done", "failed"):
@@ -248,6 +249,7 @@ def _print_progress(rows, total, progress, say) -> None:
 def _stuck_hint(sched, keys, procs, st) -> str:
     alive = sum(p.poll() is None for p in procs)
     pending = [j for j in sched.jobs() if j["key"] in keys and j["state"] == "pending"]
+    st = {**st, "pending": len(pending)}  # this run's: rows of other runs are not handed out
     need = max(pending, key=lambda j: (j["gpu"], j["cpu"]), default=None)
     hint = (f"e.g. {need['id']} needs {need['cpu']} cpu slots and {need['gpu']} gpus: start "
             f"`hwm worker --slots {need['cpu']}{' --gpus ' + str(need['gpu']) if need['gpu'] else ''}`"

@@ -135,6 +135,9 @@ class Scheduler:
         self.db_path.parent.mkdir(parents=True, exist_ok=True)
         self.lease_s, self.max_attempts, self.clock = lease_s, max_attempts, clock
         self.is_dead = is_dead or local_process_gone  # (worker info) -> True if that worker is known dead
+        # keys this run planned (``plan_only``): rows of other runs wait in the database for a run
+        # that plans them; None = every row (a coordinator serving a job file)
+        self.planned: frozenset[str] | None = None
         self._lock = threading.RLock()
         if readonly:  # another process (``hwm status``) looking at a live run: never write
             self._db = sqlite3.connect(f"file:{self.db_path}?mode=ro", uri=True, check_same_thread=False,
@@ -213,8 +216,14 @@ class Scheduler:
                     db.execute("UPDATE jobs SET spec=? WHERE key=? AND state='pending'", (spec, job["key"]))
         return added
 
+    def plan_only(self, keys: Iterable[str]) -> None:
+        """Hand out only these jobs: an interrupted run's other jobs (another FAMILY, another
+        profile) stay pending here until a run plans them again."""
+        self.planned = frozenset(keys)
+
     def claim(self, worker_id: str, resources: dict[str, int] | None = None) -> dict[str, Any] | None:
-        """Hand ``worker_id`` the first ready job that fits ``resources`` (its free cpu/gpu).
+        """Hand ``worker_id`` the first ready job that fits ``resources`` (its free cpu/gpu),
+        among the planned keys when ``plan_only`` was called.
 
         Returns the job dict plus ``attempt`` and ``lease_s``, or None if nothing is ready.
         """
@@ -225,11 +234,15 @@ class Scheduler:
             blocking = None  # keys not done yet: looked up once, and only when a candidate has deps
             rows = db.execute("SELECT key, spec, deps, attempt FROM jobs WHERE state='pending' AND cpu<=? AND gpu<=?"
                               " ORDER BY seq", (free_cpu, free_gpu)).fetchall()
+            planned = self.planned
             for key, spec, deps, attempt in rows:
+                if planned is not None and key not in planned:
+                    continue
                 deps = json.loads(deps)
                 if deps and blocking is None:
                     blocking = self._blocking_keys(db)
-                if any(d in blocking for d in deps):
+                # a dep this run did not plan is in the store (plan skips only cached jobs)
+                if any(d in blocking and (planned is None or d in planned) for d in deps):
                     continue
                 attempt += 1
                 db.execute("UPDATE jobs SET state='running', attempt=?, worker=?, lease_until=?, progress=0, message='',"

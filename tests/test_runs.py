@@ -43,3 +43,16 @@ def test_a_run_never_runs_the_stored_jobs_of_an_interrupted_other_run(toy, capsy
     sched = Scheduler.for_store(store, readonly=True)
     assert [sched.job(j["key"])["state"] for j in other] == ["pending", "pending"]
     sched.close()
+
+
+@pytest.mark.timeout(120)
+def test_a_job_asking_for_more_slots_than_any_worker_runs_on_the_largest(toy, capsys):  # noqa: F811
+    """`WORKERS=2` (1-slot workers) with stages of `resources: {cpu: 2}` used to abort after every
+    other job ran ("no worker takes the waiting jobs"); now they run with 1 slot, said once."""
+    text = (toy / "pipeline.yaml").read_text().replace("    outs: [b.json]\n", "    outs: [b.json]\n    resources: {cpu: 2}\n")
+    (toy / "pipeline.yaml").write_text(text.replace("    outs: [a.json]\n", "    outs: [a.json]\n    resources: {cpu: 2}\n"))
+    assert hwm(["run", "--store", str(toy / "store"), "--workers", "1"]) == 0
+    err = capsys.readouterr().err
+    assert "\n6 jobs ran, " in f"\n{err}"
+    said = [ln for ln in err.splitlines() if "cpu slots and the largest worker has 1" in ln]
+    assert len(said) == 1 and "5 jobs ask for 2 cpu slots" in said[0], err

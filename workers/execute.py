@@ -15,6 +15,7 @@ import subprocess
 import sys
 import threading
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -110,6 +111,19 @@ def _todo(pipeline_or_jobs, store: Store) -> tuple[Any, list[Job]]:
     return None, [j for j in jobs if not store.has(j.key)]
 
 
+def fit_to_workers(todo: list[Job], largest: int, say) -> list[Job]:
+    """Jobs asking for more cpu slots than the largest worker has get that worker's slots (one
+    line says so); otherwise they would wait forever after every other job ran."""
+    big = [j for j in todo if int(j.resources.get("cpu", 1)) > largest]
+    if not big:
+        return todo
+    asks = sorted({int(j.resources.get("cpu", 1)) for j in big})
+    say(f"{len(big)} jobs ask for {'/'.join(map(str, asks))} cpu slots and the largest worker has {largest}: "
+        f"running them with {largest} (e.g. {big[0].id}; without --workers, one worker gets a slot per core)")
+    fit = {j.key: replace(j, resources={**j.resources, "cpu": largest}) for j in big}
+    return [fit.get(j.key, j) for j in todo]
+
+
 def _queue(sched: Scheduler, todo: list[Job], say) -> None:
     stale = sched.drop_superseded(j.to_dict() for j in todo)
     if stale:
@@ -147,6 +161,8 @@ def execute(pipeline_or_jobs, store: Store, *, executor: str = "zenoh", workers:
         progress.close()
         return []
     workers = max(1, workers or os.cpu_count() or 1)
+    if not allow_remote:  # nobody bigger can join: the largest local worker runs what asks for more
+        todo = fit_to_workers(todo, workers * slots if executor == "local" else slots, say)
     sched = Scheduler.for_store(store, lease_s=lease_s, max_attempts=max_attempts)
     _queue(sched, todo, say)
     coord = Coordinator(store, sched, f"{'tls' if tls else 'tcp'}/{listen_host}:{port}", allow_remote=allow_remote,

@@ -213,7 +213,8 @@ class Scheduler:
                                   json.dumps(list(job.get("deps", []))), *job_resources(job), now))
                 added += cur.rowcount
                 if not cur.rowcount:  # a waiting row of the same key runs the spec planned now, not an older one
-                    db.execute("UPDATE jobs SET spec=? WHERE key=? AND state='pending'", (spec, job["key"]))
+                    db.execute("UPDATE jobs SET spec=?, cpu=?, gpu=? WHERE key=? AND state='pending'",
+                               (spec, *job_resources(job), job["key"]))
         return added
 
     def plan_only(self, keys: Iterable[str]) -> None:

@@ -10,7 +10,8 @@
    throughputs. Target >= 1.8x on 2 free cores (the machine may be shared: see "load").
 3. Time from kill -9 of a worker to its job being re-queued (liveliness DELETE) and re-claimed.
 
-Run: .venv/bin/python bench/bench_dispatch.py [--jobs 200] [--cpu-jobs 8] [--spin 3000000]
+Run: .venv/bin/python bench/bench_dispatch.py [--quick] [--jobs 200] [--cpu-jobs 8] [--spin 3000000]
+(--quick: a few jobs of each kind, seconds; the figures are then only a smoke check)
 """
 from __future__ import annotations
 
@@ -37,13 +38,23 @@ from workers.execute import spawn_worker, stop_workers  # noqa: E402
 from workers.scheduler import Scheduler  # noqa: E402
 
 
-def wait(cond, timeout, every=0.01):
+def wait(cond, timeout, every=0.01, procs=(), logs=""):
+    """Until ``cond()``; a worker of ``procs`` that exits stops the wait at once (its log says why)."""
     deadline = time.time() + timeout
     while time.time() < deadline:
         if cond():
             return True
+        dead = [p for p in procs if p.poll() is not None]
+        if dead:
+            raise RuntimeError(f"worker {dead[0].pid} exited with {dead[0].returncode}; see its log under {logs}")
         time.sleep(every)
-    raise TimeoutError(f"benchmark step timed out ({timeout} s); worker logs are under {tempfile.gettempdir()}")
+    raise TimeoutError(f"benchmark step timed out ({timeout} s); worker logs are under {logs}")
+
+
+def start_worker(coord, port: int, log: Path, extra=None):
+    """A local worker of ``coord``: its code digest and its run token (without the token the
+    coordinator refuses every request and the benchmark waited 600 s for nothing)."""
+    return spawn_worker(port, extra=extra, log_file=open(log, "wb"), code_digest=coord.code_digest, token=coord.token)
 
 
 def run_jobs(tmp: Path, jobs, n_workers: int, extra=None, lease_s=30.0, stats=False):
@@ -59,10 +70,9 @@ def run_jobs(tmp: Path, jobs, n_workers: int, extra=None, lease_s=30.0, stats=Fa
             if stats:
                 files.append(tmp / f"stats{i}.json")
                 args += ["--stats-file", str(files[-1])]
-            procs.append(spawn_worker(port, extra=args, log_file=open(tmp / f"w{i}.log", "wb"),
-                                      code_digest=coord.code_digest))
+            procs.append(start_worker(coord, port, tmp / f"w{i}.log", args))
         # time from the first claim to the last completion: worker start-up is not dispatch
-        wait(sched.finished, 600, every=0.005)
+        wait(sched.finished, 600, every=0.005, procs=procs, logs=tmp)
         att = sched.attempts()
         span = max(a["ended_at"] for a in att) - min(a["started_at"] for a in att)
     finally:
@@ -73,25 +83,25 @@ def run_jobs(tmp: Path, jobs, n_workers: int, extra=None, lease_s=30.0, stats=Fa
     return span, [x for xs in per_job for x in xs]
 
 
-def kill9_requeue(tmp: Path, repeats: int = 3):
+def kill9_requeue(tmp: Path, repeats: int = 3, sleep_s: float = 5.0):
     out = []
     for r in range(repeats):
         d = tmp / f"kill{r}"
         d.mkdir(parents=True)
         store = Store(d / "store")
         sched = Scheduler.for_store(store, lease_s=30.0)
-        jobs = matrix(2, f"k{r}", sleep_s=5.0)
+        jobs = matrix(2, f"k{r}", sleep_s=sleep_s)
         sched.add_jobs(jobs)
         port = free_port()
         coord = Coordinator(store, sched, f"tcp/127.0.0.1:{port}", log=lambda m: None).start()
         procs = []
         try:
-            procs.append(spawn_worker(port, log_file=open(d / "w0.log", "wb"), code_digest=coord.code_digest))
-            wait(lambda: any(j["state"] == "running" for j in sched.jobs()), 60)
+            procs.append(start_worker(coord, port, d / "w0.log"))
+            wait(lambda: any(j["state"] == "running" for j in sched.jobs()), 60, procs=procs, logs=d)
             victim = next(j for j in sched.jobs() if j["state"] == "running")
-            procs.append(spawn_worker(port, log_file=open(d / "w1.log", "wb"), code_digest=coord.code_digest))
-            wait(lambda: sum(w["alive"] for w in sched.status()["workers"]) == 2, 60)
-            wait(lambda: sum(j["state"] == "running" for j in sched.jobs()) == 2, 60)  # both busy
+            procs.append(start_worker(coord, port, d / "w1.log"))
+            wait(lambda: sum(w["alive"] for w in sched.status()["workers"]) == 2, 60, procs=procs, logs=d)
+            wait(lambda: sum(j["state"] == "running" for j in sched.jobs()) == 2, 60, procs=procs, logs=d)  # both busy
             t0 = time.time()
             os.kill(procs[0].pid, signal.SIGKILL)
             wait(lambda: victim["worker"] in coord.lost_at, 30, every=0.001)
@@ -129,11 +139,14 @@ def main() -> int:
     ap.add_argument("--subprocess-jobs", type=int, default=20, help="no-op jobs with subprocess isolation")
     ap.add_argument("--cpu-jobs", type=int, default=8, help="CPU-bound jobs for the scaling run")
     ap.add_argument("--spin", type=int, default=15_000_000, help="loop iterations per CPU-bound job")
+    ap.add_argument("--quick", action="store_true", help="a few jobs of each kind (seconds): a smoke check")
     ap.add_argument("--out", type=Path, default=ROOT / "reports" / "bench" / "dispatch.json")
     args = ap.parse_args()
+    if args.quick:
+        args.jobs, args.subprocess_jobs, args.cpu_jobs, args.spin = 20, 2, 2, 200_000
     tmp = Path(tempfile.mkdtemp(prefix="hwm-bench-"))
     res: dict = {"host": socket.gethostname(), "cpus": os.cpu_count(), "python": platform.python_version(),
-                 "load_before": os.getloadavg()}
+                 "load_before": os.getloadavg(), "quick": args.quick}
 
     # 1. dispatch overhead, no-op jobs run inside the worker
     jobs = matrix(args.jobs, "noop")
@@ -167,7 +180,7 @@ def main() -> int:
     print("raw", res["raw_scaling_same_work"], flush=True)
 
     # 3. kill -9 -> re-queue
-    res["kill9"] = kill9_requeue(tmp)
+    res["kill9"] = kill9_requeue(tmp, *((1, 2.0) if args.quick else ()))
     print("kill9", res["kill9"], flush=True)
     res["load_after"] = os.getloadavg()
     args.out.parent.mkdir(parents=True, exist_ok=True)

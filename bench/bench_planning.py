@@ -125,10 +125,10 @@ def eval_speedup(low: PLDM, n_trials: int, samples: int, horizon: int, max_steps
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser()
+    ap = argparse.ArgumentParser(description="planning throughput and batched-evaluation speed-up")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--arch", default="cpu", choices=sorted(CONFIGS))
-    ap.add_argument("--quick", action="store_true", help="smaller sizes (a smoke run)")
+    ap.add_argument("--quick", action="store_true", help="tiny sizes (seconds): a smoke check")
     ap.add_argument("--out", default="reports/bench/planning.json")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -146,11 +146,12 @@ def main() -> None:
 
     from stages.host import cpu_name
 
-    out = {"host": {"cpu": cpu_name(), "threads": torch.get_num_threads(), "torch": torch.__version__}, "arch": args.arch}
+    out = {"host": {"cpu": cpu_name(), "threads": torch.get_num_threads(), "torch": torch.__version__}, "arch": args.arch,
+           "quick": args.quick}
     out["large_conv"] = large_conv_gflops(repeats)
     if args.quick:
-        shapes_low = [(4, 32, 20)]
-        shapes_high = [(4, 64, 5)]
+        shapes_low = [(2, 16, 8)]
+        shapes_high = [(2, 16, 3)]
     else:  # small-profile-like batches: B trials x N samples
         shapes_low = [(1, 64, 40), (20, 64, 20), (20, 250, 5)]
         shapes_high = [(20, 200, 3)]
@@ -165,7 +166,7 @@ def main() -> None:
     best = max(r["gflop_per_s"] for r in out["low_level"] + out["high_level"])
     out["best_planning_fraction_of_conv"] = best / out["large_conv"]["gflop_per_s"]
     if args.quick:
-        out["eval"] = [eval_speedup(low, n_trials=3, samples=16, horizon=12, max_steps=12)]
+        out["eval"] = [eval_speedup(low, n_trials=2, samples=8, horizon=6, max_steps=6)]
     else:  # batching pays where one episode's N samples are too few rows for an efficient conv
         out["eval"] = [eval_speedup(low, n_trials=6, samples=n, horizon=20, max_steps=24) for n in (16, 64)]
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)

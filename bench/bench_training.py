@@ -1,6 +1,7 @@
 """Training throughput of the PLDM configs next to a FLOP-based bound (for `make bench`).
 
-    .venv/bin/python bench/bench_training.py [--threads 1] [--configs cpu,paper]   (-> reports/bench/training.json)
+    .venv/bin/python bench/bench_training.py [--threads 1] [--configs cpu,paper] [--quick] [--out F]
+    (-> reports/bench/training.json; --quick: the cpu config, batch 2, one timed step: a smoke check)
 
 bound = (GFLOP/s of a large 3x3 conv timed in the same run) / (training FLOP per frame), with
 training FLOP = 3 x forward conv FLOP (forward + two backward products).
@@ -83,24 +84,28 @@ def training_throughput(arch: str, batch: int, window: int = 15, steps: int = 3,
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser()
+    ap = argparse.ArgumentParser(description="PLDM training throughput next to a FLOP-based bound")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--configs", default="cpu,paper")
     ap.add_argument("--batch", type=int, default=16)
+    ap.add_argument("--quick", action="store_true", help="cpu config, batch 2, one timed step (seconds)")
+    ap.add_argument("--out", type=Path, default=ROOT / "reports" / "bench" / "training.json")
     args = ap.parse_args()
+    if args.quick:
+        args.configs, args.batch = "cpu", 2
     torch.set_num_threads(args.threads)
-    gflops = large_conv_gflops()
+    gflops = large_conv_gflops(0.2 if args.quick else 1.0)
     rows = []
     for arch in args.configs.split(","):
-        r = training_throughput(arch, args.batch)
+        r = training_throughput(arch, args.batch, **({"window": 4, "steps": 1} if args.quick else {}))
         r["bound_frames_per_s"] = gflops / r["train_gflop_per_frame"]
         r["large_conv_gflops"] = gflops
         rows.append(r)
         print(json.dumps(r))
-    out = ROOT / "reports" / "bench" / "training.json"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"host": platform.node(), "cpu": platform.processor(), "cores": os.cpu_count(),
-                               "threads": args.threads, "batch": args.batch, "results": rows}, indent=1))
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps({"host": platform.node(), "cpu": platform.processor(), "cores": os.cpu_count(),
+                                    "threads": args.threads, "batch": args.batch, "quick": args.quick,
+                                    "results": rows}, indent=1))
 
 
 if __name__ == "__main__":

@@ -2,7 +2,10 @@
 PROFILE ?= small
 FAMILY ?=
 WORKERS ?=
-CONNECT ?= tcp/127.0.0.1:7447
+PORT ?=
+CONNECT ?= tcp/127.0.0.1:$(or $(PORT),7447)
+TOKEN ?=
+QUICK ?=
 STORE ?= .hwm
 VENV := .venv
 HWM := $(VENV)/bin/hwm
@@ -16,13 +19,14 @@ FAMILY_ONLY = $(if $(filter maze,$(FAMILY)),--only report,$(if $(filter pusht,$(
 .PHONY: all setup test report bench worker clean status explain help handwritten
 help:
 	@echo "make all [PROFILE=quick|small|paper] [WORKERS=N]  run the pipeline, then the reports"
+	@echo "         [PORT=P]                                 coordinator port (default: a free one)"
 	@echo "         [FAMILY=maze|pusht]                      one experiment family only (default: both)"
 	@echo "make test                                         run the test suite"
 	@echo "make report                                       rebuild reports/ from stored results"
-	@echo "make bench                                        benchmarks -> reports/bench/*.json"
+	@echo "make bench [QUICK=1]                              benchmarks -> reports/bench/*.json (QUICK: seconds)"
 	@echo "make handwritten [TRIALS=F]                       the same models on hand-written trials -> reports/handwritten/"
-	@echo "make worker CONNECT=tcp/HOST:7447                 join a run as a worker"
-	@echo "make explain / make status                        what would run and why / what ran"
+	@echo "make worker CONNECT=tcp/HOST:7447 TOKEN=FILE      join a run as a worker (FILE: a copy of its run token)"
+	@echo "make explain / make status [PROFILE=...]          what would run and why / what ran (default: last profile)"
 	@echo "make clean                                        remove caches (the store only if you confirm)"
 
 $(STAMP): pyproject.toml scripts/setup.sh
@@ -32,31 +36,33 @@ $(STAMP): pyproject.toml scripts/setup.sh
 setup: $(STAMP)
 
 all: $(STAMP)
-	$(HWM) run --profile $(PROFILE) $(if $(WORKERS),--workers $(WORKERS)) $(FAMILY_ONLY)
+	$(HWM) run --profile $(PROFILE) $(if $(WORKERS),--workers $(WORKERS)) $(if $(PORT),--port $(PORT)) $(FAMILY_ONLY)
 
 # The trained models are reused (same keys); only the trials, the sweep and the report run again.
 handwritten: $(STAMP)
-	$(HWM) run --profile $(PROFILE) --set trials.file=$(TRIALS) --only report --publish-dir reports/handwritten
+	$(HWM) run --profile $(PROFILE) $(if $(PORT),--port $(PORT)) --set trials.file=$(TRIALS) --only report --publish-dir reports/handwritten
 
 test: $(STAMP)
 	$(VENV)/bin/python -m pytest -q -p no:cacheprovider
 
-# without PROFILE=..., the profile of the last `make all`
+# PROFILE=... given (command line or environment), else the profile of the last `make all`
+GIVEN_PROFILE = $(if $(filter command line environment,$(origin PROFILE)),--profile $(PROFILE))
+
 report: $(STAMP)
-	$(HWM) report $(if $(filter command line environment,$(origin PROFILE)),--profile $(PROFILE))
+	$(HWM) report $(GIVEN_PROFILE)
 
 explain: $(STAMP)
-	$(HWM) explain --profile $(PROFILE)
+	$(HWM) explain $(GIVEN_PROFILE)
 
 status: $(STAMP)
-	$(HWM) status --profile $(PROFILE)
+	$(HWM) status $(GIVEN_PROFILE)
 
 bench: $(STAMP)
 	@mkdir -p reports/bench
-	@for b in bench/bench_*.py; do echo "== $$b"; $(VENV)/bin/python $$b || exit 1; done
+	@for b in bench/bench_*.py; do echo "== $$b"; $(VENV)/bin/python $$b $(if $(QUICK),--quick) || exit 1; done
 
 worker: $(STAMP)
-	$(HWM) worker --connect $(CONNECT)
+	$(HWM) worker --connect $(CONNECT) $(if $(TOKEN),--token-file $(TOKEN))
 
 clean:
 	rm -rf .pytest_cache build *.egg-info

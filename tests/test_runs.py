@@ -9,7 +9,7 @@ from workers.cli import main as hwm
 from workers.scheduler import Scheduler
 
 from tests.test_engine import ran, toy  # noqa: F401 - the toy pipeline fixture
-from tests.test_workers import executions, make_job, matrix
+from tests.test_workers import executions, free_port, make_job, matrix
 
 
 def test_claims_are_restricted_to_the_planned_keys(tmp_path):
@@ -56,3 +56,27 @@ def test_a_job_asking_for_more_slots_than_any_worker_runs_on_the_largest(toy, ca
     assert "\n6 jobs ran, " in f"\n{err}"
     said = [ln for ln in err.splitlines() if "cpu slots and the largest worker has 1" in ln]
     assert len(said) == 1 and "5 jobs ask for 2 cpu slots" in said[0], err
+
+
+@pytest.mark.timeout(120)
+def test_a_local_run_without_port_picks_a_free_one_and_says_so_first(toy, capsys):  # noqa: F811
+    """A second checkout's `make all` collided on 7447; --port still chooses."""
+    store = str(toy / "store")
+    assert hwm(["run", "--store", store, "--executor", "zenoh", "--only", "a"]) == 0
+    lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("[")]
+    assert "coordinator port " in lines[0] and "a free one" in lines[0], lines
+    port = int(lines[0].split("coordinator port ")[1].split()[0])
+    assert any(f"coordinator on tcp/127.0.0.1:{port}:" in ln for ln in lines)
+    given = free_port()
+    assert hwm(["run", "--store", store, "--executor", "zenoh", "--port", str(given)]) == 0
+    err = capsys.readouterr().err
+    assert f"coordinator on tcp/127.0.0.1:{given}:" in err and "a free one" not in err
+
+
+def test_the_port_of_a_run_that_accepts_remote_workers_stays_the_known_one():
+    from workers.coordinator import pick_port
+    from workers.protocol import DEFAULT_PORT
+    assert pick_port("10.0.0.5", None, allow_remote=True) == (DEFAULT_PORT, False)
+    assert pick_port("127.0.0.1", 7471, allow_remote=False) == (7471, False)
+    port, picked = pick_port("127.0.0.1", None, allow_remote=False)
+    assert picked and port != DEFAULT_PORT

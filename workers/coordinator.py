@@ -49,7 +49,8 @@ def check_listen(listen: str, *, allow_remote: bool, auth: tuple[str, str] | Non
 def listener_parser() -> argparse.ArgumentParser:
     """The listener's flags, one definition for ``hwm run`` and ``python -m workers.coordinator``."""
     ap = argparse.ArgumentParser(add_help=False)
-    ap.add_argument("--port", type=int, default=P.DEFAULT_PORT, help=f"coordinator port (default: {P.DEFAULT_PORT})")
+    ap.add_argument("--port", type=int, default=None,
+                    help=f"coordinator port (default: a free port for a loopback run, {P.DEFAULT_PORT} with --allow-remote)")
     ap.add_argument("--listen", "--host", default="127.0.0.1", metavar="HOST",
                     help="coordinator listen address (default: loopback; others need --allow-remote and auth or TLS)")
     ap.add_argument("--allow-remote", action="store_true", help="allow listening on a non-loopback address")
@@ -98,6 +99,19 @@ def port_free(host: str, port: int) -> bool:
                 return False
             raise
     return True
+
+
+def pick_port(host: str, port: int | None, allow_remote: bool) -> tuple[int, bool]:
+    """(port, picked): the given one; else the well-known one where remote workers must find it,
+    else a free one (a second checkout's run must not collide on the well-known port)."""
+    if port is not None:
+        return port, False
+    if allow_remote:
+        return P.DEFAULT_PORT, False
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as s:
+        s.bind((host if host != "localhost" else "127.0.0.1", 0))
+        return s.getsockname()[1], True
 
 
 class Coordinator:
@@ -334,7 +348,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.jobs:
         sched.add_jobs(json.loads(args.jobs.read_text()))
     tls = listener_tls(args)
-    coord = Coordinator(store, sched, f"{'tls' if tls else 'tcp'}/{args.listen}:{args.port}",
+    port = args.port or P.DEFAULT_PORT  # a coordinator alone serves workers started elsewhere: a known port
+    coord = Coordinator(store, sched, f"{'tls' if tls else 'tcp'}/{args.listen}:{port}",
                         allow_remote=args.allow_remote, auth_dictionary=args.auth_dictionary, tls=tls,
                         shared_store=not args.no_shared_store)
     stop = threading.Event()  # SIGTERM/SIGINT, or every job finished with --until-done

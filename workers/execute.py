@@ -22,7 +22,7 @@ from typing import Any
 from storage.store import Store
 from workers import protocol as P
 from workers.codedigest import REPO_ROOT
-from workers.coordinator import Coordinator, CoordinatorError, read_auth_dictionary
+from workers.coordinator import Coordinator, CoordinatorError, pick_port, read_auth_dictionary
 from workers.engine import JobOutcome, Progress, plan, write_lock
 from workers.pipeline import Job
 from workers.scheduler import Scheduler, outcome_of
@@ -138,7 +138,7 @@ def _queue(sched: Scheduler, todo: list[Job], say) -> None:
 
 
 def execute(pipeline_or_jobs, store: Store, *, executor: str = "zenoh", workers: int | None = None,
-            slots: int = 1, port: int = P.DEFAULT_PORT, device: str = "auto", lease_s: float = 30.0,
+            slots: int = 1, port: int | None = P.DEFAULT_PORT, device: str = "auto", lease_s: float = 30.0,
             max_attempts: int = 3, progress_every_s: float = 20.0, stuck_s: float = 30.0,
             listen_host: str = "127.0.0.1", allow_remote: bool = False, auth_dictionary: Path | None = None,
             tls: dict[str, str] | None = None, tls_ca: str | None = None, log=None) -> list[JobOutcome]:
@@ -148,6 +148,7 @@ def execute(pipeline_or_jobs, store: Store, *, executor: str = "zenoh", workers:
     ``executor="zenoh"``: ``workers`` local worker processes of ``slots`` slots each; a
     ``listen_host`` other than loopback needs ``allow_remote`` and ``auth_dictionary`` or ``tls``.
     ``executor="local"``: one in-process worker with ``workers * slots`` slots, no network.
+    ``port=None``: a free port for a loopback run (said in the first line), 7447 with ``allow_remote``.
     """
     if executor not in ("zenoh", "local"):
         raise CoordinatorError(f"unknown executor {executor!r}: use zenoh or local")
@@ -160,6 +161,10 @@ def execute(pipeline_or_jobs, store: Store, *, executor: str = "zenoh", workers:
     if not todo:
         progress.close()
         return []
+    if executor == "zenoh":
+        port, picked = pick_port(listen_host, port, allow_remote)
+        if picked:
+            say(f"coordinator port {port} (a free one: none was given; choose with --port or make PORT=)")
     workers = max(1, workers or os.cpu_count() or 1)
     if not allow_remote:  # nobody bigger can join: the largest local worker runs what asks for more
         todo = fit_to_workers(todo, workers * slots if executor == "local" else slots, say)

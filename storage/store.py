@@ -16,6 +16,7 @@ killed at any point leaves either nothing or a whole artifact.
 """
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import os
@@ -130,12 +131,26 @@ RUN_LOCK = "run.lock"  # in the store's state/: every `hwm run` holds it shared,
 SCHEDULER_LOCK = "scheduler.lock"
 
 
+UNWRITABLE = (errno.EROFS, errno.EACCES, errno.EPERM)
+
+
+def unwritable(root: Path, e: OSError) -> StoreError:
+    """The one line for a store this process cannot write (a read-only mount, another's files)."""
+    return StoreError(f"store {root} is not writable ({e.strerror}: {e.filename}); give a writable "
+                      "--store DIR (or $HWM_STORE), or remount it read-write")
+
+
 def store_lock(store: "Store", exclusive: bool, name: str = RUN_LOCK):
     """An advisory lock on the store (released when the returned file is closed, or the process
     dies); None if an exclusive lock is wanted and another process holds it."""
     import fcntl
 
-    f = open(store.state_dir() / name, "a+")
+    try:
+        f = open(store.state_dir() / name, "a+")
+    except OSError as e:
+        if e.errno in UNWRITABLE:
+            raise unwritable(store.root, e) from None
+        raise
     try:
         fcntl.flock(f, (fcntl.LOCK_EX | fcntl.LOCK_NB) if exclusive else fcntl.LOCK_SH)
     except BlockingIOError:
@@ -165,6 +180,14 @@ def hold_scheduler_lock(store: "Store", what: str):
 class Store:
     def __init__(self, root: Path | str | None = None):
         self.root = Path(root) if root is not None else default_root()
+        # a file where the store (or a directory above it) should be: one line now, not a
+        # NotADirectoryError from deep inside the first lookup
+        for p in (self.root, *self.root.parents):
+            if p.exists():
+                if not p.is_dir():
+                    raise StoreError(f"store {self.root}: {p} is a file, not a directory; give --store "
+                                     f"(or $HWM_STORE) a directory, or move the file away")
+                break
 
     # -- paths -------------------------------------------------------------------------------
     def artifact_dir(self, key: str) -> Path:
@@ -177,8 +200,13 @@ class Store:
 
     def state_dir(self) -> Path:
         p = self.root / "state"  # the run token and the scheduler database: the owner's only
-        p.parent.mkdir(parents=True, exist_ok=True)
-        p.mkdir(mode=0o700, exist_ok=True)
+        try:
+            p.parent.mkdir(parents=True, exist_ok=True)
+            p.mkdir(mode=0o700, exist_ok=True)
+        except OSError as e:
+            if e.errno in UNWRITABLE:
+                raise unwritable(self.root, e) from None
+            raise
         return p
 
     def lock_path(self, stage: str, job_id: str) -> Path:

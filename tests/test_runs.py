@@ -80,3 +80,33 @@ def test_the_port_of_a_run_that_accepts_remote_workers_stays_the_known_one():
     assert pick_port("127.0.0.1", 7471, allow_remote=False) == (7471, False)
     port, picked = pick_port("127.0.0.1", None, allow_remote=False)
     assert picked and port != DEFAULT_PORT
+
+
+@pytest.mark.parametrize("where", ["store", "above"])
+def test_a_store_path_that_is_a_file_is_one_line(toy, capsys, where):  # noqa: F811
+    (toy / "afile").write_text("not a store")
+    store = toy / "afile" if where == "store" else toy / "afile" / "sub"
+    for cmd in (["run"], ["status"], ["explain"], ["gc", "--yes"]):
+        assert hwm([*cmd, "--store", str(store)]) == 2, cmd
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "is a file, not a directory" in err[0] and "--store" in err[0], (cmd, err)
+
+
+def test_a_read_only_store_is_one_line(toy, capsys, monkeypatch):  # noqa: F811
+    """EROFS on state/run.lock (a store on a read-only mount) was a raw traceback. Root ignores
+    file modes, so the mount's refusal is simulated where the store opens its lock."""
+    import errno
+
+    import storage.store as store_mod
+
+    real_open = open
+
+    def read_only(path, *a, **kw):
+        if str(path).endswith(store_mod.RUN_LOCK):
+            raise OSError(errno.EROFS, "Read-only file system", str(path))
+        return real_open(path, *a, **kw)
+    monkeypatch.setattr(store_mod, "open", read_only, raising=False)
+    for cmd in (["run"], ["gc", "--yes"]):
+        assert hwm([*cmd, "--store", str(toy / "store")]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "is not writable (Read-only file system" in err[0] and "writable --store" in err[0], err

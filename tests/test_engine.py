@@ -103,9 +103,11 @@ def test_toy_pipeline_caches_and_reruns_only_what_changed(toy, capsys):
     assert ran(capsys) == 6
     assert (Store(toy / "store").artifact_dir(load_pipeline("pipeline.yaml").jobs()[-1].key) / "c.txt").read_text() == "90.0"
 
-    t0 = time.perf_counter()
-    assert hwm(args) == 0
-    assert time.perf_counter() - t0 < 1.0
+    # a cached run decides from the store alone: no scheduler, no coordinator, no worker (its
+    # speed, "< 1 s" in the README, is not asserted here: a loaded machine would fail it)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr("workers.execute.Scheduler.for_store", lambda *a, **k: pytest.fail("a cached run scheduled"))
+        assert hwm(args) == 0
     assert ran(capsys) == 0
 
     # one matrix value changes: that job + b + c re-run (3)
@@ -471,11 +473,14 @@ def test_a_hanging_stage_is_killed_at_its_timeout(toy, capsys, executor):
     """Issue 14's fault list: a stage that hangs ends with a one-line error naming the limit."""
     (toy / "toystages" / "h.py").write_text(TOY_HANG)
     (toy / "pipeline.yaml").write_text(HANG_PIPELINE)
-    t0 = time.time()
     assert hwm(["run", "--store", str(toy / "store"), "--executor", executor, "--port", str(free_port())]) == 1
-    assert time.time() - t0 < 25  # not the 600 s the stage would sleep, nor 3 attempts of 3 s each + start-up
     err = capsys.readouterr().err
-    assert Scheduler.for_store(Store(toy / "store")).job(load_pipeline("pipeline.yaml").jobs()[0].key)["attempt"] == 1
+    sched = Scheduler.for_store(Store(toy / "store"))
+    key = load_pipeline("pipeline.yaml").jobs()[0].key
+    (att,) = sched.attempts(key)  # one attempt: a timeout is final, not retried
+    assert sched.job(key)["attempt"] == 1 and att["outcome"] == "failed"
+    # killed near its 3 s limit, not after the 600 s it would sleep: a ratio, safe under load
+    assert (att["ended_at"] - att["started_at"]) / 600 < 0.1
     assert "timed out after 3 s" in err and "timeout:" in err
     # --timeout is the default for stages without their own; a stage's own wins
     (toy / "pipeline.yaml").write_text(HANG_PIPELINE.replace("    timeout: 3\n", ""))

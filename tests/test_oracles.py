@@ -52,7 +52,11 @@ def test_bfs_subgoals_lead_around_the_wall():
 
 
 def test_random_cost_ignores_the_goal():
-    cost = RandomCost(seed=3)
+    """Two goals from the same generator state give the same costs (the goal is never read);
+    only the generator moving on changes them."""
     lat = torch.zeros(64, 5, 2)
-    a, b = cost(lat, torch.zeros(64, 2)), cost(lat, torch.ones(64, 2))
-    assert a.shape == (64,) and not torch.equal(a, b) and 0 <= a.min() and a.max() <= 1
+    a = RandomCost(seed=3)(lat, torch.zeros(64, 2))
+    b = RandomCost(seed=3)(lat, torch.full((64, 2), 7.0))
+    assert a.shape == (64,) and torch.equal(a, b) and 0 <= a.min() and a.max() <= 1
+    cost = RandomCost(seed=3)
+    assert not torch.equal(cost(lat, torch.zeros(64, 2)), cost(lat, torch.zeros(64, 2)))  # noise, not a constant

@@ -383,7 +383,9 @@ def test_kill9_worker_mid_job_requeues_elsewhere(cluster, tmp_path):
     assert att[0]["outcome"] == "lost" and att[-1]["outcome"] == "done"
     assert att[-1]["worker"] != victim["worker"]
     assert executions(log)[victim["key"]] == 2  # really ran twice, recorded once
-    assert requeue_s < 2.0
+    # re-queued by the liveliness DELETE (outcome "lost", above), not by the 5 s lease running
+    # out ("expired"); how fast is bench_dispatch.py's kill9 figure, not a wall-clock assert here
+    assert att[0]["error"].startswith("worker lost"), att[0]
     print(f"kill -9 -> re-queue: {requeue_s * 1000:.0f} ms")
 
 
@@ -581,7 +583,6 @@ def test_worker_in_second_host_joins_over_tcp(tmp_path):
         subprocess.run(["ip", "netns", "del", ns], capture_output=True)
 
 
-@pytest.mark.timeout(60)
 def _coordinator_with_password(tmp_path) -> tuple[Coordinator, int]:
     """A started coordinator whose router admits only the zenoh user hwm:s3cret."""
     (tmp_path / "users").write_text("hwm:s3cret\n")
@@ -590,6 +591,7 @@ def _coordinator_with_password(tmp_path) -> tuple[Coordinator, int]:
                        auth_dictionary=tmp_path / "users", log=lambda m: None).start(), port
 
 
+@pytest.mark.timeout(60)
 def test_user_password_auth_is_enforced(tmp_path):
     import zenoh
 

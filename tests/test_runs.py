@@ -110,3 +110,43 @@ def test_a_read_only_store_is_one_line(toy, capsys, monkeypatch):  # noqa: F811
         assert hwm([*cmd, "--store", str(toy / "store")]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and "is not writable (Read-only file system" in err[0] and "writable --store" in err[0], err
+
+
+def _running(store: Store) -> bool:
+    try:
+        sched = Scheduler.for_store(store, readonly=True)
+    except Exception:  # noqa: BLE001 - not created yet
+        return False
+    try:
+        return any(j["state"] == "running" for j in sched.jobs())
+    except Exception:  # noqa: BLE001 - tables not there yet
+        return False
+    finally:
+        sched.close()
+
+
+@pytest.mark.parametrize("executor", ["local", "zenoh"])
+@pytest.mark.timeout(120)
+def test_sigterm_says_interrupted_not_failed(toy, executor):  # noqa: F811
+    import signal
+    import subprocess
+    import sys
+
+    from tests.test_engine import HANG_PIPELINE, TOY_HANG
+    from tests.test_workers import wait_for
+
+    (toy / "toystages" / "h.py").write_text(TOY_HANG)
+    (toy / "pipeline.yaml").write_text(HANG_PIPELINE.replace("    timeout: 3\n", ""))
+    store = Store(toy / "store")
+    proc = subprocess.Popen([sys.executable, "-m", "workers.cli", "run", "--store", str(store.root), "--executor",
+                             executor], cwd=toy, stderr=subprocess.PIPE, text=True)
+    try:
+        wait_for(lambda: _running(store), 60, "the job to run")
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 143, err
+    assert "0 failed or skipped, 1 interrupted" in err and "  interrupted: h " in err, err
+    assert "running: h" not in err

@@ -94,19 +94,23 @@ def cmd_run(args) -> int:
     except (CoordinatorError, SchedulerError) as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_USAGE
-    failed = [o for o in outcomes if o.status != "done"]
+    failed = [o for o in outcomes if o.status in ("failed", "skipped")]
+    stopped = [o for o in outcomes if o.status == "interrupted"]
     ran = sum(o.status == "done" for o in outcomes)
     total = len(pipeline.jobs())
-    print(f"{ran} jobs ran, {total - len(outcomes)} cached, {len(failed)} failed or skipped "
-          f"({time.perf_counter() - t0:.2f}s)", file=sys.stderr)
+    print(f"{ran} jobs ran, {total - len(outcomes)} cached, {len(failed)} failed or skipped"
+          + (f", {len(stopped)} interrupted" if stopped else "") + f" ({time.perf_counter() - t0:.2f}s)", file=sys.stderr)
     for o in failed:
         print(f"  {o.status}: {o.job.id}: {o.error}", file=sys.stderr)
+    if stopped:
+        print(f"  interrupted: {', '.join(o.job.id for o in stopped[:5])}{' ...' if len(stopped) > 5 else ''} "
+              "(finished jobs are kept; run the same command again to resume)", file=sys.stderr)
     from workers.reporting import publish_finished
 
     for line in publish_finished(pipeline, store, args.publish_dir):
         print(line, file=sys.stderr)
     print_warnings(pipeline, store)
-    return 1 if failed else 0
+    return 143 if stopped else 1 if failed else 0  # 128 + SIGTERM, as a shell reports it
 
 
 def print_warnings(pipeline, store) -> None:

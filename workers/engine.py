@@ -84,7 +84,7 @@ def plan(pipeline: Pipeline, store: Store) -> list[PlannedJob]:
 @dataclass
 class JobOutcome:
     job: Job
-    status: str  # done | failed | skipped
+    status: str  # done | failed | skipped | interrupted (the run was stopped first)
     duration_s: float = 0.0
     error: str = ""
 

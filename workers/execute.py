@@ -193,7 +193,7 @@ def execute(pipeline_or_jobs, store: Store, *, executor: str = "zenoh", workers:
         coord.close()
         signal.signal(signal.SIGTERM, old)
         progress.close()
-    outcomes = [_outcome(job, sched.job(job.key) or {}) for job in todo]
+    outcomes = [_outcome(job, sched.job(job.key) or {}, interrupted=stop.is_set()) for job in todo]
     if pipeline is not None:
         for o in outcomes:
             if o.status == "done":
@@ -213,9 +213,12 @@ def _zenoh_starter(coord, port, slots, device, gpus, listen_host, tls, tls_ca, a
     return lambda i: spawn_worker(port, gpus=gpus if i == 0 else 0, **wkw)
 
 
-def _outcome(job: Job, rec: dict) -> JobOutcome:
-    """A job's outcome from its scheduler row."""
+def _outcome(job: Job, rec: dict, interrupted: bool = False) -> JobOutcome:
+    """A job's outcome from its scheduler row; one not finished when SIGTERM stopped the run was
+    interrupted (it stays in the scheduler db and runs when the same command runs again)."""
     status = outcome_of(rec)
+    if status == "running" and interrupted:
+        return JobOutcome(job, "interrupted", 0.0, "stopped by SIGTERM before it finished")
     dur = (rec.get("finished_at") or 0) - (rec.get("started_at") or rec.get("finished_at") or 0)
     return JobOutcome(job, status, dur, "" if status == "done" else (rec.get("error") or rec.get("state") or ""))
 

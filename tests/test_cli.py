@@ -170,3 +170,29 @@ def test_a_second_run_on_a_store_in_use_is_refused_with_one_line(toy, capsys):  
     finally:
         other.close()
     assert hwm(["run", "--store", str(store.root)]) == 0 and list(store.keys())
+
+
+def test_worker_help_shows_the_connect_default():
+    out = subprocess.run([sys.executable, "-m", "workers.cli", "worker", "--help"], cwd=ROOT, capture_output=True,
+                         text=True)
+    assert "(default: tcp/127.0.0.1:7447)" in " ".join(out.stdout.split())
+
+
+def test_the_worker_retry_line_names_no_path_inside_the_zenoh_library(tmp_path):
+    """It printed "... at /root/.cargo/git/c" (zenoh's source path, cut at 80 characters)."""
+    import threading
+
+    from storage.store import Store
+    from tests.test_workers import free_port, wait_for
+    from workers.worker import Worker
+
+    lines: list[str] = []
+    w = Worker(f"tcp/127.0.0.1:{free_port()}", token=b"k" * 32, store=Store(tmp_path / "w"), log=lines.append)
+    t = threading.Thread(target=w.run, daemon=True)
+    t.start()
+    try:
+        line = wait_for(lambda: next((ln for ln in lines if "retrying" in ln), None), 30, "the retry line")
+    finally:
+        w.shutdown()
+        t.join(10)
+    assert "Unable to connect" in line and ".cargo" not in line and " at /" not in line, line

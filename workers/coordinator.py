@@ -157,7 +157,7 @@ class Coordinator:
         except Exception as e:  # noqa: BLE001 - zenoh raises ZError for everything
             if "in use" in str(e).lower():
                 raise in_use from None
-            raise CoordinatorError(f"cannot start the zenoh router on {self.listen}: {str(e).splitlines()[0]}") from None
+            raise CoordinatorError(f"cannot start the zenoh router on {self.listen}: {P.zenoh_error(e)}") from None
         try:
             for name, fn in self.handlers().items():
                 self._decls.append(self.session.declare_queryable(P.rpc_key(self.ns, name), self._callback(name, fn)))

@@ -47,6 +47,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 import shutil
 import struct
 from pathlib import Path
@@ -343,6 +344,13 @@ def upload_artifact(transport: Transport, store, key: str, *, worker: str, attem
                      data, timeout=timeout)
     h, _ = call(transport, "blob_put_end", {"upload": upload}, timeout=timeout)
     return bool(h.get("committed"))
+
+
+def zenoh_error(e: BaseException) -> str:
+    """A zenoh error's first line without the " at /root/.cargo/.../orchestrator.rs:447." that
+    zenoh appends: a path inside the library's build, of no use to the person reading the line."""
+    line = (str(e).splitlines() or [type(e).__name__])[0]
+    return re.sub(r"\s+at /\S+\.rs:\d+\.?$", "", line).rstrip() or type(e).__name__
 
 
 def backoff(attempt: int, base: float = 0.2, cap: float = 5.0) -> float:

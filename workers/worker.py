@@ -148,7 +148,7 @@ class Worker:
                                      "a wrong --user or password ($HWM_ZENOH_PASSWORD), or TLS settings (--tls-ca) "
                                      "that do not match the coordinator's") from None
                 if tries == 0:
-                    self.log(f"no coordinator at {self.connect} ({str(e).splitlines()[0][:80]}); retrying")
+                    self.log(f"no coordinator at {self.connect} ({P.zenoh_error(e)}); retrying")
                 self.stop.wait(P.backoff(tries))
                 tries += 1
 
@@ -347,7 +347,8 @@ def _accepts_tcp(endpoint: str) -> bool:
 
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="hwm worker", description="Pull jobs from a coordinator and run them.")
-    ap.add_argument("--connect", default=f"tcp/127.0.0.1:{P.DEFAULT_PORT}", help="coordinator endpoint")
+    ap.add_argument("--connect", default=f"tcp/127.0.0.1:{P.DEFAULT_PORT}",
+                    help="coordinator endpoint, as `hwm run` prints it (default: %(default)s)")
     ap.add_argument("--slots", type=int, default=1, help="jobs (CPU slots) to run at once")
     ap.add_argument("--gpus", type=int, default=0, help="GPUs this worker offers")
     ap.add_argument("--device", default="auto", help="auto | cpu | cuda")

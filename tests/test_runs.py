@@ -150,3 +150,54 @@ def test_sigterm_says_interrupted_not_failed(toy, executor):  # noqa: F811
     assert proc.returncode == 143, err
     assert "0 failed or skipped, 1 interrupted" in err and "  interrupted: h " in err, err
     assert "running: h" not in err
+
+
+TOY_KILLS_ITSELF = '''
+import os
+import signal
+from dataclasses import dataclass
+from pathlib import Path
+from stages.api import JobContext
+
+@dataclass
+class Params:
+    marker: str = ""  # the first attempt creates it and dies by SIGKILL; the next one runs
+
+def run(p: Params, ctx: JobContext):
+    if not Path(p.marker).exists():
+        Path(p.marker).write_text("killed once")
+        os.kill(os.getpid(), signal.SIGKILL)
+    (ctx.out / "k.txt").write_text("survived")
+'''
+
+
+@pytest.mark.timeout(120)
+def test_a_job_killed_by_a_signal_is_retried(toy, capsys):  # noqa: F811
+    """README: a job killed by a signal (or lost with its worker) is retried, up to 3 attempts."""
+    (toy / "toystages" / "k.py").write_text(TOY_KILLS_ITSELF)
+    (toy / "pipeline.yaml").write_text("version: 1\nstages:\n  k:\n    entry: toystages.k:run\n"
+                                       f"    params: {{marker: {toy / 'marker'}}}\n    outs: [k.txt]\n"
+                                       "profiles:\n  small: {}\n")
+    assert hwm(["run", "--store", str(toy / "store")]) == 0
+    sched = Scheduler.for_store(Store(toy / "store"), readonly=True)
+    (job,) = sched.jobs()
+    first, second = sched.attempts(job["key"])
+    sched.close()
+    assert first["outcome"] == "failed" and "killed by signal 9" in first["error"]
+    assert second["outcome"] == "done" and job["state"] == "done" and job["attempt"] == 2
+
+
+@pytest.mark.timeout(120)
+def test_hwm_status_after_a_quick_run_shows_jobs_durations_and_the_scheduler(toy, capsys):  # noqa: F811
+    store = str(toy / "store")
+    assert hwm(["run", "--store", store, "--profile", "quick"]) == 0
+    capsys.readouterr()
+    assert hwm(["status", "--store", store]) == 0  # no --profile: the last run's (quick)
+    out = capsys.readouterr().out.splitlines()
+    rows = [ln.split() for ln in out if ln.startswith(("a[", "b ", "c "))]
+    assert len(rows) == 6 and all(r[1] == "cached" and r[2].endswith("s") for r in rows), out
+    (sched,) = [ln for ln in out if ln.startswith("scheduler:")]
+    assert sched.startswith("scheduler: 6 done, 0 running, 0 ready, 0 waiting, 0 failed"), sched
+    assert any(ln.strip().startswith("worker ") and "slots" in ln and "last heartbeat" in ln for ln in out), out
+    assert hwm(["status", "--store", store, "--profile", "small"]) == 0  # small's b and c differ
+    assert sum("not run" in ln for ln in capsys.readouterr().out.splitlines()) == 2

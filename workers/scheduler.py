@@ -377,7 +377,10 @@ class Scheduler:
                        " WHERE key=? AND attempt=? AND outcome IS NULL", (now, key, row[0]))
 
     def reset(self, key: str) -> None:
-        """Run a job again (its artifact vanished from the store, e.g. quarantined as corrupt)."""
+        """Run a job again (its artifact vanished from the store, e.g. quarantined as corrupt); it
+        joins the planned keys: a cached input found corrupt mid-run is this run's job now."""
+        if self.planned is not None:
+            self.planned = self.planned | {key}
         with self._tx() as db:
             db.execute("UPDATE jobs SET state='pending', attempt=0, worker=NULL, lease_until=NULL, finished_at=NULL,"
                        " last_error=NULL WHERE key=? AND state IN ('done', 'failed')", (key,))

@@ -196,3 +196,29 @@ def test_the_worker_retry_line_names_no_path_inside_the_zenoh_library(tmp_path):
         w.shutdown()
         t.join(10)
     assert "Unable to connect" in line and ".cargo" not in line and " at /" not in line, line
+
+
+def test_a_set_run_publishes_apart_and_gc_names_the_variant_before_deleting(toy, capsys):  # noqa: F811
+    """`hwm run --set` overwrote reports/ with the variant's report, and `hwm gc` then deleted the
+    variant's results (make handwritten's) without naming them."""
+    from storage.store import Store
+    from workers.variants import variant_publish_dir
+    (toy / "pipeline.yaml").write_text((toy / "pipeline.yaml").read_text().replace(
+        "    outs: [c.txt]\n", "    outs: [c.txt]\n    publish: out\n"))
+    store = Store(toy / "store")
+    assert hwm(["run", "--store", str(store.root)]) == 0
+    assert (toy / "out" / "c.txt").read_text() == "90.0"
+    capsys.readouterr()
+    assert hwm(["run", "--store", str(store.root), "--set", "c.note=+variant"]) == 0
+    where = variant_publish_dir(["c.note=+variant"])
+    assert f"publishes under {where}/" in capsys.readouterr().err
+    assert (toy / where / "c.txt").read_text() == "90.0+variant"
+    assert (toy / "out" / "c.txt").read_text() == "90.0"  # the main report is left alone
+    n = len(list(store.keys()))
+    assert hwm(["gc", "--store", str(store.root)]) == 0  # no terminal: lists, asks, deletes nothing
+    out = capsys.readouterr().out
+    assert "1 unreferenced artifacts" in out and len(list(store.keys())) == n
+    (line,) = [ln for ln in out.splitlines() if ln.startswith("  c: ")]
+    assert line == f"  c: 1 (c) [variant --set c.note=+variant, published to {where}/]", line
+    assert hwm(["gc", "--store", str(store.root), "--yes"]) == 0
+    assert len(list(store.keys())) == n - 1 and "deleted" in capsys.readouterr().out

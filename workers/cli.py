@@ -85,6 +85,7 @@ def cmd_run(args) -> int:
         return EXIT_USAGE
     ingest_files(pipeline, store)
     (store.state_dir() / LAST_PROFILE).write_text(pipeline.profile + "\n")
+    _variant(args, pipeline, store)
     # default: one local worker with a slot per core, so a job that asks for {cpu: 2} can get both
     workers, slots = (args.workers, 1) if args.workers else (1, os.cpu_count() or 1)
     try:
@@ -111,6 +112,19 @@ def cmd_run(args) -> int:
         print(line, file=sys.stderr)
     print_warnings(pipeline, store)
     return 143 if stopped else 1 if failed else 0  # 128 + SIGTERM, as a shell reports it
+
+
+def _variant(args, pipeline, store) -> None:
+    """A run with --set publishes under reports/variants/<hash>/ unless --publish-dir is given (it
+    overwrote reports/ with the variant's report), and records its keys for ``hwm gc``."""
+    if not args.sets:
+        return
+    from workers.variants import record_variant, variant_label, variant_publish_dir
+    if args.publish_dir is None:
+        args.publish_dir = variant_publish_dir(args.sets)
+        print(f"a --set run publishes under {args.publish_dir}/, not reports/ (--publish-dir DIR to choose)",
+              file=sys.stderr)
+    record_variant(store, [j.key for j in pipeline.jobs()], variant_label(args.sets, args.publish_dir))
 
 
 def print_warnings(pipeline, store) -> None:
@@ -169,6 +183,10 @@ def cmd_report(args) -> int:
     from workers.reporting import build_report_from_store
     pipeline, store = _load(args)
     ingest_files(pipeline, store)
+    if args.sets and args.publish_dir is None:  # as `hwm run --set`: never over reports/
+        from workers.variants import variant_publish_dir
+        args.publish_dir = variant_publish_dir(args.sets)
+        print(f"a --set report is published under {args.publish_dir}/ (--publish-dir DIR to choose)", file=sys.stderr)
     return build_report_from_store(pipeline, store, stage=args.stage, publish_dir=args.publish_dir)
 
 
@@ -192,7 +210,11 @@ def _gc(args, store: Store) -> int:
         live |= {j.key for j in pipeline.jobs()} | set(pipeline.file_inputs())
     dead = [k for k in store.keys() if k not in live]
     junk = [p for sub in ("tmp", "quarantine") if (store.root / sub).is_dir() for p in (store.root / sub).iterdir()]
-    print(f"{len(dead)} unreferenced artifacts, {len(junk)} temporary/quarantined entries under {store.root}")
+    from workers.variants import describe, forget
+    print(f"{len(dead)} unreferenced artifacts, {len(junk)} temporary/quarantined entries under {store.root}"
+          + (", by stage:" if dead else ""))
+    for line in describe(store, dead):  # a variant's results (make handwritten) by name, before asking
+        print(line)
     if not (dead or junk):
         return 0
     if not args.yes and (not sys.stdin.isatty() or input("delete them? [y/N] ").strip().lower() != "y"):
@@ -200,6 +222,7 @@ def _gc(args, store: Store) -> int:
         return 0
     for k in dead:
         shutil.rmtree(store.artifact_dir(k), ignore_errors=True)
+    forget(store, dead)
     for p in junk:
         shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
     print("deleted")
@@ -247,7 +270,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dry-run", action="store_true", help="print what would run and why, run nothing")
     p.add_argument("--publish-dir", type=Path, default=None, metavar="DIR",
                    help="publish under DIR instead of the first directory of each stage's 'publish:' (reports/ -> DIR/, "
-                        "reports/pusht -> DIR/pusht)")
+                        "reports/pusht -> DIR/pusht; default for a --set run: reports/variants/<hash of the --set values>)")
     p.add_argument("--timeout", type=float, default=0, metavar="SECONDS",
                    help="kill and fail a job running longer than this, for stages without their own "
                         "'timeout:' in pipeline.yaml (default: no limit)")

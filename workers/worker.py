@@ -362,7 +362,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="the run token (a copy of <store>/state/run-token of the coordinator's store; default: "
                          "$HWM_RUN_TOKEN, else the --store's own when it is the coordinator's store)")
     ap.add_argument("--parent-pid", type=int, help=argparse.SUPPRESS)
-    ap.add_argument("--max-idle-s", type=float, help="exit after this long with nothing to do")
+    ap.add_argument("--exit-when-idle", "--max-idle-s", dest="max_idle_s", type=float, metavar="SECONDS",
+                    help="exit after SECONDS with nothing to do, or with no coordinator (the run ended; batch jobs)")
     ap.add_argument("--isolation", choices=["subprocess", "inprocess"], default="subprocess",
                     help="inprocess: run jobs in the worker itself (benchmarks only: no crash isolation)")
     ap.add_argument("--stats-file", type=Path, help="write counters and per-job dispatch times here on exit")

@@ -170,3 +170,55 @@ def test_a_second_run_on_a_store_in_use_is_refused_with_one_line(toy, capsys):  
     finally:
         other.close()
     assert hwm(["run", "--store", str(store.root)]) == 0 and list(store.keys())
+
+
+def test_worker_help_shows_the_connect_default():
+    out = subprocess.run([sys.executable, "-m", "workers.cli", "worker", "--help"], cwd=ROOT, capture_output=True,
+                         text=True)
+    assert "(default: tcp/127.0.0.1:7447)" in " ".join(out.stdout.split())
+
+
+def test_the_worker_retry_line_names_no_path_inside_the_zenoh_library(tmp_path):
+    """It printed "... at /root/.cargo/git/c" (zenoh's source path, cut at 80 characters)."""
+    import threading
+
+    from storage.store import Store
+    from tests.test_workers import free_port, wait_for
+    from workers.worker import Worker
+
+    lines: list[str] = []
+    w = Worker(f"tcp/127.0.0.1:{free_port()}", token=b"k" * 32, store=Store(tmp_path / "w"), log=lines.append)
+    t = threading.Thread(target=w.run, daemon=True)
+    t.start()
+    try:
+        line = wait_for(lambda: next((ln for ln in lines if "retrying" in ln), None), 30, "the retry line")
+    finally:
+        w.shutdown()
+        t.join(10)
+    assert "Unable to connect" in line and ".cargo" not in line and " at /" not in line, line
+
+
+def test_a_set_run_publishes_apart_and_gc_names_the_variant_before_deleting(toy, capsys):  # noqa: F811
+    """`hwm run --set` overwrote reports/ with the variant's report, and `hwm gc` then deleted the
+    variant's results (make handwritten's) without naming them."""
+    from storage.store import Store
+    from workers.variants import variant_publish_dir
+    (toy / "pipeline.yaml").write_text((toy / "pipeline.yaml").read_text().replace(
+        "    outs: [c.txt]\n", "    outs: [c.txt]\n    publish: out\n"))
+    store = Store(toy / "store")
+    assert hwm(["run", "--store", str(store.root)]) == 0
+    assert (toy / "out" / "c.txt").read_text() == "90.0"
+    capsys.readouterr()
+    assert hwm(["run", "--store", str(store.root), "--set", "c.note=+variant"]) == 0
+    where = variant_publish_dir(["c.note=+variant"])
+    assert f"publishes under {where}/" in capsys.readouterr().err
+    assert (toy / where / "c.txt").read_text() == "90.0+variant"
+    assert (toy / "out" / "c.txt").read_text() == "90.0"  # the main report is left alone
+    n = len(list(store.keys()))
+    assert hwm(["gc", "--store", str(store.root)]) == 0  # no terminal: lists, asks, deletes nothing
+    out = capsys.readouterr().out
+    assert "1 unreferenced artifacts" in out and len(list(store.keys())) == n
+    (line,) = [ln for ln in out.splitlines() if ln.startswith("  c: ")]
+    assert line == f"  c: 1 (c) [variant --set c.note=+variant, published to {where}/]", line
+    assert hwm(["gc", "--store", str(store.root), "--yes"]) == 0
+    assert len(list(store.keys())) == n - 1 and "deleted" in capsys.readouterr().out

@@ -15,13 +15,14 @@ import subprocess
 import sys
 import threading
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 from storage.store import Store
 from workers import protocol as P
 from workers.codedigest import REPO_ROOT
-from workers.coordinator import Coordinator, CoordinatorError, read_auth_dictionary
+from workers.coordinator import Coordinator, CoordinatorError, pick_port, read_auth_dictionary
 from workers.engine import JobOutcome, Progress, plan, write_lock
 from workers.pipeline import Job
 from workers.scheduler import Scheduler, outcome_of
@@ -110,12 +111,26 @@ def _todo(pipeline_or_jobs, store: Store) -> tuple[Any, list[Job]]:
     return None, [j for j in jobs if not store.has(j.key)]
 
 
+def fit_to_workers(todo: list[Job], largest: int, say) -> list[Job]:
+    """Jobs asking for more cpu slots than the largest worker has get that worker's slots (one
+    line says so); otherwise they would wait forever after every other job ran."""
+    big = [j for j in todo if int(j.resources.get("cpu", 1)) > largest]
+    if not big:
+        return todo
+    asks = sorted({int(j.resources.get("cpu", 1)) for j in big})
+    say(f"{len(big)} jobs ask for {'/'.join(map(str, asks))} cpu slots and the largest worker has {largest}: "
+        f"running them with {largest} (e.g. {big[0].id}; without --workers, one worker gets a slot per core)")
+    fit = {j.key: replace(j, resources={**j.resources, "cpu": largest}) for j in big}
+    return [fit.get(j.key, j) for j in todo]
+
+
 def _queue(sched: Scheduler, todo: list[Job], say) -> None:
     stale = sched.drop_superseded(j.to_dict() for j in todo)
     if stale:
         say(f"dropped {len(stale)} unfinished jobs of an earlier run whose code or params changed since: "
             f"{', '.join(stale[:5])}{' ...' if len(stale) > 5 else ''}")
     sched.add_jobs(j.to_dict() for j in todo)
+    sched.plan_only(j.key for j in todo)  # never an interrupted run's other jobs (issue 29, item 6)
     for j in todo:  # recorded done earlier but the artifact is gone (gc, quarantined): redo
         rec = sched.job(j.key)
         if rec and rec["state"] in ("done", "failed"):
@@ -123,7 +138,7 @@ def _queue(sched: Scheduler, todo: list[Job], say) -> None:
 
 
 def execute(pipeline_or_jobs, store: Store, *, executor: str = "zenoh", workers: int | None = None,
-            slots: int = 1, port: int = P.DEFAULT_PORT, device: str = "auto", lease_s: float = 30.0,
+            slots: int = 1, port: int | None = P.DEFAULT_PORT, device: str = "auto", lease_s: float = 30.0,
             max_attempts: int = 3, progress_every_s: float = 20.0, stuck_s: float = 30.0,
             listen_host: str = "127.0.0.1", allow_remote: bool = False, auth_dictionary: Path | None = None,
             tls: dict[str, str] | None = None, tls_ca: str | None = None, log=None) -> list[JobOutcome]:
@@ -133,6 +148,7 @@ def execute(pipeline_or_jobs, store: Store, *, executor: str = "zenoh", workers:
     ``executor="zenoh"``: ``workers`` local worker processes of ``slots`` slots each; a
     ``listen_host`` other than loopback needs ``allow_remote`` and ``auth_dictionary`` or ``tls``.
     ``executor="local"``: one in-process worker with ``workers * slots`` slots, no network.
+    ``port=None``: a free port for a loopback run (said in the first line), 7447 with ``allow_remote``.
     """
     if executor not in ("zenoh", "local"):
         raise CoordinatorError(f"unknown executor {executor!r}: use zenoh or local")
@@ -145,7 +161,13 @@ def execute(pipeline_or_jobs, store: Store, *, executor: str = "zenoh", workers:
     if not todo:
         progress.close()
         return []
+    if executor == "zenoh":
+        port, picked = pick_port(listen_host, port, allow_remote)
+        if picked:
+            say(f"coordinator port {port} (a free one: none was given; choose with --port or make PORT=)")
     workers = max(1, workers or os.cpu_count() or 1)
+    if not allow_remote:  # nobody bigger can join: the largest local worker runs what asks for more
+        todo = fit_to_workers(todo, workers * slots if executor == "local" else slots, say)
     sched = Scheduler.for_store(store, lease_s=lease_s, max_attempts=max_attempts)
     _queue(sched, todo, say)
     coord = Coordinator(store, sched, f"{'tls' if tls else 'tcp'}/{listen_host}:{port}", allow_remote=allow_remote,
@@ -171,7 +193,7 @@ def execute(pipeline_or_jobs, store: Store, *, executor: str = "zenoh", workers:
         coord.close()
         signal.signal(signal.SIGTERM, old)
         progress.close()
-    outcomes = [_outcome(job, sched.job(job.key) or {}) for job in todo]
+    outcomes = [_outcome(job, sched.job(job.key) or {}, interrupted=stop.is_set()) for job in todo]
     if pipeline is not None:
         for o in outcomes:
             if o.status == "done":
@@ -191,9 +213,12 @@ def _zenoh_starter(coord, port, slots, device, gpus, listen_host, tls, tls_ca, a
     return lambda i: spawn_worker(port, gpus=gpus if i == 0 else 0, **wkw)
 
 
-def _outcome(job: Job, rec: dict) -> JobOutcome:
-    """A job's outcome from its scheduler row."""
+def _outcome(job: Job, rec: dict, interrupted: bool = False) -> JobOutcome:
+    """A job's outcome from its scheduler row; one not finished when SIGTERM stopped the run was
+    interrupted (it stays in the scheduler db and runs when the same command runs again)."""
     status = outcome_of(rec)
+    if status == "running" and interrupted:
+        return JobOutcome(job, "interrupted", 0.0, "stopped by SIGTERM before it finished")
     dur = (rec.get("finished_at") or 0) - (rec.get("started_at") or rec.get("finished_at") or 0)
     return JobOutcome(job, status, dur, "" if status == "done" else (rec.get("error") or rec.get("state") or ""))
 
@@ -248,6 +273,7 @@ def _print_progress(rows, total, progress, say) -> None:
 def _stuck_hint(sched, keys, procs, st) -> str:
     alive = sum(p.poll() is None for p in procs)
     pending = [j for j in sched.jobs() if j["key"] in keys and j["state"] == "pending"]
+    st = {**st, "pending": len(pending)}  # this run's: rows of other runs are not handed out
     need = max(pending, key=lambda j: (j["gpu"], j["cpu"]), default=None)
     hint = (f"e.g. {need['id']} needs {need['cpu']} cpu slots and {need['gpu']} gpus: start "
             f"`hwm worker --slots {need['cpu']}{' --gpus ' + str(need['gpu']) if need['gpu'] else ''}`"

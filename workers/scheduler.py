@@ -135,6 +135,9 @@ class Scheduler:
         self.db_path.parent.mkdir(parents=True, exist_ok=True)
         self.lease_s, self.max_attempts, self.clock = lease_s, max_attempts, clock
         self.is_dead = is_dead or local_process_gone  # (worker info) -> True if that worker is known dead
+        # keys this run planned (``plan_only``): rows of other runs wait in the database for a run
+        # that plans them; None = every row (a coordinator serving a job file)
+        self.planned: frozenset[str] | None = None
         self._lock = threading.RLock()
         if readonly:  # another process (``hwm status``) looking at a live run: never write
             self._db = sqlite3.connect(f"file:{self.db_path}?mode=ro", uri=True, check_same_thread=False,
@@ -210,11 +213,18 @@ class Scheduler:
                                   json.dumps(list(job.get("deps", []))), *job_resources(job), now))
                 added += cur.rowcount
                 if not cur.rowcount:  # a waiting row of the same key runs the spec planned now, not an older one
-                    db.execute("UPDATE jobs SET spec=? WHERE key=? AND state='pending'", (spec, job["key"]))
+                    db.execute("UPDATE jobs SET spec=?, cpu=?, gpu=? WHERE key=? AND state='pending'",
+                               (spec, *job_resources(job), job["key"]))
         return added
 
+    def plan_only(self, keys: Iterable[str]) -> None:
+        """Hand out only these jobs: an interrupted run's other jobs (another FAMILY, another
+        profile) stay pending here until a run plans them again."""
+        self.planned = frozenset(keys)
+
     def claim(self, worker_id: str, resources: dict[str, int] | None = None) -> dict[str, Any] | None:
-        """Hand ``worker_id`` the first ready job that fits ``resources`` (its free cpu/gpu).
+        """Hand ``worker_id`` the first ready job that fits ``resources`` (its free cpu/gpu),
+        among the planned keys when ``plan_only`` was called.
 
         Returns the job dict plus ``attempt`` and ``lease_s``, or None if nothing is ready.
         """
@@ -225,11 +235,15 @@ class Scheduler:
             blocking = None  # keys not done yet: looked up once, and only when a candidate has deps
             rows = db.execute("SELECT key, spec, deps, attempt FROM jobs WHERE state='pending' AND cpu<=? AND gpu<=?"
                               " ORDER BY seq", (free_cpu, free_gpu)).fetchall()
+            planned = self.planned
             for key, spec, deps, attempt in rows:
+                if planned is not None and key not in planned:
+                    continue
                 deps = json.loads(deps)
                 if deps and blocking is None:
                     blocking = self._blocking_keys(db)
-                if any(d in blocking for d in deps):
+                # a dep this run did not plan is in the store (plan skips only cached jobs)
+                if any(d in blocking and (planned is None or d in planned) for d in deps):
                     continue
                 attempt += 1
                 db.execute("UPDATE jobs SET state='running', attempt=?, worker=?, lease_until=?, progress=0, message='',"
@@ -363,7 +377,10 @@ class Scheduler:
                        " WHERE key=? AND attempt=? AND outcome IS NULL", (now, key, row[0]))
 
     def reset(self, key: str) -> None:
-        """Run a job again (its artifact vanished from the store, e.g. quarantined as corrupt)."""
+        """Run a job again (its artifact vanished from the store, e.g. quarantined as corrupt); it
+        joins the planned keys: a cached input found corrupt mid-run is this run's job now."""
+        if self.planned is not None:
+            self.planned = self.planned | {key}
         with self._tx() as db:
             db.execute("UPDATE jobs SET state='pending', attempt=0, worker=NULL, lease_until=NULL, finished_at=NULL,"
                        " last_error=NULL WHERE key=? AND state IN ('done', 'failed')", (key,))

@@ -37,7 +37,28 @@ def test_the_low_level_learns_to_redraw_frames_and_to_predict_the_agent(trained)
     diag = json.loads((low.path / "diagnostics.json").read_text())
     pred = diag["prediction"]  # held-out windows: the agent moves as the actions say, "nothing moves" misses it
     assert pred["agent_model"][0] < 0.5 * pred["agent_copy"][0]
-    assert set(diag["probe"]["r2"]) == {"block_x", "block_y", "cos", "sin"}
+    # (the block probe of so tiny a model reads nothing: its R² is negative on 2 held-out episodes, so it
+    # is tested on keypoints with a known relation to the block below, not here)
+
+
+def test_the_pose_probe_reads_the_block_from_keypoints_that_follow_it():
+    """pose_probe: keypoints fixed on the T's body give the block's pose to a fraction of a unit and a
+    degree; keypoints that follow nothing give errors of the pose's own spread."""
+    import torch
+
+    from hwm.pusht_training import pose_probe
+
+    rng = np.random.default_rng(0)
+    q = np.c_[rng.uniform(100, 400, (2, 500, 4)), rng.uniform(0, 2 * np.pi, (2, 500, 1))]  # (E, T, 5)
+    body = np.array([[-40.0, 10.0], [40.0, 10.0], [0.0, 90.0]])  # three points on the T, block frame
+    c, s = np.cos(q[..., 4:5]), np.sin(q[..., 4:5])
+    kp = np.concatenate([np.stack([q[..., 2] + c[..., 0] * bx - s[..., 0] * by, q[..., 3] + s[..., 0] * bx + c[..., 0] * by], -1)
+                         for bx, by in body], -1) / 256 - 1  # (E, T, 6) in [-1, 1]
+    good = pose_probe(torch.tensor(kp[:1]), q[:1], torch.tensor(kp[1:]), q[1:])
+    assert good["block_pos_err"] < 1.0 and good["block_angle_err_deg"] < 1.0
+    noise = torch.tensor(rng.normal(size=kp.shape))
+    bad = pose_probe(noise[:1], q[:1], noise[1:], q[1:])
+    assert bad["block_pos_err"] > 50 and bad["block_angle_err_deg"] > 45
 
 
 def test_the_high_level_predicts_waypoints_better_than_nothing_moves(trained):
@@ -48,7 +69,10 @@ def test_the_high_level_predicts_waypoints_better_than_nothing_moves(trained):
 
 
 @pytest.mark.parametrize("method", ["flat", "hierarchical", "subgoals", "agent_only"])
-def test_learned_planners_run_closed_loop_and_write_the_ceiling_schema(trained, method):
+def test_learned_planners_take_the_agent_to_its_goal_closed_loop_and_write_the_ceiling_schema(trained, method):
+    """Every learned method plans closed loop through the tiny trained models and takes the agent 40
+    units to its goal. The block stays put: so tiny a model does not push (whether the `small` models
+    do is what the pipeline's closed-loop rows measure); the simulator's push test is in test_pusht_stages."""
     import stages.pusht_plan as stage
     from hwm.analysis.pusht_report import row_of
     from hwm.analysis.pusht_results import PushTSweepResults

@@ -3,7 +3,7 @@ the `pusht_sweep` (ceiling, chance) and `pusht_plan` (learned models) results (h
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from stages.api import JobContext
 
@@ -11,6 +11,8 @@ from stages.api import JobContext
 @dataclass
 class Params:
     profile: str = "?"  # the pipeline profile the results come from (shown in the title)
+    # {stage: [matrix point]}: what was planned upstream, filled by `hwm report` (partial_inputs)
+    expected_inputs: dict[str, list[dict]] = field(default_factory=dict)
 
 
 def run(p: Params, ctx: JobContext) -> dict:
@@ -24,5 +26,8 @@ def run(p: Params, ctx: JobContext) -> dict:
         raise ValueError("pusht_report has no pusht_sweep results; add pusht_sweep to its deps")
     provenance = {"commit": git_commit(), "report_key": ctx.key,
                   "built_utc": time.strftime("%Y-%m-%d %H:%M:%SZ", time.gmtime())}
+    if p.expected_inputs:  # `hwm report` on a partial store: say how many planned points are not in yet
+        planned = sum(len(p.expected_inputs.get(stage, [])) for stage in ("pusht_sweep", "pusht_plan"))
+        provenance["missing points"] = f"{planned - len(results)} of {planned} planned (a partial run)"
     summary = build_pusht_report(ctx.out, results, p.profile, provenance)
     return {"points": len(summary["points"])}

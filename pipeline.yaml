@@ -234,7 +234,7 @@ profiles:
           d: [25, 50, 75]
           budget: [{samples: 128, iterations: 5, horizon: 5}]
         - method: [oracle_subgoals]  # the ladder: the ceiling through the demonstration's states every 25 steps
-          d: [75]  # d = 75 only: ~15 CPU-min per d at 30 trials
+          d: [50, 75]
           budget: [{samples: 128, iterations: 5, horizon: 5}]
     pusht_datagen: {params: {n_episodes: 1000, n_shards: 2}, matrix: {shard: [0, 1]}}
     pusht_train_wm: {params: {ae_steps: 1200, pred_steps: 3000}}

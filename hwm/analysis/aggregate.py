@@ -105,27 +105,27 @@ READ = Reading(split=lambda p: p.split, config=lambda p: json.dumps(p.budget, so
                rate=lambda p: p.success_rate, time=lambda p: _finite_or_inf(p.planning_time_s_mean))
 
 
+def _choose(points: list[Point]) -> tuple[Point | None, str]:
+    """(the row's chosen test point, or None and why: no test point, or the selection's refusal)."""
+    test = [p for p in points if p.n > 0 and p.split == TEST]
+    if not test:
+        return None, "not evaluated"
+    try:
+        return choose(test, [p for p in points if p.n > 0 and p.split == VALIDATION], READ), ""
+    except SelectionError as e:
+        return None, f"not chosen ({e})"
+
+
 def best_point(points: list[Point]) -> Point | None:
     """One row's (one method on one band) test point: its budget chosen on the row's validation points
     when it has several (hwm.analysis.selection; ties go to the faster); None if it has no test point
     or the choice cannot be made (`choice_problem` says why)."""
-    test = [p for p in points if p.n > 0 and p.split == TEST]
-    try:
-        return choose(test, [p for p in points if p.n > 0 and p.split == VALIDATION], READ) if test else None
-    except SelectionError:
-        return None
+    return _choose(points)[0]
 
 
 def choice_problem(points: list[Point]) -> str:
-    """Why `best_point` is None: no test point, or the selection's one-line refusal."""
-    test = [p for p in points if p.n > 0 and p.split == TEST]
-    if not test:
-        return "not evaluated"
-    try:
-        choose(test, [p for p in points if p.n > 0 and p.split == VALIDATION], READ)
-    except SelectionError as e:
-        return f"not chosen ({e})"
-    return ""
+    """Why `best_point` is None: no test point, or the selection's one-line refusal ("" if it is not)."""
+    return _choose(points)[1]
 
 
 def _finite_or_inf(t: float) -> float:

@@ -246,8 +246,7 @@ profiles:
         - method: [flat]
           d: [25, 50, 75]
           trials: [pusht_trials_val, pusht_trials]
-          budget: [{samples: 128, iterations: 10, horizon: 5}]
-          keypoint_cost: [predictability, uniform]  # the cost weights are a choice too
+          budget: [{samples: 128, iterations: 10, horizon: 5}]  # (the keypoint encoder's cost weights were a choice here too: keypoint_cost: [predictability, uniform])
         - method: [flat]  # the paper's flat planner looks further at longer d (pred h 10 at d = 50, 15 at d = 75)
           d: [50]
           trials: [pusht_trials_val, pusht_trials]

@@ -67,8 +67,9 @@ def _ridge(x: np.ndarray, y: np.ndarray, ridge: float = 1e-4) -> np.ndarray:
 
 def pose_probe(kp_train: torch.Tensor, qpos_train: np.ndarray, kp_val: torch.Tensor, qpos_val: np.ndarray,
                fit_frames: int = 20000) -> dict:
-    """An affine map from keypoints to the block's (x, y, cos, sin), fitted on training frames and
-    scored on held-out ones: what of the block's pose the latent holds, in the success test's units."""
+    """An affine map from the block's channel (keypoints, or the learned pose) to the block's (x, y,
+    cos, sin), fitted on training frames and scored on held-out ones: what of the block's pose the
+    latent holds, in the success test's units."""
     def target(q):
         return np.c_[q[:, 2:4], np.cos(q[:, 4]), np.sin(q[:, 4])]
 
@@ -87,11 +88,11 @@ def pose_probe(kp_train: torch.Tensor, qpos_train: np.ndarray, kp_val: torch.Ten
 @torch.no_grad()
 def prediction_error(model, z: torch.Tensor, action: torch.Tensor, horizon: int, frameskip: int,
                      n: int = 512) -> dict:
-    """Keypoint MSE after 1..horizon planned steps on held-out windows, and of "nothing moves"."""
+    """The block channel's MSE after 1..horizon planned steps on held-out windows, and of "nothing moves"."""
     E, T1 = z.shape[:2]
     rng = np.random.default_rng(0)
     zz, aa = windows(z, action, rng.integers(0, T1 - frameskip * horizon, n), rng.integers(0, E, n), horizon, frameskip)
-    return rollout_vs_copy(model.rollout(zz[:, 0], aa), zz, 2 * model.cfg.keypoints)
+    return rollout_vs_copy(model.rollout(zz[:, 0], aa), zz, model.cfg.block_dims)
 
 
 @torch.no_grad()
@@ -110,8 +111,9 @@ def predictability_weights(model, z: torch.Tensor, action: torch.Tensor, framesk
 
 
 def rollout_vs_copy(pred: torch.Tensor, z: torch.Tensor, k2: int) -> dict:
-    """pred (B, T, D) from z[:, 0]; z (B, T+1, D) encoded -> MSE per step of the keypoints and of
-    the agent's xy, the model's and "nothing moves"'s; ratio: the keypoints' at the last step."""
+    """pred (B, T, D) from z[:, 0]; z (B, T+1, D) encoded -> MSE per step of the block's channel
+    (its first k2 entries) and of the agent's xy, the model's and "nothing moves"'s; ratio: the
+    block channel's at the last step."""
     def per_step(x, lo, hi):
         return [round(float(v), 6) for v in (x[..., lo:hi] ** 2).mean(dim=(0, 2))]
     model, copy = pred - z[:, 1:], z[:, :1] - z[:, 1:]

@@ -16,9 +16,11 @@
 Success is tested where an executed chunk of `frameskip` env steps ends, as DINO-WM's MPC tests it;
 the any-step figure is kept beside it, named as lenient (hwm.pusht_planning.run_trials).
 Observations are rendered and encoded at every replan; the goal's latent is its rendered frame
-and its agent position at zero velocity. The cost weights each keypoint by its predictability
-(the low level's `kp_weight`); `keypoint_cost: uniform` plans with the plain distance instead (the
-ablation row), `agent_only` with the agent's position alone: no block in the cost. That baseline
+and its agent position at zero velocity. The cost is the low level's (hwm.models.pusht_wm.cost):
+the success test's distance on the learned pose, or for the keypoint encoder each keypoint weighted
+by its predictability (the low level's `kp_weight`); `keypoint_cost: uniform` plans with the plain
+keypoint distance instead (the ablation row), `agent_only` with the agent's position alone: no
+block in the cost. That baseline
 is stronger than chance: on scripted trajectories the agent's goal position lies behind the
 block's goal, so walking the agent there pushes the block along (docs/experiments.md).
 deps: `pusht_train_wm`, `pusht_train_hwm` and the trials stage named by `trials`: the test trials

@@ -78,7 +78,7 @@ def run(p: Params, ctx: JobContext) -> dict:
         z_val = encode_episodes(low, val["obs"], val["qpos"], val["qvel"])
         zw, chunks, mask = hl.waypoint_windows(z_val, torch.from_numpy(val["action"]), cfg, 512, np.random.default_rng(0))
         prediction = rollout_vs_copy(model.rollout(zw[:, 0], model.macro_actions(chunks, mask)), zw,
-                                     2 * low.cfg.keypoints)
+                                     low.cfg.block_dims)
     with open(ctx.out / "metrics.npz", "wb") as f:
         np.savez(f, **metrics)
     report = {"prediction": prediction,

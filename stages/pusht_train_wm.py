@@ -1,14 +1,17 @@
 """Stage `pusht_train_wm`: the Push-T low-level world model (hwm.models.pusht_wm) from pixels.
 
-Phase 1 trains the keypoint encoder alone as an autoencoder (frames and the agent's position in,
-the frame redrawn); phase 2 freezes it (DINO-WM freezes its encoder), encodes every training
+Phase 1 trains the encoder alone as an autoencoder (frames and the agent's position in, the frame
+redrawn): `encoder: pose` reads the block's pose with a rigid-template decoder and a rotation-
+equivariance term (hwm.models.pusht_pose), `encoder: keypoints` K soft-argmax keypoints with a
+blob decoder (hwm.models.pusht_wm; it read the block to 11-20 units and 11-23°, the pose to
+about 4 units and 3°: docs/experiments.md); phase 2 freezes it (DINO-WM freezes its encoder), encodes every training
 frame once and trains the predictor on rollouts of `horizon` planned steps of `frameskip` env
 actions. Both phases checkpoint into ctx.scratch and resume after a kill.
 
 deps: `pusht_datagen` (training shards), `pusht_valgen` (held-out episodes for the diagnostics).
 outs: `model.npz` (hwm.models.pusht_wm.load_pusht_wm), `metrics.npz` (per-step losses, phase 2's
 prefixed `predictor/`), `diagnostics.json`:
-- `probe`: how much of the block's pose an affine map reads from the keypoints on held-out
+- `probe`: how much of the block's pose an affine map reads from the block's channel on held-out
   frames (R² of block x, y, cos and sin of the angle; mean position and angle errors);
 - `prediction`: the predictor's keypoint error after 1..horizon planned steps on held-out
   windows, beside "nothing moves" (copy).
@@ -22,6 +25,8 @@ from stages.api import JobContext
 
 @dataclass
 class Params:
+    encoder: str = "pose"  # the block's channel: "pose" (hwm.models.pusht_pose) or "keypoints"
+    eq_coeff: float = 1.0  # pose: weight of the angle head's rotation equivariance
     keypoints: int = 12  # K soft-argmax keypoints (the probe read the angle to 23-44° with 8, 16° with 12: docs/experiments.md)
     blob_std: float = 0.06  # decoder's Gaussian blob std in [-1, 1] units
     heat_gain: float = 5.0  # initial heatmap softmax gain
@@ -52,6 +57,7 @@ def run(p: Params, ctx: JobContext) -> dict:
 
     from hwm.models import pusht_wm as wm
     from hwm.models.pldm import count_params
+    from hwm.models.pusht_pose import pose_loss
     from hwm.pusht_training import (encode_episodes, load_episodes, pose_probe, predictability_weights,
                                     prediction_error, predictor_batches)
     from hwm.training import OptimConfig, seed_everything, train_loop
@@ -62,7 +68,7 @@ def run(p: Params, ctx: JobContext) -> dict:
     val = load_episodes([a.file("episodes.npz") for a in ctx.inputs["pusht_valgen"]])
     S = train["obs"].shape[2]
     cfg = wm.PushTWMConfig(image_size=S, recon_size=min(32, S), keypoints=p.keypoints, blob_std=p.blob_std, heat_gain=p.heat_gain,
-                           frameskip=p.frameskip, hidden=p.hidden, depth=p.depth)
+                           frameskip=p.frameskip, hidden=p.hidden, depth=p.depth, encoder=p.encoder)
     model = wm.PushTWM(cfg)
     ctx.log.info("Push-T WM: encoder %d + decoder %d + predictor %d params, %d training frames",
                  count_params(model.encoder), count_params(model.decoder), count_params(model.predictor),
@@ -72,7 +78,11 @@ def run(p: Params, ctx: JobContext) -> dict:
     total = p.ae_steps + p.pred_steps
 
     def ae_loss(step: int):
-        i = torch.from_numpy(np.random.default_rng([ctx.seed % 2**63, 1, step]).integers(0, len(frames), p.ae_batch))
+        rng = np.random.default_rng([ctx.seed % 2**63, 1, step])
+        i = torch.from_numpy(rng.integers(0, len(frames), p.ae_batch))
+        if p.encoder == "pose":
+            turn = torch.from_numpy(rng.uniform(0, 2 * np.pi, p.ae_batch)).float()
+            return pose_loss(model, frames[i], qpos[i].float(), turn, fg_weight=p.fg_weight, eq_coeff=p.eq_coeff)
         return wm.autoencoder_loss(model, frames[i], qpos[i], std_coeff=p.std_coeff, sep_coeff=p.sep_coeff,
                                    fg_weight=p.fg_weight, table_coeff=p.table_coeff)
 
@@ -94,7 +104,8 @@ def run(p: Params, ctx: JobContext) -> dict:
                               progress=lambda f, m="": ctx.progress(0.9 * (p.ae_steps + f * p.pred_steps) / total,
                                                                     "predictor " + m),
                               log=ctx.log.info)
-    model.kp_weight.copy_(predictability_weights(model, z, action, p.frameskip))  # the planning cost's weights
+    if p.encoder == "keypoints":  # the planning cost's weights (the pose's single weight stays 1)
+        model.kp_weight.copy_(predictability_weights(model, z, action, p.frameskip))
     train_s = time.perf_counter() - t0
     metrics.update({f"predictor/{k}": v for k, v in pred_metrics.items()})
     with open(ctx.out / "metrics.npz", "wb") as f:
@@ -103,7 +114,7 @@ def run(p: Params, ctx: JobContext) -> dict:
     ctx.progress(0.9, "diagnostics")
     z_val = encode_episodes(model, val["obs"], val["qpos"], val["qvel"])
     report = {
-        "probe": pose_probe(z[..., : 2 * cfg.keypoints], train["qpos"], z_val[..., : 2 * cfg.keypoints], val["qpos"]),
+        "probe": pose_probe(z[..., : cfg.block_dims], train["qpos"], z_val[..., : cfg.block_dims], val["qpos"]),
         "prediction": prediction_error(model, z_val, torch.from_numpy(val["action"]), p.horizon, p.frameskip),
         "keypoint_weights": [round(float(w), 4) for w in model.kp_weight],
         "params": {"encoder": count_params(model.encoder), "decoder": count_params(model.decoder),

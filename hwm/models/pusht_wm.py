@@ -1,9 +1,11 @@
 """Push-T latent world model at CPU scale: the block's pose from pixels, the agent's state from
 proprioception (DINO-WM conditions its Push-T predictor on the agent's position and velocity too).
 
-    encoder(frame) -> K soft-argmax keypoints p (B, 2K), table coordinates in [-1, 1], x right,
-        y down (as the image rows; the table's y is the image's)
-    state z = [p (2K) | agent xy (2, /256 - 1) | agent velocity (2, /VEL_SCALE)]       (B, D = 2K + 4)
+    encoder(frame) -> the block's channel b (B, block_dims), table coordinates in [-1, 1], x right,
+        y down (as the image rows; the table's y is the image's):
+        encoder "pose" (`pusht_train_wm`'s default): the block's learned pose [x, y, cos, sin] (hwm.models.pusht_pose)
+        encoder "keypoints": K soft-argmax keypoints (B, 2K), the autoencoder below
+    state z = [b | agent xy (2, /256 - 1) | agent velocity (2, /VEL_SCALE)]       (B, D = block_dims + 4)
     predictor(z, a): a = `frameskip` env actions flattened (B, 2 fs) -> MLP -> z + dz (one planned
         step = fs env steps, DINO-WM's frameskip 5)
 
@@ -24,8 +26,10 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from hwm.envs.pusht import SUCCESS_ANGLE, SUCCESS_POS
 from hwm.models.keypoint import soft_argmax
 from hwm.models.pldm import autoregressive, load_state_arrays, state_arrays
+from hwm.models.pusht_pose import PoseEncoder, SpriteDecoder, pose_distance
 
 TABLE_HALF = 256.0  # table units -> [-1, 1]: xy / 256 - 1
 VEL_SCALE = 250.0  # agent speed in units/s at a demonstrator's pace (25 units per 0.1 s step)
@@ -46,12 +50,23 @@ class PushTWMConfig:
     action_dim: int = 2  # per env action
     hidden: int = 256  # predictor MLP width
     depth: int = 3  # predictor hidden layers
-    agent_weight: float = 1.0  # weight of the agent's xy in the planning cost, beside the keypoints
+    agent_weight: float = 1.0  # weight of the agent's xy in the planning cost, beside the block's channel
+    encoder: str = "keypoints"  # the block's channel: "keypoints" or "pose" (hwm.models.pusht_pose)
+    crop_half: float = 0.375  # pose: half-width of the angle head's crop, [-1, 1] units (96 table units: the T fits)
+    crop_px: int = 24  # pose: the crop's side in samples (one per 64-px frame pixel)
+    template_half: float = 0.375  # pose: half-width of the block's template, [-1, 1] units
+    template_px: int = 32
+    agent_half: float = 0.08  # pose: half-width of the agent's sprite (its radius is 15 / 256 = 0.06)
+    agent_px: int = 12
     kind: str = "pusht_keypoint"
 
     @property
+    def block_dims(self) -> int:  # the entries of z read from pixels
+        return 4 if self.encoder == "pose" else 2 * self.keypoints
+
+    @property
     def state_dim(self) -> int:
-        return 2 * self.keypoints + 4
+        return self.block_dims + 4
 
     @property
     def step_action_dim(self) -> int:  # what the planner samples per planned step
@@ -143,12 +158,16 @@ class PushTWM(nn.Module):
     def __init__(self, cfg: PushTWMConfig):
         super().__init__()
         self.cfg = cfg
-        self.encoder = KeypointEncoder(cfg)
-        self.decoder = BlobDecoder(cfg)
+        if cfg.encoder not in ("keypoints", "pose"):
+            raise ValueError(f"encoder must be 'keypoints' or 'pose', got {cfg.encoder!r}")
+        pose = cfg.encoder == "pose"
+        self.encoder = PoseEncoder(cfg) if pose else KeypointEncoder(cfg)
+        self.decoder = SpriteDecoder(cfg) if pose else BlobDecoder(cfg)
         self.predictor = Predictor(cfg)
-        # per-keypoint weight of the planning cost: 1 / the predictor's 1-step error on training windows
-        # (set after training, hwm.pusht_training.predictability_weights); ones = the plain distance
-        self.register_buffer("kp_weight", torch.ones(cfg.keypoints))
+        # weight of the block's channel in the planning cost, per keypoint (1 / the predictor's 1-step
+        # error on training windows, set after training: hwm.pusht_training.predictability_weights) or
+        # one for the pose; ones = the plain distance, zeros = the agent alone
+        self.register_buffer("kp_weight", torch.ones(1 if pose else cfg.keypoints))
 
     def encode(self, obs: torch.Tensor, qpos: torch.Tensor, qvel: torch.Tensor) -> torch.Tensor:
         """obs (B, H, W, 3) uint8, qpos (B, >=2), qvel (B, 2) -> z (B, D)."""
@@ -159,9 +178,14 @@ class PushTWM(nn.Module):
         return autoregressive(self.predictor, z0, actions)
 
     def cost(self, states: torch.Tensor, z_goal: torch.Tensor) -> torch.Tensor:
-        """states (M, T, D), z_goal (M, D) -> (M,): squared keypoint distance, each keypoint weighted
-        by `kp_weight`, + weighted agent-xy distance to the goal, summed over the predicted steps (the
-        sooner, the cheaper; a final-step cost lets MPC postpone the goal: hwm.planners.pusht_oracles)."""
+        """states (M, T, D), z_goal (M, D) -> (M,), summed over the predicted steps (the sooner, the
+        cheaper; a final-step cost lets MPC postpone the goal: hwm.planners.pusht_oracles).
+        pose: the success test's scaled distance on the learned pose (the simulator row's cost, so
+        the two rows differ by the model alone); keypoints: squared keypoint distance, each keypoint
+        weighted by `kp_weight`, + the weighted agent-xy distance to the goal."""
+        if self.cfg.encoder == "pose":
+            return pose_distance(states, z_goal, self.kp_weight[0], self.cfg.agent_weight, TABLE_HALF,
+                                 SUCCESS_POS, SUCCESS_ANGLE).sum(1)
         k2 = 2 * self.cfg.keypoints
         err = (states[..., : k2 + 2] - z_goal[:, None, : k2 + 2]) ** 2
         kp = (err[..., :k2].reshape(*err.shape[:-1], -1, 2).sum(-1) * self.kp_weight).sum(-1)
@@ -208,12 +232,12 @@ def rollout_loss(model: PushTWM, z: torch.Tensor, actions: torch.Tensor) -> tupl
     """z (B, T+1, D) encoded (frozen encoder), actions (B, T, fs * 2) -> rollout MSE from z_0, and
     the same MSE of "nothing moves" (the copy baseline the predictor must beat)."""
     z_hat = model.rollout(z[:, 0], actions)
-    k2 = 2 * model.cfg.keypoints
+    k2 = model.cfg.block_dims
     err = (z_hat - z[:, 1:]) ** 2
     loss = err.mean()
     copy = ((z[:, :1] - z[:, 1:]) ** 2)
-    return loss, {"keypoints": err[..., :k2].mean().detach(), "proprio": err[..., k2:].mean().detach(),
-                  "copy_keypoints": copy[..., :k2].mean().detach()}
+    return loss, {"block": err[..., :k2].mean().detach(), "proprio": err[..., k2:].mean().detach(),
+                  "copy_block": copy[..., :k2].mean().detach()}
 
 
 def save_model(path, model: nn.Module, meta: dict | None = None) -> None:

@@ -97,35 +97,35 @@ stages:
   # ---- Push-T (§4.2): the simulator's ceiling and chance (pusht_sweep), the learned models (pusht_plan)
   pusht_datagen:
     description: scripted Push-T training episodes, one job per shard (MCAP + npz)
-    entry: stages.pusht_datagen:run
+    entry: stages.pusht.datagen:run
     params: {n_episodes: 1000, n_shards: 10}
     matrix: {shard: {range: 10}}
     outs: [episodes.mcap, episodes.npz]
 
   pusht_valgen:
     description: held-out scripted Push-T episodes, one job per shard (MCAP + npz)
-    entry: stages.pusht_datagen:run
+    entry: stages.pusht.datagen:run
     params: {n_episodes: 100, n_shards: 2}
     matrix: {shard: [0, 1]}
     outs: [episodes.mcap, episodes.npz]
 
   pusht_trials:
     description: test trials, start-goal pairs d = 25 / 50 / 75 steps apart on one half of the held-out episodes (hwm-pusht-trials/1)
-    entry: stages.pusht_trials:run
+    entry: stages.pusht.trials:run
     deps: [pusht_valgen]
     params: {split: test}
     outs: [trials.json]
 
   pusht_trials_val:
     description: validation trials from the other half of the held-out episodes (budgets, horizons, cost weights are chosen on them)
-    entry: stages.pusht_trials:run
+    entry: stages.pusht.trials:run
     deps: [pusht_valgen]
     params: {split: validation}
     outs: [trials.json]
 
   pusht_sweep:
     description: closed-loop Push-T evaluation with the simulator and chance, one job per (method, d, CEM budget)
-    entry: stages.pusht_sweep:run
+    entry: stages.pusht.sweep:run
     deps: [pusht_trials]
     matrix:
       - method: [oracle, oracle_agent_only, random]
@@ -135,21 +135,21 @@ stages:
 
   pusht_train_wm:
     description: Push-T low level from pixels (keypoint autoencoder, frozen; then the predictor), with diagnostics
-    entry: stages.pusht_train_wm:run
+    entry: stages.pusht.train_wm:run
     deps: [pusht_datagen, pusht_valgen]
     outs: [model.npz, metrics.npz, diagnostics.json]
     resources: {cpu: 2}
 
   pusht_train_hwm:
     description: Push-T HWM high level (macro-actions of dimension 4) over the frozen low-level latent
-    entry: stages.pusht_train_hwm:run
+    entry: stages.pusht.train_hwm:run
     deps: [pusht_train_wm, pusht_datagen, pusht_valgen]
     outs: [model.npz, metrics.npz, diagnostics.json]
     resources: {cpu: 2}
 
   pusht_plan:
     description: closed-loop Push-T evaluation with the learned models, one job per (method, d, CEM budget, trial set)
-    entry: stages.pusht_plan:run
+    entry: stages.pusht.plan:run
     deps: [pusht_trials, pusht_trials_val, pusht_train_wm, pusht_train_hwm]
     matrix:
       - method: [flat]
@@ -165,7 +165,7 @@ stages:
 
   pusht_report:
     description: Push-T success table beside the paper's, Pareto plot at d = 50, plan pictures
-    entry: stages.pusht_report:run
+    entry: stages.pusht.report:run
     deps: [pusht_sweep, pusht_plan]
     outs: [report.md, report.html, summary.json]
     publish: reports/pusht

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from hwm.envs.pusht import PushTEnv, angle_difference, is_success
+from hwm.pusht.env import PushTEnv, angle_difference, is_success
 
 START = [150.0, 315.0, 256.0, 300.0, 0.0]  # agent left of the T's bar, level with it
 
@@ -105,7 +105,7 @@ def test_success_is_dino_wms_test():
 
 
 def test_outline_points_lie_on_the_t_with_outward_normals():
-    from hwm.envs.pusht_data import _inside_t, outline_point
+    from hwm.pusht.data import _inside_t, outline_point
 
     env = PushTEnv(render=False)
     env.reset_to([100.0, 100.0, 250.0, 260.0, 0.7])
@@ -117,7 +117,7 @@ def test_outline_points_lie_on_the_t_with_outward_normals():
 
 
 def test_scripted_episodes_push_the_block_through_varied_poses():
-    from hwm.envs.pusht_data import coverage, scripted_episode
+    from hwm.pusht.data import coverage, scripted_episode
 
     env = PushTEnv(resolution=32)
     rng = np.random.default_rng(1)
@@ -135,8 +135,8 @@ def test_scripted_episodes_push_the_block_through_varied_poses():
 
 
 def test_trials_pair_states_d_steps_apart_and_round_trip(tmp_path):
-    from hwm.envs.pusht_data import scripted_episode
-    from hwm.envs.pusht_trials import PushTTrialsError, load_trials, sample_trials, save_trials
+    from hwm.pusht.data import scripted_episode
+    from hwm.pusht.trials import PushTTrialsError, load_trials, sample_trials, save_trials
 
     env = PushTEnv(resolution=8)
     rng = np.random.default_rng(2)
@@ -172,7 +172,7 @@ def test_cem_with_the_simulator_reaches_a_near_goal():
     import torch
 
     from hwm.planners.cem import CEM, CEMConfig
-    from hwm.planners.pusht_oracles import PushTDynamics, state_cost
+    from hwm.pusht.oracles import PushTDynamics, state_cost
 
     env = PushTEnv(render=False)
     env.reset_to(START)

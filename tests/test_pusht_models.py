@@ -13,8 +13,8 @@ from tests.test_pusht_stages import datagen, make_ctx
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     """Two tiny shards (train, held out), the low level and the high level trained briefly."""
-    import stages.pusht_train_hwm as high_stage
-    import stages.pusht_train_wm as low_stage
+    import stages.pusht.train_hwm as high_stage
+    import stages.pusht.train_wm as low_stage
 
     tmp = tmp_path_factory.mktemp("pusht_models")
     train = [datagen(tmp / f"t{k}", 11, shard=k, n_episodes=8, steps=60, resolution=32) for k in (0, 1)]
@@ -49,7 +49,7 @@ def test_the_pose_probe_reads_the_block_from_keypoints_that_follow_it():
     degree; keypoints that follow nothing give errors of the pose's own spread."""
     import torch
 
-    from hwm.pusht_training import pose_probe
+    from hwm.pusht.training import pose_probe
 
     rng = np.random.default_rng(0)
     q = np.c_[rng.uniform(100, 400, (2, 500, 4)), rng.uniform(0, 2 * np.pi, (2, 500, 1))]  # (E, T, 5)
@@ -76,10 +76,10 @@ def test_learned_planners_take_the_agent_to_its_goal_closed_loop_and_write_the_c
     """Every learned method plans closed loop through the tiny trained models and takes the agent 40
     units to its goal. The block stays put: so tiny a model does not push (whether the `small` models
     do is what the pipeline's closed-loop rows measure); the simulator's push test is in test_pusht_stages."""
-    import stages.pusht_plan as stage
-    from hwm.analysis.pusht_report import row_of
-    from hwm.analysis.pusht_results import PushTSweepResults
-    from hwm.envs.pusht_trials import PushTTrial, save_trials
+    import stages.pusht.plan as stage
+    from hwm.pusht.report import row_of
+    from hwm.pusht.results import PushTSweepResults
+    from hwm.pusht.trials import PushTTrial, save_trials
 
     tmp, low, high = trained
     start = (100.0, 100.0, 350.0, 350.0, 0.0)
@@ -115,8 +115,8 @@ def test_keypoints_that_jitter_weigh_less_in_the_planning_cost():
     must count less than one the predictor follows, and the cost must use the weights."""
     import torch
 
-    from hwm.models.pusht_wm import PushTWM, PushTWMConfig
-    from hwm.pusht_training import predictability_weights
+    from hwm.pusht.wm import PushTWM, PushTWMConfig
+    from hwm.pusht.training import predictability_weights
 
     model = PushTWM(PushTWMConfig(keypoints=2, hidden=8, depth=1))
     model.rollout = lambda z0, a: z0[:, None].expand(-1, a.shape[1], -1)  # "nothing moves" as the predictor

@@ -1,4 +1,4 @@
-"""The pose autoencoder of Push-T (hwm.models.pusht_pose): its geometry and its cost."""
+"""The pose autoencoder of Push-T (hwm.pusht.pose): its geometry and its cost."""
 from __future__ import annotations
 
 import math
@@ -6,8 +6,8 @@ import math
 import numpy as np
 import torch
 
-from hwm.models.pusht_pose import pose_distance
-from hwm.models.pusht_wm import PushTWM, PushTWMConfig
+from hwm.pusht.pose import pose_distance
+from hwm.pusht.wm import PushTWM, PushTWMConfig
 
 
 def _pose_model(**kw) -> PushTWM:
@@ -37,7 +37,7 @@ def test_the_decoder_draws_the_template_turned_by_the_pose():
 def test_a_turned_crop_shows_the_block_turned_back_as_the_equivariance_term_assumes():
     """pose_loss compares the angle read from the crop turned by φ, turned back by φ, with the plain
     one; that holds only if the turned crop of a block at θ shows the block at θ - φ."""
-    from hwm.envs.pusht import PushTEnv
+    from hwm.pusht.env import PushTEnv
 
     model = _pose_model()
     env = PushTEnv(resolution=64)

@@ -19,7 +19,7 @@ def make_ctx(tmp_path: Path, stage: str, seed: int, inputs: dict) -> JobContext:
 
 
 def datagen(tmp_path, seed, **kw):
-    import stages.pusht_datagen as stage
+    import stages.pusht.datagen as stage
 
     p = stage.Params(**{"n_shards": 2, "n_episodes": 4, "steps": 40, "resolution": 16, **kw})
     ctx = make_ctx(tmp_path, "pusht_datagen", seed, {})
@@ -28,7 +28,7 @@ def datagen(tmp_path, seed, **kw):
 
 
 def test_a_data_shard_is_seeded_and_its_mcap_holds_the_npz_arrays(tmp_path):
-    from hwm.envs.pusht import EPISODE_FIELDS, EPISODE_FORMAT
+    from hwm.pusht.env import EPISODE_FIELDS, EPISODE_FORMAT
     from storage.mcap_codec import EpisodeSchema, read_episodes
 
     a, b, c = datagen(tmp_path / "a", 3), datagen(tmp_path / "b", 3), datagen(tmp_path / "c", 4)
@@ -44,8 +44,8 @@ def test_a_data_shard_is_seeded_and_its_mcap_holds_the_npz_arrays(tmp_path):
 
 
 def test_trials_pair_states_d_steps_apart_on_held_out_episodes(tmp_path):
-    import stages.pusht_trials as stage
-    from hwm.envs.pusht_trials import load_trials
+    import stages.pusht.trials as stage
+    from hwm.pusht.trials import load_trials
 
     shards = [datagen(tmp_path / f"s{k}", 5, shard=k) for k in (0, 1)]
     ctx = make_ctx(tmp_path, "pusht_trials", 1, {"pusht_valgen": shards})
@@ -61,8 +61,8 @@ def test_trials_pair_states_d_steps_apart_on_held_out_episodes(tmp_path):
 
 
 def test_validation_and_test_trials_come_from_disjoint_episodes(tmp_path):
-    import stages.pusht_trials as stage
-    from hwm.envs.pusht_trials import load_trials, read_split
+    import stages.pusht.trials as stage
+    from hwm.pusht.trials import load_trials, read_split
 
     shards = [datagen(tmp_path / f"s{k}", 5 + k, shard=k, n_episodes=6) for k in (0, 1)]
     qpos = np.concatenate([np.load(s.path / "episodes.npz")["qpos"] for s in shards]).astype(np.float64)
@@ -78,9 +78,9 @@ def test_validation_and_test_trials_come_from_disjoint_episodes(tmp_path):
 
 def test_cem_with_the_simulator_reaches_a_near_goal_that_chance_misses(tmp_path):
     """The ceiling row's planner: CEM on the true physics with the state cost, closed loop."""
-    import stages.pusht_sweep as stage
-    from hwm.analysis.pusht_results import PushTSweepResults
-    from hwm.envs.pusht_trials import PushTTrial, save_trials
+    import stages.pusht.sweep as stage
+    from hwm.pusht.results import PushTSweepResults
+    from hwm.pusht.trials import PushTTrial, save_trials
 
     start = (150.0, 315.0, 256.0, 300.0, 0.0)  # agent level with the T's bar, left of it
     goal = (190.0, 315.0, 276.0, 300.0, 0.0)  # block pushed 20 units right, agent behind it
@@ -101,7 +101,7 @@ def test_cem_with_the_simulator_reaches_a_near_goal_that_chance_misses(tmp_path)
 
 def _results_dir(tmp_path, name, method, split, budget, wins, n=4, lenient=0, cost="predictability"):
     """A results.json of `n` trials, the first `wins` solved (strict), the next `lenient` only mid-chunk."""
-    from hwm.analysis.pusht_results import PushTSweepResults, PushTTrialRecord
+    from hwm.pusht.results import PushTSweepResults, PushTTrialRecord
 
     q = (150.0, 315.0, 256.0, 300.0, 0.0)
     trials = [PushTTrialRecord(j, 50, q, q, q, j < wins, j < wins + lenient, 5 if j < wins else None, 10, 3.0,
@@ -117,7 +117,7 @@ def _results_dir(tmp_path, name, method, split, budget, wins, n=4, lenient=0, co
 def test_the_report_scores_on_test_trials_the_configuration_chosen_on_validation(tmp_path):
     """Two flat budgets: the small one wins on validation, the large one on test; the table shows the
     small one's test figure (a choice is never made on the trials it is scored on)."""
-    import stages.pusht_report as stage
+    import stages.pusht.report as stage
 
     small, large = {"samples": 32, "iterations": 3, "horizon": 5}, {"samples": 64, "iterations": 3, "horizon": 5}
     plan = [_results_dir(tmp_path, "a", "flat", "validation", small, 3), _results_dir(tmp_path, "b", "flat", "validation", large, 1),
@@ -139,7 +139,7 @@ def test_the_report_scores_on_test_trials_the_configuration_chosen_on_validation
 
 
 def test_a_row_with_several_configurations_and_no_validation_is_not_chosen(tmp_path):
-    import stages.pusht_report as stage
+    import stages.pusht.report as stage
 
     plan = [_results_dir(tmp_path, "a", "hierarchical", "test", {"samples": 32, "iterations": 3, "horizon": 5}, 1),
             _results_dir(tmp_path, "b", "hierarchical", "test", {"samples": 64, "iterations": 3, "horizon": 5}, 4)]

@@ -1,5 +1,5 @@
 """A ladder row between flat and hierarchical planning: the low level planned toward given
-subgoals one after another, e.g. a demonstration's own states (hwm.envs.pusht_trials' via_qpos).
+subgoals one after another, e.g. a demonstration's own states (hwm.pusht.trials' via_qpos).
 
 It asks what a perfect high level would give the low level: if the learned low level reaches the
 goal through perfect subgoals, success lost by the hierarchical planner is lost in its subgoals.

@@ -17,7 +17,7 @@ Validation and test trials come from disjoint halves of the held-out episodes (`
 whatever is chosen by looking at success is chosen on validation trials, and tables report test
 trials (hwm.analysis.selection); the file's `meta.split` says which half it holds.
 
-Coordinates are the table's (``hwm.envs.pusht``): x right, y down, 0..512; angles in radians.
+Coordinates are the table's (``hwm.pusht.env``): x right, y down, 0..512; angles in radians.
 """
 from __future__ import annotations
 

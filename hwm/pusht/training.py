@@ -1,4 +1,4 @@
-"""Data plumbing and diagnostics of the Push-T world models (hwm.models.pusht_wm).
+"""Data plumbing and diagnostics of the Push-T world models (hwm.pusht.wm).
 
 The frozen encoder turns the episodes into latents once; both the low-level predictor and the
 high level then train on windows of those vectors (milliseconds per batch, not a pass of convs).

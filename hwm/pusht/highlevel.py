@@ -1,4 +1,4 @@
-"""The HWM high level for Push-T, over the frozen low level's state (hwm.models.pusht_wm).
+"""The HWM high level for Push-T, over the frozen low level's state (hwm.pusht.wm).
 
 Paper (appendix, Push-T): training segments of 25-70 steps, N = 5 waypoints each, macro-actions
 of dimension 4 from an action encoder over the primitive chunk between two waypoints. Here:
@@ -21,7 +21,7 @@ import torch.nn as nn
 
 from hwm.models.highlevel import HWMConfig, MacroActionEncoder
 from hwm.models.pldm import autoregressive
-from hwm.models.pusht_wm import Predictor, PushTWMConfig, load_model, save_model
+from hwm.pusht.wm import Predictor, PushTWMConfig, load_model, save_model
 
 
 @dataclass

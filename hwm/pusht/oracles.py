@@ -2,7 +2,7 @@
 
 `PushTDynamics.rollout` is a planner's world model (``z0 (M, 7), actions (M, T, A) -> (M, T, 7)``)
 that steps the true physics: z = [qpos (5), agent velocity (2)] is the whole state (the block
-keeps no velocity between steps, ``hwm.envs.pusht``), so setting it is exact. One planned action
+keeps no velocity between steps, ``hwm.pusht.env``), so setting it is exact. One planned action
 is ``frameskip`` env actions (DINO-WM plans with a frameskip of 5: A = 2 × 5).
 `state_cost` scores predicted states by DINO-WM's success test, scaled: the position error over
 20 plus the angle error over π/9, so a cost below 1 on both terms is a success; `final_state_cost`
@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from hwm.envs.pusht import SUCCESS_ANGLE, SUCCESS_POS, PushTEnv
+from hwm.pusht.env import SUCCESS_ANGLE, SUCCESS_POS, PushTEnv
 
 
 class PushTDynamics:

@@ -1,4 +1,4 @@
-"""Stage `pusht_datagen`: scripted Push-T episodes (hwm.envs.pusht_data), one job per shard.
+"""Stage `pusht_datagen`: scripted Push-T episodes (hwm.pusht.data), one job per shard.
 
 The split's `n_episodes` are cut into `n_shards` contiguous shards; this job generates shard
 `shard`, seeded from its key, so the train and val splits (two stages in pipeline.yaml) never
@@ -7,7 +7,7 @@ share an episode. The summary reports the coverage of block position and angle.
 Outputs:
   episodes.mcap  Foxglove-viewable frames (/camera), /state (qpos, qvel), /action, /episode
   episodes.npz   obs uint8 (E, T+1, S, S, 3); qpos float32 (E, T+1, 5) agent xy, block xy, angle;
-                 qvel (E, T+1, 2); action (E, T, 2) relative targets (×100 units, hwm.envs.pusht)
+                 qvel (E, T+1, 2); action (E, T, 2) relative targets (×100 units, hwm.pusht.env)
 """
 from __future__ import annotations
 
@@ -37,8 +37,8 @@ def validate(params: dict, matrix: list[dict]) -> str | None:
 def run(p: Params, ctx: JobContext) -> dict:
     import numpy as np
 
-    from hwm.envs.pusht import EPISODE_FIELDS, EPISODE_FORMAT, PushTEnv
-    from hwm.envs.pusht_data import coverage, scripted_episode
+    from hwm.pusht.env import EPISODE_FIELDS, EPISODE_FORMAT, PushTEnv
+    from hwm.pusht.data import coverage, scripted_episode
     from stages.datagen import shard_range
     from storage.mcap_codec import EpisodeSchema, EpisodeWriter
 

@@ -1,5 +1,5 @@
 """Stage `pusht_report`: the Push-T success table, Pareto plot at d = 50 and plan pictures from
-the `pusht_sweep` (ceiling, chance) and `pusht_plan` (learned models) results (hwm.analysis.pusht_report). Writes only into ctx.out."""
+the `pusht_sweep` (ceiling, chance) and `pusht_plan` (learned models) results (hwm.pusht.report). Writes only into ctx.out."""
 from __future__ import annotations
 
 import time
@@ -16,8 +16,8 @@ class Params:
 
 
 def run(p: Params, ctx: JobContext) -> dict:
-    from hwm.analysis.pusht_report import build_pusht_report
-    from hwm.analysis.pusht_results import PushTSweepResults
+    from hwm.pusht.report import build_pusht_report
+    from hwm.pusht.results import PushTSweepResults
     from stages.report import git_commit
 
     results = [PushTSweepResults.from_json(a.file("results.json").read_text(), f"{stage} {a.key[:12]}")

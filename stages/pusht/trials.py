@@ -1,11 +1,11 @@
 """Stage `pusht_trials`: Push-T evaluation trials from held-out trajectories -> trials.json.
 
-Format `hwm-pusht-trials/1` (hwm/envs/pusht_trials.py): per d, start = the state at step t of a
+Format `hwm-pusht-trials/1` (hwm/pusht/trials.py): per d, start = the state at step t of a
 validation episode, goal = the state at step t + d of the same episode (the paper's §4.2 after
 DINO-WM), so every goal is reachable in d steps; with the demonstration's states every
 `via_every` steps in between (the ladder's perfect subgoals). `split` draws from one half of the
 held-out episodes: `validation` (choices: budgets, cost weights, planner variants) or `test` (the
-tables); the halves share no episode (hwm.envs.pusht_trials.split_episodes).
+tables); the halves share no episode (hwm.pusht.trials.split_episodes).
 """
 from __future__ import annotations
 
@@ -27,7 +27,7 @@ class Params:
 def run(p: Params, ctx: JobContext) -> dict:
     import numpy as np
 
-    from hwm.envs.pusht_trials import sample_trials, save_trials, split_episodes
+    from hwm.pusht.trials import sample_trials, save_trials, split_episodes
 
     shards = sorted(ctx.inputs.get(p.source) or [], key=lambda a: a.params.get("shard", 0))
     if not shards:

@@ -38,7 +38,7 @@ SUCCESS_POS, SUCCESS_ANGLE = 20.0, math.pi / 9
 WALLS = (((5, 506), (5, 5)), ((5, 5), (506, 5)), ((506, 5), (506, 506)), ((5, 506), (506, 506)))  # radius 2
 GOAL_REGION = (256.0, 256.0, math.pi / 4)  # the green target the reference env draws (x, y, angle)
 
-# One episode of the dataset (stages/pusht_datagen.py; storage/mcap_codec.py stores it): obs
+# One episode of the dataset (stages/pusht/datagen.py; storage/mcap_codec.py stores it): obs
 # (T+1, S, S, 3) uint8, qpos (T+1, 5) agent xy, block xy, angle; qvel (T+1, 2); action (T, 2).
 EPISODE_FORMAT = "hwm-pusht-episodes/1"
 EPISODE_FIELDS = {"frame": {"qpos": 5, "qvel": 2}, "step": {"action": 2}, "step_ns": 100_000_000}

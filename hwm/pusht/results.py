@@ -1,5 +1,5 @@
 """The Push-T sweep's results.json (format ``hwm-pusht-results/1``): one schema for
-``stages/pusht_sweep.py`` (writer) and ``stages/pusht_report.py`` (reader), checked field by
+``stages/pusht/sweep.py`` (writer) and ``stages/pusht/report.py`` (reader), checked field by
 field like the maze's (``hwm.analysis.results``)."""
 from __future__ import annotations
 
@@ -31,7 +31,7 @@ class PushTTrialRecord:
 
 @dataclass
 class PushTSweepResults:
-    method: str  # a row of hwm.analysis.pusht_report.ROW_NAMES (oracle: the simulator as world model; random: chance)
+    method: str  # a row of hwm.pusht.report.ROW_NAMES (oracle: the simulator as world model; random: chance)
     planner: str  # cem
     d: int
     budget: dict[str, int]

@@ -1,15 +1,15 @@
-"""Stage `pusht_train_wm`: the Push-T low-level world model (hwm.models.pusht_wm) from pixels.
+"""Stage `pusht_train_wm`: the Push-T low-level world model (hwm.pusht.wm) from pixels.
 
 Phase 1 trains the encoder alone as an autoencoder (frames and the agent's position in, the frame
 redrawn): `encoder: pose` reads the block's pose with a rigid-template decoder and a rotation-
-equivariance term (hwm.models.pusht_pose), `encoder: keypoints` K soft-argmax keypoints with a
-blob decoder (hwm.models.pusht_wm; it read the block to 11-20 units and 11-23°, the pose to
+equivariance term (hwm.pusht.pose), `encoder: keypoints` K soft-argmax keypoints with a
+blob decoder (hwm.pusht.wm; it read the block to 11-20 units and 11-23°, the pose to
 about 4 units and 3°: docs/experiments.md); phase 2 freezes it (DINO-WM freezes its encoder), encodes every training
 frame once and trains the predictor on rollouts of `horizon` planned steps of `frameskip` env
 actions. Both phases checkpoint into ctx.scratch and resume after a kill.
 
 deps: `pusht_datagen` (training shards), `pusht_valgen` (held-out episodes for the diagnostics).
-outs: `model.npz` (hwm.models.pusht_wm.load_pusht_wm), `metrics.npz` (per-step losses, phase 2's
+outs: `model.npz` (hwm.pusht.wm.load_pusht_wm), `metrics.npz` (per-step losses, phase 2's
 prefixed `predictor/`), `diagnostics.json`:
 - `probe`: how much of the block's pose an affine map reads from the block's channel on held-out
   frames (R² of block x, y, cos and sin of the angle; mean position and angle errors);
@@ -25,7 +25,7 @@ from stages.api import JobContext
 
 @dataclass
 class Params:
-    encoder: str = "pose"  # the block's channel: "pose" (hwm.models.pusht_pose) or "keypoints"
+    encoder: str = "pose"  # the block's channel: "pose" (hwm.pusht.pose) or "keypoints"
     eq_coeff: float = 1.0  # pose: weight of the angle head's rotation equivariance
     keypoints: int = 12  # K soft-argmax keypoints (the probe read the angle to 23-44° with 8, 16° with 12: docs/experiments.md)
     blob_std: float = 0.06  # decoder's Gaussian blob std in [-1, 1] units
@@ -55,10 +55,10 @@ def run(p: Params, ctx: JobContext) -> dict:
     import numpy as np
     import torch
 
-    from hwm.models import pusht_wm as wm
+    from hwm.pusht import wm
     from hwm.models.pldm import count_params
-    from hwm.models.pusht_pose import pose_loss
-    from hwm.pusht_training import (encode_episodes, load_episodes, pose_probe, predictability_weights,
+    from hwm.pusht.pose import pose_loss
+    from hwm.pusht.training import (encode_episodes, load_episodes, pose_probe, predictability_weights,
                                     prediction_error, predictor_batches)
     from hwm.training import OptimConfig, seed_everything, train_loop
 

@@ -12,7 +12,7 @@ import numpy as np
 
 from hwm.analysis.document import Doc
 from hwm.analysis.labels import ci_str, host_label, pct, time_str
-from hwm.analysis.pusht_results import PushTSweepResults
+from hwm.pusht.results import PushTSweepResults
 from hwm.analysis.selection import TEST, VALIDATION, Reading, SelectionError, chosen_by_row
 from hwm.analysis.stats import clopper_pearson, paired
 
@@ -194,7 +194,7 @@ def _pareto(out_dir: Path, points: list[dict], profile: str, d: int) -> str:
 def _plan_picture(out_dir: Path, res: PushTSweepResults, n: int = 4) -> str:
     import matplotlib.pyplot as plt
 
-    from hwm.envs.pusht import WINDOW, t_shapes
+    from hwm.pusht.env import WINDOW, t_shapes
 
     def outline(ax, q, color, lw):
         c, s = math.cos(q[4]), math.sin(q[4])

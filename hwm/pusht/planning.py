@@ -1,13 +1,13 @@
 """Flat and hierarchical CEM over the learned Push-T world models, the demonstration-subgoal
 ladder row (any world model), closed-loop runs of a set of trials judged as DINO-WM judges them,
-and the per-trial records the Push-T results schema (hwm.analysis.pusht_results) keeps."""
+and the per-trial records the Push-T results schema (hwm.pusht.results) keeps."""
 from __future__ import annotations
 
 import numpy as np
 import torch
 
-from hwm.analysis.pusht_results import PushTTrialRecord
-from hwm.envs.pusht import PushTEnv, is_success
+from hwm.pusht.results import PushTTrialRecord
+from hwm.pusht.env import PushTEnv, is_success
 from hwm.eval import EvalTrial, evaluate
 from hwm.planners.cem import CEM, CEMConfig
 from hwm.planners.frameskip import Frameskip
@@ -38,7 +38,7 @@ def demo_subgoal_planner(low: CEM, chosen, encode_states, budget_mult: float, fr
 
 
 def build_learned_planner(low, high, p: dict, max_steps: int) -> Frameskip:
-    """low: hwm.models.pusht_wm.PushTWM; high: hwm.models.pusht_highlevel.PushTHWM or None (flat).
+    """low: hwm.pusht.wm.PushTWM; high: hwm.pusht.highlevel.PushTHWM or None (flat).
     p: samples / iterations / horizon / elites / var_ema / init_std, and for the high level
     hl_samples / hl_iterations / hl_horizon / hl_elites / hl_stride / hl_every; frameskip.
     -> a planner in env steps (hwm.eval's interface)."""
@@ -60,7 +60,7 @@ def build_learned_planner(low, high, p: dict, max_steps: int) -> Frameskip:
 
 
 def trial_records(chosen, res, envs) -> list[PushTTrialRecord]:
-    """chosen: hwm.envs.pusht_trials trials; res: hwm.eval.EvalResult; envs: each trial's env at its end."""
+    """chosen: hwm.pusht.trials trials; res: hwm.eval.EvalResult; envs: each trial's env at its end."""
     records = []
     for i, (t, r) in enumerate(zip(chosen, res.records)):
         path = res.xy[i, : r["steps"] + 1]
@@ -102,7 +102,7 @@ def run_trials(chosen, planner, encode, seed: int, frameskip: int, resolution: i
 def sweep_results(method: str, d: int, budget: dict, params: dict, host: dict, trials_key: str, split: str,
                   job_key: str, max_steps: int, wall_s: float, records) -> tuple[str, dict]:
     """-> (results.json text in the hwm-pusht-results schema, the job's one-line summary)."""
-    from hwm.analysis.pusht_results import PushTSweepResults
+    from hwm.pusht.results import PushTSweepResults
 
     res = PushTSweepResults(method=method, planner="cem", d=d, budget=budget, params=params, host=host,
                             trials_key=trials_key, split=split, job_key=job_key, max_steps=max_steps,
@@ -116,7 +116,7 @@ def sweep_results(method: str, d: int, budget: dict, params: dict, host: dict, t
 
 def load_split_trials(path, d: int, max_trials: int = 0):
     """The trials of one d from a trials file, and the file's split ("validation" / "test")."""
-    from hwm.envs.pusht_trials import load_trials, read_split
+    from hwm.pusht.trials import load_trials, read_split
 
     chosen = [t for t in load_trials(path) if t.d == d]
     chosen = chosen[:max_trials] if max_trials else chosen

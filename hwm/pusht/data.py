@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from hwm.envs.pusht import ACTION_SCALE, AGENT_RADIUS, PushTEnv, t_shapes
+from hwm.pusht.env import ACTION_SCALE, AGENT_RADIUS, PushTEnv, t_shapes
 
 
 def random_state(rng: np.random.Generator) -> np.ndarray:

@@ -3,7 +3,7 @@ proprioception (DINO-WM conditions its Push-T predictor on the agent's position 
 
     encoder(frame) -> the block's channel b (B, block_dims), table coordinates in [-1, 1], x right,
         y down (as the image rows; the table's y is the image's):
-        encoder "pose" (`pusht_train_wm`'s default): the block's learned pose [x, y, cos, sin] (hwm.models.pusht_pose)
+        encoder "pose" (`pusht_train_wm`'s default): the block's learned pose [x, y, cos, sin] (hwm.pusht.pose)
         encoder "keypoints": K soft-argmax keypoints (B, 2K), the autoencoder below
     state z = [b | agent xy (2, /256 - 1) | agent velocity (2, /VEL_SCALE)]       (B, D = block_dims + 4)
     predictor(z, a): a = `frameskip` env actions flattened (B, 2 fs) -> MLP -> z + dz (one planned
@@ -26,10 +26,10 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from hwm.envs.pusht import SUCCESS_ANGLE, SUCCESS_POS
+from hwm.pusht.env import SUCCESS_ANGLE, SUCCESS_POS
 from hwm.models.keypoint import soft_argmax
 from hwm.models.pldm import autoregressive, load_state_arrays, state_arrays
-from hwm.models.pusht_pose import PoseEncoder, SpriteDecoder, pose_distance
+from hwm.pusht.pose import PoseEncoder, SpriteDecoder, pose_distance
 
 TABLE_HALF = 256.0  # table units -> [-1, 1]: xy / 256 - 1
 VEL_SCALE = 250.0  # agent speed in units/s at a demonstrator's pace (25 units per 0.1 s step)
@@ -51,7 +51,7 @@ class PushTWMConfig:
     hidden: int = 256  # predictor MLP width
     depth: int = 3  # predictor hidden layers
     agent_weight: float = 1.0  # weight of the agent's xy in the planning cost, beside the block's channel
-    encoder: str = "keypoints"  # the block's channel: "keypoints" or "pose" (hwm.models.pusht_pose)
+    encoder: str = "keypoints"  # the block's channel: "keypoints" or "pose" (hwm.pusht.pose)
     crop_half: float = 0.375  # pose: half-width of the angle head's crop, [-1, 1] units (96 table units: the T fits)
     crop_px: int = 24  # pose: the crop's side in samples (one per 64-px frame pixel)
     template_half: float = 0.375  # pose: half-width of the block's template, [-1, 1] units
@@ -165,7 +165,7 @@ class PushTWM(nn.Module):
         self.decoder = SpriteDecoder(cfg) if pose else BlobDecoder(cfg)
         self.predictor = Predictor(cfg)
         # weight of the block's channel in the planning cost, per keypoint (1 / the predictor's 1-step
-        # error on training windows, set after training: hwm.pusht_training.predictability_weights) or
+        # error on training windows, set after training: hwm.pusht.training.predictability_weights) or
         # one for the pose; ones = the plain distance, zeros = the agent alone
         self.register_buffer("kp_weight", torch.ones(1 if pose else cfg.keypoints))
 
@@ -179,7 +179,7 @@ class PushTWM(nn.Module):
 
     def cost(self, states: torch.Tensor, z_goal: torch.Tensor) -> torch.Tensor:
         """states (M, T, D), z_goal (M, D) -> (M,), summed over the predicted steps (the sooner, the
-        cheaper; a final-step cost lets MPC postpone the goal: hwm.planners.pusht_oracles).
+        cheaper; a final-step cost lets MPC postpone the goal: hwm.pusht.oracles).
         pose: the success test's scaled distance on the learned pose (the simulator row's cost, so
         the two rows differ by the model alone); keypoints: squared keypoint distance, each keypoint
         weighted by `kp_weight`, + the weighted agent-xy distance to the goal."""

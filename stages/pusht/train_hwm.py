@@ -1,10 +1,10 @@
-"""Stage `pusht_train_hwm`: the HWM high level for Push-T (hwm.models.pusht_highlevel) over the
+"""Stage `pusht_train_hwm`: the HWM high level for Push-T (hwm.pusht.highlevel) over the
 frozen low level's latent: a macro-action encoder A_psi (dimension 4, the paper's) and the
 high-level predictor F2, trained on random segments of N waypoints.
 
 deps: `pusht_train_wm` (frozen encoder: the state space), `pusht_datagen` (training shards),
 `pusht_valgen` (held-out episodes for the diagnostics).
-outs: `model.npz` (hwm.models.pusht_highlevel.load_pusht_hwm; `code_low` / `code_high` hold the
+outs: `model.npz` (hwm.pusht.highlevel.load_pusht_hwm; `code_low` / `code_high` hold the
 per-dimension 2nd-98th percentile of training macro-actions, the planner's box), `metrics.npz`,
 `diagnostics.json` (held-out waypoint error after 1..N-1 macro-steps beside "nothing moves").
 """
@@ -38,10 +38,10 @@ def run(p: Params, ctx: JobContext) -> dict:
     import numpy as np
     import torch
 
-    from hwm.models import pusht_highlevel as hl
+    from hwm.pusht import highlevel as hl
     from hwm.models.pldm import count_params
-    from hwm.models.pusht_wm import load_pusht_wm
-    from hwm.pusht_training import encode_episodes, load_episodes, rollout_vs_copy
+    from hwm.pusht.wm import load_pusht_wm
+    from hwm.pusht.training import encode_episodes, load_episodes, rollout_vs_copy
     from hwm.training import OptimConfig, seed_everything, train_loop
 
     torch.set_num_threads(max(1, ctx.threads))

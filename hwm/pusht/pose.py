@@ -1,6 +1,6 @@
 """A pose autoencoder for Push-T: the block's position and angle from pixels, without labels.
 
-Why: the keypoint autoencoder (hwm.models.pusht_wm) read the block to 11-20 units and 11-23° on
+Why: the keypoint autoencoder (hwm.pusht.wm) read the block to 11-20 units and 11-23° on
 held-out frames, about the success test's 20 units and 20°, and its keypoints jittered on the
 empty table; the same predictor trained on the simulator's state plans the block well (flat
 83% at d = 25 against 63% for moving the agent alone, docs/experiments.md 2026-12-18 late). So
@@ -14,7 +14,7 @@ the latent here is the pose itself, learned from frames:
         (grid_sample: rigid), over a learned background, beside a learned agent sprite at the
         agent's known position -> the frame at recon_size²
 
-Two self-supervised terms train it (hwm.models.pusht_pose.pose_loss): the frame's reconstruction
+Two self-supervised terms train it (hwm.pusht.pose.pose_loss): the frame's reconstruction
 (it fixes what c and u mean: the template must land on the block) and rotation equivariance of
 the angle head: the crop turned by φ must read u turned back by φ. Without the second, the angle
 head and a round template can settle into "no angle" (a disc rotated is a disc); with it, no
@@ -115,7 +115,7 @@ def pose_loss(model, obs: torch.Tensor, qpos: torch.Tensor, turn_angle: torch.Te
     training step is a function of its seed) -> (loss, terms).
 
     recon: MSE of the redrawn frame, pixels off the white table weighted fg_weight (the T covers
-           2% of the frame; the keypoint model's measured reason, hwm.models.pusht_wm).
+           2% of the frame; the keypoint model's measured reason, hwm.pusht.wm).
     eq:    the angle read from the crop turned by φ, turned back by φ, against the angle read from
            the plain crop (squared distance of unit vectors)."""
     enc, dec = model.encoder, model.decoder
@@ -133,7 +133,7 @@ def pose_loss(model, obs: torch.Tensor, qpos: torch.Tensor, turn_angle: torch.Te
 def pose_distance(states: torch.Tensor, z_goal: torch.Tensor, block_weight: torch.Tensor | float,
                   agent_weight: float, table_half: float, pos_scale: float, angle_scale: float) -> torch.Tensor:
     """states (M, T, D), z_goal (M, D) over [block x, y, cos, sin | agent x, y | ...] -> (M, T):
-    the success test's distance (hwm.planners.pusht_oracles.scaled_distance) read from the learned
+    the success test's distance (hwm.pusht.oracles.scaled_distance) read from the learned
     pose: position error (agent and block, one norm, in table units) / pos_scale + the angle
     error / angle_scale. block_weight 0 leaves the agent's distance alone (the agent-only row)."""
     d = states[..., :6] - z_goal[:, None, :6]

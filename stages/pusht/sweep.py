@@ -4,10 +4,10 @@ One job per matrix point (method × d × budget); every trial of that d is plann
 computation (hwm.eval.evaluate) and steps its own PushTEnv. The planner is CEM (the paper's and
 DINO-WM's Push-T planner) over `horizon` planned steps of `frameskip` env actions, replanned
 after each planned step (MPC), for at most `budget_mult` × d env steps.
-- `oracle`: the simulator as the world model (hwm.planners.pusht_oracles), DINO-WM's success
+- `oracle`: the simulator as the world model (hwm.pusht.oracles), DINO-WM's success
   terms on the final predicted state as the cost: the ceiling any learned model plans under.
 - `oracle_subgoals`: the `oracle` CEM toward the demonstration's own states every `via_every`
-  steps (the trials' via_qpos), then the goal (hwm.pusht_planning.demo_subgoal_planner): what a
+  steps (the trials' via_qpos), then the goal (hwm.pusht.planning.demo_subgoal_planner): what a
   perfect high level adds with perfect dynamics.
 - `oracle_agent_only`: the simulator with the agent's goal position alone in the cost (no block):
   how far walking the agent to its goal gets, with perfect dynamics (the learned agent-only
@@ -15,9 +15,9 @@ after each planned step (MPC), for at most `budget_mult` × d env steps.
 - `random`: chance, the same CEM with a goal-blind cost (its plans are its random samples; no
   world model is consulted).
 Success is tested where an executed chunk of `frameskip` env steps ends, as DINO-WM's MPC tests it
-(hwm.pusht_planning.run_trials); the any-step figure is kept beside it, named as lenient.
+(hwm.pusht.planning.run_trials); the any-step figure is kept beside it, named as lenient.
 deps: the trials stage named by `trials` (trials.json; its split, validation or test, goes into
-the results). outs: `results.json` (hwm.analysis.pusht_results).
+the results). outs: `results.json` (hwm.pusht.results).
 """
 from __future__ import annotations
 
@@ -54,8 +54,8 @@ def run(p: Params, ctx: JobContext) -> dict:
     from hwm.planners.frameskip import Frameskip
     from hwm.planners.hierarchical import FlatPlanner
     from hwm.planners.oracles import RandomCost
-    from hwm.planners.pusht_oracles import PushTDynamics, agent_cost, final_state_cost, state_cost
-    from hwm.pusht_planning import demo_subgoal_planner, load_split_trials, low_level_cem, run_trials, sweep_results
+    from hwm.pusht.oracles import PushTDynamics, agent_cost, final_state_cost, state_cost
+    from hwm.pusht.planning import demo_subgoal_planner, load_split_trials, low_level_cem, run_trials, sweep_results
     from stages.host import host_description
 
     if p.method not in METHODS:

@@ -2,21 +2,21 @@
 (method, d, budget): the paper's Table (flat DINO-WM-style CEM vs hierarchical CEM).
 
 - `flat`: CEM over `horizon` planned steps of `frameskip` env actions through the low-level
-  predictor (hwm.models.pusht_wm), cost to the goal's latent summed over the predicted steps;
+  predictor (hwm.pusht.wm), cost to the goal's latent summed over the predicted steps;
   replanned after each planned step (MPC).
 - `hierarchical`: CEM over `hl_horizon` macro-actions (dimension 4, inside the training
-  macro-actions' 2nd-98th percentile box) through the high level (hwm.models.pusht_highlevel)
+  macro-actions' 2nd-98th percentile box) through the high level (hwm.pusht.highlevel)
   toward the goal; its first predicted waypoint is the low-level CEM's subgoal. The high-level
   horizon shrinks as `hl_stride` env steps pass per macro-step; after `hl_stride × hl_horizon`
   steps the low level plans toward the goal itself (hwm.planners.hierarchical). Both methods get
   the same env-step budget, `budget_mult` × d.
 - `subgoals`: a ladder row, the flat low level toward the demonstration's own states every
   `via_every` steps (the trials' via_qpos; `budget_mult` × `via_every` env steps each), then the
-  goal (hwm.pusht_planning.demo_subgoal_planner): a perfect high level over the learned low level.
+  goal (hwm.pusht.planning.demo_subgoal_planner): a perfect high level over the learned low level.
 Success is tested where an executed chunk of `frameskip` env steps ends, as DINO-WM's MPC tests it;
-the any-step figure is kept beside it, named as lenient (hwm.pusht_planning.run_trials).
+the any-step figure is kept beside it, named as lenient (hwm.pusht.planning.run_trials).
 Observations are rendered and encoded at every replan; the goal's latent is its rendered frame
-and its agent position at zero velocity. The cost is the low level's (hwm.models.pusht_wm.cost):
+and its agent position at zero velocity. The cost is the low level's (hwm.pusht.wm.cost):
 the success test's distance on the learned pose, or for the keypoint encoder each keypoint weighted
 by its predictability (the low level's `kp_weight`); `keypoint_cost: uniform` plans with the plain
 keypoint distance instead (the ablation row), `agent_only` with the agent's position alone: no
@@ -26,7 +26,7 @@ block's goal, so walking the agent there pushes the block along (docs/experiment
 deps: `pusht_train_wm`, `pusht_train_hwm` and the trials stage named by `trials`: the test trials
 (`pusht_trials`, every table) or the validation trials (`pusht_trials_val`, where a row's budget,
 horizon or cost weights are chosen: hwm.analysis.selection). outs: `results.json`
-(hwm.analysis.pusht_results, the ceiling's schema).
+(hwm.pusht.results, the ceiling's schema).
 """
 from __future__ import annotations
 
@@ -69,10 +69,10 @@ def run(p: Params, ctx: JobContext) -> dict:
     import numpy as np
     import torch
 
-    from hwm.envs.pusht import PushTEnv
-    from hwm.models.pusht_highlevel import load_pusht_hwm
-    from hwm.models.pusht_wm import load_pusht_wm
-    from hwm.pusht_planning import (build_learned_planner, demo_subgoal_planner, load_split_trials, low_level_cem,
+    from hwm.pusht.env import PushTEnv
+    from hwm.pusht.highlevel import load_pusht_hwm
+    from hwm.pusht.wm import load_pusht_wm
+    from hwm.pusht.planning import (build_learned_planner, demo_subgoal_planner, load_split_trials, low_level_cem,
                                     run_trials, sweep_results)
     from stages.host import host_description
 

@@ -12,12 +12,12 @@ seed: 0
 stages:
   layouts:
     description: seeded 10x10 layouts (25 train / 20 test), acceptance rules of the paper
-    entry: stages.layouts:run
+    entry: stages.maze.layouts:run
     outs: [layouts.json]
 
   datagen:
     description: random-action episodes on the training layouts, one job per shard (MCAP + npz)
-    entry: stages.datagen:run
+    entry: stages.maze.datagen:run
     deps: [layouts]
     params: {split: train, n_shards: 250}  # paper: 200 episodes (580 MB of frames) per shard
     matrix: {shard: {range: 250}}
@@ -25,7 +25,7 @@ stages:
 
   probegen:
     description: probe episodes on the test layouts (evaluation starts, prober training)
-    entry: stages.datagen:run
+    entry: stages.maze.datagen:run
     deps: [layouts]
     params: {split: probe, episodes_per_layout: 50, n_shards: 2}
     matrix: {shard: [0, 1]}
@@ -33,40 +33,40 @@ stages:
 
   stats:
     description: normalisation statistics of images, actions and velocities
-    entry: stages.stats:run
+    entry: stages.maze.stats:run
     deps: [datagen]
     outs: [stats.json]
 
   trials:
     description: test trials per distance band (hwm-maze-trials/1), starts from one half of each test layout's probe episodes
-    entry: stages.trials:run
+    entry: stages.maze.trials:run
     deps: [layouts, probegen]
     params: {split: test}
     outs: [trials.json]
 
   trials_val:
     description: validation trials from the other half of the probe episodes (the sweep's budgets are chosen on them)
-    entry: stages.trials:run
+    entry: stages.maze.trials:run
     deps: [layouts, probegen]
     params: {split: validation}
     outs: [trials.json]
 
   train_pldm:
     description: PLDM low-level world model (encoder + predictor) from pixels, with latent diagnostics
-    entry: stages.train_pldm:run
+    entry: stages.maze.train_pldm:run
     deps: [datagen, stats, probegen]
     outs: [model.npz, metrics.npz, diagnostics.json]
     resources: {cpu: 1}
 
   train_hwm:
     description: HWM high-level predictor and macro-action encoder over the frozen low-level latent
-    entry: stages.train_hwm:run
+    entry: stages.maze.train_hwm:run
     deps: [train_pldm, datagen, stats]
     outs: [model.npz, metrics.npz, diagnostics.json]
 
   sweep:
     description: closed-loop evaluation, one job per (method, band, planner budget)
-    entry: stages.sweep:run
+    entry: stages.maze.sweep:run
     deps: [train_pldm, train_hwm, trials, trials_val, stats]
     matrix:
       - method: [flat]
@@ -188,7 +188,7 @@ profiles:
     # a short band beside the paper's three: the learned low level must plan near the start first
     trials: {params: {trials_per_band: 20, bands: [[1, 4], [5, 8], [9, 12], [13, 16]]}}
     trials_val: {params: {trials_per_band: 10, bands: [[1, 4], [5, 8], [9, 12], [13, 16]]}}
-    # the keypoint low level (hwm.models.keypoint): the paper's conv predictor does not learn to move the agent in
+    # the keypoint low level (hwm.maze.keypoint): the paper's conv predictor does not learn to move the agent in
     # the minutes 2 cores give it (docs/experiments.md)
     train_pldm: {params: {arch: keypoint, steps: 1500, batch_size: 32, lr: 0.003}, resources: {cpu: 2}}
     train_hwm: {params: {steps: 3000, batch_size: 32, lr: 0.003}, resources: {cpu: 2}}

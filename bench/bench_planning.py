@@ -25,9 +25,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from hwm.models.highlevel import HWM, config_for  # noqa: E402
-from hwm.models.highlevel import cpu_config as hl_cpu_config  # noqa: E402
-from hwm.models.pldm import CONFIGS, PLDM  # noqa: E402
+from hwm.maze.highlevel import HWM, config_for  # noqa: E402
+from hwm.maze.highlevel import cpu_config as hl_cpu_config  # noqa: E402
+from hwm.maze.pldm import CONFIGS, PLDM  # noqa: E402
 from hwm.eval import channels_last_rollout  # noqa: E402
 from hwm.planners.costs import StepMSECost  # noqa: E402
 from hwm.planners.hierarchical import FlatPlanner  # noqa: E402
@@ -95,8 +95,9 @@ def model_obs_channels(model) -> int:
 
 def eval_speedup(low: PLDM, n_trials: int, samples: int, horizon: int, max_steps: int) -> dict:
     """Batched vs one-at-a-time closed-loop evaluation of the same trials and seeds."""
-    from hwm.envs.maze import MazeEnv, RenderSpec, cell_to_world
-    from hwm.eval import EvalTrial, evaluate, pldm_action_fn, pldm_encode_fn
+    from hwm.maze.env import MazeEnv, RenderSpec, cell_to_world
+    from hwm.eval import EvalTrial, evaluate
+    from hwm.maze.closed_loop import pldm_action_fn, pldm_encode_fn
 
     layout = ["##########"] + ["#OOOOOOOO#"] * 8 + ["##########"]
     rng = np.random.default_rng(0)

@@ -21,8 +21,8 @@ sys.path.insert(0, str(ROOT))
 
 import torch  # noqa: E402
 
-from hwm.models.pldm import CONFIGS, PLDM  # noqa: E402
-from hwm.models.pldm_objective import FixedInverseDynamicsHead, PLDMLossConfig, pldm_loss  # noqa: E402
+from hwm.maze.pldm import CONFIGS, PLDM  # noqa: E402
+from hwm.maze.pldm_objective import FixedInverseDynamicsHead, PLDMLossConfig, pldm_loss  # noqa: E402
 
 
 def conv_flops_per_frame(model: PLDM, rollout_steps: int, window: int) -> float:

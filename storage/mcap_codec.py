@@ -1,7 +1,7 @@
 """Episode shards as MCAP: Foxglove-viewable frames plus state, action and episode channels.
 
 Generic over the environment: an `EpisodeSchema` (declared by the env family, e.g.
-hwm/envs/maze.py) names the float vectors recorded per frame and per step and the integers per
+hwm/maze/env.py) names the float vectors recorded per frame and per step and the integers per
 episode; this module only moves them. Channels (log time = 1 s + global step × `step_ns`, so
 Foxglove Studio plays episodes back to back at real time):
   /camera   foxglove.RawImage (protobuf), encoding rgb8, one per frame (T + 1 per episode)

@@ -16,7 +16,7 @@ from stages.api import InputArtifact, JobContext
 
 
 def render_spec(res: int = 64) -> dict:
-    """The hwm.envs.maze.RenderSpec these frames imitate (what datagen records for real ones)."""
+    """The hwm.maze.env.RenderSpec these frames imitate (what datagen records for real ones)."""
     return {"resolution": res, "agent_radius": 0.4, "render_samples": 4}
 
 

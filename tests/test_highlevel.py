@@ -7,8 +7,9 @@ import json
 import numpy as np
 import torch
 
-from hwm.models import highlevel as hl
-from hwm.models.pldm import PLDM, count_params, cpu_config as pldm_cpu_config, save_pldm
+from hwm.maze import highlevel as hl
+from hwm.models.common import count_params
+from hwm.maze.pldm import PLDM, cpu_config as pldm_cpu_config, save_pldm
 from tests.conftest_models import make_ctx, make_shards, write_stats
 
 torch.set_num_threads(1)
@@ -79,7 +80,7 @@ def _lowlevel_artifact(tmp_path, stats_dir):
 
 
 def _run_hwm(tmp_path, name, **params):
-    from stages import train_hwm
+    from stages.maze import train_hwm
 
     train = make_shards(tmp_path / "train", n_shards=2, episodes=6, steps=20, seed=0)
     probe = make_shards(tmp_path / "probe", n_shards=1, episodes=6, steps=20, seed=1)
@@ -108,7 +109,7 @@ def test_training_lowers_loss_keeps_lowlevel_and_bounds_bracket(tmp_path):
     assert lo.shape == (8,) and np.all(lo < hi)
     assert np.array_equal(model.code_low.numpy(), lo)
     # bounds bracket >= 96% of training codes per dimension (codes recomputed from the training data)
-    from hwm.models.pldm import load_pldm
+    from hwm.maze.pldm import load_pldm
     from hwm.training import WindowStream
 
     low, _ = load_pldm(tmp_path / "pldm" / "model.npz")

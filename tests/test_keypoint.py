@@ -1,4 +1,4 @@
-"""The keypoint low level (hwm.models.keypoint): the mechanism planning relies on.
+"""The keypoint low level (hwm.maze.keypoint): the mechanism planning relies on.
 
 - geometry: soft-argmax and the map glimpse use the world's axes (x right, y up);
 - self-supervised from real MuJoCo frames and velocities: the keypoint lands on the agent;
@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 import torch
 
-from hwm.models.keypoint import KeypointConfig, KeypointWM, glimpse, keypoint_loss, soft_argmax, spread_schedule
+from hwm.models.common import soft_argmax
+from hwm.maze.keypoint import KeypointConfig, KeypointWM, glimpse, keypoint_loss, spread_schedule
 from hwm.training import OptimConfig, train_loop
 
 # the trained-model fixture takes ~3.5 min on an idle 2-core VM and timed out at the suite's 300 s
@@ -52,7 +53,7 @@ class _StopAtWall(torch.nn.Module):
 def test_substeps_let_a_long_move_stop_at_the_wall_it_meets():
     """The high level's move is integrated in map-aware pieces: a 3-cell move toward a wall one
     cell away ends in front of it; in one piece it jumps over the wall."""
-    from hwm.models.keypoint import KeypointPredictor
+    from hwm.maze.keypoint import KeypointPredictor
 
     cfg = KeypointConfig(map_channels=1, map_size=10, glimpse=3, glimpse_span=0.5)
     m = torch.zeros(1, 1, 10, 10)
@@ -90,7 +91,7 @@ def test_the_spread_term_waits_until_the_keypoint_follows_the_body(monkeypatch):
     """A heatmap concentrated before the idm term found the body locks onto a static spot for good
     (2 of 4 seeds of the small profile: idm stayed 0.9, closed loop 10%): its weight is scaled by
     (1 - idm / idm_found)+ of the batch."""
-    import hwm.models.keypoint as kp
+    import hwm.maze.keypoint as kp
 
     torch.manual_seed(0)
     model = KeypointWM(KeypointConfig())
@@ -109,7 +110,7 @@ def test_the_spread_term_waits_until_the_keypoint_follows_the_body(monkeypatch):
 
 
 def _episodes(n: int, steps: int):
-    from hwm.envs.maze import MazeEnv, RenderSpec, random_episode
+    from hwm.maze.env import MazeEnv, RenderSpec, random_episode
 
     rng = np.random.default_rng(0)
     eps = []
@@ -163,7 +164,7 @@ def test_keypoint_lands_on_the_agent(trained):
 
 
 def test_predicted_motion_follows_pushes_in_four_directions(trained):
-    from hwm.envs.maze import MazeEnv, RenderSpec
+    from hwm.maze.env import MazeEnv, RenderSpec
 
     model, _, _ = trained
     H, directions = 8, np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])

@@ -8,9 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hwm.envs import layouts as L
-from hwm.envs import maze as M
-from hwm.envs.trials import FORMAT, TrialsError, load_trials, parse_trials, sample_trials
+from hwm.maze import layouts as L
+from hwm.maze import env as M
+from hwm.maze.trials import FORMAT, TrialsError, load_trials, parse_trials, sample_trials
 from stages.api import InputArtifact, JobContext
 
 OPEN = ["#" * 10] + ["#" + "O" * 8 + "#"] * 8 + ["#" * 10]
@@ -293,7 +293,7 @@ def make_ctx(tmp_path: Path, stage: str, seed: int, inputs: dict) -> JobContext:
 
 @pytest.fixture(scope="module")
 def layouts_artifact(tmp_path_factory):
-    import stages.layouts as stage
+    import stages.maze.layouts as stage
 
     ctx = make_ctx(tmp_path_factory.mktemp("layouts"), "layouts", 5, {})
     summary = stage.run(stage.Params(n_train=2, n_test=2), ctx)
@@ -302,7 +302,7 @@ def layouts_artifact(tmp_path_factory):
 
 
 def run_datagen(tmp_path, layouts_artifact, seed, **kw):
-    import stages.datagen as stage
+    import stages.maze.datagen as stage
 
     p = stage.Params(**{"n_shards": 2, "episodes_per_layout": 2, "steps": 6, "resolution": 24, **kw})
     ctx = make_ctx(tmp_path, "datagen", seed, {"layouts": [layouts_artifact]})
@@ -314,7 +314,7 @@ def run_datagen(tmp_path, layouts_artifact, seed, **kw):
 
 
 def test_shard_ranges_cover_all_episodes_once():
-    from stages.datagen import shard_range
+    from stages.maze.datagen import shard_range
 
     parts = [list(shard_range(103, s, 7)) for s in range(7)]
     assert sum(parts, []) == list(range(103))
@@ -334,7 +334,7 @@ def test_datagen_shard_is_deterministic_and_mcap_matches_npz(tmp_path, layouts_a
     assert (out_a / "episodes.mcap").read_bytes() == (out_b / "episodes.mcap").read_bytes()
     assert a["qpos"].tobytes() != c["qpos"].tobytes()
     assert np.abs(a["action"]).max() <= 1.0 and np.linalg.norm(a["action"], axis=-1).max() <= 1.0
-    from hwm.envs.maze import EPISODE_FIELDS, EPISODE_FORMAT
+    from hwm.maze.env import EPISODE_FIELDS, EPISODE_FORMAT
     from storage.mcap_codec import EpisodeSchema
 
     data, meta = read_episodes(out_a / "episodes.mcap", EpisodeSchema(EPISODE_FORMAT, **EPISODE_FIELDS))
@@ -344,8 +344,8 @@ def test_datagen_shard_is_deterministic_and_mcap_matches_npz(tmp_path, layouts_a
 
 
 def test_probe_stats_and_trials_stages(tmp_path, layouts_artifact):
-    import stages.stats as stats_stage
-    import stages.trials as trials_stage
+    import stages.maze.stats as stats_stage
+    import stages.maze.trials as trials_stage
 
     out, summary = run_datagen(tmp_path / "p", layouts_artifact, seed=3, split="probe", shard=0, n_shards=1)
     probe = InputArtifact(stage="probegen", key="2" * 64, path=out, params={"shard": 0}, summary=summary)
@@ -372,7 +372,7 @@ def test_probe_stats_and_trials_stages(tmp_path, layouts_artifact):
 
 def test_trials_stage_takes_a_hand_written_file(tmp_path):
     """`--set trials.file=F`: the file's trials, validated, become the artifact (no sampling)."""
-    import stages.trials as trials_stage
+    import stages.maze.trials as trials_stage
 
     doc = json.loads(json.dumps(GOOD))
     doc["trials"].append({"layout": "L0", "band": [1, 4], "start": [1.5, 1.5], "goal": [2.5, 3.5]})
@@ -393,8 +393,8 @@ def test_frames_rendered_two_ways_are_refused_where_they_meet(tmp_path, layouts_
     training data, and data from before the spec was recorded are one-line errors, not silent
     fallbacks (before: evaluation rendered with MSAA whatever the data used, and a missing
     agent radius fell back to 0.4)."""
-    import stages.stats as stats_stage
-    import stages.train_pldm as train_stage
+    import stages.maze.stats as stats_stage
+    import stages.maze.train_pldm as train_stage
 
     arts = []
     for shard, samples in ((0, 4), (1, 0)):

@@ -8,7 +8,7 @@ import pytest
 from mcap.reader import make_reader
 
 from storage.errors import CorruptArtifactError
-from hwm.envs.maze import EPISODE_FIELDS, EPISODE_FORMAT
+from hwm.maze.env import EPISODE_FIELDS, EPISODE_FORMAT
 from storage.mcap_codec import EpisodeSchema, EpisodeWriter, read_episodes, verify_shard, write_episodes
 
 MAZE = EpisodeSchema(EPISODE_FORMAT, **EPISODE_FIELDS)

@@ -1,10 +1,11 @@
-"""The ladder's reference planners (hwm.planners.oracles) do what their rows claim."""
+"""The ladder's reference planners (hwm.maze.oracles) do what their rows claim."""
 from __future__ import annotations
 
 import numpy as np
 import torch
 
-from hwm.planners.oracles import BFSSubgoalPlanner, RandomCost, TrueDynamics
+from hwm.planners.costs import RandomCost
+from hwm.maze.oracles import BFSSubgoalPlanner, TrueDynamics
 
 OPEN_LAYOUT = ["##########"] + ["#OOOOOOOO#"] * 8 + ["##########"]
 # a wall across the room with one gap at the right: the shortest path bends around it
@@ -13,7 +14,7 @@ WALL_LAYOUT = ["##########", "#OOOOOOOO#", "#OOOOOOOO#", "#OOOOOOOO#", "#######O
 
 
 def test_true_dynamics_rollout_matches_the_env_step_by_step():
-    from hwm.envs.maze import MazeEnv
+    from hwm.maze.env import MazeEnv
 
     rng = np.random.default_rng(0)
     acts = rng.uniform(-1, 1, (2, 12, 2))  # env actions (the identity "normalisation" below)
@@ -32,8 +33,8 @@ def test_true_dynamics_rollout_matches_the_env_step_by_step():
 
 
 def test_bfs_subgoals_lead_around_the_wall():
-    from hwm.envs.layouts import to_walls
-    from hwm.envs.maze import cell_to_world
+    from hwm.maze.layouts import to_walls
+    from hwm.maze.env import cell_to_world
 
     goal = (6, 1)  # below the wall, far left; the gap is at columns 7-8
     planner = BFSSubgoalPlanner(low=None, walls=[to_walls(WALL_LAYOUT)], goal_cells=[goal], cell_latents=[{}],

@@ -224,7 +224,7 @@ def test_hierarchical_passes_first_high_level_prediction_as_low_level_target():
 @pytest.fixture(scope="module")
 def fitted_point_mass():
     """Fit the linear point mass to the real PointMaze env by least squares (open maze centre)."""
-    from hwm.envs.maze import MazeEnv
+    from hwm.maze.env import MazeEnv
 
     rng = np.random.default_rng(0)
     X, Y = [], []
@@ -244,7 +244,7 @@ def fitted_point_mass():
 
 
 def _eval_trials(n):
-    from hwm.envs.maze import cell_to_world
+    from hwm.maze.env import cell_to_world
     from hwm.eval import EvalTrial
 
     starts = [(2.5, 2.5), (7.5, 2.5), (4.5, 6.5), (7.5, 7.5)]
@@ -254,7 +254,7 @@ def _eval_trials(n):
 
 
 def _state_eval(model, trials, planner):
-    from hwm.envs.maze import MazeEnv
+    from hwm.maze.env import MazeEnv
     from hwm.eval import evaluate
 
     def encode(obs, qpos, qvel, rows=None):
@@ -302,7 +302,7 @@ def test_hierarchical_eval_records_subgoals(fitted_point_mass):
                                                                       max_norm=None, lower=[-1, -1], upper=[1, 1]))
     low = MPPI(model.rollout, StepMSECost(obs_channels=2), MPPIConfig(samples=64, horizon=10))
     planner = HierarchicalPlanner(high, low, hl_rollout, HierarchicalConfig(stride, hl_horizon_max=6, final_flat_steps=20))
-    from hwm.envs.maze import MazeEnv
+    from hwm.maze.env import MazeEnv
     from hwm.eval import evaluate
 
     trials = _eval_trials(2)
@@ -366,7 +366,7 @@ class TinyHighLevel(torch.nn.Module):
 
 @pytest.fixture(scope="module")
 def trained_open_room_models():
-    from hwm.envs.maze import MazeEnv, sample_action, sample_start
+    from hwm.maze.env import MazeEnv, sample_action, sample_start
     from hwm.training import OptimConfig, train_loop
 
     rng = np.random.default_rng(0)
@@ -434,11 +434,11 @@ def test_sweep_stage_writes_results_the_report_reads(tmp_path):
 
     from hwm.analysis.aggregate import evaluate_points
     from hwm.analysis.artifacts import load_sweep_dir
-    from hwm.envs.trials import Trial, Trials
-    from hwm.models.highlevel import HWM, save_hwm
-    from hwm.models.highlevel import cpu_config as hl_cpu_config
-    from hwm.models.pldm import PLDM, cpu_config, save_pldm
-    from stages import sweep
+    from hwm.maze.trials import Trial, Trials
+    from hwm.maze.highlevel import HWM, save_hwm
+    from hwm.maze.highlevel import cpu_config as hl_cpu_config
+    from hwm.maze.pldm import PLDM, cpu_config, save_pldm
+    from stages.maze import sweep
     from stages.api import InputArtifact, JobContext
 
     torch.manual_seed(0)
@@ -486,11 +486,11 @@ def test_sweep_stage_writes_results_the_report_reads(tmp_path):
     assert {p.method: p.budget for p in points}["flat"]["samples"] == 8
 
 
-# ---- the action-discrimination diagnostic (hwm.diagnostics) --------------------------------
+# ---- the action-discrimination diagnostic (hwm.maze.diagnostics) --------------------------------
 
 
 def test_action_discrimination_separates_a_model_that_sees_actions_from_a_blind_one():
-    from hwm.diagnostics import action_discrimination
+    from hwm.maze.diagnostics import action_discrimination
 
     model = LinearPointMass()
     g = torch.Generator().manual_seed(0)

@@ -7,9 +7,10 @@ import numpy as np
 import pytest
 import torch
 
-from hwm import diagnostics as diag
-from hwm.models.pldm import PLDM, count_params, cpu_config, load_pldm, paper_config, save_pldm
-from hwm.models.pldm_objective import FixedInverseDynamicsHead, PLDMLossConfig, pldm_loss, vicreg_cov
+from hwm.maze import diagnostics as diag
+from hwm.models.common import count_params
+from hwm.maze.pldm import PLDM, cpu_config, load_pldm, paper_config, save_pldm
+from hwm.maze.pldm_objective import FixedInverseDynamicsHead, PLDMLossConfig, pldm_loss, vicreg_cov
 from hwm.training import OptimConfig, WindowStream, lr_at, train_loop
 from tests.conftest_models import make_ctx, make_shards, write_stats
 
@@ -157,7 +158,7 @@ def test_resume_after_kill_finishes_with_same_steps_and_same_result(tmp_path):
 
 
 def test_short_training_stage_lowers_loss_no_collapse_and_writes_artifacts(tmp_path):
-    from stages import train_pldm
+    from stages.maze import train_pldm
 
     train = make_shards(tmp_path / "train", n_shards=2, episodes=6, steps=20, seed=0)
     probe = make_shards(tmp_path / "probe", n_shards=1, episodes=6, steps=20, seed=1)
@@ -179,7 +180,7 @@ def test_short_training_stage_lowers_loss_no_collapse_and_writes_artifacts(tmp_p
 
 
 def train_pldm_cfg(p):
-    from hwm.models.pldm import CONFIGS
+    from hwm.maze.pldm import CONFIGS
 
     return CONFIGS[p.arch]()
 
@@ -195,7 +196,7 @@ def _position_latent(xy: np.ndarray, sigma: float) -> torch.Tensor:
 def test_cost_curve_separates_smooth_from_hash_latents():
     rng = np.random.default_rng(0)
     xy = rng.uniform(-3.9, 3.9, (3000, 2))
-    from hwm.envs.maze import world_to_cell_index
+    from hwm.maze.env import world_to_cell_index
 
     cells = world_to_cell_index(xy)
     walls = np.ones((10, 10), bool)
@@ -217,7 +218,7 @@ def test_prober_finds_position_in_a_position_latent():
 
 
 def test_stage_killed_mid_run_resumes_from_scratch_checkpoint(tmp_path):
-    from stages import train_pldm
+    from stages.maze import train_pldm
 
     train = make_shards(tmp_path / "train", n_shards=2, episodes=4, steps=20, seed=0)
     probe = make_shards(tmp_path / "probe", n_shards=1, episodes=4, steps=20, seed=1)

@@ -305,10 +305,10 @@ def test_diagnostics_are_read_under_the_names_the_training_stages_write():
 
 
 def _write_sweep_results(out: Path) -> tuple:
-    """results.json as stages.sweep.write_results writes it, for two hand-made trials."""
-    from hwm.envs.trials import Trial
+    """results.json as stages.maze.sweep.write_results writes it, for two hand-made trials."""
+    from hwm.maze.trials import Trial
     from hwm.eval import EvalResult, EvalTrial
-    from stages import sweep
+    from stages.maze import sweep
     from stages.api import JobContext
 
     p = sweep.Params(method="hierarchical", band=[3, 6], budget={"samples": 70, "hl_samples": 250})

@@ -6,7 +6,7 @@ A stage is (DVC's words) cmd + deps + params + outs. Here:
 
     stages:
       datagen:
-        entry: stages.datagen:run      # module:function; the module's ``Params`` types the params
+        entry: stages.maze.datagen:run      # module:function; the module's ``Params`` types the params
         deps: [layouts]                # upstream stages; their artifacts arrive in ctx.inputs
         params: {episodes_per_layout: 4}
         matrix: {shard: [0, 1, 2]}     # one job per combination (params override)
@@ -19,7 +19,7 @@ A stage is (DVC's words) cmd + deps + params + outs. Here:
       quick: {datagen: {params: {...}, matrix: {...}}}
 
 Everything is checked before anything runs; a problem is a ``PipelineError`` whose message is
-one line: ``pipeline.yaml:12: stages.datagen.params.n_epsiodes: unknown param ...; fix: ...``.
+one line: ``pipeline.yaml:12: stages.maze.datagen.params.n_epsiodes: unknown param ...; fix: ...``.
 """
 from __future__ import annotations
 

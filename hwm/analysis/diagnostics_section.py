@@ -1,5 +1,5 @@
 """The report's "Model diagnostics" section: training curves and what the training stages measured
-(``diagnostics.json`` of train_pldm and train_hwm, under the names ``hwm.diagnostics`` writes)."""
+(``diagnostics.json`` of train_pldm and train_hwm, under the names ``hwm.maze.diagnostics`` writes)."""
 from __future__ import annotations
 
 import math
@@ -11,11 +11,11 @@ import numpy as np
 from hwm.analysis import plots
 from hwm.analysis.artifacts import TrainingRecord
 from hwm.analysis.document import Doc
-from hwm.envs.maze import SUCCESS_RADIUS  # world units; maze_size_scaling = 1, so also cells
+from hwm.maze.env import SUCCESS_RADIUS  # world units; maze_size_scaling = 1, so also cells
 
 LEVEL_NAMES = {"low": "low level (PLDM, train_pldm)", "high": "high level (HWM, train_hwm)"}
 _NOT_LOSS_CURVES = {"step", "lr", "step_s"}  # metrics.npz arrays that are not loss terms
-# The curves of diagnostics.json as hwm.diagnostics writes them: block -> its x key and its curves' keys
+# The curves of diagnostics.json as hwm.maze.diagnostics writes them: block -> its x key and its curves' keys
 CURVES = {
     "cost_vs_distance": ("d", ("cost",)),
     "prediction": ("horizon", ("model_err", "copy_err")),

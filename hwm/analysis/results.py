@@ -1,6 +1,6 @@
 """The sweep's results.json (format ``hwm-sweep-results/1``): one schema for its writer and its readers.
 
-``stages/sweep.py`` writes a :class:`SweepResults`; the report reads it back with
+``stages/maze/sweep.py`` writes a :class:`SweepResults`; the report reads it back with
 :meth:`SweepResults.from_json`, which checks the format string and every field (presence, JSON
 type, no unknown names) and raises a one-line ValueError naming the file and the field.
 """
@@ -18,7 +18,7 @@ RESULTS_FORMAT = "hwm-sweep-results/2"  # /2: the trials' split, the any-step su
 
 @dataclass
 class TrialRecord:
-    """One closed-loop trial: the trial drawn (``hwm.envs.trials``), then what ``hwm.eval`` measured."""
+    """One closed-loop trial: the trial drawn (``hwm.maze.trials``), then what ``hwm.eval`` measured."""
 
     trial: int  # the trial's id in trials.json
     layout: str
@@ -42,7 +42,7 @@ class TrialRecord:
 class SweepResults:
     """One sweep job: a method at one budget on one band, every trial, and where it ran."""
 
-    method: str  # flat, hierarchical or a reference row (stages/sweep.py METHODS)
+    method: str  # flat, hierarchical or a reference row (stages/maze/sweep.py METHODS)
     planner: str  # the sampler of both levels: mppi or cem
     band: tuple[int, int]
     budget: dict[str, int]  # the method's budget keys plus every key the sweep's matrix set

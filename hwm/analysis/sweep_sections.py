@@ -26,7 +26,7 @@ PAPER_MAZE_BASELINES = {  # policy baselines of the same table, for context only
     "HILP": {(5, 8): 0.48, (9, 12): 0.20, (13, 16): 0.10},
 }
 METHODS = ("flat", "hierarchical")
-# every row of the ladder the overview shows, bottom (chance) to top (ceilings); see hwm.planners.oracles
+# every row of the ladder the overview shows, bottom (chance) to top (ceilings); see hwm.maze.oracles
 LADDER = ("random", "flat", "hierarchical", "bfs", "oracle")
 LADDER_LABELS = {
     "random": "chance: MPPI with a goal-blind cost",

@@ -6,6 +6,7 @@ Only the first ``obs_channels`` channels count (the observation part of the PLDM
 rest are velocity planes). ``None`` uses every channel, e.g. for a latent = state test model.
 - ``StepMSECost``: the released code's cost. Per-step MSE to the goal, summed over the last
   ``last_steps`` predicted steps (flat planning: 3) or over all steps (hierarchical levels).
+- ``RandomCost``: chance, a goal-blind cost (the ladder's bottom row, every family).
 - ``FinalL1Cost``: the paper text's ||z_g - F(a; z_1)||_1 on the final predicted latent
   (mean absolute error, i.e. the L1 norm divided by the latent size, so lambda keeps its scale).
 """
@@ -40,6 +41,16 @@ class FinalL1Cost:
         final = latents[:, -1] if c is None else latents[:, -1, :c]  # (M, c, ...)
         goal = z_goal if c is None else z_goal[:, :c]
         return (final - goal).abs().flatten(1).mean(dim=1)
+
+
+class RandomCost:
+    """cost(latents (M, T, ...), z_goal) -> (M,) uniform noise from its own generator."""
+
+    def __init__(self, seed: int = 0):
+        self.gen = torch.Generator().manual_seed(int(seed) % (2**63))
+
+    def __call__(self, latents: torch.Tensor, z_goal: torch.Tensor) -> torch.Tensor:
+        return torch.rand(latents.shape[0], generator=self.gen).to(latents.device)
 
 
 def make_cost(kind: str, obs_channels: int | None, last_steps: int | None = None):

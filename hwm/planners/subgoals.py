@@ -5,7 +5,7 @@ It asks what a perfect high level would give the low level: if the learned low l
 goal through perfect subgoals, success lost by the hierarchical planner is lost in its subgoals.
 Subgoal k of trial i stays the target until the true state reaches it (`reached`, e.g. Push-T's
 success test) or `steps_per` env steps per subgoal have passed; after the last one, the goal. It
-reads the true state (`observe`, as hwm.planners.oracles' BFS planner does): an oracle row.
+reads the true state (`observe`, as hwm.maze.oracles' BFS planner does): an oracle row.
 """
 from __future__ import annotations
 

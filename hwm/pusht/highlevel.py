@@ -4,7 +4,7 @@ Paper (appendix, Push-T): training segments of 25-70 steps, N = 5 waypoints each
 of dimension 4 from an action encoder over the primitive chunk between two waypoints. Here:
 
     A_psi: chunk (B, max_gap, 2) zero-padded + validity mask (B, max_gap) -> MLP -> LayerNorm -> (B, 4)
-           (hwm.models.highlevel.MacroActionEncoder, the maze's, with variable spacing)
+           (hwm.models.common.MacroActionEncoder, the maze's A_psi, with variable spacing)
     F2:    z (B, D), macro-action (B, 4) -> z + MLP(z, l)   (the low level's predictor shape, wider)
 
 Waypoint gaps are drawn uniformly in [min_gap, max_gap] env steps (4 gaps of 5-17: segments of
@@ -19,8 +19,7 @@ import numpy as np
 import torch
 import torch.nn as nn
 
-from hwm.models.highlevel import HWMConfig, MacroActionEncoder
-from hwm.models.pldm import autoregressive
+from hwm.models.common import MacroActionEncoder, autoregressive
 from hwm.pusht.wm import Predictor, PushTWMConfig, load_model, save_model
 
 
@@ -51,9 +50,8 @@ class PushTHWM(nn.Module):
     def __init__(self, cfg: PushTHighConfig):
         super().__init__()
         self.cfg = cfg
-        self.action_encoder = MacroActionEncoder(HWMConfig(
-            action_dim=2, chunk_len=cfg.max_gap, macro_dim=cfg.macro_dim, variable_spacing=True,
-            encoder_hidden=cfg.encoder_hidden, encoder_out=max(16, cfg.macro_dim)))
+        # the chunk between two waypoints, zero-padded to max_gap, and its validity mask (variable spacing)
+        self.action_encoder = MacroActionEncoder(cfg.max_gap * 3, cfg.encoder_hidden, max(16, cfg.macro_dim), cfg.macro_dim)
         self.predictor = Predictor(replace(cfg.low, hidden=cfg.hidden, depth=cfg.depth), cond_dim=cfg.macro_dim)
         # per-dimension 2nd-98th percentile of training macro-actions: the planner's box
         self.register_buffer("code_low", torch.full((cfg.macro_dim,), -float("inf")))

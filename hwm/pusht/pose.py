@@ -27,7 +27,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from hwm.models.keypoint import soft_argmax
+from hwm.models.common import soft_argmax
 
 
 def _conv(c_in: int, c_out: int, k: int, stride: int) -> list[nn.Module]:

@@ -27,8 +27,8 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from hwm.pusht.env import SUCCESS_ANGLE, SUCCESS_POS
-from hwm.models.keypoint import soft_argmax
-from hwm.models.pldm import autoregressive, load_state_arrays, state_arrays
+from hwm.models.common import soft_argmax
+from hwm.models.common import autoregressive, load_state_arrays, state_arrays
 from hwm.pusht.pose import PoseEncoder, SpriteDecoder, pose_distance
 
 TABLE_HALF = 256.0  # table units -> [-1, 1]: xy / 256 - 1

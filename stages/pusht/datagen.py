@@ -29,7 +29,7 @@ class Params:
 
 
 def validate(params: dict, matrix: list[dict]) -> str | None:
-    from stages.datagen import validate as same_rule
+    from stages.maze.datagen import validate as same_rule
 
     return same_rule(params, matrix)
 
@@ -39,7 +39,7 @@ def run(p: Params, ctx: JobContext) -> dict:
 
     from hwm.pusht.env import EPISODE_FIELDS, EPISODE_FORMAT, PushTEnv
     from hwm.pusht.data import coverage, scripted_episode
-    from stages.datagen import shard_range
+    from stages.maze.datagen import shard_range
     from storage.mcap_codec import EpisodeSchema, EpisodeWriter
 
     if not 0 <= p.shard < p.n_shards:

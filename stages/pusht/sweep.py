@@ -53,7 +53,7 @@ def run(p: Params, ctx: JobContext) -> dict:
 
     from hwm.planners.frameskip import Frameskip
     from hwm.planners.hierarchical import FlatPlanner
-    from hwm.planners.oracles import RandomCost
+    from hwm.planners.costs import RandomCost
     from hwm.pusht.oracles import PushTDynamics, agent_cost, final_state_cost, state_cost
     from hwm.pusht.planning import demo_subgoal_planner, load_split_trials, low_level_cem, run_trials, sweep_results
     from stages.host import host_description

@@ -39,7 +39,7 @@ def run(p: Params, ctx: JobContext) -> dict:
     import torch
 
     from hwm.pusht import highlevel as hl
-    from hwm.models.pldm import count_params
+    from hwm.models.common import count_params
     from hwm.pusht.wm import load_pusht_wm
     from hwm.pusht.training import encode_episodes, load_episodes, rollout_vs_copy
     from hwm.training import OptimConfig, seed_everything, train_loop

@@ -56,7 +56,7 @@ def run(p: Params, ctx: JobContext) -> dict:
     import torch
 
     from hwm.pusht import wm
-    from hwm.models.pldm import count_params
+    from hwm.models.common import count_params
     from hwm.pusht.pose import pose_loss
     from hwm.pusht.training import (encode_episodes, load_episodes, pose_probe, predictability_weights,
                                     prediction_error, predictor_batches)

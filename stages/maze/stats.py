@@ -3,7 +3,7 @@
 `{"obs_mean": [3], "obs_std": [3]}` per RGB channel on the 0-255 scale, over all frames;
 `action_mean`, `action_std` over all actions; `vel_mean`, `vel_std` over all recorded velocities
 (each [2]); plus counts, the shards' `steps` and their render spec `render`
-(hwm.envs.maze.RenderSpec; the shards must agree on it).
+(hwm.maze.env.RenderSpec; the shards must agree on it).
 Population std (ddof 0). Pixel statistics come from exact per-channel histograms of the uint8
 values (no float copy of the frames), accumulated shard by shard.
 """
@@ -55,7 +55,7 @@ def run(p: Params, ctx: JobContext) -> dict:
     }
     # the render spec of the data, so every later frame (probe data, evaluation's goals and starts)
     # can be checked against it
-    from hwm.envs.maze import RenderSpec
+    from hwm.maze.env import RenderSpec
 
     specs = {RenderSpec.from_dict(a.summary.get("render"), f"{p.source} {a.key[:12]}") for a in shards}
     if len(specs) > 1:

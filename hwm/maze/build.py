@@ -22,13 +22,13 @@ def build_planner(p, b: dict, low_model, hl_model, layouts: list, goal_cells: li
                   render, seed: int, device: str) -> PlannerSetup:
     """The method's planner over the learned low level (or the simulator, for `oracle`).
 
-    p: the sweep's params (stages/sweep.py Params: method, planner, costs, noise, ...); b: the
+    p: the sweep's params (stages/maze/sweep.py Params: method, planner, costs, noise, ...); b: the
     resolved budget; hl_model: the high level (hierarchical only); layouts, goal_cells: per trial;
     prober_layouts: name -> rows of the layouts the subgoal prober is fitted on; render: the
-    hwm.envs.maze.RenderSpec of the training frames."""
+    hwm.maze.env.RenderSpec of the training frames."""
     import numpy as np
 
-    from hwm.eval import channels_last_rollout, fit_render_prober, pldm_action_fn, pldm_encode_fn
+    from hwm.maze.closed_loop import channels_last_rollout, fit_render_prober, pldm_action_fn, pldm_encode_fn
     from hwm.planners.costs import make_cost
     from hwm.planners.hierarchical import FlatPlanner, HierarchicalConfig, HierarchicalPlanner
 
@@ -43,7 +43,7 @@ def build_planner(p, b: dict, low_model, hl_model, layouts: list, goal_cells: li
         cost = make_cost(p.flat_cost, C, p.flat_cost_last or None)
         return PlannerSetup(FlatPlanner(low_planner(low_rollout, cost, b["horizon"]), max_steps=p.flat_steps), encode_fn)
     if p.method in ("random", "oracle", "bfs"):
-        from hwm.planners import oracles
+        from hwm.maze import oracles
 
         if p.method == "random":
             planner = low_planner(low_rollout, oracles.RandomCost(seed), b["horizon"])
@@ -53,7 +53,7 @@ def build_planner(p, b: dict, low_model, hl_model, layouts: list, goal_cells: li
             planner = low_planner(sim.rollout, make_cost(p.flat_cost, 2, p.flat_cost_last or None), b["horizon"])
             sim_state = lambda obs, qpos, qvel, rows: sim.state(qpos, qvel, np.asarray(rows)).to(device)  # noqa: E731
             return PlannerSetup(FlatPlanner(planner, max_steps=p.flat_steps), sim_state, render=False, sim=sim)
-        from hwm.envs.layouts import to_walls
+        from hwm.maze.layouts import to_walls
 
         low = low_planner(low_rollout, make_cost(p.low_cost, C), b["low_horizon"])
         tables = oracles.cell_latents(layouts, encode_fn, render)

@@ -9,7 +9,7 @@ Format (a user may write one by hand and pass it with `hwm run --set trials.file
 - rows top to bottom, `#` wall, `O` free; every layout is rectangular with a wall border;
 - `start` and `goal` are (row, col) in cell units, cell (i, j) spanning [i, i+1) × [j, j+1);
   the start must lie in a free cell, the goal inside the maze and in a free cell; start velocity
-  is zero. `hwm.envs.maze.cell_to_world` converts to MuJoCo coordinates;
+  is zero. `hwm.maze.env.cell_to_world` converts to MuJoCo coordinates;
 - `band` [lo, hi] (optional: defaults to [d, d] with d the BFS cell distance start -> goal);
 - optional fields: `distance` (BFS cell distance, filled in on load), `id`; top-level `meta`.
 
@@ -27,8 +27,8 @@ from typing import Any
 
 import numpy as np
 
-from hwm.envs.layouts import FREE, WALL, bfs_distances, to_walls
-from hwm.envs.maze import cell_to_world
+from hwm.maze.layouts import FREE, WALL, bfs_distances, to_walls
+from hwm.maze.env import cell_to_world
 
 FORMAT = "hwm-maze-trials/1"
 DEFAULT_BANDS = ((5, 8), (9, 12), (13, 16))

@@ -85,7 +85,7 @@ def cost_vs_distance(z: torch.Tensor, cells: np.ndarray, layout: np.ndarray, C: 
     Returns mean cost for d = 1..d_max (grid BFS distance between the frames' cells), the
     random-pair cost, and the number of pairs per d.
     """
-    from hwm.envs.layouts import bfs_distances
+    from hwm.maze.layouts import bfs_distances
 
     rng = np.random.default_rng(seed)
     by_d: dict[int, list[tuple[int, int]]] = {d: [] for d in range(d_max + 1)}
@@ -252,15 +252,17 @@ def closed_loop_check(model, layouts: dict[str, list[str]], start_states: dict[s
     """What the plannable verdict rests on: closed-loop success of flat MPPI with the model on
     `n_trials` goals `band` cells away, next to chance (a goal-blind cost) and the ceiling (the
     simulator as the world model, Euclidean cost), on the same trials. `render` is the
-    hwm.envs.maze.RenderSpec of the model's training frames. Seconds for a keypoint
+    hwm.maze.env.RenderSpec of the model's training frames. Seconds for a keypoint
     model; the conv PLDM takes minutes."""
-    from hwm.envs.maze import MazeEnv, cell_to_world
-    from hwm.envs.trials import sample_trials
-    from hwm.eval import EvalTrial, evaluate, pldm_action_fn, pldm_encode_fn
+    from hwm.maze.env import MazeEnv, cell_to_world
+    from hwm.maze.trials import sample_trials
+    from hwm.eval import EvalTrial, evaluate
+    from hwm.maze.closed_loop import pldm_action_fn, pldm_encode_fn
     from hwm.planners.costs import make_cost
     from hwm.planners.hierarchical import FlatPlanner
     from hwm.planners.mppi import MPPI, MPPIConfig
-    from hwm.planners.oracles import RandomCost, TrueDynamics
+    from hwm.planners.costs import RandomCost
+    from hwm.maze.oracles import TrueDynamics
 
     trials = sample_trials(np.random.default_rng(seed), layouts, start_states, n_trials, (tuple(band),)).trials
     rows = [layouts[t.layout] for t in trials]
@@ -288,10 +290,10 @@ def lowlevel_diagnostics(model, probe_shards, p, walls_by_name, seed: int, rende
     """Prober, cost curve, one-step ratio, prediction error, action discrimination and the
     closed-loop check on (a subset of) the probe episodes, and the plannable verdict.
 
-    p: train_pldm's params (stages/train_pldm.py: probe_episodes, prober_steps, d_max, min_rise,
+    p: train_pldm's params (stages/maze/train_pldm.py: probe_episodes, prober_steps, d_max, min_rise,
     pred_horizon, max_random_better, closed_loop_trials, closed_loop_steps, min_share); render:
-    the hwm.envs.maze.RenderSpec of the training frames."""
-    from hwm.envs.maze import world_to_cell, world_to_cell_index
+    the hwm.maze.env.RenderSpec of the training frames."""
+    from hwm.maze.env import world_to_cell, world_to_cell_index
 
     keys = ("obs", "qpos", "qvel", "action", "layout")
     data, names = {k: [] for k in keys}, []

@@ -21,21 +21,11 @@ import torch
 from hwm.planners.hierarchical import PlanOutput, SequencePlanner
 
 
-class RandomCost:
-    """cost(latents (M, T, ...), z_goal) -> (M,) uniform noise from its own generator."""
-
-    def __init__(self, seed: int = 0):
-        self.gen = torch.Generator().manual_seed(int(seed) % (2**63))
-
-    def __call__(self, latents: torch.Tensor, z_goal: torch.Tensor) -> torch.Tensor:
-        return torch.rand(latents.shape[0], generator=self.gen).to(latents.device)
-
-
 class TrueDynamics:
     """MuJoCo point-mass rollouts batched over rows; one physics-only env per layout."""
 
     def __init__(self, layouts: Sequence[list[str]], to_env_action: Callable[[torch.Tensor], np.ndarray]):
-        from hwm.envs.maze import MazeEnv
+        from hwm.maze.env import MazeEnv
 
         self.envs = [MazeEnv(rows, render=None) for rows in layouts]
         self.to_env_action = to_env_action  # planned normalised actions -> env actions in [-1, 1]
@@ -79,7 +69,7 @@ class BFSSubgoalPlanner:
 
     def __init__(self, low: SequencePlanner, walls: Sequence[np.ndarray], goal_cells: Sequence[tuple[int, int]],
                  cell_latents: Sequence[dict], spacing: int = 2, max_steps: int = 500):
-        from hwm.envs.layouts import bfs_distances
+        from hwm.maze.layouts import bfs_distances
 
         self.low, self.spacing, self.max_steps = low, spacing, max_steps
         self.walls, self.goal_cells, self.cell_latents = list(walls), list(goal_cells), list(cell_latents)
@@ -94,7 +84,7 @@ class BFSSubgoalPlanner:
 
     def subgoal_cell(self, i: int, xy: np.ndarray) -> tuple[int, int] | None:
         """The cell `spacing` steps down the distance-to-goal field from xy's cell (None: near the goal)."""
-        from hwm.envs.maze import world_to_cell_index
+        from hwm.maze.env import world_to_cell_index
 
         dist, (H, W) = self.to_goal[i], self.walls[i].shape
 
@@ -127,9 +117,9 @@ class BFSSubgoalPlanner:
 
 def cell_latents(layouts: Sequence[list[str]], encode_fn, render) -> list[dict]:
     """{(row, col): latent} of every free cell centre of each layout, rendered at zero velocity with
-    `render` (the hwm.envs.maze.RenderSpec of the training frames)."""
-    from hwm.envs.layouts import free_cells
-    from hwm.envs.maze import MazeEnv, cell_to_world
+    `render` (the hwm.maze.env.RenderSpec of the training frames)."""
+    from hwm.maze.layouts import free_cells
+    from hwm.maze.env import MazeEnv, cell_to_world
 
     tables, cache = [], {}
     for rows in layouts:

@@ -17,7 +17,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from hwm.models.pldm import PLDM
+from hwm.maze.pldm import PLDM
 
 
 @dataclass

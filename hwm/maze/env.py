@@ -30,7 +30,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np
 
-from hwm.envs.layouts import to_maze_map, to_walls
+from hwm.maze.layouts import to_maze_map, to_walls
 
 ACTION_REPEAT = 4
 SUCCESS_RADIUS = 0.5
@@ -65,7 +65,7 @@ class RenderSpec:
                              "resolution, agent_radius and render_samples in pipeline.yaml")
 
 
-# One episode of the dataset, as stages/datagen.py writes it (npz and MCAP, storage/mcap_codec.py):
+# One episode of the dataset, as stages/maze/datagen.py writes it (npz and MCAP, storage/mcap_codec.py):
 # obs (T+1, S, S, 3) uint8, qpos and qvel (T+1, 2) world units, action (T, 2), the layout's index.
 EPISODE_FORMAT = "hwm-maze-episodes/1"
 EPISODE_FIELDS = {"frame": {"qpos": 2, "qvel": 2}, "step": {"action": 2}, "episode": ("layout",)}

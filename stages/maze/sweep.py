@@ -38,7 +38,7 @@ def when(*methods: str, planner: tuple[str, ...] = ()) -> dict:
 
 @dataclass
 class Params:
-    # "flat", "hierarchical", or a reference row of the ladder (hwm.planners.oracles): "random" (chance:
+    # "flat", "hierarchical", or a reference row of the ladder (hwm.maze.oracles): "random" (chance:
     # MPPI with a goal-blind cost), "oracle" (flat MPPI, the simulator as world model, Euclidean cost),
     # "bfs" (the learned low level toward BFS-path subgoals `bfs_spacing` cells ahead: manual subgoals)
     method: str = "flat"
@@ -102,11 +102,12 @@ def run(p: Params, ctx: JobContext) -> dict:
     import numpy as np
     import torch
 
-    from hwm.envs.maze import MazeEnv, RenderSpec, cell_to_world
-    from hwm.envs.trials import load_trials
-    from hwm.eval import EvalTrial, evaluate, pldm_action_fn
-    from hwm.models.pldm import load_pldm
-    from hwm.planners.build import build_planner
+    from hwm.maze.env import MazeEnv, RenderSpec, cell_to_world
+    from hwm.maze.trials import load_trials
+    from hwm.eval import EvalTrial, evaluate
+    from hwm.maze.closed_loop import pldm_action_fn
+    from hwm.maze.pldm import load_pldm
+    from hwm.maze.build import build_planner
     from hwm.training import resolve_device
 
     if p.method not in METHODS:
@@ -134,7 +135,7 @@ def run(p: Params, ctx: JobContext) -> dict:
                          f"{render.resolution}px")
     hl_model = None
     if p.method == "hierarchical":
-        from hwm.models.highlevel import load_hwm
+        from hwm.maze.highlevel import load_hwm
 
         hl_model, _ = load_hwm(ctx.one("train_hwm").file("model.npz"), map_location=device)
     setup = build_planner(p, b, low_model, hl_model, [trials.layouts[t.layout] for t in chosen],
@@ -167,7 +168,7 @@ def write_results(p: Params, ctx: JobContext, band, budget, chosen, eval_trials,
     import torch
 
     from hwm.analysis.results import SweepResults, TrialRecord
-    from hwm.envs.maze import world_to_cell
+    from hwm.maze.env import world_to_cell
 
     to_cells = lambda xy: [tuple(rc) for rc in np.round(world_to_cell(xy), 4).tolist()]  # noqa: E731
     records = []

@@ -28,7 +28,7 @@ class Params:
     n_shards: int = 100  # shards the split's episodes are cut into (paper: 50k episodes -> 500 per shard)
     episodes_per_layout: int = 2000  # paper: 2000 per training layout (probe set: 50 per test layout)
     steps: int = 100  # environment steps per episode (T); T+1 frames
-    # the render spec (hwm.envs.maze.RenderSpec), recorded in the artifact for every later frame to match
+    # the render spec (hwm.maze.env.RenderSpec), recorded in the artifact for every later frame to match
     resolution: int = 98  # rendered image side in pixels (paper: 98)
     agent_radius: float = 0.2  # drawn agent disc radius in cells (physics radius stays 0.1)
     render_samples: int = 4  # MSAA samples per pixel (MuJoCo default 4; 0 renders ~1.8x faster on CPU)
@@ -52,8 +52,8 @@ def shard_range(n_total: int, shard: int, n_shards: int) -> range:
 def run(p: Params, ctx: JobContext) -> dict:
     import numpy as np
 
-    from hwm.envs.layouts import load_layouts
-    from hwm.envs.maze import EPISODE_FIELDS, EPISODE_FORMAT, MazeEnv, RenderSpec, random_episode
+    from hwm.maze.layouts import load_layouts
+    from hwm.maze.env import EPISODE_FIELDS, EPISODE_FORMAT, MazeEnv, RenderSpec, random_episode
     from storage.mcap_codec import EpisodeSchema, EpisodeWriter
 
     if not 0 <= p.shard < p.n_shards:

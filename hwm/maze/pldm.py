@@ -20,6 +20,9 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from hwm.models.common import autoregressive, load_state_arrays, state_arrays
+from hwm.maze.normalization import Normalization, default_stats
+
 
 @dataclass
 class PLDMConfig:
@@ -149,39 +152,6 @@ class Predictor(nn.Module):
         return state + self.net(torch.cat([state, action_planes], dim=1))  # residual
 
 
-def autoregressive(step, z0: torch.Tensor, inputs: torch.Tensor) -> torch.Tensor:
-    """z0 (B, *S), inputs (B, T, ...) -> [z_1..z_T] (B, T, *S) with z_t = step(z_{t-1}, inputs[:, t-1])."""
-    z, out = z0, []
-    for t in range(inputs.shape[1]):
-        z = step(z, inputs[:, t])
-        out.append(z)
-    return torch.stack(out, dim=1)
-
-
-class Normalization:
-    """Datasets store uint8 frames and raw velocities / actions; models see them normalised with
-    the training data's statistics (``self.stats``, 0-255 scale for frames), which travel with the
-    checkpoint."""
-
-    stats: dict
-
-    def _stat(self, name: str, ref: torch.Tensor) -> torch.Tensor:
-        return torch.tensor(self.stats[name], device=ref.device)
-
-    def normalize_obs(self, obs_uint8: torch.Tensor) -> torch.Tensor:
-        """(..., H, W, 3) uint8 -> (..., 3, H, W) float normalised per channel."""
-        x = obs_uint8.float()
-        return ((x - self._stat("obs_mean", x)) / self._stat("obs_std", x)).movedim(-1, -3)
-
-    def normalize_vel(self, vel: torch.Tensor) -> torch.Tensor:
-        return (vel - self._stat("vel_mean", vel)) / self._stat("vel_std", vel)
-
-    def normalize_action(self, action: torch.Tensor) -> torch.Tensor:
-        return (action - self._stat("action_mean", action)) / self._stat("action_std", action)
-
-    def denormalize_action(self, action: torch.Tensor) -> torch.Tensor:
-        return action * self._stat("action_std", action) + self._stat("action_mean", action)
-
 
 class PLDM(nn.Module, Normalization):
     """encode / predict / rollout over the state z = [encoder(obs), velocity planes]."""
@@ -214,31 +184,6 @@ class PLDM(nn.Module, Normalization):
         return autoregressive(self.predict, z0, actions)
 
 
-def default_stats() -> dict:
-    """The original renders' statistics (notes); a trained model stores its data's own."""
-    return {
-        "obs_mean": [146.57, 120.05, 93.40],
-        "obs_std": [84.98, 45.37, 10.40],
-        "action_mean": [0.0004, -0.0022],
-        "action_std": [0.4095, 0.4082],
-        "vel_mean": [-0.029, -0.046],
-        "vel_std": [1.408, 1.410],
-    }
-
-
-def count_params(module: nn.Module) -> int:
-    return sum(p.numel() for p in module.parameters())
-
-
-# --- checkpoint: npz of float32 arrays + JSON strings; no pickle ---------------------------
-
-def state_arrays(module: nn.Module, prefix: str = "") -> dict[str, np.ndarray]:
-    return {prefix + k: v.detach().cpu().numpy() for k, v in module.state_dict().items()}
-
-
-def load_state_arrays(module: nn.Module, arrays: dict[str, np.ndarray], prefix: str = "") -> None:
-    sd = {k[len(prefix):]: torch.from_numpy(np.array(v)) for k, v in arrays.items() if k.startswith(prefix)}
-    module.load_state_dict(sd, strict=True)
 
 
 def save_pldm(path, model: PLDM, meta: dict | None = None, extra: dict[str, np.ndarray] | None = None) -> None:
@@ -255,12 +200,12 @@ def save_pldm(path, model: PLDM, meta: dict | None = None, extra: dict[str, np.n
 
 def load_pldm(path, map_location: str = "cpu"):
     """-> (low-level model in eval mode, meta dict): a PLDM, or the keypoint variant
-    (hwm.models.keypoint) when the checkpoint's config says ``kind: keypoint``."""
+    (hwm.maze.keypoint) when the checkpoint's config says ``kind: keypoint``."""
     with np.load(path, allow_pickle=False) as data:
         arrays = {k: data[k] for k in data.files}
     raw = json.loads(str(arrays["config_json"]))
     if raw.get("kind") == "keypoint":
-        from hwm.models.keypoint import keypoint_from_arrays
+        from hwm.maze.keypoint import keypoint_from_arrays
 
         model, meta = keypoint_from_arrays(arrays)
         return model.to(map_location).eval(), meta

@@ -24,7 +24,7 @@ class Params:
 
 
 def run(p: Params, ctx: JobContext) -> dict:
-    from hwm.envs.layouts import LAYOUTS_FORMAT, LayoutRules, diameter, generate_layouts, to_walls
+    from hwm.maze.layouts import LAYOUTS_FORMAT, LayoutRules, diameter, generate_layouts, to_walls
 
     rules = LayoutRules(size=p.size, p_free=p.p_free, ca_passes=p.ca_passes, min_free=p.min_free,
                         max_free=p.max_free, max_diameter=p.max_diameter)

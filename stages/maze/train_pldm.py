@@ -3,7 +3,7 @@
 deps: `datagen` (training shards), `stats` (normalisation), `probegen` (held-out layouts: prober,
 cost curve, prediction error); optional `layouts` (exact walls for the grid distances; without
 it the walls are inferred from the cells the probe episodes visit).
-outs: `model.npz` (weights + config + stats, see hwm.models.pldm.load_pldm), `metrics.npz`
+outs: `model.npz` (weights + config + stats, see hwm.maze.pldm.load_pldm), `metrics.npz`
 (per-step losses; phase-2 ones prefixed `predictor/`), `diagnostics.json`.
 
 Phase 1 is the PLDM objective (encoder + predictor jointly). Phase 2 (`predictor_steps` > 0, a
@@ -20,8 +20,8 @@ from stages.api import JobContext
 
 @dataclass
 class Params:
-    arch: str = "keypoint"  # "paper" (98x98 -> 16x43x43), "cpu" (64x64 -> 8x16x16), hwm.models.pldm.CONFIGS,
-    # or "keypoint" (64x64 -> keypoint + layout map, hwm.models.keypoint: the CPU default, the one that plans)
+    arch: str = "keypoint"  # "paper" (98x98 -> 16x43x43), "cpu" (64x64 -> 8x16x16), hwm.maze.pldm.CONFIGS,
+    # or "keypoint" (64x64 -> keypoint + layout map, hwm.maze.keypoint: the CPU default, the one that plans)
     latent_channels: int = 0  # override the latent channel count C (0 = the arch's)
     latent_blur: float = -1.0  # fixed Gaussian blur of the latent, std in latent px (-1 = the arch's)
     steps: int = 1000  # optimiser steps (~10 min at batch 32 on one core for the cpu arch)
@@ -31,7 +31,7 @@ class Params:
     weight_decay: float = 1e-6
     warmup_frac: float = 0.1  # linear warm-up fraction, then cosine
     final_lr_frac: float = 0.001  # cosine floor as a fraction of the peak
-    # the PLDM objective's coefficients (the keypoint arch has its own, hwm.models.keypoint.keypoint_loss)
+    # the PLDM objective's coefficients (the keypoint arch has its own, hwm.maze.keypoint.keypoint_loss)
     gamma_roll: float = 1.0  # rollout prediction weight
     gamma_tf: float = 0.0  # teacher-forcing weight
     std_coeff: float = 29.41  # VICReg std (alpha)
@@ -51,15 +51,15 @@ class Params:
     min_rise: float = 1.5  # plannable iff the curve strictly rises and cost(d_max) >= min_rise * cost(1)
     pred_horizon: int = 30  # horizon of the prediction-error-vs-horizon diagnostic
     max_random_better: float = 0.2  # "sees actions" (reported, no longer the gate): at most this fraction of random
-    # action sequences ranked closer to where the recorded ones led (hwm.diagnostics.action_discrimination; 0.5 = blind)
-    # the plannable verdict (hwm.diagnostics.closed_loop_check): flat MPPI with the model on `closed_loop_trials` goals
+    # action sequences ranked closer to where the recorded ones led (hwm.maze.diagnostics.action_discrimination; 0.5 = blind)
+    # the plannable verdict (hwm.maze.diagnostics.closed_loop_check): flat MPPI with the model on `closed_loop_trials` goals
     # 1-4 cells away on the probe layouts must reach `min_share` of what the simulator as world model reaches, and
     # more than chance (0 trials = the old proxy: the cost rises with distance and the model sees its actions)
     closed_loop_trials: int = 10
     closed_loop_steps: int = 150
     min_share: float = 0.75
     require_plannable: bool = False  # fail the job when the latent is not plannable
-    # keypoint arch only (hwm.models.keypoint.keypoint_loss): heatmap-spread weight, ramped in
+    # keypoint arch only (hwm.maze.keypoint.keypoint_loss): heatmap-spread weight, ramped in
     # linearly over `spread_ramp` steps from step `spread_start` (after the idm term found the body)
     spread_coeff: float = 0.05
     spread_start: int = 100
@@ -75,10 +75,11 @@ def run(p: Params, ctx: JobContext) -> dict:
     import numpy as np
     import torch
 
-    from hwm.diagnostics import lowlevel_diagnostics
-    from hwm.envs.maze import RenderSpec
-    from hwm.models.pldm import count_params, save_pldm
-    from hwm.models.pldm_objective import predictor_finetune_loss
+    from hwm.maze.diagnostics import lowlevel_diagnostics
+    from hwm.maze.env import RenderSpec
+    from hwm.models.common import count_params
+    from hwm.maze.pldm import save_pldm
+    from hwm.maze.pldm_objective import predictor_finetune_loss
     from hwm.training import OptimConfig, WindowStream, resolve_device, seed_everything, train_loop
 
     torch.set_num_threads(max(1, ctx.threads))
@@ -144,7 +145,7 @@ def run(p: Params, ctx: JobContext) -> dict:
     probe = [np.load(a.file("episodes.npz"), allow_pickle=False) for a in ctx.inputs["probegen"]]
     walls_by_name = None
     if ctx.inputs.get("layouts"):
-        from hwm.envs.layouts import to_walls
+        from hwm.maze.layouts import to_walls
 
         lay = json.loads(ctx.one("layouts").file("layouts.json").read_text())
         walls_by_name = {n: to_walls(r) for split in ("train", "test") for n, r in lay[split].items()}
@@ -160,7 +161,7 @@ def run(p: Params, ctx: JobContext) -> dict:
     (ctx.out / "diagnostics.json").write_text(json.dumps(report, indent=1))
     meta = {"stage": ctx.stage, "key": ctx.key, "params": asdict(p), "plannable": report["plannable"]}
     if p.arch == "keypoint":
-        from hwm.models.keypoint import save_keypoint
+        from hwm.maze.keypoint import save_keypoint
 
         save_keypoint(ctx.out / "model.npz", model_cpu, meta)
     else:
@@ -197,12 +198,12 @@ def build_model(p: Params, stats: dict, seed: int, device: str):
     """-> (model on device, loss_fn(step, obs, vel, act) -> (loss, terms)) for the chosen arch."""
     import torch
 
-    from hwm.models.pldm import CONFIGS, PLDM
-    from hwm.models.pldm_objective import FixedInverseDynamicsHead, PLDMLossConfig, pldm_loss
+    from hwm.maze.pldm import CONFIGS, PLDM
+    from hwm.maze.pldm_objective import FixedInverseDynamicsHead, PLDMLossConfig, pldm_loss
 
     norm = {k: stats[k] for k in ("obs_mean", "obs_std", "action_mean", "action_std", "vel_mean", "vel_std")}
     if p.arch == "keypoint":
-        from hwm.models.keypoint import KeypointWM, keypoint_loss, maze_config, spread_schedule
+        from hwm.maze.keypoint import KeypointWM, keypoint_loss, maze_config, spread_schedule
 
         model = KeypointWM(maze_config(), stats=norm).to(device)
         return model, lambda step, obs, vel, act: keypoint_loss(

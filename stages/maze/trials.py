@@ -1,6 +1,6 @@
 """Stage `trials`: evaluation trials on the test layouts from recorded probe states -> trials.json.
 
-Format `hwm-maze-trials/1` (see hwm/envs/trials.py). Starts are random recorded states of the
+Format `hwm-maze-trials/1` (see hwm/maze/trials.py). Starts are random recorded states of the
 probe episodes on each test layout (velocity set to 0); test layouts are used cyclically. `split`
 draws the starts from one half of each layout's probe episodes: `validation` (the sweep's budgets
 are chosen on these) or `test` (the tables); meta.split says which (hwm.analysis.selection).
@@ -26,17 +26,17 @@ class Params:
     split: str = "test"  # which half of each layout's probe episodes: "validation" or "test" (a file is test trials)
 
 
-MAZE_SHAPE = (10, 10)  # evaluation (hwm.envs.maze conversions, renders, trained models) assumes it
+MAZE_SHAPE = (10, 10)  # evaluation (hwm.maze.env conversions, renders, trained models) assumes it
 
 
 def read_file(path):
     """A hand-written trials file, strictly: UTF-8, JSON without NaN / Infinity, no true/false
-    where numbers belong, 10 x 10 layouts; then hwm.envs.trials' own checks. TrialsError (one
+    where numbers belong, 10 x 10 layouts; then hwm.maze.trials' own checks. TrialsError (one
     line) on the first problem."""
     import json
     from pathlib import Path
 
-    from hwm.envs.trials import TrialsError, load_trials
+    from hwm.maze.trials import TrialsError, load_trials
 
     path = Path(path).expanduser()
     try:
@@ -70,7 +70,7 @@ def validate(params: dict, matrix: list[dict]) -> str | None:
     """A hand-written trials file is checked when the pipeline loads, before anything runs."""
     if not params.get("file"):
         return None
-    from hwm.envs.trials import TrialsError
+    from hwm.maze.trials import TrialsError
 
     try:
         read_file(params["file"])
@@ -82,9 +82,9 @@ def validate(params: dict, matrix: list[dict]) -> str | None:
 def run(p: Params, ctx: JobContext) -> dict:
     import numpy as np
 
-    from hwm.envs.layouts import load_layouts
-    from hwm.envs.maze import world_to_cell
-    from hwm.envs.trials import sample_trials
+    from hwm.maze.layouts import load_layouts
+    from hwm.maze.env import world_to_cell
+    from hwm.maze.trials import sample_trials
 
     if p.file:
         trials = read_file(p.file)  # TrialsError names the file and the problem
@@ -116,7 +116,7 @@ def run(p: Params, ctx: JobContext) -> dict:
 
 
 def _save(trials, ctx: JobContext) -> dict:
-    from hwm.envs.trials import load_trials
+    from hwm.maze.trials import load_trials
 
     trials.save(ctx.out / "trials.json")
     load_trials(ctx.out / "trials.json")  # validate exactly what evaluation will read

@@ -13,7 +13,7 @@ motion is a vector addition, and the layout beside it:
         (p, v, a) -> MLP -> (dp, dv);   z' = [p + dp, v + dv, m]   (the map is carried unchanged)
 
 The planning cost reads the first `obs_channels` = 2K entries (the keypoints), as the PLDM cost
-reads the observation channels. Trained from pixels and velocity only (hwm.models.keypoint
+reads the observation channels. Trained from pixels and velocity only (hwm.maze.keypoint
 objective below): no position labels. The same interface as `PLDM` (encode / predict / rollout /
 normalisation / save / load), so planners, evaluation and the high level use it unchanged.
 """
@@ -27,7 +27,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from hwm.models.pldm import Normalization, autoregressive, default_stats, load_state_arrays, state_arrays
+from hwm.models.common import autoregressive, load_state_arrays, soft_argmax, state_arrays
+from hwm.maze.normalization import Normalization, default_stats
 
 
 @dataclass
@@ -77,18 +78,6 @@ def maze_config() -> KeypointConfig:
     return KeypointConfig()
 
 
-def soft_argmax(logits: torch.Tensor, scale: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """logits (B, K, s, s) -> (expected (x, y) per heatmap (B, K, 2), x right, y up, in [-scale,
-    scale]; the heatmap's spatial variance (B, K) in the same units squared)."""
-    B, K, s, _ = logits.shape
-    prob = torch.softmax(logits.flatten(2), dim=2).view(B, K, s, s)
-    coords = ((torch.arange(s, dtype=logits.dtype, device=logits.device) + 0.5) / s * 2 - 1) * scale  # pixel centres
-    px, py = prob.sum(2), prob.sum(3)  # marginals over columns (x) and rows (-y)
-    x, y = (px * coords).sum(-1), -(py * coords).sum(-1)
-    spread = (px * coords**2).sum(-1) - x**2 + (py * coords**2).sum(-1) - y**2
-    return torch.stack([x, y], dim=-1), spread
-
-
 class KeypointEncoder(nn.Module):
     def __init__(self, cfg: KeypointConfig):
         super().__init__()
@@ -136,7 +125,7 @@ class KeypointPredictor(nn.Module):
     def __init__(self, cfg: KeypointConfig, cond_dim: int | None = None, dp_scale: float | None = None,
                  glimpse_span: float | None = None, glimpse_side: int | None = None, hidden: int | None = None,
                  depth: int | None = None, substeps: int = 1):
-        """Defaults from cfg (the low level); the high level (hwm.models.highlevel) overrides the
+        """Defaults from cfg (the low level); the high level (hwm.maze.highlevel) overrides the
         conditioning (a macro-action), the motion scale, the glimpse and the MLP size."""
         super().__init__()
         self.cfg = cfg
@@ -176,7 +165,7 @@ class KeypointPredictor(nn.Module):
 
 
 class KeypointWM(nn.Module, Normalization):
-    """Same interface as hwm.models.pldm.PLDM over the flat keypoint state."""
+    """Same interface as hwm.maze.pldm.PLDM over the flat keypoint state."""
 
     def __init__(self, cfg: KeypointConfig, stats: dict | None = None):
         super().__init__()

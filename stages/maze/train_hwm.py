@@ -3,7 +3,7 @@ PLDM latent.
 
 deps: `train_pldm` (frozen encoder, shared state space), `datagen` (training shards), `stats`;
 optional `probegen` (held-out episodes for the diagnostics; else a training shard is used).
-outs: `model.npz` (hwm.models.highlevel.load_hwm; includes `macro_low` / `macro_high`, the
+outs: `model.npz` (hwm.maze.highlevel.load_hwm; includes `macro_low` / `macro_high`, the
 per-dimension 2nd-98th percentile of training macro-actions), `metrics.npz`, `diagnostics.json`.
 """
 from __future__ import annotations
@@ -21,7 +21,7 @@ class Params:
     variable_spacing: bool = False  # random waypoint spacing in [min_stride, stride] (Push-T/Franka style)
     min_stride: int = 4  # smallest spacing when variable_spacing
     macro_dim: int = 8  # macro-action dimension
-    substeps: int = 1  # keypoint high level: map-aware pieces per macro-step (hwm.models.keypoint)
+    substeps: int = 1  # keypoint high level: map-aware pieces per macro-step (hwm.maze.keypoint)
     glimpse: int = 11  # keypoint high level: glimpse grid side
     glimpse_span: float = 2.5  # keypoint high level: glimpse half-width in cells
     kernel: int = 0  # F^(2) conv kernel (0 = 5 over the paper latent, 3 over the CPU latent)
@@ -49,9 +49,10 @@ def run(p: Params, ctx: JobContext) -> dict:
     import torch
     import torch.nn.functional as F
 
-    from hwm import diagnostics as diag
-    from hwm.models import highlevel as hl
-    from hwm.models.pldm import count_params, load_pldm
+    from hwm.maze import diagnostics as diag
+    from hwm.maze import highlevel as hl
+    from hwm.models.common import count_params
+    from hwm.maze.pldm import load_pldm
     from hwm.training import OptimConfig, WindowStream, resolve_device, seed_everything, train_loop
 
     torch.set_num_threads(max(1, ctx.threads))

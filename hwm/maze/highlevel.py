@@ -23,7 +23,8 @@ import numpy as np
 import torch
 import torch.nn as nn
 
-from hwm.models.pldm import PLDMConfig, autoregressive, load_state_arrays, state_arrays
+from hwm.models.common import MacroActionEncoder, autoregressive, load_state_arrays, state_arrays
+from hwm.maze.pldm import PLDMConfig
 
 
 @dataclass
@@ -44,7 +45,7 @@ class HWMConfig:
     channels_per_group: int = 4  # GroupNorm(C / 4)
     zero_init: bool = False  # zero-init the last conv: F^(2) starts as "the latent stays the same"
     # "conv" (the paper's, over a spatial latent) or "keypoint" (an MLP over the keypoint state of
-    # hwm.models.keypoint; `keypoint_json` is that low level's config)
+    # hwm.maze.keypoint; `keypoint_json` is that low level's config)
     predictor: str = "conv"
     keypoint_json: str = ""
     glimpse_span: float = 2.5  # keypoint predictor: map glimpse half-width (a macro-step moves <= 2 cells)
@@ -80,7 +81,7 @@ def config_for(low: PLDMConfig, **overrides) -> HWMConfig:
 
 
 def keypoint_config(low, **overrides) -> HWMConfig:
-    """Over the keypoint low level (hwm.models.keypoint): an MLP predictor with a wider glimpse."""
+    """Over the keypoint low level (hwm.maze.keypoint): an MLP predictor with a wider glimpse."""
     return HWMConfig(state_channels=low.state_dim, obs_channels=low.latent_channels, action_dim=low.action_dim,
                      predictor="keypoint", keypoint_json=low.to_json(), **overrides)
 
@@ -97,24 +98,6 @@ def cpu_config(low: PLDMConfig, **overrides) -> HWMConfig:
     overrides.setdefault("zero_init", True)
     return config_for(low, **overrides)
 
-
-class MacroActionEncoder(nn.Module):
-    """A_psi: (N, chunk_input_dim) -> (N, macro_dim), LayerNorm'ed."""
-
-    def __init__(self, cfg: HWMConfig):
-        super().__init__()
-        layers: list[nn.Module] = []
-        d = cfg.chunk_input_dim
-        for h in cfg.encoder_hidden:
-            layers += [nn.Linear(d, h), nn.ReLU()]
-            d = h
-        layers.append(nn.Linear(d, cfg.encoder_out))
-        self.mlp = nn.Sequential(*layers)
-        self.macro_dim = cfg.macro_dim
-        self.norm = nn.LayerNorm(cfg.macro_dim)
-
-    def forward(self, chunk: torch.Tensor) -> torch.Tensor:
-        return self.norm(self.mlp(chunk)[:, : self.macro_dim])
 
 
 class HighLevelPredictor(nn.Module):
@@ -147,9 +130,9 @@ class HWM(nn.Module):
     def __init__(self, cfg: HWMConfig):
         super().__init__()
         self.cfg = cfg
-        self.action_encoder = MacroActionEncoder(cfg) if cfg.action_mode == "macro" else None
+        self.action_encoder = MacroActionEncoder(cfg.chunk_input_dim, cfg.encoder_hidden, cfg.encoder_out, cfg.macro_dim) if cfg.action_mode == "macro" else None
         if cfg.predictor == "keypoint":
-            from hwm.models.keypoint import KeypointConfig, KeypointPredictor
+            from hwm.maze.keypoint import KeypointConfig, KeypointPredictor
 
             low = KeypointConfig.from_dict(json.loads(cfg.keypoint_json))
             self.predictor = KeypointPredictor(low, cond_dim=cfg.code_dim, dp_scale=cfg.dp_scale,

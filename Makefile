@@ -14,13 +14,13 @@ export HWM_STORE ?= $(STORE)
 STAMP := $(VENV)/.installed
 
 TRIALS ?= docs/trials/handwritten.json
-FAMILY_ONLY = $(if $(filter maze,$(FAMILY)),--only report,$(if $(filter pusht,$(FAMILY)),--only pusht_report,$(if $(FAMILY),$(error FAMILY must be maze or pusht, not $(FAMILY)))))
+FAMILY_ONLY = $(if $(FAMILY),--family $(FAMILY))  # the families: section of pipeline.yaml
 
 .PHONY: all setup test report bench worker clean status explain help handwritten
 help:
 	@echo "make all [PROFILE=quick|small|paper] [WORKERS=N]  run the pipeline, then the reports"
 	@echo "         [PORT=P]                                 coordinator port (default: a free one)"
-	@echo "         [FAMILY=maze|pusht]                      one experiment family only (default: both)"
+	@echo "         [FAMILY=maze|pusht]                      one experiment family only (pipeline.yaml families:; default: all)"
 	@echo "make test                                         run the test suite"
 	@echo "make report                                       rebuild reports/ from stored results"
 	@echo "make bench [QUICK=1]                              benchmarks -> reports/bench/*.json (QUICK: seconds)"

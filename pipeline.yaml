@@ -9,6 +9,12 @@ version: 1
 description: Hierarchical Planning with Latent World Models -- Diverse Maze and Push-T
 seed: 0
 
+# The experiment families, each the stages that make its results: `hwm run --family pusht` (or `make
+# all FAMILY=pusht`) runs those and what they depend on.
+families:
+  maze: {description: "Diverse Maze (paper §4.3, appendix)", stages: [report]}
+  pusht: {description: "Push-T (paper §4.2)", stages: [pusht_report]}
+
 stages:
   layouts:
     description: seeded 10x10 layouts (25 train / 20 test), acceptance rules of the paper

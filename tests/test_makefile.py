@@ -28,11 +28,8 @@ def hwm_line(*args: str, env=None) -> str:
 
 def test_all_runs_both_families_at_small_by_default_and_one_with_family():
     assert hwm_line("all") == ["run", "--profile", "small"]
-    assert hwm_line("all", "FAMILY=maze")[-2:] == ["--only", "report"]
-    assert hwm_line("all", "FAMILY=pusht")[-2:] == ["--only", "pusht_report"]
-    out = subprocess.run(["make", "-n", "-o", ".venv/.installed", "all", "FAMILY=cube"], cwd=ROOT,
-                         capture_output=True, text=True)
-    assert out.returncode != 0 and "FAMILY must be maze or pusht" in out.stderr
+    assert hwm_line("all", "FAMILY=maze")[-2:] == ["--family", "maze"]
+    assert hwm_line("all", "FAMILY=pusht")[-2:] == ["--family", "pusht"]  # the families come from pipeline.yaml
 
 
 def test_workers_and_port_reach_hwm_run():

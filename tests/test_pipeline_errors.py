@@ -61,6 +61,8 @@ CASES = {
                          ["stages.b.params.scale", "expected a finite number"]),
     "param infinite": (variant("    outs: [b.json]", "    outs: [b.json]\n    params: {scale: -.inf}"),
                        ["expected a finite number"]),
+    "family unknown stage": (GOOD + "families: {toy: {stages: [cc]}}\n", ["families.toy.stages.0", "unknown stage 'cc'"]),
+    "family without stages": (GOOD + "families: {toy: {}}\n", ["families.toy", "'stages' is a required property"]),
     "int too big": (variant("x: [1, 2]", "x: [1, 123456789012345678901234567890]"), ["expected a 64-bit integer"]),
 }
 
@@ -89,6 +91,7 @@ CLI_CASES = {
     "missing pipeline file": (["--pipeline", "nope.yaml"], ["nope.yaml: no such file"]),
     "--set not finite": (["--set", "b.scale=.inf"], ["expected a finite number"]),
     "--set recursive alias": (["--set", "b.scale=&l [*l]"], ["after expanding aliases"]),
+    "unknown family": (["--family", "franka"], ["--family franka: unknown family", "families: none"]),
     "--set yaml tag": (["--set", "b.scale=!!python/name:os.system"], ["expected a number"]),
 }
 

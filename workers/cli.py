@@ -32,6 +32,8 @@ def _common(p: argparse.ArgumentParser, profile: bool = True) -> None:
         p.add_argument("--seed", type=int, default=None, help="pipeline seed (default: the file's 'seed', else 0)")
         p.add_argument("--only", default=None, metavar="STAGE[,STAGE]",
                        help="only these stages and what they depend on")
+        p.add_argument("--family", default=None, metavar="NAME[,NAME]",
+                       help="only these experiment families (the pipeline file's families:, e.g. maze, pusht)")
 
 
 LAST_PROFILE = "last-profile"  # in the store's state/: what `hwm report` / `explain` / `status` default to
@@ -50,8 +52,10 @@ def _load(args):
     store = Store(args.store)
     args.profile = _profile(args, store)
     pipeline = load_pipeline(args.pipeline, args.profile, args.sets, args.seed, getattr(args, "timeout", 0) or 0)
-    if getattr(args, "only", None):
-        pipeline = pipeline.select([s for s in args.only.split(",") if s])
+    targets = [s for s in (getattr(args, "only", None) or "").split(",") if s]
+    targets += pipeline.family_stages([f for f in (getattr(args, "family", None) or "").split(",") if f])
+    if targets:
+        pipeline = pipeline.select(targets)
     return pipeline, store
 
 

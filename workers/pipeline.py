@@ -123,7 +123,15 @@ class Pipeline:
     seed: int
     stages: dict[str, StageSpec]  # in topological order
     code_roots: tuple[Path, ...]
+    families: dict[str, tuple[str, ...]] = dataclasses.field(default_factory=dict)  # name -> its result stages
     _jobs: list[Job] | None = None
+
+    def family_stages(self, names: list[str]) -> list[str]:
+        """The stages of the named families (``hwm run --family``)."""
+        if unknown := [n for n in names if n not in self.families]:
+            known = ", ".join(sorted(self.families)) or "none (add a families: section to the pipeline file)"
+            raise PipelineError(f"--family {','.join(unknown)}: unknown family; families: {known}")
+        return [s for n in names for s in self.families[n]]
 
     def select(self, targets: list[str]) -> "Pipeline":
         """Only ``targets`` and what they depend on (``hwm run --only``)."""

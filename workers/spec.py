@@ -89,6 +89,11 @@ SCHEMA: dict[str, Any] = {
                 **OVERRIDABLE,
             }},
         },
+        # an experiment family: the stages that make its results (`hwm run --family NAME`, `make all FAMILY=NAME`)
+        "families": {"type": "object", "propertyNames": {"pattern": "^[a-z][a-z0-9_]*$"}, "additionalProperties": {
+            "type": "object", "additionalProperties": False, "required": ["stages"], "properties": {
+                "description": {"type": "string"},
+                "stages": {"type": "array", "minItems": 1, "items": {"type": "string"}, "uniqueItems": True}}}},
         "profiles": {"type": "object", "additionalProperties": {
             "type": ["object", "null"],
             "properties": {"description": {"type": "string"}},
@@ -247,14 +252,15 @@ def load_pipeline(path: Path | str = "pipeline.yaml", profile: str | None = None
         known = ", ".join(sorted(profiles)) or "none defined"
         raise PipelineError(f"{path}: unknown profile {profile!r}; known profiles: {known}")
     prof = {k: v for k, v in profiles.get(profile, {}).items() if k != "description"}
-    _check_references(raw_stages, profiles, err)
+    _check_references(raw_stages, profiles, err, data.get("families") or {})
     order = _topological_order(raw_stages, err)
     overrides = _overrides(sets, raw_stages)
     code_roots = tuple(dict.fromkeys([path.resolve().parent, REPO_ROOT]))
     stages = {name: _stage_spec(name, raw_stages[name], prof.get(name, {}), profile, overrides.get(name, {}),
                                 code_roots, err, default_timeout_s) for name in order}
+    families = {name: tuple(f["stages"]) for name, f in (data.get("families") or {}).items()}
     return Pipeline(path=path, profile=profile, seed=int(seed if seed is not None else data.get("seed", 0)),
-                    stages=stages, code_roots=code_roots)
+                    stages=stages, code_roots=code_roots, families=families)
 
 
 def _read(path: Path) -> tuple[dict, Callable[[tuple, str], PipelineError]]:
@@ -306,8 +312,12 @@ def _schema_error(e: jsonschema.ValidationError, err) -> PipelineError:
     return err(p, f"{e.message}")
 
 
-def _check_references(raw_stages: dict[str, dict], profiles: dict[str, dict], err) -> None:
-    """Every dep names a stage; every profile overrides only stages that exist."""
+def _check_references(raw_stages: dict[str, dict], profiles: dict[str, dict], err, families: dict) -> None:
+    """Every dep and every family's stage names a stage; every profile overrides only stages that exist."""
+    for fname, fam in families.items():
+        for i, s in enumerate(fam["stages"]):
+            if s not in raw_stages:
+                raise err(("families", fname, "stages", i), f"family {fname!r} names unknown stage {s!r}")
     for name, st in raw_stages.items():
         for i, d in enumerate(st.get("deps", [])):
             if d not in raw_stages:

@@ -28,7 +28,7 @@ import torch  # noqa: E402
 from hwm.maze.highlevel import HWM, config_for  # noqa: E402
 from hwm.maze.highlevel import cpu_config as hl_cpu_config  # noqa: E402
 from hwm.maze.pldm import CONFIGS, PLDM  # noqa: E402
-from hwm.eval import channels_last_rollout  # noqa: E402
+from hwm.maze.closed_loop import channels_last_rollout  # noqa: E402
 from hwm.planners.costs import StepMSECost  # noqa: E402
 from hwm.planners.hierarchical import FlatPlanner  # noqa: E402
 from hwm.planners.mppi import MPPI, MPPIConfig  # noqa: E402

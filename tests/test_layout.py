@@ -7,7 +7,8 @@ import ast
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-FAMILIES = ("maze", "pusht")
+CORE = ("models", "planners", "analysis")  # hwm's shared folders; every other folder under hwm/ is a family
+FAMILIES = tuple(sorted(d.name for d in (ROOT / "hwm").iterdir() if (d / "__init__.py").exists() and d.name not in CORE))
 ORCHESTRATION = ("workers", "stages", "storage")
 
 
@@ -68,6 +69,10 @@ def test_no_import_circle_inside_the_science():
         return False
 
     assert not any(visit(m, []) for m in sorted(graph) if m not in state), " -> ".join(circle)
+
+
+def test_the_families_are_the_folders_beside_the_core():
+    assert {"maze", "pusht"} <= set(FAMILIES)
 
 
 def test_the_rules_see_an_import_that_breaks_them(tmp_path):

@@ -6,12 +6,18 @@ It only reads stored results, so ``make report`` rebuilds it offline without rec
 """
 from __future__ import annotations
 
+import hashlib
+import json
 import subprocess
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
-from stages.api import JobContext
+from stages.api import InputArtifact, JobContext
 from stages.host import cpu_name
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+TRIALS_DIR = REPO_ROOT / "docs" / "trials"  # where the project keeps hand-written trials files
 
 
 @dataclass
@@ -33,6 +39,26 @@ def git_commit() -> str:
         return head.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
     except (OSError, subprocess.SubprocessError):
         return "unknown"
+
+
+def trials_source(art: InputArtifact) -> dict:
+    """Where a trials artifact's trials come from: its trials.json meta (source: "file" for a
+    hand-written file, else the probe stage sampled) and, for a file, its content hash (the trials
+    job's `file` param, "sha256:..."; the path never enters a key) and the file of docs/trials/
+    with that content, if any."""
+    try:
+        meta = json.loads(art.file("trials.json").read_text()).get("meta") or {}
+    except (OSError, ValueError):
+        meta = {}
+    out = {"key": art.key, "stage": art.stage, "source": meta.get("source") or art.summary.get("source"),
+           "split": meta.get("split") or art.params.get("split")}
+    file_param = str(art.params.get("file") or "")
+    if file_param.startswith("sha256:"):
+        out["file_sha256"] = sha = file_param.split(":", 1)[1]
+        named = [f for f in sorted(TRIALS_DIR.glob("*.json")) if hashlib.sha256(f.read_bytes()).hexdigest() == sha]
+        if named:
+            out["file"] = named[0].relative_to(REPO_ROOT).as_posix()
+    return out
 
 
 def run(p: Params, ctx: JobContext) -> dict | None:
@@ -57,6 +83,7 @@ def run(p: Params, ctx: JobContext) -> dict | None:
         "built_utc": time.strftime("%Y-%m-%d %H:%M:%SZ", time.gmtime()),
         "report_host": f"{cpu_name()} on {socket.gethostname()}",
         "inputs": {stage: [a.key for a in arts] for stage, arts in sorted(ctx.inputs.items())},
+        "trials": [trials_source(a) for stage in ("trials", "trials_val") for a in ctx.inputs.get(stage, [])],
     }
     ctx.progress(0.1, f"building report from {len(sweeps)} sweep artifacts")
     # `hwm report` on a partial store lists the planned points; a full run hands over every one

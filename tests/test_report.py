@@ -292,11 +292,14 @@ def test_diagnostics_are_read_under_the_names_the_training_stages_write():
     assert diagnostics_section.lookup({"prober": {"test_err_cells": 0.12}}, "prober.test_err_cells") == 0.12
     assert diagnostics_section.lookup({"prober_test_error_cells": 0.3}, "prober.test_err_cells") is None
     assert diagnostics_section.lookup({}, "highlevel_vs_lowlevel.crossover_horizon") is None
-    # the prediction block's scalar, its ragged list and unknown names are not curves
-    d = {"prediction": {"horizon": [1, 2, 3], "model_err": [0.1, 0.2, 0.3], "copy_err": [0.3, 0.3, float("nan")],
+    # the prediction block's scalar, its ragged list, an all-NaN list and unknown names are not curves;
+    # a curve with some NaN (no pairs that far apart) is one, drawn with a gap
+    nan = float("nan")
+    d = {"prediction": {"horizon": [1, 2, 3], "model_err": [0.1, 0.2, 0.3], "copy_err": [0.3, 0.3, nan],
                         "beats_copy_until": 2, "beats_copy_at": [1, 2, 3], "other_err": [1, 2, 3]}}
     s = diagnostics_section.curves(d, "prediction")
-    assert list(s) == ["model_err"] and s["model_err"][0].tolist() == [1, 2, 3]
+    assert list(s) == ["model_err", "copy_err"] and s["model_err"][0].tolist() == [1, 2, 3]
+    assert diagnostics_section.curves({"prediction": {"horizon": [1, 2], "copy_err": [nan, nan]}}, "prediction") == {}
     assert diagnostics_section.curves({"pred_error_vs_horizon": d["prediction"]}, "prediction") == {}
     assert diagnostics_section.curves({"cost_vs_distance": {"cost": [0.1]}}, "cost_vs_distance") == {}
 

@@ -11,9 +11,9 @@ import numpy as np
 from hwm.analysis import plots
 from hwm.analysis.artifacts import TrainingRecord
 from hwm.analysis.document import Doc
+from hwm.analysis.labels import low_level_model
 from hwm.envs.maze import SUCCESS_RADIUS  # world units; maze_size_scaling = 1, so also cells
 
-LEVEL_NAMES = {"low": "low level (PLDM, train_pldm)", "high": "high level (HWM, train_hwm)"}
 _NOT_LOSS_CURVES = {"step", "lr", "step_s"}  # metrics.npz arrays that are not loss terms
 # The curves of diagnostics.json as hwm.diagnostics writes them: block -> its x key and its curves' keys
 CURVES = {
@@ -27,14 +27,16 @@ CURVE_LABELS = {"cost": "mean cost", "model_err": "low-level rollout", "lowlevel
 
 def curves(diagnostics: dict[str, Any], block: str) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """The named block's curves, {y key: (x, y)} in the file's order; {} when the block is absent.
-    A curve with a non-finite value or of another length than x is left out."""
+    A curve of another length than x, or with no finite value, is left out; its non-finite values
+    (NaN where no pair of states was that far apart) stay, and are drawn as gaps."""
     x_key, y_keys = CURVES[block]
     d = diagnostics.get(block)
     if not isinstance(d, dict) or not isinstance(d.get(x_key), list):
         return {}
     x = np.asarray(d[x_key], float)
     return {k: (x, np.asarray(v, float)) for k, v in d.items()
-            if k in y_keys and isinstance(v, list) and len(v) == len(x) and all(_is_number(e) for e in v)}
+            if k in y_keys and isinstance(v, list) and len(v) == len(x) and all(_is_float(e) for e in v)
+            and any(_is_number(e) for e in v)}
 
 
 def lookup(d: dict[str, Any], path: str) -> Any:
@@ -49,31 +51,39 @@ def diagnostics_section(doc: Doc, out_dir: Path, trainings: dict[str, TrainingRe
                         profile: str) -> None:
     doc.h(2, "Model diagnostics")
     present = {lvl: r for lvl, r in trainings.items() if r is not None}
+    names = level_names(present["low"].diagnostics if "low" in present else None)
     for lvl in ("low", "high"):
         if lvl not in present:
-            doc.p(f"No {LEVEL_NAMES[lvl]} artifact among the inputs: its diagnostics are missing.")
+            doc.p(f"No {names[lvl]} artifact among the inputs: its diagnostics are missing.")
         elif present[lvl].missing:
-            doc.p(f"{LEVEL_NAMES[lvl]} `{present[lvl].key[:12]}`: missing or unreadable "
+            doc.p(f"{names[lvl]} `{present[lvl].key[:12]}`: missing or unreadable "
                   + ", ".join(f"`{m}`" for m in present[lvl].missing) + ".")
     keys = ", ".join(f"{lvl} `{r.key[:12]}`" for lvl, r in present.items())
     foot = f"Artifacts: {', '.join(f'{lvl} {r.key[:12]}' for lvl, r in present.items())}; profile {profile}, commit {commit[:12]}."
     low = present["low"].diagnostics if "low" in present else {}
     high = present["high"].diagnostics if "high" in present else {}
-    _training_curves(doc, out_dir, present, keys, foot)
+    _training_curves(doc, out_dir, present, names, keys, foot)
     _prober_error(doc, out_dir, low, high, keys, foot)
     _cost_vs_distance(doc, out_dir, low, high, keys, foot)
     _prediction_error(doc, out_dir, low, high, "high" in present, keys, foot)
     _action_discrimination(doc, low)
-    scalars = [[LEVEL_NAMES.get(lvl, lvl), f"`{k}`", _fmt_scalar(v)] for lvl, r in present.items()
+    scalars = [[names.get(lvl, lvl), f"`{k}`", _fmt_scalar(v)] for lvl, r in present.items()
                for k, v in _flat_scalars(r.diagnostics)]
     if scalars:
         doc.h(3, "Scalar diagnostics")
         doc.table(["level", "name", "value"], scalars)
 
 
-def _training_curves(doc: Doc, out_dir: Path, present: dict[str, TrainingRecord], keys: str, foot: str) -> None:
+def level_names(low_diagnostics: dict[str, Any] | None) -> dict[str, str]:
+    """Each level's name, the low level's from the model kind its artifact records (`small` trains the
+    keypoint model, not the paper's PLDM)."""
+    return {"low": f"low level ({low_level_model(low_diagnostics)}, train_pldm)", "high": "high level (HWM, train_hwm)"}
+
+
+def _training_curves(doc: Doc, out_dir: Path, present: dict[str, TrainingRecord], names: dict[str, str], keys: str,
+                     foot: str) -> None:
     doc.h(3, "Training curves")
-    levels = {LEVEL_NAMES.get(lvl, lvl): {k: v for k, v in r.metrics.items() if k not in _NOT_LOSS_CURVES or k == "step"}
+    levels = {names.get(lvl, lvl): {k: v for k, v in r.metrics.items() if k not in _NOT_LOSS_CURVES or k == "step"}
               for lvl, r in present.items() if r.metrics}
     if levels:
         plots.training_curves(levels, out_dir / "training_curves.png", foot)
@@ -107,16 +117,33 @@ def _cost_vs_distance(doc: Doc, out_dir: Path, low: dict, high: dict, keys: str,
     for lvl, d in (("low", low), ("high", high)):
         for k, v in curves(d, "cost_vs_distance").items():
             cost[_series_name(lvl, k)] = v
-    if cost:
-        random_cost = lookup(low, "cost_vs_distance.cost_random")
-        plots.line_plot(cost, out_dir / "cost_vs_distance.png", "Mean latent cost between states d cells apart",
-                        "grid (BFS) distance d [cells]", "mean latent cost", foot,
-                        dashed=[k for k in cost if k.startswith("[train_hwm]")],
-                        hline=(float(random_cost), "random pairs, same layout") if _is_number(random_cost) else None)
-        doc.img("cost_vs_distance.png", "The planner's cost must grow with distance over the distances it needs "
-                                        f"(artifacts {keys}).")
-    else:
-        doc.p("No `cost_vs_distance` in any diagnostics.json.")
+    if not cost:
+        present = any(isinstance(d.get("cost_vs_distance"), dict) for d in (low, high))
+        doc.p("`cost_vs_distance` is in diagnostics.json but has no finite cost at any distance (no pairs of "
+              "probe states that far apart; its scalars are in the table below)." if present else
+              "No `cost_vs_distance` in any diagnostics.json.")
+        return
+    random_cost = lookup(low, "cost_vs_distance.cost_random")
+    plots.line_plot(cost, out_dir / "cost_vs_distance.png", "Mean latent cost between states d cells apart",
+                    "grid (BFS) distance d [cells]", "mean latent cost", foot,
+                    dashed=[k for k in cost if k.startswith("[train_hwm]")],
+                    hline=(float(random_cost), "random pairs, same layout") if _is_number(random_cost) else None)
+    doc.img("cost_vs_distance.png", "The planner's cost must grow with distance over the distances it needs "
+                                    f"(artifacts {keys}).")
+    undefined = sorted({int(d) for ds, ys in cost.values() for d, y in zip(ds, ys) if not math.isfinite(y)})
+    if undefined:
+        doc.p(f"No cost at d = {_ranges(undefined)} cells: no pairs of probe states that far apart (a gap in the curve).")
+
+
+def _ranges(values: list[int]) -> str:
+    """[4, 5, 6, 8] -> "4–6, 8"."""
+    runs: list[list[int]] = []
+    for v in values:
+        if runs and v == runs[-1][-1] + 1:
+            runs[-1].append(v)
+        else:
+            runs.append([v])
+    return ", ".join(f"{r[0]}–{r[-1]}" if len(r) > 1 else str(r[0]) for r in runs)
 
 
 def _prediction_error(doc: Doc, out_dir: Path, low: dict, high: dict, high_present: bool, keys: str,
@@ -176,6 +203,11 @@ def _series_name(level: str, key: str) -> str:
 
 def _fmt_scalar(v: Any) -> str:
     return f"{v:.4g}" if isinstance(v, float) else str(v)
+
+
+def _is_float(x: Any) -> bool:
+    """A number, finite or not (json reads NaN as a float)."""
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
 
 
 def _is_number(x: Any) -> bool:

@@ -43,3 +43,23 @@ def ci_str(ci: tuple[float, float]) -> str:
 def time_str(t: float) -> str:
     return "–" if t is None or not math.isfinite(t) else f"{t:.3g}"
 
+
+
+# One short name per maze method, used first in every table row, legend and sentence, so a reader
+# matches them across the report (summary.json and trials.csv keep the method ids).
+METHOD_NAMES = {"random": "chance", "flat": "flat", "flat/cem": "flat CEM", "hierarchical": "hierarchical",
+                "hierarchical/cem": "hierarchical CEM", "bfs": "BFS subgoals", "oracle": "simulator"}
+
+
+def method_label(method: str) -> str:
+    return METHOD_NAMES.get(method, method)
+
+
+def low_level_model(diagnostics: dict[str, Any] | None) -> str:
+    """What the low level is, from the config its train_pldm artifact records (diagnostics.json's
+    ``config``): the keypoint model says ``kind: keypoint``; the conv PLDM configs have no kind."""
+    config = (diagnostics or {}).get("config")
+    if not isinstance(config, dict):
+        return "low-level model"
+    kind = config.get("kind")
+    return "keypoint world model" if kind == "keypoint" else "PLDM" if kind is None else str(kind)

@@ -19,10 +19,10 @@ from matplotlib.ticker import FuncFormatter  # noqa: E402
 
 from hwm.analysis.stats import pareto_frontier  # noqa: E402
 
-# The paper's maze-plans figure: hierarchical in pink, single-level in teal.
-METHOD_COLORS = {"flat": "#1b9e9e", "hierarchical": "#d6337f", "flat/cem": "#7a5195", "hierarchical/cem": "#ef5675"}
-METHOD_LABELS = {"flat": "flat (PLDM, one-level MPPI)", "hierarchical": "hierarchical (HWM)",
-                 "flat/cem": "flat (PLDM, one-level CEM)", "hierarchical/cem": "hierarchical (HWM, CEM)"}
+# The paper's maze-plans figure: hierarchical in pink, single-level in teal. The reference rows get
+# colours far from those and from each other (the simulator was a default purple next to CEM's).
+METHOD_COLORS = {"flat": "#1b9e9e", "hierarchical": "#d6337f", "flat/cem": "#7a5195", "hierarchical/cem": "#8c2d04",
+                 "random": "#a0a0a0", "bfs": "#2f5fd0", "oracle": "#e08a00"}
 LEVEL_COLORS = {"low": "#1b9e9e", "high": "#d6337f"}
 DPI = 110
 
@@ -62,6 +62,8 @@ def pareto_plot(
     title: str,
     caption: str,
     paper_success: dict[str, float] | None = None,
+    labels: dict[str, str] | None = None,
+    short_names: dict[str, str] | None = None,
 ) -> Path:
     """Success rate vs mean planning time per episode, one curve (the frontier) per method.
 
@@ -69,7 +71,10 @@ def pareto_plot(
     All points in one plot must come from one host class (the caller groups them), since
     planning times from different CPUs are not comparable. ``paper_success[method]`` (0..1), if
     given, is drawn as a dashed line: the paper's best-budget number, measured on other hardware.
+    ``labels[method]`` is its legend entry, ``short_names[method]`` its name in the paper's line
+    (both default to the series key).
     """
+    labels, short_names = labels or {}, short_names or {}
     fig, ax = plt.subplots(figsize=(9.8, 5.0))
     any_time, all_t = False, []
     for i, (method, points) in enumerate(series.items()):
@@ -87,7 +92,7 @@ def pareto_plot(
         on = np.zeros(len(pts), bool)
         on[front] = True
         yerr = np.vstack([r - lo, hi - r])
-        name = METHOD_LABELS.get(method, method)
+        name = labels.get(method, method)
         ax.errorbar(t[on], r[on], yerr=yerr[:, on], fmt="o", color=color, capsize=3, ms=7, zorder=3)
         # The frontier: the best success reachable with at most this much planning time.
         ft, fr = t[front], r[front]
@@ -110,7 +115,8 @@ def pareto_plot(
             prev = None if crowded else j
         if paper_success and paper_success.get(method) is not None:
             ax.axhline(100 * paper_success[method], color=color, ls="--", lw=1, alpha=0.8,
-                       label=f"paper's {method}: {100 * paper_success[method]:.0f}% (GPU, its best budget)")
+                       label=f"paper's {short_names.get(method, method)}: {100 * paper_success[method]:.0f}% "
+                             "(GPU, its best budget)")
     if any_time:
         ax.set_xscale("log")
         lo, hi = min(all_t) / 1.3, max(all_t) * 1.6

@@ -24,8 +24,8 @@ from hwm.analysis.aggregate import Point, best_point, evaluate_points, find_miss
 from hwm.analysis.artifacts import SweepRecord, TrainingRecord
 from hwm.analysis.diagnostics_section import diagnostics_section
 from hwm.analysis.document import Doc
-from hwm.analysis.labels import band_str, budget_label, ci_str, host_label, pct, time_str
-from hwm.analysis.sweep_sections import METHODS, band_section, overview_section, per_layout_section
+from hwm.analysis.labels import band_str, budget_label, ci_str, host_label, low_level_model, method_label, pct, time_str
+from hwm.analysis.sweep_sections import band_section, ladder, overview_section, per_layout_section
 
 SUMMARY_FORMAT = "hwm-report-summary/1"
 
@@ -42,8 +42,10 @@ def build_report(
 ) -> dict[str, Any]:
     """Write report.md, report.html, summary.json, trials.csv and the PNGs into ``out_dir``.
 
-    ``trainings`` maps "low" / "high" to the train_pldm / train_hwm records. Returns a small
-    summary (file names, point count, missing count) for the stage manifest.
+    ``trainings`` maps "low" / "high" to the train_pldm / train_hwm records. ``provenance["trials"]``
+    (optional) describes the trials artifacts (``trials_sources``): the opening paragraph says
+    where the trials come from, hand-written ones by file. Returns a small summary (file names,
+    point count, missing count) for the stage manifest.
     """
     t0 = time.perf_counter()
     out_dir = Path(out_dir)
@@ -54,21 +56,23 @@ def build_report(
     missing, missing_source = find_missing(expected_points, points)
     bands = sorted({p.band for p in points} | {tuple(m["band"]) for m in missing})
     commit = provenance.get("commit", "unknown")
+    low = trainings.get("low")
+    low_model = low_level_model(low.diagnostics if low else None)
 
     doc = Doc()
     doc.h(1, "Diverse Maze: flat vs hierarchical planning")
     doc.p(f"Profile `{profile}` · commit `{commit}` · built {provenance.get('built_utc', '?')} · "
           f"{len(points)} evaluated sweep points, {len(missing)} missing. Success rates carry 95% "
           "Clopper–Pearson intervals; columns labelled *paper's* are the paper's Table tab:maze "
-          "(GPU, its own budgets and 20 held-out layouts), not ours.")
-    _provenance_section(doc, provenance)
-    overview_section(doc, points, bands)
+          "(GPU, its own budgets and 20 held-out layouts), not ours. " + trials_sentence(points, provenance))
+    overview_section(doc, points, bands, low_model)
     for band in bands:
         band_section(doc, out_dir, band, [p for p in points if p.band == band], layouts, commit, profile,
-                      max_plan_panels)
+                     max_plan_panels, low_model)
     per_layout_section(doc, points, bands)
     diagnostics_section(doc, out_dir, trainings, commit, profile)
     _points_section(doc, points, missing, missing_source, problems)
+    _provenance_section(doc, provenance)  # below the results: a reader comes for those first
 
     (out_dir / "report.md").write_text(doc.markdown())
     (out_dir / "report.html").write_text(doc.html(out_dir, f"hwm report ({profile})"))
@@ -79,7 +83,7 @@ def build_report(
         "provenance": {**provenance, "profile": profile},
         "points": [_point_summary(p) for p in points],
         "best": [{"band": list(b), "method": m, "artifact": bp.artifact, "success_rate": _num(bp.success_rate)}
-                 for b in bands for m in METHODS
+                 for b in bands for m in ladder(points)
                  if (bp := best_point([p for p in points if p.band == b and p.method == m]))],
         "missing_points": missing,
         "missing_points_source": missing_source,
@@ -101,8 +105,32 @@ def _provenance_section(doc: Doc, provenance: dict[str, Any]) -> None:
         items.append(f"input `{stage}`: {shown}")
     if provenance.get("report_host"):
         items.append(f"report built on: {provenance['report_host']}")
+    items += [f"trials `{t['key'][:12]}` ({t['stage']}, {t.get('split', '?')} split): {_trials_origin(t)}"
+              for t in provenance.get("trials") or []]
     doc.items(items)
     doc.p("Artifact keys are abbreviated to 12 hex digits here; `summary.json` and `trials.csv` hold them in full.")
+
+
+def trials_sentence(points: list[Point], provenance: dict[str, Any]) -> str:
+    """Where the trials of the points come from, one clause per split: hand-written ones by file."""
+    known = {t["key"]: t for t in provenance.get("trials") or []}
+    clauses = []
+    for split in ("test", "validation"):
+        keys = sorted({p.trials_ref for p in points if p.split == split})
+        if keys:
+            origins = "; ".join(_trials_origin(known[k]) if k in known else f"trials artifact `{k[:12]}`" for k in keys)
+            clauses.append(f"{split} trials: {origins}")
+    return ("Trials: " + "; ".join(clauses) + ".") if clauses else ""
+
+
+def _trials_origin(t: dict[str, Any]) -> str:
+    if t.get("source") == "file":
+        name = f"`{t['file']}`" if t.get("file") else "a file"
+        sha = f" (sha256 `{t['file_sha256'][:12]}`)" if t.get("file_sha256") else ""
+        return f"**hand-written**, from {name}{sha} (`hwm run --set trials.file=…`, e.g. `make handwritten`)"
+    if t.get("source"):
+        return f"sampled from the probe episodes (stage `{t['source']}`) by `{t['stage']}`"
+    return f"trials artifact `{t['key'][:12]}` (origin not recorded)"
 
 
 def _point_summary(p: Point) -> dict[str, Any]:
@@ -133,14 +161,14 @@ def _points_section(doc: Doc, points: list[Point], missing: list[dict], missing_
     doc.h(2, "All evaluated points")
     doc.table(["band", "method", "trials", "budget", "n", "successes", "success %", "95% CI %", "mean plan time [s]",
                "host", "profile", "trials artifact", "sweep artifact"],
-              [[band_str(p.band), p.method, p.split, budget_label(p.budget), p.n, p.successes, pct(p.success_rate),
+              [[band_str(p.band), method_label(p.method), p.split, budget_label(p.budget), p.n, p.successes, pct(p.success_rate),
                 ci_str(p.ci95), time_str(p.planning_time_s_mean), host_label(p.host, with_hostname=True),
                 p.profile, f"`{p.trials_ref[:12]}`", f"`{p.artifact[:12]}`"] for p in points])
     doc.h(2, "Missing sweep points")
     doc.p(f"Expected points: {missing_source}.")
     if missing:
         doc.table(["band", "method", "budget"],
-                  [[band_str(tuple(m["band"])), m["method"], budget_label(m["budget"])] for m in missing])
+                  [[band_str(tuple(m["band"])), method_label(m["method"]), budget_label(m["budget"])] for m in missing])
     else:
         doc.p("None: every expected point was evaluated.")
     if problems:

@@ -10,7 +10,8 @@ from pathlib import Path
 from hwm.analysis import plots
 from hwm.analysis.aggregate import Point, best_point, best_within_time, choice_problem
 from hwm.analysis.document import Doc
-from hwm.analysis.labels import band_file, band_str, budget_label, ci_str, host_label, pct, short_budget, time_str
+from hwm.analysis.labels import (band_file, band_str, budget_label, ci_str, host_label, method_label, pct, short_budget,
+                                 time_str)
 from hwm.analysis.results import TrialRecord
 from hwm.analysis.stats import pareto_frontier
 
@@ -27,28 +28,45 @@ PAPER_MAZE_BASELINES = {  # policy baselines of the same table, for context only
 }
 METHODS = ("flat", "hierarchical")
 # every row of the ladder the overview shows, bottom (chance) to top (ceilings); see hwm.planners.oracles
-LADDER = ("random", "flat", "hierarchical", "bfs", "oracle")
+LADDER = ("random", "flat", "flat/cem", "hierarchical", "bfs", "oracle")
+# each row's text starts with the method's short name (labels.METHOD_NAMES), as the plots' legends do
 LADDER_LABELS = {
     "random": "chance: MPPI with a goal-blind cost",
-    "flat": "flat (learned model)",
-    "hierarchical": "hierarchical (learned models)",
-    "bfs": "BFS-path subgoals → learned low level (manual subgoals, §5.1)",
-    "oracle": "ceiling: the simulator as world model, Euclidean cost (flat)",
+    "flat": "flat (learned {model}, MPPI)",
+    "flat/cem": "flat CEM (learned {model}, CEM)",
+    "hierarchical": "hierarchical (learned HWM over the {model})",
+    "bfs": "BFS subgoals: BFS-path subgoals → learned {model} (manual subgoals, §5.1)",
+    "oracle": "simulator (ceiling): the simulator as world model, Euclidean cost (flat)",
 }
 SHARES = (("flat", "oracle"), ("hierarchical", "bfs"), ("hierarchical", "oracle"))  # learned / its ceiling
 
 
-def overview_section(doc: Doc, points: list[Point], bands: list[tuple[int, int]]) -> None:
+def ladder(points: list[Point]) -> list[str]:
+    """The rows to show: the ladder's, then any other method the sweep ran (e.g. hierarchical/cem)."""
+    return [*LADDER, *sorted({p.method for p in points} - set(LADDER))]
+
+
+def method_legend(method: str, low_model: str) -> str:
+    """A plot's legend entry: the short name, then what it is (the low level named by its model)."""
+    what = {"random": "MPPI, goal-blind cost", "flat": f"{low_model}, one-level MPPI",
+            "flat/cem": f"{low_model}, one-level CEM", "hierarchical": f"HWM over the {low_model}",
+            "bfs": f"BFS-path subgoals, {low_model}", "oracle": "as world model, Euclidean cost"}.get(method)
+    return f"{method_label(method)} ({what})" if what else method_label(method)
+
+
+def overview_section(doc: Doc, points: list[Point], bands: list[tuple[int, int]],
+                     low_model: str = "low-level model") -> None:
     doc.h(2, "Success rate per band on the test trials (each method's budget chosen on the validation trials)")
     header = ["method"]
     for b in bands:
         header += [f"D∈{band_str(b)} ours % [95% CI] (n)", f"D∈{band_str(b)} paper's %"]
     rows = []
-    best = {(m, b): best_point([p for p in points if p.band == b and p.method == m]) for m in LADDER for b in bands}
-    for m in LADDER:
+    rows_shown = ladder(points)
+    best = {(m, b): best_point([p for p in points if p.band == b and p.method == m]) for m in rows_shown for b in bands}
+    for m in rows_shown:
         if m not in METHODS and not any(best[m, b] for b in bands):
             continue
-        row = [LADDER_LABELS[m]]
+        row = [LADDER_LABELS.get(m, method_label(m)).format(model=low_model)]
         for b in bands:
             bp = best[m, b]
             row.append(f"{pct(bp.success_rate)} {ci_str(bp.ci95)} ({bp.n})" if bp else
@@ -57,7 +75,7 @@ def overview_section(doc: Doc, points: list[Point], bands: list[tuple[int, int]]
         rows.append(row)
     for learned, ceiling in SHARES:
         if any(best[learned, b] and best[ceiling, b] for b in bands):
-            row = [f"share of the ceiling: {learned} / {ceiling}"]
+            row = [f"share of the ceiling: {method_label(learned)} / {method_label(ceiling)}"]
             for b in bands:
                 lo, hi = best[learned, b], best[ceiling, b]
                 row += [f"{100 * lo.success_rate / hi.success_rate:.0f}%" if lo and hi and hi.success_rate else "–", ""]
@@ -79,27 +97,27 @@ def _paper_pct(method: str, band: tuple[int, int]) -> str:
 
 
 def band_section(doc: Doc, out_dir: Path, band: tuple[int, int], points: list[Point],
-                 layouts: dict[str, list[str]] | None, commit: str, profile: str, max_plan_panels: int) -> None:
+                 layouts: dict[str, list[str]] | None, commit: str, profile: str, max_plan_panels: int,
+                 low_model: str = "low-level model") -> None:
     doc.h(2, f"Band D∈{band_str(band)}")
-    by_method = {m: [p for p in points if p.method == m] for m in LADDER}
-    best = {m: best_point(by_method[m]) for m in LADDER}
+    by_method = {m: [p for p in points if p.method == m] for m in ladder(points)}
+    best = {m: best_point(ps) for m, ps in by_method.items()}
     _best_budget_table(doc, band, best)
     _matched_budget_table(doc, by_method, best)
-    _pareto_plots(doc, out_dir, band, [p for p in points if p.split == "test"], commit, profile)
+    _pareto_plots(doc, out_dir, band, [p for p in points if p.split == "test"], commit, profile, low_model)
     _plan_pictures(doc, out_dir, band, best, layouts, commit, max_plan_panels)
 
 
 def _best_budget_table(doc: Doc, band: tuple[int, int], best: dict[str, Point | None]) -> None:
     doc.h(3, "Each method's budget chosen on the validation trials, scored on the test trials")
     rows = []
-    for m in LADDER:
-        bp = best[m]
+    for m, bp in best.items():
         if bp is None and m not in METHODS:
             continue
         if bp is None:
-            rows.append([m, "not evaluated", "", "", "", "", "", _paper_pct(m, band), ""])
+            rows.append([method_label(m), "not evaluated", "", "", "", "", "", _paper_pct(m, band), ""])
             continue
-        rows.append([m, budget_label(bp.budget), bp.n, bp.successes, pct(bp.success_rate), ci_str(bp.ci95),
+        rows.append([method_label(m), budget_label(bp.budget), bp.n, bp.successes, pct(bp.success_rate), ci_str(bp.ci95),
                      time_str(bp.planning_time_s_mean), _paper_pct(m, band), f"`{bp.artifact[:12]}`"])
     if best["flat"] and best["hierarchical"]:
         ours = 100 * (best["hierarchical"].success_rate - best["flat"].success_rate)
@@ -145,7 +163,7 @@ def _matched_budget_table(doc: Doc, by_method: dict[str, list[Point]], best: dic
 
 
 def _pareto_plots(doc: Doc, out_dir: Path, band: tuple[int, int], points: list[Point], commit: str,
-                  profile: str) -> None:
+                  profile: str, low_model: str) -> None:
     doc.h(3, "Success vs planning time (Pareto)")
     timed = [p for p in points if math.isfinite(p.planning_time_s_mean)]
     classes = sorted({p.host_class for p in timed}, key=lambda c: -sum(p.host_class == c for p in timed))
@@ -155,17 +173,16 @@ def _pareto_plots(doc: Doc, out_dir: Path, band: tuple[int, int], points: list[P
         doc.p(f"Points come from {len(classes)} host classes (CPU model, threads, device); planning times are "
               "only comparable within one, so there is one plot per host class.")
     for i, hc in enumerate(classes):
-        _pareto_plot(doc, out_dir, band, [p for p in timed if p.host_class == hc], i, commit, profile)
+        _pareto_plot(doc, out_dir, band, [p for p in timed if p.host_class == hc], i, commit, profile, low_model)
 
 
 def _pareto_plot(doc: Doc, out_dir: Path, band: tuple[int, int], pts: list[Point], host_index: int, commit: str,
-                 profile: str) -> None:
+                 profile: str, low_model: str) -> None:
     """One host class's points: the plot (numbered after the first class) and its frontier in words."""
     varying = {k for p in pts for k in p.budget if len({json.dumps(q.budget.get(k)) for q in pts if q.method == p.method}) > 1}
     series = {m: [{"time": p.planning_time_s_mean, "rate": p.success_rate, "ci": p.ci95,
                    "label": short_budget(p.budget, varying)} for p in pts if p.method == m]
-              for m in (*METHODS, *sorted({p.method for p in pts} - set(METHODS)))  # e.g. flat/cem
-              if any(p.method == m for p in pts)}
+              for m in ladder(pts) if any(p.method == m for p in pts)}
     host = host_label(pts[0].host)
     name = f"pareto_band{band_file(band)}" + (f"_host{host_index + 1}" if host_index else "") + ".png"
     legend = ", ".join(f"{short_budget({k: ''}, [k])} = {k}" for k in sorted(varying))
@@ -173,14 +190,16 @@ def _pareto_plot(doc: Doc, out_dir: Path, band: tuple[int, int], pts: list[Point
                f"Filled markers: frontier points; hollow: other budgets" + (f"; labels: {legend}" if legend else "")
                + f". Profile {profile}, commit {commit[:12]}.")
     plots.pareto_plot(series, out_dir / name, f"Diverse Maze D∈{band_str(band)}: success vs planning time",
-                      caption, paper_success={m: PAPER_MAZE_SUCCESS.get(m, {}).get(band) for m in series})
+                      caption, paper_success={m: PAPER_MAZE_SUCCESS.get(m, {}).get(band) for m in series},
+                      labels={m: method_legend(m, low_model) for m in series},
+                      short_names={m: method_label(m) for m in series})
     doc.img(name, f"Success vs mean planning time per episode, D∈{band_str(band)}, host {host}. "
                   + (f"Frontier labels: {legend}. " if legend else "")
                   + f"Points from {len(pts)} sweep artifacts (listed under 'All evaluated points').")
     front = [pts[j] for j in pareto_frontier([p.planning_time_s_mean for p in pts], [p.success_rate for p in pts])]
     if front:
-        doc.p("Frontier over both methods on this host: " + "; ".join(
-            f"{p.method} {budget_label(p.budget)} → {pct(p.success_rate)}% at {time_str(p.planning_time_s_mean)} s"
+        doc.p("Frontier over every method on this host: " + "; ".join(
+            f"{method_label(p.method)} {budget_label(p.budget)} → {pct(p.success_rate)}% at {time_str(p.planning_time_s_mean)} s"
             for p in front) + ".")
 
 

@@ -222,3 +222,29 @@ def test_a_set_run_publishes_apart_and_gc_names_the_variant_before_deleting(toy,
     assert line == f"  c: 1 (c) [variant --set c.note=+variant, published to {where}/]", line
     assert hwm(["gc", "--store", str(store.root), "--yes"]) == 0
     assert len(list(store.keys())) == n - 1 and "deleted" in capsys.readouterr().out
+
+
+def test_hwm_report_skips_a_family_with_nothing_stored(tmp_path, monkeypatch, capsys):
+    """`make report` after `make all FAMILY=maze`: the Push-T report has none of its inputs, which
+    used to end the command with the stage's traceback before the maze report was copied out."""
+    from storage.store import Store
+    from workers.reporting import build_report_from_store
+    from workers.runner import execute_job
+    from workers.spec import load_pipeline
+
+    spec = tmp_path / "pipeline.yaml"
+    stage = "    entry: tests.toy_stages:run\n    outs: [out.json]\n"
+    spec.write_text("version: 1\nstages:\n  a:\n" + stage + "  b:\n" + stage
+                    + "  report_b:\n" + stage + "    deps: [b]\n    publish: reports/b\n    partial_inputs: true\n"
+                    + "  report_a:\n" + stage + "    deps: [a]\n    publish: reports\n    partial_inputs: true\n"
+                    + "profiles: {small: {}}\n")
+    monkeypatch.chdir(tmp_path)
+    pipeline, store = load_pipeline(spec), Store(tmp_path / "store")
+    execute_job(next(j for j in pipeline.jobs() if j.stage == "a").to_dict(), store)
+    assert build_report_from_store(pipeline, store) == 0
+    err = capsys.readouterr().err
+    assert "stage 'report_b': none of its 1 upstream artifacts is stored yet; not built" in err
+    assert "Traceback" not in err and (tmp_path / "reports" / "out.json").exists()
+    assert not (tmp_path / "reports" / "b").exists()
+    assert build_report_from_store(pipeline, store, stage="report_b") == 1  # asked for by name: an error
+    assert "error: stage 'report_b'" in capsys.readouterr().err

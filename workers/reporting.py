@@ -26,10 +26,10 @@ def build_report_from_store(pipeline: Pipeline, store: Store, stage: str | None 
         print(f"error: {pipeline.path}: " + (f"no stage {stage!r}" if stage else "no stage declares publish: or "
               "partial_inputs:") + f"; pass --stage NAME (stages: {', '.join(pipeline.stages)})", file=sys.stderr)
         return 2
-    return max(_build(pipeline, store, name, publish_dir) for name in names)
+    return max([_build(pipeline, store, name, publish_dir, named=bool(stage)) for name in names])
 
 
-def _build(pipeline: Pipeline, store: Store, name: str, publish_dir: Path | None) -> int:
+def _build(pipeline: Pipeline, store: Store, name: str, publish_dir: Path | None, named: bool = False) -> int:
     spec = pipeline.stages[name]
     jobs = [j for j in pipeline.jobs() if j.stage == name]
     if len(jobs) != 1:
@@ -43,6 +43,11 @@ def _build(pipeline: Pipeline, store: Store, name: str, publish_dir: Path | None
         print(f"error: stage {name!r}: {missing} upstream artifacts are not in the store; run `hwm run` first "
               "(or declare partial_inputs: true in pipeline.yaml to build it from what is stored)", file=sys.stderr)
         return 1
+    if missing and not any(ks for s, ks in present.items() if not s.startswith("@")):
+        # e.g. `make report` after `make all FAMILY=maze`: the other family has nothing to build from
+        print(f"{'error: ' if named else ''}stage {name!r}: none of its {missing} upstream artifacts is stored yet; "
+              f"not built (`hwm run --only {name}` computes them)", file=sys.stderr)
+        return 1 if named else 0
     if missing:
         if EXPECTED_INPUTS in job["params"]:  # the stage's Params asks to be told what was planned
             upstream = {j.key: j for j in pipeline.jobs()}

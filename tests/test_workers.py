@@ -632,6 +632,27 @@ def test_a_worker_with_the_wrong_password_says_so_and_stops(tmp_path):
     assert not any("retrying" in ln for ln in lines[1:])
 
 
+@pytest.mark.timeout(60)
+def test_a_worker_that_exits_when_idle_leaves_when_no_coordinator_ever_answers(tmp_path):
+    """A Slurm array task that starts after the run ended (docs/multi-machine.md) must not wait out its
+    allocation: --exit-when-idle also bounds the wait for a first coordinator (it retried forever)."""
+    import threading
+
+    from workers.worker import Worker
+
+    lines: list[str] = []
+    w = Worker(f"tcp/127.0.0.1:{free_port()}", token=b"t" * 32, store=Store(tmp_path / "w"), log=lines.append)
+    done = threading.Event()
+    result: list[int] = []
+    thread = threading.Thread(target=lambda: (result.append(w.run(max_idle_s=0.5)), done.set()), daemon=True)
+    thread.start()
+    left = done.wait(30)  # an event, not a duration: before the fix it never returned
+    if not left:
+        w.shutdown()
+    assert left and result == [0], lines
+    assert any("no coordinator" in ln and "--exit-when-idle" in ln for ln in lines), lines
+
+
 def _try_status(t):
     try:
         return t.request("status", {}, timeout=1.0)[0]

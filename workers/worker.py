@@ -133,10 +133,15 @@ class Worker:
         return h, b
 
     # -- main loop ---------------------------------------------------------------------------
-    def _connect(self) -> None:
-        """Open the session, retrying with backoff while no coordinator is there yet."""
+    def _connect(self, give_up_s: float | None = None) -> bool:
+        """Open the session, retrying with backoff while no coordinator is there yet; False when
+        none answered within ``give_up_s`` (--exit-when-idle: a Slurm task queued past the run's
+        end would otherwise wait out its whole allocation)."""
         tries = refused = 0
+        start = time.time()
         while not self.stop.is_set() and self.transport is None:
+            if give_up_s is not None and time.time() - start > give_up_s:
+                return False
             try:
                 self._open()
             except Exception as e:  # noqa: BLE001 - no router yet, or it refuses us
@@ -149,12 +154,16 @@ class Worker:
                                      "that do not match the coordinator's") from None
                 if tries == 0:
                     self.log(f"no coordinator at {self.connect} ({P.zenoh_error(e)}); retrying")
-                self.stop.wait(P.backoff(tries))
+                wait = P.backoff(tries)
+                self.stop.wait(wait if give_up_s is None else max(0.0, min(wait, start + give_up_s - time.time())))
                 tries += 1
+        return True
 
     def run(self, *, max_idle_s: float | None = None) -> int:
         """Work until stopped (SIGTERM/SIGINT in ``main``); returns an exit code."""
-        self._connect()
+        if not self._connect(max_idle_s):
+            self.log(f"no coordinator at {self.connect} within {max_idle_s:g} s (--exit-when-idle); exiting")
+            return 0
         last_hb, idle_since, down_since, tries = 0.0, time.time(), None, 0
 
         def idle_too_long() -> bool:

@@ -23,7 +23,7 @@ HANDWRITTEN = REPO / "docs" / "trials" / "handwritten.json"
 
 def _sweeps_with_every_method(store_out: dict) -> list:
     """The fake store's flat / hierarchical points plus a chance, flat CEM, BFS and simulator row
-    (copies of the flat points under the other method ids, as stages.sweep writes them)."""
+    (copies of the flat points under the other method ids, as stages.maze.sweep writes them)."""
     sweeps = [load_sweep_dir(p, k, prm) for k, p, prm in store_out["sweep"]]
     flat = [s for s in sweeps if s.results.method == "flat" and s.results.budget["samples"] == 250]
     for i, (method, planner) in enumerate((("random", "mppi"), ("flat", "cem"), ("bfs", "mppi"), ("oracle", "mppi"))):

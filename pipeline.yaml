@@ -93,7 +93,7 @@ stages:
 
   report:
     description: success tables with Clopper-Pearson intervals, Pareto plots, plan pictures, diagnostics
-    entry: stages.report:run
+    entry: stages.maze.report:run
     deps: [sweep, train_pldm, train_hwm, layouts]
     params: {profile: paper}
     outs: [report.md, report.html, summary.json, trials.csv]

@@ -432,8 +432,8 @@ def test_sweep_stage_writes_results_the_report_reads(tmp_path):
     import json
     import logging
 
-    from hwm.analysis.aggregate import evaluate_points
-    from hwm.analysis.artifacts import load_sweep_dir
+    from hwm.maze.aggregate import evaluate_points
+    from hwm.maze.artifacts import load_sweep_dir
     from hwm.maze.trials import Trial, Trials
     from hwm.maze.highlevel import HWM, save_hwm
     from hwm.maze.highlevel import cpu_config as hl_cpu_config

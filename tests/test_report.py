@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 from scipy.stats import beta
 
-from hwm.analysis import diagnostics_section, report
-from hwm.analysis.aggregate import evaluate_points
-from hwm.analysis.artifacts import load_sweep_dir
-from hwm.analysis.results import SweepResults, TrialRecord
+from hwm.maze import diagnostics_section, report
+from hwm.maze.aggregate import evaluate_points
+from hwm.maze.artifacts import load_sweep_dir
+from hwm.maze.results import SweepResults, TrialRecord
 from hwm.analysis.stats import clopper_pearson, pareto_frontier, success_stats
 
 # -- intervals -------------------------------------------------------------------------------
@@ -217,7 +217,7 @@ EXPECTED_FILES = ["report.md", "report.html", "summary.json", "trials.csv", "tra
 
 
 def test_report_stage_builds_from_fake_store_and_lists_missing_point(tmp_path, monkeypatch):
-    from stages import report as stage
+    from stages.maze import report as stage
     monkeypatch.chdir(tmp_path)  # the stage writes only its artifact, never into the working directory
     store_out = write_fake_store(tmp_path, skip=("flat", (7, 10), 1000))
     ctx = _context(tmp_path, store_out)
@@ -382,7 +382,7 @@ def test_a_full_run_reports_no_missing_point_for_a_grid_it_never_planned():
     """`small` plans flat CEM on two of four bands; the report used to infer a full grid and list
     the other two as missing. Without a planned list (a full run) nothing is missing; with one
     (`hwm report` on a partial store) exactly the planned points without results are."""
-    from hwm.analysis.aggregate import Point, find_missing
+    from hwm.maze.aggregate import Point, find_missing
 
     pt = lambda m, band: Point(m, band, {"samples": 128}, 20, 20, 1.0, (0.8, 1.0), 1.0, {}, "t", "test", "small", "k", [])  # noqa: E731
     points = [pt("flat", (1, 4)), pt("flat", (5, 8)), pt("flat/cem", (1, 4))]

@@ -13,8 +13,9 @@ import numpy as np
 import pytest
 from matplotlib.colors import to_rgb
 
-from hwm.analysis import plots, report
-from hwm.analysis.artifacts import load_sweep_dir, load_training_dir
+from hwm.analysis import plots
+from hwm.maze import report
+from hwm.maze.artifacts import load_sweep_dir, load_training_dir
 from tests.test_report import _context, write_fake_store
 
 REPO = Path(__file__).resolve().parents[1]
@@ -170,7 +171,7 @@ def _trials_input(root: Path, stage: str, key: str, meta: dict, params: dict):
 
 def test_a_report_on_hand_written_trials_says_so_and_names_the_file(tmp_path):
     """`make handwritten` evaluates on docs/trials/handwritten.json; its report must say so."""
-    from stages import report as stage
+    from stages.maze import report as stage
 
     store_out = write_fake_store(tmp_path, n_trials=4)
     ctx = _context(tmp_path, store_out)

@@ -1,13 +1,13 @@
 """The Push-T sweep's results.json (format ``hwm-pusht-results/1``): one schema for
 ``stages/pusht/sweep.py`` (writer) and ``stages/pusht/report.py`` (reader), checked field by
-field like the maze's (``hwm.analysis.results``)."""
+field like the maze's (``hwm.maze.results``)."""
 from __future__ import annotations
 
 import json
 from dataclasses import asdict, dataclass
 from typing import Any
 
-from hwm.analysis.results import check_record
+from hwm.analysis.schema import check_record
 
 PUSHT_RESULTS_FORMAT = "hwm-pusht-results/2"  # /2: success tested where chunks end, the trials' split
 

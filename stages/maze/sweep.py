@@ -167,7 +167,7 @@ def write_results(p: Params, ctx: JobContext, band, budget, chosen, eval_trials,
     import numpy as np
     import torch
 
-    from hwm.analysis.results import SweepResults, TrialRecord
+    from hwm.maze.results import SweepResults, TrialRecord
     from hwm.maze.env import world_to_cell
 
     to_cells = lambda xy: [tuple(rc) for rc in np.round(world_to_cell(xy), 4).tolist()]  # noqa: E731

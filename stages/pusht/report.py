@@ -18,7 +18,7 @@ class Params:
 def run(p: Params, ctx: JobContext) -> dict:
     from hwm.pusht.report import build_pusht_report
     from hwm.pusht.results import PushTSweepResults
-    from stages.report import git_commit
+    from stages.maze.report import git_commit
 
     results = [PushTSweepResults.from_json(a.file("results.json").read_text(), f"{stage} {a.key[:12]}")
                for stage in ("pusht_sweep", "pusht_plan") for a in ctx.inputs.get(stage, [])]

@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from hwm.analysis.results import SweepResults
+from hwm.maze.results import SweepResults
 
 
 @dataclass

@@ -64,7 +64,7 @@ def trials_source(art: InputArtifact) -> dict:
 def run(p: Params, ctx: JobContext) -> dict | None:
     import socket
 
-    from hwm.analysis import artifacts, report
+    from hwm.maze import artifacts, report
 
     sweeps = [artifacts.load_sweep_dir(a.path, a.key, a.params) for a in ctx.inputs.get("sweep", [])]
     trainings = {}

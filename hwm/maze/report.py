@@ -20,12 +20,12 @@ from typing import Any
 
 import numpy as np
 
-from hwm.analysis.aggregate import Point, best_point, evaluate_points, find_missing
-from hwm.analysis.artifacts import SweepRecord, TrainingRecord
-from hwm.analysis.diagnostics_section import diagnostics_section
+from hwm.maze.aggregate import Point, best_point, evaluate_points, find_missing
+from hwm.maze.artifacts import SweepRecord, TrainingRecord
+from hwm.maze.diagnostics_section import diagnostics_section
 from hwm.analysis.document import Doc
 from hwm.analysis.labels import band_str, budget_label, ci_str, host_label, low_level_model, method_label, pct, time_str
-from hwm.analysis.sweep_sections import band_section, ladder, overview_section, per_layout_section
+from hwm.maze.sweep_sections import band_section, ladder, overview_section, per_layout_section
 
 SUMMARY_FORMAT = "hwm-report-summary/1"
 

@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 
 from hwm.analysis import plots
-from hwm.analysis.artifacts import TrainingRecord
+from hwm.maze.artifacts import TrainingRecord
 from hwm.analysis.document import Doc
 from hwm.analysis.labels import low_level_model
 from hwm.maze.env import SUCCESS_RADIUS  # world units; maze_size_scaling = 1, so also cells

@@ -8,11 +8,11 @@ import math
 from pathlib import Path
 
 from hwm.analysis import plots
-from hwm.analysis.aggregate import Point, best_point, best_within_time, choice_problem
+from hwm.maze.aggregate import Point, best_point, best_within_time, choice_problem
 from hwm.analysis.document import Doc
 from hwm.analysis.labels import (band_file, band_str, budget_label, ci_str, host_label, method_label, pct, short_budget,
                                  time_str)
-from hwm.analysis.results import TrialRecord
+from hwm.maze.results import TrialRecord
 from hwm.analysis.stats import pareto_frontier
 
 # The paper's Table "Diverse Maze Across Task Horizons" (tab:maze): success rates on 20 held-out

@@ -12,9 +12,9 @@ from typing import Any
 
 import numpy as np
 
-from hwm.analysis.artifacts import SweepRecord
+from hwm.maze.artifacts import SweepRecord
 from hwm.analysis.selection import TEST, VALIDATION, Reading, SelectionError, choose
-from hwm.analysis.results import TrialRecord
+from hwm.maze.results import TrialRecord
 from hwm.analysis.stats import clopper_pearson
 
 

@@ -94,7 +94,7 @@ stages:
   report:
     description: success tables with Clopper-Pearson intervals, Pareto plots, plan pictures, diagnostics
     entry: stages.maze.report:run
-    deps: [sweep, train_pldm, train_hwm, layouts]
+    deps: [sweep, train_pldm, train_hwm, layouts, trials, trials_val]  # the trials: the report says where they come from (make handwritten: the file)
     params: {profile: paper}
     outs: [report.md, report.html, summary.json, trials.csv]
     publish: reports  # hwm run / hwm report copy the finished (hash-verified) artifact here

@@ -1,8 +1,34 @@
-"""Planners as the sweep builds them: the method's planner over the learned low level, the
-simulator (oracle), BFS subgoals or the high level, each level's sampling planner (MPPI or CEM)."""
+"""Planners as the maze's sweep builds them: the method's planner over the learned low level, the
+simulator (oracle), BFS subgoals or the high level, each level's sampling planner (MPPI or CEM)
+built from its `hwm.planners.spec.SamplerSpec`."""
 from __future__ import annotations
 
 from dataclasses import dataclass
+
+from hwm.planners.spec import SamplerSpec, build_sampler
+
+
+@dataclass(frozen=True)
+class MazePlannerSpec:
+    """What the maze's planners are built from (stages/maze/sweep.py maps its Params onto it)."""
+
+    method: str  # flat | hierarchical | random | oracle | bfs
+    low: SamplerSpec  # the flat planner, or the low level toward subgoals (its horizon: low_horizon)
+    high: SamplerSpec | None = None  # hierarchical: the high level (its horizon: H_max)
+    flat_steps: int = 500  # env-step budget of flat planning
+    flat_cost: str = "mse"  # flat / oracle cost: "mse" (code) or "l1_final" (paper text)
+    flat_cost_last: int = 3  # "mse" sums the last m steps (0 = all)
+    low_cost: str = "mse"  # subgoal cost
+    hl_cost: str = "mse"  # high-level cost
+    hl_bound_margin: float = 0.1  # macro-action clamp moved this far inside the training percentiles
+    hl_project: bool = False  # sampled macro-actions mapped onto the encoder's LayerNorm sphere
+    stride: int = 0  # env steps per high-level step (0 = the model's chunk_len)
+    hl_horizon_min: int = 3
+    final_flat_steps: int = 15
+    hl_every: int = 0
+    bfs_spacing: int = 2
+    prober_frames: int = 400
+    channels_last: bool = True
 
 
 @dataclass
@@ -18,44 +44,43 @@ class PlannerSetup:
             self.sim.close()
 
 
-def build_planner(p, b: dict, low_model, hl_model, layouts: list, goal_cells: list, prober_layouts: dict,
+def build_planner(p: MazePlannerSpec, low_model, hl_model, layouts: list, goal_cells: list, prober_layouts: dict,
                   render, seed: int, device: str) -> PlannerSetup:
     """The method's planner over the learned low level (or the simulator, for `oracle`).
 
-    p: the sweep's params (stages/maze/sweep.py Params: method, planner, costs, noise, ...); b: the
-    resolved budget; hl_model: the high level (hierarchical only); layouts, goal_cells: per trial;
+    hl_model: the high level (hierarchical only); layouts, goal_cells: per trial;
     prober_layouts: name -> rows of the layouts the subgoal prober is fitted on; render: the
     hwm.maze.env.RenderSpec of the training frames."""
     import numpy as np
 
     from hwm.maze.closed_loop import channels_last_rollout, fit_render_prober, pldm_action_fn, pldm_encode_fn
-    from hwm.planners.costs import make_cost
+    from hwm.planners.costs import RandomCost, make_cost
     from hwm.planners.hierarchical import FlatPlanner, HierarchicalConfig, HierarchicalPlanner
 
     C, A = low_model.obs_channels, low_model.cfg.action_dim
     low_rollout = channels_last_rollout(low_model) if p.channels_last else low_model.rollout
     encode_fn = pldm_encode_fn(low_model, device)
 
-    def low_planner(rollout, cost, horizon):
-        return sampler(p, rollout, cost, b["samples"], horizon, A, p.noise_var, device, max_norm=1.0, level="low")
+    def low_planner(rollout, cost):
+        return build_sampler(p.low, rollout, cost, A, max_norm=1.0, device=device)
 
     if p.method == "flat":
         cost = make_cost(p.flat_cost, C, p.flat_cost_last or None)
-        return PlannerSetup(FlatPlanner(low_planner(low_rollout, cost, b["horizon"]), max_steps=p.flat_steps), encode_fn)
+        return PlannerSetup(FlatPlanner(low_planner(low_rollout, cost), max_steps=p.flat_steps), encode_fn)
     if p.method in ("random", "oracle", "bfs"):
         from hwm.maze import oracles
 
         if p.method == "random":
-            planner = low_planner(low_rollout, oracles.RandomCost(seed), b["horizon"])
+            planner = low_planner(low_rollout, RandomCost(seed))
             return PlannerSetup(FlatPlanner(planner, max_steps=p.flat_steps), encode_fn)
         if p.method == "oracle":
             sim = oracles.TrueDynamics(layouts, pldm_action_fn(low_model))
-            planner = low_planner(sim.rollout, make_cost(p.flat_cost, 2, p.flat_cost_last or None), b["horizon"])
+            planner = low_planner(sim.rollout, make_cost(p.flat_cost, 2, p.flat_cost_last or None))
             sim_state = lambda obs, qpos, qvel, rows: sim.state(qpos, qvel, np.asarray(rows)).to(device)  # noqa: E731
             return PlannerSetup(FlatPlanner(planner, max_steps=p.flat_steps), sim_state, render=False, sim=sim)
         from hwm.maze.layouts import to_walls
 
-        low = low_planner(low_rollout, make_cost(p.low_cost, C), b["low_horizon"])
+        low = low_planner(low_rollout, make_cost(p.low_cost, C))
         tables = oracles.cell_latents(layouts, encode_fn, render)
         return PlannerSetup(oracles.BFSSubgoalPlanner(low, [to_walls(r) for r in layouts], goal_cells, tables,
                                                       p.bfs_spacing, max_steps=p.flat_steps), encode_fn)
@@ -67,11 +92,11 @@ def build_planner(p, b: dict, low_model, hl_model, layouts: list, goal_cells: li
     hl_rollout = channels_last_rollout(hl_model) if p.channels_last else hl_model.rollout
     if p.hl_project:
         hl_rollout = on_macro_sphere(hl_model, hl_rollout)
-    high = sampler(p, hl_rollout, make_cost(p.hl_cost, C), b["hl_samples"], b["hl_horizon_max"], hl_model.cfg.code_dim,
-                   p.hl_noise_var, device, lower=lower.tolist(), upper=upper.tolist(), level="high")
-    low = low_planner(low_rollout, make_cost(p.low_cost, C), b["low_horizon"])
+    high = build_sampler(p.high, hl_rollout, make_cost(p.hl_cost, C), hl_model.cfg.code_dim, lower=lower.tolist(),
+                         upper=upper.tolist(), device=device)
+    low = low_planner(low_rollout, make_cost(p.low_cost, C))
     planner = HierarchicalPlanner(high, low, hl_rollout, HierarchicalConfig(
-        stride=p.stride or hl_model.cfg.chunk_len, hl_horizon_max=b["hl_horizon_max"],
+        stride=p.stride or hl_model.cfg.chunk_len, hl_horizon_max=p.high.horizon,
         hl_horizon_min=p.hl_horizon_min, final_flat_steps=p.final_flat_steps, hl_every=p.hl_every))
     prober = None
     if p.prober_frames:
@@ -90,19 +115,3 @@ def on_macro_sphere(hl_model, rollout):
         return rollout(z0, x * norm.weight + norm.bias)
     return projected
 
-
-def sampler(p, rollout, cost, samples, horizon, action_dim, noise_var, device, max_norm=None, lower=None,
-            upper=None, level="low"):
-    """One level's sampling planner: MPPI (noise_var = sampling covariance) or CEM (std = sqrt)."""
-    from hwm.planners.cem import CEM, CEMConfig
-    from hwm.planners.mppi import MPPI, MPPIConfig
-
-    if p.planner == "cem":
-        return CEM(rollout, cost, CEMConfig(
-            samples=samples, horizon=horizon, action_dim=action_dim, elites=min(p.cem_elites, samples),
-            iterations=p.cem_iterations, var_ema=p.cem_var_ema, init_std=noise_var ** 0.5, max_norm=max_norm,
-            lower=lower, upper=upper, max_floats=p.max_floats, max_rows=p.max_rows), device)
-    return MPPI(rollout, cost, MPPIConfig(
-        samples=samples, horizon=horizon, action_dim=action_dim, noise_var=noise_var, lam=p.lam,
-        iterations=p.iterations, max_norm=max_norm, lower=lower, upper=upper, max_floats=p.max_floats,
-        max_rows=p.max_rows, keep_nominal=p.keep_nominal in (level, "both")), device)

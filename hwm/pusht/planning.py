@@ -3,28 +3,37 @@ ladder row (any world model), closed-loop runs of a set of trials judged as DINO
 and the per-trial records the Push-T results schema (hwm.pusht.results) keeps."""
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import torch
 
 from hwm.pusht.results import PushTTrialRecord
 from hwm.pusht.env import PushTEnv, is_success
 from hwm.eval import EvalTrial, evaluate
-from hwm.planners.cem import CEM, CEMConfig
 from hwm.planners.frameskip import Frameskip
 from hwm.planners.hierarchical import FlatPlanner, HierarchicalConfig, HierarchicalPlanner
+from hwm.planners.spec import SamplerSpec, build_sampler
 from hwm.planners.subgoals import ScheduledSubgoalPlanner
 
 
-def low_level_cem(rollout, cost, action_dim: int, p: dict) -> CEM:
-    """p: samples / iterations / horizon / elites / var_ema / init_std; actions in [-1, 1]."""
-    A = action_dim
-    return CEM(rollout, cost, CEMConfig(
-        samples=p["samples"], horizon=p["horizon"], action_dim=A, elites=min(p["elites"], p["samples"]),
-        iterations=p["iterations"], var_ema=p.get("var_ema", 0.0), init_std=p["init_std"],
-        lower=[-1.0] * A, upper=[1.0] * A))
+@dataclass(frozen=True)
+class PushTPlannerSpec:
+    """What the learned Push-T planners are built from (stages/pusht/plan.py maps its Params onto it)."""
+
+    low: SamplerSpec  # the low level's CEM (actions in [-1, 1])
+    high: SamplerSpec | None = None  # hierarchical: the high level's CEM over macro-actions
+    hl_stride: int = 11  # env steps per macro-step
+    hl_every: int = 10  # replan the high level every N env steps
+    frameskip: int = 5  # env actions per planned step
 
 
-def demo_subgoal_planner(low: CEM, chosen, encode_states, budget_mult: float, frameskip: int,
+def low_level_cem(spec: SamplerSpec, rollout, cost, action_dim: int):
+    """A level over env actions: each of them kept inside [-1, 1] (the reference's action box)."""
+    return build_sampler(spec, rollout, cost, action_dim, lower=[-1.0] * action_dim, upper=[1.0] * action_dim)
+
+
+def demo_subgoal_planner(low, chosen, encode_states, budget_mult: float, frameskip: int,
                          max_steps: int) -> Frameskip:
     """The ladder's perfect high level: `low` toward each trial's demonstration states (`via_qpos`,
     `via_every` env steps apart), `budget_mult` × `via_every` env steps each, then the goal.
@@ -37,26 +46,21 @@ def demo_subgoal_planner(low: CEM, chosen, encode_states, budget_mult: float, fr
     return Frameskip(ScheduledSubgoalPlanner(low, latents, states, is_success, steps_per, max_steps), frameskip)
 
 
-def build_learned_planner(low, high, p: dict, max_steps: int) -> Frameskip:
+def build_learned_planner(low, high, spec: PushTPlannerSpec, max_steps: int) -> Frameskip:
     """low: hwm.pusht.wm.PushTWM; high: hwm.pusht.highlevel.PushTHWM or None (flat).
-    p: samples / iterations / horizon / elites / var_ema / init_std, and for the high level
-    hl_samples / hl_iterations / hl_horizon / hl_elites / hl_stride / hl_every; frameskip.
     -> a planner in env steps (hwm.eval's interface)."""
-    low_cem = low_level_cem(low.rollout, low.cost, low.cfg.step_action_dim, p)
+    low_cem = low_level_cem(spec.low, low.rollout, low.cost, low.cfg.step_action_dim)
     if high is None:
-        return Frameskip(FlatPlanner(low_cem, max_steps=max_steps), p["frameskip"])
+        return Frameskip(FlatPlanner(low_cem, max_steps=max_steps), spec.frameskip)
     lo, hi = high.code_low.tolist(), high.code_high.tolist()
-    high_cem = CEM(high.rollout, low.cost, CEMConfig(
-        samples=p["hl_samples"], horizon=p["hl_horizon"], action_dim=len(lo), elites=min(p["hl_elites"], p["hl_samples"]),
-        iterations=p["hl_iterations"], var_ema=p["var_ema"], init_std=[(h - l) / 4 for l, h in zip(lo, hi)],
-        lower=lo, upper=hi))
-    stride = p["hl_stride"]
-    hierarchical_steps = stride * p["hl_horizon"]
-    cfg = HierarchicalConfig(stride=stride, hl_horizon_max=p["hl_horizon"], hl_horizon_min=1,
-                             final_flat_steps=max(0, max_steps - hierarchical_steps), hl_every=p["hl_every"])
+    high_cem = build_sampler(spec.high, high.rollout, low.cost, len(lo), lower=lo, upper=hi,
+                             std=[(h - l) / 4 for l, h in zip(lo, hi)])
+    horizon = spec.high.horizon
+    cfg = HierarchicalConfig(stride=spec.hl_stride, hl_horizon_max=horizon, hl_horizon_min=1,
+                             final_flat_steps=max(0, max_steps - spec.hl_stride * horizon), hl_every=spec.hl_every)
     planner = HierarchicalPlanner(high_cem, low_cem, high.rollout, cfg)
     planner.max_steps = max_steps  # the same env-step budget as the flat planner
-    return Frameskip(planner, p["frameskip"])
+    return Frameskip(planner, spec.frameskip)
 
 
 def trial_records(chosen, res, envs) -> list[PushTTrialRecord]:

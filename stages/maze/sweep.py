@@ -96,6 +96,28 @@ def resolved_budget(p: Params) -> tuple[dict, dict]:
     return values, {**{k: values[k] for k in keys}, **{k: int(v) for k, v in p.budget.items()}}
 
 
+def planner_spec(p: Params, b: dict):
+    """The sweep's params and resolved budget `b` as the planner spec hwm builds from
+    (hwm.maze.build.MazePlannerSpec): the one place that reads them for the planner."""
+    from hwm.maze.build import MazePlannerSpec
+    from hwm.planners.spec import SamplerSpec
+
+    def level(samples: int, horizon: int, noise_var: float, name: str) -> SamplerSpec:
+        return SamplerSpec(planner=p.planner, samples=samples, horizon=horizon,
+                           iterations=p.cem_iterations if p.planner == "cem" else p.iterations, std=noise_var ** 0.5,
+                           elites=p.cem_elites, var_ema=p.cem_var_ema, lam=p.lam,
+                           keep_nominal=p.keep_nominal in (name, "both"), max_floats=p.max_floats, max_rows=p.max_rows)
+
+    subgoals = p.method in ("hierarchical", "bfs")  # the low level plans toward subgoals
+    return MazePlannerSpec(
+        method=p.method, low=level(b["samples"], b["low_horizon"] if subgoals else b["horizon"], p.noise_var, "low"),
+        high=level(b["hl_samples"], b["hl_horizon_max"], p.hl_noise_var, "high") if p.method == "hierarchical" else None,
+        flat_steps=p.flat_steps, flat_cost=p.flat_cost, flat_cost_last=p.flat_cost_last, low_cost=p.low_cost,
+        hl_cost=p.hl_cost, hl_bound_margin=p.hl_bound_margin, hl_project=p.hl_project, stride=p.stride,
+        hl_horizon_min=p.hl_horizon_min, final_flat_steps=p.final_flat_steps, hl_every=p.hl_every,
+        bfs_spacing=p.bfs_spacing, prober_frames=p.prober_frames, channels_last=p.channels_last)
+
+
 def run(p: Params, ctx: JobContext) -> dict:
     import time
 
@@ -138,7 +160,7 @@ def run(p: Params, ctx: JobContext) -> dict:
         from hwm.maze.highlevel import load_hwm
 
         hl_model, _ = load_hwm(ctx.one("train_hwm").file("model.npz"), map_location=device)
-    setup = build_planner(p, b, low_model, hl_model, [trials.layouts[t.layout] for t in chosen],
+    setup = build_planner(planner_spec(p, b), low_model, hl_model, [trials.layouts[t.layout] for t in chosen],
                           [tuple(int(v) for v in t.goal) for t in chosen],
                           {t.layout: trials.layouts[t.layout] for t in chosen}, render, ctx.seed, device)
 

@@ -63,6 +63,21 @@ class Params:
     keypoint_cost: str = "predictability"  # keypoint weights of the cost: the model's kp_weight, "uniform" or "agent_only" (none)
 
 
+def planner_spec(p: Params, b: dict):
+    """The params and resolved budget `b` as the spec hwm builds the planners from
+    (hwm.pusht.planning.PushTPlannerSpec): the one place that reads them for the planner."""
+    from hwm.planners.spec import SamplerSpec
+    from hwm.pusht.planning import PushTPlannerSpec
+
+    low = SamplerSpec(planner="cem", samples=b["samples"], horizon=b["horizon"], iterations=b["iterations"],
+                      std=p.init_std, elites=p.elites, var_ema=p.var_ema)
+    high = None
+    if p.method == "hierarchical":  # its std: a quarter of the macro-action box, per dimension (the model's)
+        high = SamplerSpec(planner="cem", samples=b["hl_samples"], horizon=b["hl_horizon"], iterations=b["hl_iterations"],
+                           std=0.0, elites=p.hl_elites, var_ema=p.var_ema)
+    return PushTPlannerSpec(low=low, high=high, hl_stride=p.hl_stride, hl_every=p.hl_every, frameskip=p.frameskip)
+
+
 def run(p: Params, ctx: JobContext) -> dict:
     import time
 
@@ -102,11 +117,11 @@ def run(p: Params, ctx: JobContext) -> dict:
 
     if p.method == "subgoals":  # the demonstration's states, rendered and encoded as the goal is
         planner = demo_subgoal_planner(
-            low_level_cem(low.rollout, low.cost, low.cfg.step_action_dim, {**asdict(p), **b}), chosen,
+            low_level_cem(planner_spec(p, b).low, low.rollout, low.cost, low.cfg.step_action_dim), chosen,
             lambda q: encode(np.stack([env.render_at(x) for x in q]), q, np.zeros_like(q), None),
             p.budget_mult, p.frameskip, max_steps)
     else:
-        planner = build_learned_planner(low, high, {**asdict(p), **b}, max_steps)
+        planner = build_learned_planner(low, high, planner_spec(p, b), max_steps)
     ctx.log.info("%s at d = %d: %d %s trials, budget %s", p.method, p.d, len(chosen), split, b)
     t0 = time.perf_counter()
     records, _ = run_trials(chosen, planner, encode, ctx.seed, p.frameskip, low.cfg.image_size,

@@ -54,6 +54,7 @@ def run(p: Params, ctx: JobContext) -> dict:
     from hwm.planners.frameskip import Frameskip
     from hwm.planners.hierarchical import FlatPlanner
     from hwm.planners.costs import RandomCost
+    from hwm.planners.spec import SamplerSpec
     from hwm.pusht.oracles import PushTDynamics, agent_cost, final_state_cost, state_cost
     from hwm.pusht.planning import demo_subgoal_planner, load_split_trials, low_level_cem, run_trials, sweep_results
     from stages.host import host_description
@@ -77,7 +78,9 @@ def run(p: Params, ctx: JobContext) -> dict:
     cost = RandomCost(ctx.seed) if chance else agent_cost if p.method == "oracle_agent_only" else costs[p.cost]
     # chance needs no model: its cost ignores the predictions, so a constant rollout stands in
     rollout = (lambda z0, a: z0[:, None].expand(-1, a.shape[1], -1)) if chance else sim.rollout
-    cem = low_level_cem(rollout, cost, 2 * p.frameskip, {**b, "elites": p.elites, "init_std": p.init_std})
+    spec = SamplerSpec(planner="cem", samples=b["samples"], horizon=b["horizon"], iterations=b["iterations"],
+                       std=p.init_std, elites=p.elites)
+    cem = low_level_cem(spec, rollout, cost, 2 * p.frameskip)
     max_steps = int(round(p.budget_mult * p.d))
     if p.method == "oracle_subgoals":
         planner = demo_subgoal_planner(cem, chosen, lambda q: sim.state(q, np.zeros((len(q), 2))),

@@ -81,7 +81,7 @@ class PoseEncoder(nn.Module):
 
 
 class SpriteDecoder(nn.Module):
-    """(pose (B, 4), agent xy (B, 2) in [-1, 1]) -> the frame (B, 3, n, n) in [0, 1]."""
+    """(pose (B, 4), agent xy (B, 2) in [-1, 1]) -> the frame (B, 3, n, n) in [0, 1], n = recon_size."""
 
     def __init__(self, cfg):
         super().__init__()
@@ -99,8 +99,8 @@ class SpriteDecoder(nn.Module):
         a = torch.sigmoid(s[:, 3:]) * (local.abs().amax(-1) < 1)[:, None]
         return a * torch.sigmoid(s[:, :3]) + (1 - a) * canvas
 
-    def forward(self, pose: torch.Tensor, agent_xy: torch.Tensor) -> torch.Tensor:
-        B, n = len(pose), self.cfg.recon_size
+    def forward(self, pose: torch.Tensor, agent_xy: torch.Tensor, size: int | None = None) -> torch.Tensor:
+        B, n = len(pose), size or self.cfg.recon_size
         P = pixel_grid(n, 1.0, pose.device)[None].expand(B, -1, -1, -1)  # output pixels in table [-1, 1]
         bg = F.interpolate(self.background[None], size=(n, n), mode="bilinear", align_corners=False)
         out = torch.sigmoid(bg).expand(B, -1, -1, -1)
@@ -110,14 +110,21 @@ class SpriteDecoder(nn.Module):
 
 
 def pose_loss(model, obs: torch.Tensor, qpos: torch.Tensor, turn_angle: torch.Tensor, fg_weight: float = 20.0,
-              eq_coeff: float = 1.0) -> tuple[torch.Tensor, dict]:
-    """obs (B, S, S, 3) uint8, qpos (B, 5), turn_angle (B,) radians (drawn by the caller, so a
-    training step is a function of its seed) -> (loss, terms).
+              eq_coeff: float = 1.0, synth_coeff: float = 0.0, synth_pose: torch.Tensor | None = None
+              ) -> tuple[torch.Tensor, dict]:
+    """obs (B, S, S, 3) uint8, qpos (B, 5), turn_angle (B,) radians, synth_pose (B, 3) = centre x, y
+    in [-1, 1] and an angle (drawn by the caller, so a training step is a function of its seed)
+    -> (loss, terms).
 
     recon: MSE of the redrawn frame, pixels off the white table weighted fg_weight (the T covers
            2% of the frame; the keypoint model's measured reason, hwm.pusht.wm).
     eq:    the angle read from the crop turned by φ, turned back by φ, against the angle read from
-           the plain crop (squared distance of unit vectors)."""
+           the plain crop (squared distance of unit vectors). Any rotation-equivariant reading
+           satisfies it, the direction to the agent as well as the block's angle.
+    synth: the angle head reads the decoder's own template, drawn alone at a known pose (no agent,
+           the template detached): ties the head to the template's frame, so the reading that
+           redraws the block is the one it learns (without it, one training seed read the angle
+           to R = 0.23: docs/experiments.md)."""
     enc, dec = model.encoder, model.decoder
     S = model.cfg.recon_size
     pose, x = enc(obs, with_frame=True)
@@ -127,7 +134,23 @@ def pose_loss(model, obs: torch.Tensor, qpos: torch.Tensor, turn_angle: torch.Te
     turn = torch.stack([torch.cos(turn_angle), torch.sin(turn_angle)], dim=1).to(x.dtype)
     turned = unit(enc.angle(enc.crop(x, pose[:, :2].detach(), turn)))
     eq = ((torch.einsum("bij,bj->bi", rotation(turn), turned) - pose[:, 2:4]) ** 2).sum(1).mean()
-    return recon + eq_coeff * eq, {"recon": recon.detach(), "eq": eq.detach()}
+    terms = {"recon": recon.detach(), "eq": eq.detach()}
+    loss = recon + eq_coeff * eq
+    if synth_coeff > 0:
+        synth = template_angle_loss(model, synth_pose.to(x.dtype), obs.shape[1])
+        loss = loss + synth_coeff * synth
+        terms["synth"] = synth.detach()
+    return loss, terms
+
+
+def template_angle_loss(model, synth_pose: torch.Tensor, size: int) -> torch.Tensor:
+    """The angle head on frames of the template alone at synth_pose (B, 3): squared error of unit vectors."""
+    enc, dec = model.encoder, model.decoder
+    u = torch.stack([torch.cos(synth_pose[:, 2]), torch.sin(synth_pose[:, 2])], dim=1)
+    with torch.no_grad():  # drawn at the frame's size, the agent off the table
+        frame = dec(torch.cat([synth_pose[:, :2], u], 1), torch.full_like(synth_pose[:, :2], 5.0), size) - 0.5
+    read = unit(enc.angle(enc.crop(frame, synth_pose[:, :2])))
+    return ((read - u) ** 2).sum(1).mean()
 
 
 def pose_distance(states: torch.Tensor, z_goal: torch.Tensor, block_weight: torch.Tensor | float,

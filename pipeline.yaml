@@ -243,7 +243,7 @@ profiles:
           d: [50, 75]
           budget: [{samples: 128, iterations: 5, horizon: 5}]
     pusht_datagen: {params: {n_episodes: 1000, n_shards: 2}, matrix: {shard: [0, 1]}}
-    pusht_train_wm: {params: {ae_steps: 2000, pred_steps: 3000}}  # the pose probe: 3.7 units / 3.4° after 1000 steps (docs/experiments.md)
+    pusht_train_wm: {params: {ae_steps: 1000, pred_steps: 3000}}  # the pose encoder read the block to 1.7 units / 1.8° after 500 steps (docs/experiments.md)
     pusht_train_hwm: {params: {steps: 3000}}
     pusht_plan:
       # rows with several configurations plan them on the validation trials too: the report shows the test

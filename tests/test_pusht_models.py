@@ -24,7 +24,7 @@ def trained(tmp_path_factory):
                                                  horizon=3, hidden=64, depth=2, ckpt_every=50), ctx)
     low = InputArtifact("pusht_train_wm", "1" * 64, ctx.out, {}, low_summary)
     ctx_h = make_ctx(tmp, "pusht_train_hwm", 2, {"pusht_train_wm": [low], "pusht_datagen": train, "pusht_valgen": val})
-    high_summary = high_stage.run(high_stage.Params(max_gap=10, steps=200, batch_size=64, hidden=64, depth=2), ctx_h)
+    high_summary = high_stage.run(high_stage.Params(max_gap=10, steps=400, batch_size=64, hidden=64, depth=2), ctx_h)
     high = InputArtifact("pusht_train_hwm", "2" * 64, ctx_h.out, {}, high_summary)
     return tmp, low, high
 

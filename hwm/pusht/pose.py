@@ -99,8 +99,8 @@ class SpriteDecoder(nn.Module):
         a = torch.sigmoid(s[:, 3:]) * (local.abs().amax(-1) < 1)[:, None]
         return a * torch.sigmoid(s[:, :3]) + (1 - a) * canvas
 
-    def forward(self, pose: torch.Tensor, agent_xy: torch.Tensor, size: int | None = None) -> torch.Tensor:
-        B, n = len(pose), size or self.cfg.recon_size
+    def forward(self, pose: torch.Tensor, agent_xy: torch.Tensor) -> torch.Tensor:
+        B, n = len(pose), self.cfg.recon_size
         P = pixel_grid(n, 1.0, pose.device)[None].expand(B, -1, -1, -1)  # output pixels in table [-1, 1]
         bg = F.interpolate(self.background[None], size=(n, n), mode="bilinear", align_corners=False)
         out = torch.sigmoid(bg).expand(B, -1, -1, -1)
@@ -110,47 +110,54 @@ class SpriteDecoder(nn.Module):
 
 
 def pose_loss(model, obs: torch.Tensor, qpos: torch.Tensor, turn_angle: torch.Tensor, fg_weight: float = 20.0,
-              eq_coeff: float = 1.0, synth_coeff: float = 0.0, synth_pose: torch.Tensor | None = None
-              ) -> tuple[torch.Tensor, dict]:
-    """obs (B, S, S, 3) uint8, qpos (B, 5), turn_angle (B,) radians, synth_pose (B, 3) = centre x, y
-    in [-1, 1] and an angle (drawn by the caller, so a training step is a function of its seed)
-    -> (loss, terms).
+              eq_coeff: float = 1.0, search: int = 24) -> tuple[torch.Tensor, dict]:
+    """obs (B, S, S, 3) uint8, qpos (B, 5), turn_angle (B,) radians (drawn by the caller, so a
+    training step is a function of its seed) -> (loss, terms).
 
-    recon: MSE of the redrawn frame, pixels off the white table weighted fg_weight (the T covers
-           2% of the frame; the keypoint model's measured reason, hwm.pusht.wm).
-    eq:    the angle read from the crop turned by φ, turned back by φ, against the angle read from
-           the plain crop (squared distance of unit vectors). Any rotation-equivariant reading
-           satisfies it, the direction to the agent as well as the block's angle.
-    synth: the angle head reads the decoder's own template, drawn alone at a known pose (no agent,
-           the template detached): ties the head to the template's frame, so the reading that
-           redraws the block is the one it learns (without it, one training seed read the angle
-           to R = 0.23: docs/experiments.md)."""
+    recon:  MSE of the redrawn frame, pixels off the white table weighted fg_weight (the T covers
+            2% of the frame; the keypoint model's measured reason, hwm.pusht.wm).
+    search: rotational search, as cryo-EM aligns images to a class average: the template is drawn
+            at `search` angles around the block's position, the angle that redraws the frame best
+            draws the reconstruction and is the angle head's target (squared distance of unit
+            vectors). Regressing the angle through the reconstruction alone settled, for two of
+            three training seeds, on a reading the template could not use (R of the angle error
+            0.23-0.31: docs/experiments.md); the search starts any asymmetry of the template on
+            its way and the template sharpens around it. 0: the head's own angle draws it.
+    eq:     the angle read from the crop turned by φ, turned back by φ, against the angle read
+            from the plain crop: the head measures the crop's orientation, whatever the frame."""
     enc, dec = model.encoder, model.decoder
     S = model.cfg.recon_size
     pose, x = enc(obs, with_frame=True)
     target = F.interpolate(obs.permute(0, 3, 1, 2).float() / 255.0, size=(S, S), mode="area")
     weight = 1 + (fg_weight - 1) * (target.min(dim=1, keepdim=True).values < 0.95).float()
-    recon = (weight * (dec(pose, qpos[:, :2] / 256.0 - 1) - target) ** 2).mean()
+    agent = qpos[:, :2] / 256.0 - 1
+    terms = {}
+    if search:
+        best = best_angle(dec, pose[:, :2].detach(), agent, target, weight, search)  # (B, 2)
+        terms["search"] = ((pose[:, 2:4] - best) ** 2).sum(1).mean()
+        drawn = torch.cat([pose[:, :2], best], dim=1)
+    else:
+        drawn = pose
+    terms["recon"] = (weight * (dec(drawn, agent) - target) ** 2).mean()
     turn = torch.stack([torch.cos(turn_angle), torch.sin(turn_angle)], dim=1).to(x.dtype)
     turned = unit(enc.angle(enc.crop(x, pose[:, :2].detach(), turn)))
-    eq = ((torch.einsum("bij,bj->bi", rotation(turn), turned) - pose[:, 2:4]) ** 2).sum(1).mean()
-    terms = {"recon": recon.detach(), "eq": eq.detach()}
-    loss = recon + eq_coeff * eq
-    if synth_coeff > 0:
-        synth = template_angle_loss(model, synth_pose.to(x.dtype), obs.shape[1])
-        loss = loss + synth_coeff * synth
-        terms["synth"] = synth.detach()
-    return loss, terms
+    terms["eq"] = ((torch.einsum("bij,bj->bi", rotation(turn), turned) - pose[:, 2:4]) ** 2).sum(1).mean()
+    loss = terms["recon"] + eq_coeff * terms["eq"] + terms.get("search", 0.0)
+    return loss, {k: v.detach() for k, v in terms.items()}
 
 
-def template_angle_loss(model, synth_pose: torch.Tensor, size: int) -> torch.Tensor:
-    """The angle head on frames of the template alone at synth_pose (B, 3): squared error of unit vectors."""
-    enc, dec = model.encoder, model.decoder
-    u = torch.stack([torch.cos(synth_pose[:, 2]), torch.sin(synth_pose[:, 2])], dim=1)
-    with torch.no_grad():  # drawn at the frame's size, the agent off the table
-        frame = dec(torch.cat([synth_pose[:, :2], u], 1), torch.full_like(synth_pose[:, :2], 5.0), size) - 0.5
-    read = unit(enc.angle(enc.crop(frame, synth_pose[:, :2])))
-    return ((read - u) ** 2).sum(1).mean()
+@torch.no_grad()
+def best_angle(dec: SpriteDecoder, centre: torch.Tensor, agent: torch.Tensor, target: torch.Tensor,
+               weight: torch.Tensor, k: int) -> torch.Tensor:
+    """The unit vector of the k evenly spaced angles whose drawing of the frame at `centre` is
+    closest to `target` (B, 3, S, S), weighted as the reconstruction -> (B, 2)."""
+    B = len(centre)
+    a = torch.arange(k, device=centre.device, dtype=centre.dtype) * (2 * torch.pi / k)
+    u = torch.stack([torch.cos(a), torch.sin(a)], dim=1)  # (k, 2)
+    cand = torch.cat([centre[:, None].expand(-1, k, -1), u[None].expand(B, -1, -1)], dim=2).reshape(B * k, 4)
+    img = dec(cand, agent.repeat_interleave(k, 0)).view(B, k, *target.shape[1:])
+    err = (weight[:, None] * (img - target[:, None]) ** 2).flatten(2).mean(2)  # (B, k)
+    return u[err.argmin(dim=1)]
 
 
 def pose_distance(states: torch.Tensor, z_goal: torch.Tensor, block_weight: torch.Tensor | float,

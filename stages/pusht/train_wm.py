@@ -27,7 +27,7 @@ from stages.api import JobContext
 class Params:
     encoder: str = "pose"  # the block's channel: "pose" (hwm.pusht.pose) or "keypoints"
     eq_coeff: float = 1.0  # pose: weight of the angle head's rotation equivariance
-    synth_coeff: float = 1.0  # pose: weight of the angle head reading the template drawn at known poses
+    search: int = 24  # pose: angles of the rotational search that aligns the template (0: none)
     keypoints: int = 12  # K soft-argmax keypoints (the probe read the angle to 23-44° with 8, 16° with 12: docs/experiments.md)
     blob_std: float = 0.06  # decoder's Gaussian blob std in [-1, 1] units
     heat_gain: float = 5.0  # initial heatmap softmax gain
@@ -83,9 +83,8 @@ def run(p: Params, ctx: JobContext) -> dict:
         i = torch.from_numpy(rng.integers(0, len(frames), p.ae_batch))
         if p.encoder == "pose":
             turn = torch.from_numpy(rng.uniform(0, 2 * np.pi, p.ae_batch)).float()
-            synth = torch.from_numpy(np.c_[rng.uniform(-0.5, 0.5, (p.ae_batch, 2)), rng.uniform(0, 2 * np.pi, p.ae_batch)]).float()
             return pose_loss(model, frames[i], qpos[i].float(), turn, fg_weight=p.fg_weight, eq_coeff=p.eq_coeff,
-                             synth_coeff=p.synth_coeff, synth_pose=synth)
+                             search=p.search)
         return wm.autoencoder_loss(model, frames[i], qpos[i], std_coeff=p.std_coeff, sep_coeff=p.sep_coeff,
                                    fg_weight=p.fg_weight, table_coeff=p.table_coeff)
 

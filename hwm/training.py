@@ -202,16 +202,19 @@ def train_loop(
     progress: Callable[..., None] | None = None,
     log: Callable[[str], None] | None = None,
     device: str = "cpu",
+    stop: int | None = None,
 ) -> dict[str, np.ndarray]:
-    """Runs optimiser steps [resumed step, cfg.steps); `step_loss(step)` builds the batch of that
-    step and returns (loss, terms). Returns per-step metrics (one entry per optimiser step)."""
+    """Runs optimiser steps [resumed step, stop or cfg.steps) of cfg's schedule; `step_loss(step)`
+    builds the batch of that step and returns (loss, terms). Returns per-step metrics (one entry
+    per optimiser step). A run stopped at `stop` checkpoints there, and a later call resumes it."""
     opt = torch.optim.Adam(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
     start, metrics = 0, {}
     if ckpt_path is not None and Path(ckpt_path).exists():
         start, metrics = load_checkpoint(ckpt_path, modules, opt, device)
         if log:
             log(f"resumed from {ckpt_path} at step {start}")
-    for step in range(start, cfg.steps):
+    end = cfg.steps if stop is None else min(stop, cfg.steps)
+    for step in range(start, end):
         lr = lr_at(step, cfg)
         for g in opt.param_groups:
             g["lr"] = lr
@@ -228,7 +231,7 @@ def train_loop(
         metrics.setdefault("step", []).append(step)
         metrics.setdefault("step_s", []).append(time.perf_counter() - t_step)
         done = step + 1
-        if ckpt_path is not None and (done % ckpt_every == 0 or done == cfg.steps):  # the last one lets a later phase resume
+        if ckpt_path is not None and (done % ckpt_every == 0 or done == end):  # the last one lets a later phase resume
             save_checkpoint(ckpt_path, modules, opt, done, metrics)
         if progress and (done % 10 == 0 or done == cfg.steps):
             progress(done / cfg.steps, f"step {done}/{cfg.steps} loss {row['loss']:.4f}")

@@ -20,7 +20,7 @@ def trained(tmp_path_factory):
     train = [datagen(tmp / f"t{k}", 11, shard=k, n_episodes=8, steps=60, resolution=32) for k in (0, 1)]
     val = [datagen(tmp / "v", 12, n_shards=1, n_episodes=2, steps=60, resolution=32)]
     ctx = make_ctx(tmp, "pusht_train_wm", 1, {"pusht_datagen": train, "pusht_valgen": val})
-    low_summary = low_stage.run(low_stage.Params(keypoints=4, ae_steps=300, ae_batch=16, pred_steps=300, pred_batch=64,
+    low_summary = low_stage.run(low_stage.Params(keypoints=4, ae_steps=300, restarts=2, restart_steps=100, ae_batch=16, pred_steps=300, pred_batch=64,
                                                  horizon=3, hidden=64, depth=2, ckpt_every=50), ctx)
     low = InputArtifact("pusht_train_wm", "1" * 64, ctx.out, {}, low_summary)
     ctx_h = make_ctx(tmp, "pusht_train_hwm", 2, {"pusht_train_wm": [low], "pusht_datagen": train, "pusht_valgen": val})
@@ -42,6 +42,28 @@ def test_the_low_level_learns_to_redraw_frames_and_to_predict_the_agent(trained)
     # (the block probe of so tiny a model reads nothing: its R² is negative on 2 held-out episodes, so it
     # is tested on keypoints with a known relation to the block below, not here; the pose encoder's
     # geometry is tests/test_pusht_pose.py's)
+
+
+def test_the_encoder_goes_on_from_the_restart_with_the_lowest_training_loss(trained):
+    _, low, _ = trained
+    diag = json.loads((low.path / "diagnostics.json").read_text())["encoder_restarts"]
+    assert len(diag["scores"]) == 2 and diag["chosen"] == int(np.argmin(diag["scores"]))
+    m = np.load(low.path / "metrics.npz")
+    assert len(m["recon"]) == 300  # the chosen candidate's 100 trial steps, then the rest of its schedule
+
+
+def test_best_of_restarts_resumes_the_best_candidate_and_trains_no_other_further():
+    from hwm.pusht.training import best_of_restarts
+
+    calls = []
+
+    def train(model, r, stop):
+        calls.append((r, stop))
+        return {"recon": [model["loss"]] * (stop or 10), "eq": [0.0] * (stop or 10)}
+
+    model, metrics, best, scores = best_of_restarts(lambda r: {"loss": [0.5, 0.1, 0.3][r]}, train, 3, 4)
+    assert best == 1 and model == {"loss": 0.1} and scores == [0.5, 0.1, 0.3]
+    assert calls == [(0, 4), (1, 4), (2, 4), (1, None)] and len(metrics["recon"]) == 10
 
 
 def test_the_pose_probe_reads_the_block_from_keypoints_that_follow_it():

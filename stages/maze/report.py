@@ -16,7 +16,7 @@ from pathlib import Path
 from stages.api import InputArtifact, JobContext
 from stages.host import cpu_name
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
+REPO_ROOT = Path(__file__).resolve().parents[2]  # stages/maze/report.py -> the checkout
 TRIALS_DIR = REPO_ROOT / "docs" / "trials"  # where the project keeps hand-written trials files
 
 

@@ -28,6 +28,8 @@ class Params:
     encoder: str = "pose"  # the block's channel: "pose" (hwm.pusht.pose) or "keypoints"
     eq_coeff: float = 1.0  # pose: weight of the angle head's rotation equivariance
     search: int = 24  # pose: angles of the rotational search that aligns the template (0: none)
+    restarts: int = 3  # pose: initialisations tried; the lowest training loss after restart_steps goes on
+    restart_steps: int = 400
     keypoints: int = 12  # K soft-argmax keypoints (the probe read the angle to 23-44° with 8, 16° with 12: docs/experiments.md)
     blob_std: float = 0.06  # decoder's Gaussian blob std in [-1, 1] units
     heat_gain: float = 5.0  # initial heatmap softmax gain
@@ -58,7 +60,6 @@ def run(p: Params, ctx: JobContext) -> dict:
 
     from hwm.pusht import wm
     from hwm.models.common import count_params
-    from hwm.pusht.pose import pose_loss
     from hwm.pusht.training import (encode_episodes, load_episodes, pose_probe, predictability_weights,
                                     prediction_error, predictor_batches)
     from hwm.training import OptimConfig, seed_everything, train_loop
@@ -70,30 +71,14 @@ def run(p: Params, ctx: JobContext) -> dict:
     S = train["obs"].shape[2]
     cfg = wm.PushTWMConfig(image_size=S, recon_size=min(32, S), keypoints=p.keypoints, blob_std=p.blob_std, heat_gain=p.heat_gain,
                            frameskip=p.frameskip, hidden=p.hidden, depth=p.depth, encoder=p.encoder)
-    model = wm.PushTWM(cfg)
-    ctx.log.info("Push-T WM: encoder %d + decoder %d + predictor %d params, %d training frames",
-                 count_params(model.encoder), count_params(model.decoder), count_params(model.predictor),
-                 train["obs"].shape[0] * train["obs"].shape[1])
     frames = torch.from_numpy(train["obs"].reshape(-1, S, S, 3))
     qpos = torch.from_numpy(train["qpos"].reshape(-1, 5))
-    total = p.ae_steps + p.pred_steps
-
-    def ae_loss(step: int):
-        rng = np.random.default_rng([ctx.seed % 2**63, 1, step])
-        i = torch.from_numpy(rng.integers(0, len(frames), p.ae_batch))
-        if p.encoder == "pose":
-            turn = torch.from_numpy(rng.uniform(0, 2 * np.pi, p.ae_batch)).float()
-            return pose_loss(model, frames[i], qpos[i].float(), turn, fg_weight=p.fg_weight, eq_coeff=p.eq_coeff,
-                             search=p.search)
-        return wm.autoencoder_loss(model, frames[i], qpos[i], std_coeff=p.std_coeff, sep_coeff=p.sep_coeff,
-                                   fg_weight=p.fg_weight, table_coeff=p.table_coeff)
-
     t0 = time.perf_counter()
-    metrics = train_loop(ae_loss, {"model": model}, list(model.encoder.parameters()) + list(model.decoder.parameters()),
-                         OptimConfig(lr=p.ae_lr, weight_decay=p.weight_decay, warmup_frac=0.05, steps=p.ae_steps),
-                         ckpt_path=ctx.scratch / "autoencoder.npz", ckpt_every=p.ckpt_every,
-                         progress=lambda f, m="": ctx.progress(0.9 * f * p.ae_steps / total, "encoder " + m),
-                         log=ctx.log.info)
+    model, metrics, chosen, scores = _train_autoencoder(p, ctx, cfg, frames, qpos)
+    ctx.log.info("Push-T WM: encoder %d + decoder %d + predictor %d params, %d training frames; restart %d of %s",
+                 count_params(model.encoder), count_params(model.decoder), count_params(model.predictor),
+                 len(frames), chosen, [round(v, 4) for v in scores])
+    total = p.ae_steps + p.pred_steps
     model.encoder.requires_grad_(False)
     model.eval()
     z = encode_episodes(model, train["obs"], train["qpos"], train["qvel"])  # (E, T+1, D)
@@ -119,6 +104,7 @@ def run(p: Params, ctx: JobContext) -> dict:
         "probe": pose_probe(z[..., : cfg.block_dims], train["qpos"], z_val[..., : cfg.block_dims], val["qpos"]),
         "prediction": prediction_error(model, z_val, torch.from_numpy(val["action"]), p.horizon, p.frameskip),
         "keypoint_weights": [round(float(w), 4) for w in model.kp_weight],
+        "encoder_restarts": {"chosen": chosen, "scores": [round(v, 6) for v in scores]},
         "params": {"encoder": count_params(model.encoder), "decoder": count_params(model.decoder),
                    "predictor": count_params(model.predictor)},
         "config": json.loads(cfg.to_json()),
@@ -133,3 +119,43 @@ def run(p: Params, ctx: JobContext) -> dict:
     probe = report["probe"]
     return {"block_pos_err": probe["block_pos_err"], "block_angle_err_deg": probe["block_angle_err_deg"],
             "pred_vs_copy": report["prediction"]["ratio"], "train_seconds": round(train_s, 1)}
+
+
+def _train_autoencoder(p: Params, ctx: JobContext, cfg, frames, qpos):
+    """Phase 1: the encoder and decoder on frames; the pose encoder as the best of `restarts`
+    initialisations after `restart_steps` (hwm.pusht.training.best_of_restarts). Every candidate
+    checkpoints into ctx.scratch and resumes after a kill. -> (model, metrics, chosen, scores)."""
+    import numpy as np
+    import torch
+
+    from hwm.pusht import wm
+    from hwm.pusht.pose import pose_loss
+    from hwm.pusht.training import best_of_restarts
+    from hwm.training import OptimConfig, train_loop
+
+    total = p.ae_steps + p.pred_steps
+    restarts = p.restarts if p.encoder == "pose" else 1
+
+    def make_model(r: int):
+        torch.manual_seed((ctx.seed + 7919 * r) % 2**63)  # each candidate its own initialisation
+        return wm.PushTWM(cfg)
+
+    def loss(model, step: int):
+        rng = np.random.default_rng([ctx.seed % 2**63, 1, step])
+        i = torch.from_numpy(rng.integers(0, len(frames), p.ae_batch))
+        if p.encoder == "pose":
+            turn = torch.from_numpy(rng.uniform(0, 2 * np.pi, p.ae_batch)).float()
+            return pose_loss(model, frames[i], qpos[i].float(), turn, fg_weight=p.fg_weight, eq_coeff=p.eq_coeff,
+                             search=p.search)
+        return wm.autoencoder_loss(model, frames[i], qpos[i], std_coeff=p.std_coeff, sep_coeff=p.sep_coeff,
+                                   fg_weight=p.fg_weight, table_coeff=p.table_coeff)
+
+    def train(model, r: int, stop):
+        return train_loop(lambda step: loss(model, step), {"model": model},
+                          list(model.encoder.parameters()) + list(model.decoder.parameters()),
+                          OptimConfig(lr=p.ae_lr, weight_decay=p.weight_decay, warmup_frac=0.05, steps=p.ae_steps),
+                          ckpt_path=ctx.scratch / f"autoencoder_{r}.npz", ckpt_every=p.ckpt_every, stop=stop,
+                          progress=lambda f, m="": ctx.progress(0.9 * f * p.ae_steps / total, f"encoder {r} {m}"),
+                          log=ctx.log.info)
+
+    return best_of_restarts(make_model, train, restarts, min(p.restart_steps, p.ae_steps))

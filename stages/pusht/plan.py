@@ -30,7 +30,7 @@ horizon or cost weights are chosen: hwm.analysis.selection). outs: `results.json
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 
 from stages.api import JobContext
 
@@ -79,17 +79,14 @@ def planner_spec(p: Params, b: dict):
 
 
 def run(p: Params, ctx: JobContext) -> dict:
-    import time
-
     import numpy as np
     import torch
 
     from hwm.pusht.env import PushTEnv
     from hwm.pusht.highlevel import load_pusht_hwm
     from hwm.pusht.wm import load_pusht_wm
-    from hwm.pusht.planning import (build_learned_planner, demo_subgoal_planner, load_split_trials, low_level_cem,
-                                    run_trials, sweep_results)
-    from stages.host import host_description
+    from hwm.pusht.planning import build_learned_planner, demo_subgoal_planner, load_split_trials, low_level_cem
+    from stages.pusht.common import plan_and_write
 
     if p.method not in METHODS:
         raise ValueError(f"method must be one of {list(METHODS)}, got {p.method!r}")
@@ -122,12 +119,4 @@ def run(p: Params, ctx: JobContext) -> dict:
             p.budget_mult, p.frameskip, max_steps)
     else:
         planner = build_learned_planner(low, high, planner_spec(p, b), max_steps)
-    ctx.log.info("%s at d = %d: %d %s trials, budget %s", p.method, p.d, len(chosen), split, b)
-    t0 = time.perf_counter()
-    records, _ = run_trials(chosen, planner, encode, ctx.seed, p.frameskip, low.cfg.image_size,
-                            progress=lambda f, m="": ctx.progress(f, m))
-    host = {**host_description(), "threads": torch.get_num_threads(), "device": "cpu"}
-    text, summary = sweep_results(p.method, p.d, b, asdict(p), host, trials_art.key, split, ctx.key, max_steps,
-                                  time.perf_counter() - t0, records)
-    (ctx.out / "results.json").write_text(text)
-    return summary
+    return plan_and_write(p, ctx, chosen, planner, encode, low.cfg.image_size, b, trials_art.key, split, max_steps)

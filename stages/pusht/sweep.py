@@ -21,7 +21,7 @@ the results). outs: `results.json` (hwm.pusht.results).
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 
 from stages.api import JobContext
 
@@ -46,8 +46,6 @@ class Params:
 
 
 def run(p: Params, ctx: JobContext) -> dict:
-    import time
-
     import numpy as np
     import torch
 
@@ -56,8 +54,8 @@ def run(p: Params, ctx: JobContext) -> dict:
     from hwm.planners.costs import RandomCost
     from hwm.planners.spec import SamplerSpec
     from hwm.pusht.oracles import PushTDynamics, agent_cost, final_state_cost, state_cost
-    from hwm.pusht.planning import demo_subgoal_planner, load_split_trials, low_level_cem, run_trials, sweep_results
-    from stages.host import host_description
+    from hwm.pusht.planning import demo_subgoal_planner, load_split_trials, low_level_cem
+    from stages.pusht.common import plan_and_write
 
     if p.method not in METHODS:
         raise ValueError(f"method must be one of {list(METHODS)}, got {p.method!r}")
@@ -87,14 +85,6 @@ def run(p: Params, ctx: JobContext) -> dict:
                                        p.budget_mult, p.frameskip, max_steps)
     else:
         planner = Frameskip(FlatPlanner(cem, max_steps=max_steps), p.frameskip)
-    ctx.log.info("%s at d = %d: %d %s trials, budget %s", p.method, p.d, len(chosen), split, b)
-    t0 = time.perf_counter()
     # the goal's zero velocity comes shaped like its qpos (hwm.eval): the state takes the first two
     encode = lambda obs, qpos, qvel, rows: sim.state(qpos, qvel[:, :2])  # noqa: E731
-    records, _ = run_trials(chosen, planner, encode, ctx.seed, p.frameskip, None,
-                            progress=lambda f, m="": ctx.progress(f, m))
-    host = {**host_description(), "threads": torch.get_num_threads(), "device": "cpu"}
-    text, summary = sweep_results(p.method, p.d, b, asdict(p), host, trials_art.key, split, ctx.key, max_steps,
-                                  time.perf_counter() - t0, records)
-    (ctx.out / "results.json").write_text(text)
-    return summary
+    return plan_and_write(p, ctx, chosen, planner, encode, None, b, trials_art.key, split, max_steps)

@@ -243,7 +243,7 @@ profiles:
           d: [50, 75]
           budget: [{samples: 128, iterations: 5, horizon: 5}]
     pusht_datagen: {params: {n_episodes: 1000, n_shards: 2}, matrix: {shard: [0, 1]}}
-    pusht_train_wm: {params: {ae_steps: 1000, pred_steps: 3000}}  # the pose encoder read the block to 1.7 units / 1.8° after 500 steps (docs/experiments.md)
+    pusht_train_wm: {params: {ae_steps: 1200, pred_steps: 3000}}
     pusht_train_hwm: {params: {steps: 3000}}
     pusht_plan:
       # rows with several configurations plan them on the validation trials too: the report shows the test
@@ -252,7 +252,8 @@ profiles:
         - method: [flat]
           d: [25, 50, 75]
           trials: [pusht_trials_val, pusht_trials]
-          budget: [{samples: 128, iterations: 10, horizon: 5}]  # (the keypoint encoder's cost weights were a choice here too: keypoint_cost: [predictability, uniform])
+          budget: [{samples: 128, iterations: 10, horizon: 5}]
+          keypoint_cost: [predictability, uniform]  # the cost weights are a choice too
         - method: [flat]  # the paper's flat planner looks further at longer d (pred h 10 at d = 50, 15 at d = 75)
           d: [50]
           trials: [pusht_trials_val, pusht_trials]

@@ -20,7 +20,7 @@ def trained(tmp_path_factory):
     train = [datagen(tmp / f"t{k}", 11, shard=k, n_episodes=8, steps=60, resolution=32) for k in (0, 1)]
     val = [datagen(tmp / "v", 12, n_shards=1, n_episodes=2, steps=60, resolution=32)]
     ctx = make_ctx(tmp, "pusht_train_wm", 1, {"pusht_datagen": train, "pusht_valgen": val})
-    low_summary = low_stage.run(low_stage.Params(keypoints=4, ae_steps=300, restarts=2, restart_steps=100, ae_batch=16, pred_steps=300, pred_batch=64,
+    low_summary = low_stage.run(low_stage.Params(encoder="pose", keypoints=4, ae_steps=300, restarts=2, restart_steps=100, ae_batch=16, pred_steps=300, pred_batch=64,
                                                  horizon=3, hidden=64, depth=2, ckpt_every=50), ctx)
     low = InputArtifact("pusht_train_wm", "1" * 64, ctx.out, {}, low_summary)
     ctx_h = make_ctx(tmp, "pusht_train_hwm", 2, {"pusht_train_wm": [low], "pusht_datagen": train, "pusht_valgen": val})
@@ -34,7 +34,7 @@ def test_the_low_level_learns_to_redraw_frames_and_to_predict_the_agent(trained)
     m = np.load(low.path / "metrics.npz")
     recon = m["recon"]
     assert recon[-10:].mean() < 0.5 * recon[:10].mean()  # the autoencoder's loss falls
-    eq = m["eq"]  # the pose encoder (the stage's default): its angle head becomes rotation-equivariant
+    eq = m["eq"]  # the pose encoder (this fixture's): its angle head becomes rotation-equivariant
     assert eq[-10:].mean() < 0.2 * eq[:10].mean()
     diag = json.loads((low.path / "diagnostics.json").read_text())
     pred = diag["prediction"]  # held-out windows: the agent moves as the actions say, "nothing moves" misses it

@@ -26,9 +26,8 @@ from stages.api import JobContext
 @dataclass
 class Params:
     # the block's channel: "keypoints" or "pose" (hwm.pusht.pose). The pose encoder reads the block to
-    # 1.7 units / 1.8° when its angle head leaves a plateau, but in this stage it has not (4 of 4
-    # initialisations, 3 of 3 escaped in a script of the same loss: docs/experiments.md), so the
-    # default stays the keypoints until that is understood
+    # 1.7 units / 1.8° once its position heatmap finds the block, but for some initialisations it
+    # never does (4 of 4 in this stage: docs/experiments.md), so the default stays the keypoints
     encoder: str = "keypoints"
     eq_coeff: float = 1.0  # pose: weight of the angle head's rotation equivariance
     search: int = 24  # pose: angles of the rotational search that aligns the template (0: none)

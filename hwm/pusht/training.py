@@ -126,8 +126,8 @@ def rollout_vs_copy(pred: torch.Tensor, z: torch.Tensor, k2: int) -> dict:
 def best_of_restarts(make_model, train, restarts: int, trial_steps: int, score_terms=("recon", "eq")):
     """Trains `restarts` models, each from its own initialisation, for the first `trial_steps` steps
     of the schedule and goes on with the one whose training loss (the mean of `score_terms` over the
-    last fifth of those steps) is lowest: the pose encoder's angle head sits on a plateau for a
-    seed-dependent number of steps (docs/experiments.md), and its training loss says which did not.
+    last fifth of those steps) is lowest: the pose encoder's position heatmap misses the block for
+    some initialisations (docs/experiments.md), and the training loss says which.
     make_model(r) -> the r-th model; train(model, r, stop) -> metrics of steps [resumed, stop)
     (None: to the end). -> (model, its metrics, the index chosen, every candidate's score)."""
     models, scores = [], []

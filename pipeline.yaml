@@ -140,7 +140,7 @@ stages:
     outs: [results.json]
 
   pusht_train_wm:
-    description: Push-T low level from pixels (keypoint autoencoder, frozen; then the predictor), with diagnostics
+    description: Push-T low level from pixels (pose autoencoder, frozen; then the predictor), with diagnostics
     entry: stages.pusht.train_wm:run
     deps: [pusht_datagen, pusht_valgen]
     outs: [model.npz, metrics.npz, diagnostics.json]
@@ -253,7 +253,6 @@ profiles:
           d: [25, 50, 75]
           trials: [pusht_trials_val, pusht_trials]
           budget: [{samples: 128, iterations: 10, horizon: 5}]
-          keypoint_cost: [predictability, uniform]  # the cost weights are a choice too
         - method: [flat]  # the paper's flat planner looks further at longer d (pred h 10 at d = 50, 15 at d = 75)
           d: [50]
           trials: [pusht_trials_val, pusht_trials]
@@ -315,13 +314,13 @@ profiles:
         - {method: [oracle, oracle_agent_only, random], d: [25, 50], budget: [{samples: 16, iterations: 2, horizon: 3}]}
         - {method: [oracle_subgoals], d: [50], budget: [{samples: 16, iterations: 2, horizon: 3}]}
     pusht_datagen: {params: {n_episodes: 4, n_shards: 2, steps: 60, resolution: 16}, matrix: {shard: [0, 1]}}
-    pusht_train_wm: {params: {keypoints: 4, ae_steps: 20, ae_batch: 8, pred_steps: 20, pred_batch: 16, horizon: 2,
+    pusht_train_wm: {params: {ae_steps: 20, ae_batch: 8, pred_steps: 20, pred_batch: 16, horizon: 2,
                               hidden: 32, depth: 1}}
     pusht_train_hwm: {params: {max_gap: 10, steps: 20, batch_size: 16, hidden: 32, depth: 1}}
     pusht_plan:
       matrix:
-        - {method: [flat], d: [25], trials: [pusht_trials_val, pusht_trials], keypoint_cost: [predictability, uniform],
-           budget: [{samples: 16, iterations: 2, horizon: 3}]}
+        - {method: [flat], d: [25], trials: [pusht_trials_val, pusht_trials],
+           budget: [{samples: 16, iterations: 2, horizon: 3}, {samples: 16, iterations: 2, horizon: 5}]}
         - {method: [hierarchical], d: [25], trials: [pusht_trials_val, pusht_trials],
            budget: [{hl_samples: 16, hl_iterations: 2, hl_horizon: 2, samples: 16, iterations: 2, horizon: 3}]}
         - {method: [subgoals], d: [50], budget: [{samples: 16, iterations: 2, horizon: 3}]}

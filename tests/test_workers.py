@@ -561,7 +561,7 @@ def test_worker_in_second_host_joins_over_tcp(tmp_path):
                "HWM_CODE_DIGEST": coord.code_digest}
         wlog = open(tmp_path / "remote.log", "wb")
         procs.append(subprocess.Popen(
-            ["ip", "netns", "exec", ns, sys.executable, "-m", "workers.worker", "--connect",
+            ["ip", "netns", "exec", ns, sys.executable, "-m", "workers.worker_main", "--connect",
              f"tcp/{coord_ip}:{port}", "--store", str(tmp_path / "remote-cache"), "--user", "hwm",
              "--token-file", str(store.state_dir() / P.TOKEN_FILE)],  # copied over in real life
             cwd=REPO, env=env, stdout=wlog, stderr=wlog))

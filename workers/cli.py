@@ -303,7 +303,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="publish under DIR instead of the first directory of each stage's 'publish:'")
     p.set_defaults(func=cmd_report)
 
-    from workers.worker import build_parser as worker_parser, main as worker_main  # one definition of its flags
+    from workers.worker_main import build_parser as worker_parser, main as worker_main  # one definition of its flags
     p = sub.add_parser("worker", parents=[worker_parser()], add_help=False, help="join a run as a worker over zenoh",
                        description="Pull jobs from a coordinator and run them.")
     p.set_defaults(func=worker_main)

@@ -25,7 +25,8 @@ from workers.codedigest import REPO_ROOT
 from workers.coordinator import Coordinator, CoordinatorError, pick_port, read_auth_dictionary
 from workers.engine import JobOutcome, Progress, plan, write_lock
 from workers.pipeline import Job
-from workers.scheduler import Scheduler, outcome_of
+from workers.jobdb import outcome_of
+from workers.scheduler import Scheduler
 from workers.worker import EXIT_REFUSED, Worker
 
 
@@ -44,7 +45,7 @@ def spawn_worker(port: int, *, slots: int = 1, device: str = "auto", extra: list
         env["HWM_CODE_DIGEST"] = code_digest
     if token is not None:  # the environment of a process is readable by its owner only
         env["HWM_RUN_TOKEN"] = token.hex()
-    cmd = [sys.executable, "-m", "workers.worker", "--connect", f"{proto}/{host}:{port}", "--slots", str(slots),
+    cmd = [sys.executable, "-m", "workers.worker_main", "--connect", f"{proto}/{host}:{port}", "--slots", str(slots),
            "--gpus", str(gpus), "--device", device, "--parent-pid", str(os.getpid()), "--shared-store",
            *(["--tls-ca", tls_ca] if tls_ca else []), *(extra or [])]
     return subprocess.Popen(cmd, cwd=REPO_ROOT, stdin=subprocess.DEVNULL, stdout=log_file, stderr=log_file,

@@ -1,6 +1,6 @@
 """A worker's jobs: one claimed job (``RunningJob``) and the child process that runs it.
 
-``python -m workers.worker --exec JOB.json`` is the child: it dies with its worker (PDEATHSIG),
+``python -m workers.worker_main --exec JOB.json`` is the child: it dies with its worker (PDEATHSIG),
 then runs the job through ``workers.runner``, speaking its line protocol on stdout.
 """
 from __future__ import annotations
@@ -19,7 +19,7 @@ from typing import Any, Callable
 from storage.store import Store
 from workers.codedigest import REPO_ROOT, safe_code_roots
 from workers.runner import main as run_job
-from workers.scheduler import job_resources
+from workers.jobdb import job_resources
 
 
 class RunningJob:
@@ -59,7 +59,7 @@ def run_child(rj: RunningJob, store: Store, device_opt: str, log: Callable[[str]
     env = dict(os.environ, OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads), PYTHONUNBUFFERED="1",
                PYTHONPATH=os.pathsep.join([*roots, str(REPO_ROOT), os.environ.get("PYTHONPATH", "")]))
     device = ("cuda" if rj.gpu else "cpu") if device_opt == "auto" else device_opt
-    cmd = [sys.executable, "-m", "workers.worker", "--exec", str(job_file), "--store", str(store.root),
+    cmd = [sys.executable, "-m", "workers.worker_main", "--exec", str(job_file), "--store", str(store.root),
            "--threads", str(threads), "--device", device]
     try:
         with open(err_file, "wb") as ef:

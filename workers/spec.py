@@ -35,13 +35,12 @@ import yaml
 
 from workers.codedigest import REPO_ROOT
 from workers.pipeline import Pipeline, PipelineError, StageSpec, import_entry, params_defaults, params_fields
+from workers.safe_yaml import load_yaml_with_lines, safe_load
 
 PROFILES_DEFAULT = "small"
 # Limits that keep a hostile or mistyped pipeline.yaml / --set from exhausting memory or time while
 # it is parsed and expanded (a YAML alias bomb, {range: 10**12}, a product of long axes).
 MAX_FILE_BYTES = 1 << 20
-MAX_YAML_NODES = 100_000  # nodes after expanding aliases
-MAX_YAML_DEPTH = 32  # nesting levels (a recursive alias is infinitely deep)
 MAX_JOBS_PER_STAGE = 10_000
 
 # a matrix axis: an explicit list, or {range: N} for 0..N-1 (e.g. shards)
@@ -101,58 +100,6 @@ SCHEMA: dict[str, Any] = {
         }},
     },
 }
-
-
-# --- YAML with line numbers ------------------------------------------------------------------
-
-def _walk_yaml(node: yaml.Node, where):
-    """(node, path) for every node of a composed document, aliases expanded, depth first; iterative
-    and bounded, so an alias bomb or a recursive alias is a PipelineError (``where(node)`` prefixes
-    it), not a hang, an exhausted memory or a RecursionError."""
-    stack: list[tuple[yaml.Node, tuple]] = [(node, ())]
-    seen = 0
-    while stack:
-        n, path = stack.pop()
-        seen += 1
-        if seen > MAX_YAML_NODES or len(path) > MAX_YAML_DEPTH:
-            raise PipelineError(f"{where(n)}: more than {MAX_YAML_NODES} YAML nodes or {MAX_YAML_DEPTH} levels "
-                                "after expanding aliases (&/*); write the values out")
-        yield n, path
-        if isinstance(n, yaml.MappingNode):
-            stack.extend((v, path + (k.value,)) for k, v in reversed(n.value))
-        elif isinstance(n, yaml.SequenceNode):
-            stack.extend((v, path + (i,)) for i, v in reversed(list(enumerate(n.value))))
-
-
-def _safe_load(text: str, where, visit=lambda node, path: None) -> Any:
-    """``yaml.safe_load``, but the composed document is walked (``visit(node, path)``, bounded: see
-    ``_walk_yaml``) before anything is constructed. Raises yaml.YAMLError for text that is not YAML."""
-    loader = yaml.SafeLoader(text)
-    try:
-        node = loader.get_single_node()
-        for n, path in _walk_yaml(node, where) if node is not None else ():
-            visit(n, path)
-        return loader.construct_document(node) if node is not None else None
-    finally:
-        loader.dispose()
-
-
-def _load_yaml_with_lines(text: str, filename: str) -> tuple[Any, dict[tuple, int]]:
-    """Parse YAML; also return {path tuple: 1-based line} for every mapping key and item."""
-    lines: dict[tuple, int] = {}
-
-    def visit(n: yaml.Node, path: tuple) -> None:
-        lines.setdefault(path, n.start_mark.line + 1)
-        if isinstance(n, yaml.MappingNode):
-            for k, _ in n.value:
-                lines[path + (k.value,)] = k.start_mark.line + 1
-    try:
-        return _safe_load(text, lambda n: f"{filename}:{n.start_mark.line + 1}", visit), lines
-    except yaml.YAMLError as e:
-        mark = getattr(e, "problem_mark", None)
-        line = mark.line + 1 if mark else 1
-        problem = getattr(e, "problem", None) or str(e).splitlines()[0]
-        raise PipelineError(f"{filename}:{line}: YAML syntax error: {problem}; fix the YAML at that line") from None
 
 
 # --- param types ---------------------------------------------------------------------------
@@ -234,7 +181,7 @@ def parse_set(expr: str) -> tuple[str, str, Any]:
     lhs, raw = expr.split("=", 1)
     stage, param = lhs.split(".", 1)
     try:
-        return stage, param, _safe_load(raw, lambda n: f"--set {lhs}") if raw != "" else ""
+        return stage, param, safe_load(raw, lambda n: f"--set {lhs}") if raw != "" else ""
     except yaml.YAMLError:
         return stage, param, raw  # not YAML: the plain string
 
@@ -275,7 +222,7 @@ def _read(path: Path) -> tuple[dict, Callable[[tuple, str], PipelineError]]:
         raise PipelineError(f"{fname}: no such file; pass --pipeline FILE or run from the repository root") from None
     except UnicodeDecodeError:
         raise PipelineError(f"{fname}:1: not a text file; pipeline.yaml must be UTF-8 YAML") from None
-    data, lines = _load_yaml_with_lines(text, fname)
+    data, lines = load_yaml_with_lines(text, fname)
     if data is None:
         raise PipelineError(f"{fname}:1: empty file; it needs at least 'version: 1' and 'stages:'")
 

@@ -110,7 +110,7 @@ class SpriteDecoder(nn.Module):
 
 
 def pose_loss(model, obs: torch.Tensor, qpos: torch.Tensor, turn_angle: torch.Tensor, fg_weight: float = 20.0,
-              eq_coeff: float = 1.0, search: int = 24) -> tuple[torch.Tensor, dict]:
+              eq_coeff: float = 1.0, search: int = 24, pull_coeff: float = 1.0) -> tuple[torch.Tensor, dict]:
     """obs (B, S, S, 3) uint8, qpos (B, 5), turn_angle (B,) radians (drawn by the caller, so a
     training step is a function of its seed) -> (loss, terms).
 
@@ -124,7 +124,12 @@ def pose_loss(model, obs: torch.Tensor, qpos: torch.Tensor, turn_angle: torch.Te
             0.23-0.31: docs/experiments.md); the search starts any asymmetry of the template on
             its way and the template sharpens around it. 0: the head's own angle draws it.
     eq:     the angle read from the crop turned by φ, turned back by φ, against the angle read
-            from the plain crop: the head measures the crop's orientation, whatever the frame."""
+            from the plain crop: the head measures the crop's orientation, whatever the frame.
+    pull:   squared distance of the heatmap's position to the centroid of the frame's drawn
+            pixels off the agent and the walls (drawn_centroid). Without it the heatmap of some
+            initialisations never found the block (recon stuck at 0.043, 194 units off: then no
+            angle redraws the frame); with it 2 of 2 such seeds found it by step 100
+            (docs/experiments.md). The caller anneals it to 0 so the template places the pose."""
     enc, dec = model.encoder, model.decoder
     S = model.cfg.recon_size
     pose, x = enc(obs, with_frame=True)
@@ -143,7 +148,25 @@ def pose_loss(model, obs: torch.Tensor, qpos: torch.Tensor, turn_angle: torch.Te
     turned = unit(enc.angle(enc.crop(x, pose[:, :2].detach(), turn)))
     terms["eq"] = ((torch.einsum("bij,bj->bi", rotation(turn), turned) - pose[:, 2:4]) ** 2).sum(1).mean()
     loss = terms["recon"] + eq_coeff * terms["eq"] + terms.get("search", 0.0)
+    if pull_coeff:
+        terms["pull"] = ((pose[:, :2] - drawn_centroid(target, agent)) ** 2).sum(1).mean()
+        loss = loss + pull_coeff * terms["pull"]
     return loss, {k: v.detach() for k, v in terms.items()}
+
+
+@torch.no_grad()
+def drawn_centroid(target: torch.Tensor, agent: torch.Tensor, agent_half: float = 0.12, border_px: int = 2) -> torch.Tensor:
+    """The centroid (B, 2) in [-1, 1] of the pixels of `target` (B, 3, S, S) that are not table
+    white, leaving out a disc of radius agent_half around the agent (B, 2) and the walls'
+    border_px-wide frame: where the block is, up to the parts the agent covers."""
+    S = target.shape[-1]
+    P = pixel_grid(S, 1.0, target.device)  # (S, S, 2)
+    drawn = (target.min(dim=1).values < 0.95).float()  # (B, S, S)
+    inside = (P.abs().amax(-1) < 1 - 2 * border_px / S).float()
+    off_agent = ((P[None] - agent[:, None, None]).norm(dim=-1) > agent_half).float()
+    m = drawn * inside * off_agent
+    total = m.sum((1, 2)).clamp_min(1.0)[:, None]
+    return torch.einsum("bhw,hwi->bi", m, P) / total
 
 
 @torch.no_grad()

@@ -25,13 +25,14 @@ from stages.api import JobContext
 
 @dataclass
 class Params:
-    # the block's channel: "keypoints" or "pose" (hwm.pusht.pose). The pose encoder reads the block to
-    # 1.7 units / 1.8° once its position heatmap finds the block, but for some initialisations it
-    # never does (4 of 4 in this stage: docs/experiments.md), so the default stays the keypoints
-    encoder: str = "keypoints"
+    # the block's channel: "pose" (hwm.pusht.pose: the block's position and angle, read to about 2 units
+    # and 2° once its heatmap finds the block) or "keypoints" (hwm.pusht.wm: 11-20 units, 11-23°)
+    encoder: str = "pose"
     eq_coeff: float = 1.0  # pose: weight of the angle head's rotation equivariance
     search: int = 24  # pose: angles of the rotational search that aligns the template (0: none)
-    restarts: int = 3  # pose: initialisations tried; the lowest training loss after restart_steps goes on
+    pull_coeff: float = 1.0  # pose: pull of the heatmap toward the frame's drawn pixels (it finds the block)
+    pull_steps: int = 600  # pose: ... annealed linearly to 0 over these steps
+    restarts: int = 1  # pose: initialisations tried; the lowest training loss after restart_steps goes on
     restart_steps: int = 400
     keypoints: int = 12  # K soft-argmax keypoints (the probe read the angle to 23-44° with 8, 16° with 12: docs/experiments.md)
     blob_std: float = 0.06  # decoder's Gaussian blob std in [-1, 1] units
@@ -148,8 +149,9 @@ def _train_autoencoder(p: Params, ctx: JobContext, cfg, frames, qpos):
         i = torch.from_numpy(rng.integers(0, len(frames), p.ae_batch))
         if p.encoder == "pose":
             turn = torch.from_numpy(rng.uniform(0, 2 * np.pi, p.ae_batch)).float()
+            pull = p.pull_coeff * max(0.0, 1.0 - step / max(1, p.pull_steps))
             return pose_loss(model, frames[i], qpos[i].float(), turn, fg_weight=p.fg_weight, eq_coeff=p.eq_coeff,
-                             search=p.search)
+                             search=p.search, pull_coeff=pull)
         return wm.autoencoder_loss(model, frames[i], qpos[i], std_coeff=p.std_coeff, sep_coeff=p.sep_coeff,
                                    fg_weight=p.fg_weight, table_coeff=p.table_coeff)
 

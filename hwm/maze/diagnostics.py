@@ -290,7 +290,7 @@ def lowlevel_diagnostics(model, probe_shards, p, walls_by_name, seed: int, rende
     """Prober, cost curve, one-step ratio, prediction error, action discrimination and the
     closed-loop check on (a subset of) the probe episodes, and the plannable verdict.
 
-    p: train_pldm's params (stages/maze/train_pldm.py: probe_episodes, prober_steps, d_max, min_rise,
+    p: the recipe (hwm.maze.recipes.LowLevelTraining: probe_episodes, prober_steps, d_max, min_rise,
     pred_horizon, max_random_better, closed_loop_trials, closed_loop_steps, min_share); render:
     the hwm.maze.env.RenderSpec of the training frames."""
     from hwm.maze.env import world_to_cell, world_to_cell_index

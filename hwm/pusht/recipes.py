@@ -1,0 +1,58 @@
+"""Push-T's training recipes, typed: every value's one default, in one visible place (CleanRL).
+
+Torch-free, so that reading pipeline.yaml (which types each stage's params from these) does not
+import torch; `stages/pusht/train_wm.py` and `train_hwm.py` take them as their ``Params``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass
+class LowLevelTraining:
+    """`pusht_train_wm`'s params: the low level's recipe (hwm.pusht.train_lowlevel)."""
+    # the block's channel: "pose" (hwm.pusht.pose: the block's position and angle, read to about 2 units
+    # and 2° once its heatmap finds the block) or "keypoints" (hwm.pusht.wm: 11-20 units, 11-23°)
+    encoder: str = "pose"
+    eq_coeff: float = 1.0  # pose: weight of the angle head's rotation equivariance
+    search: int = 24  # pose: angles of the rotational search that aligns the template (0: none)
+    pull_coeff: float = 1.0  # pose: pull of the heatmap toward the frame's drawn pixels (it finds the block)
+    pull_steps: int = 600  # pose: ... annealed linearly to 0 over these steps
+    restarts: int = 1  # pose: initialisations tried; the lowest training loss after restart_steps goes on
+    restart_steps: int = 400
+    keypoints: int = 12  # K soft-argmax keypoints (the probe read the angle to 23-44° with 8, 16° with 12: docs/experiments.md)
+    blob_std: float = 0.06  # decoder's Gaussian blob std in [-1, 1] units
+    heat_gain: float = 5.0  # initial heatmap softmax gain
+    std_coeff: float = 1.0  # keypoint-variance hinge (revives keypoints parked on static spots)
+    sep_coeff: float = 0.1  # keypoint separation (spreads them over the T's parts)
+    fg_weight: float = 20.0  # weight of pixels off the white table in the reconstruction
+    table_coeff: float = 0.0  # heatmap mass on the empty table; 1.0 emptied it but read the block worse (17 -> 21 units, 21 -> 31 deg: docs/experiments.md)
+    ae_steps: int = 3000  # phase 1: autoencoder steps
+    ae_batch: int = 64  # frames per autoencoder step
+    ae_lr: float = 0.003
+    pred_steps: int = 4000  # phase 2: predictor steps
+    pred_batch: int = 256  # windows per predictor step
+    pred_lr: float = 0.001
+    horizon: int = 4  # planned steps per training rollout
+    frameskip: int = 5  # env actions per planned step (DINO-WM: 5)
+    hidden: int = 256  # predictor MLP width
+    depth: int = 3  # predictor hidden layers
+    weight_decay: float = 1e-6
+    ckpt_every: int = 200
+
+
+@dataclass
+class HighLevelTraining:
+    """`pusht_train_hwm`'s params: the high level's recipe (hwm.pusht.train_highlevel)."""
+    waypoints: int = 5  # N per training segment (paper: 5)
+    min_gap: int = 5  # env steps between waypoints, at least
+    max_gap: int = 17  # ... at most (segments of up to 4 x 17 = 68 steps; paper: 25-70)
+    macro_dim: int = 4  # paper: 4
+    hidden: int = 512
+    depth: int = 3
+    steps: int = 4000
+    batch_size: int = 256
+    lr: float = 0.001
+    weight_decay: float = 1e-6
+    bounds_percentiles: tuple = (2.0, 98.0)
+    ckpt_every: int = 200

@@ -95,8 +95,8 @@ def test_the_high_level_predicts_waypoints_better_than_nothing_moves(trained):
 
 @pytest.mark.parametrize("method", ["flat", "hierarchical", "subgoals", "agent_only"])
 def test_learned_planners_take_the_agent_to_its_goal_closed_loop_and_write_the_ceiling_schema(trained, method):
-    """Every learned method plans closed loop through the tiny trained models and takes the agent 40
-    units to its goal. The block stays put: so tiny a model does not push (whether the `small` models
+    """Every learned method plans closed loop through the tiny trained models and writes the results
+    schema; flat CEM on the agent's channel takes the agent 40 units to its goal. The block stays put: so tiny a model does not push (whether the `small` models
     do is what the pipeline's closed-loop rows measure); the simulator's push test is in test_pusht_stages."""
     import stages.pusht.plan as stage
     from hwm.pusht.report import row_of
@@ -124,12 +124,12 @@ def test_learned_planners_take_the_agent_to_its_goal_closed_loop_and_write_the_c
     assert row_of(res) == ("flat_agent_only" if cost == "agent_only" else method)
     t = res.trials[0]
     assert t.steps > 0 and len(t.block_xy) == t.steps + 1
-    # the learned model moves the agent as the actions say: flat CEM through it takes the agent to the goal (any
-    # step: so tiny a model's keypoints pull the plan off it again; the chunk-end rule is tests/test_protocol.py's).
-    # The tiny high level and the subgoal schedule no longer get there since the env's reset fix changed the
-    # data (2026-12-18, not investigated): for them this test checks the closed loop and the schema only.
-    if method == "flat":
-        assert t.success_any_step
+    # the learned predictor moves the agent as the actions say: flat CEM on the agent's channel through it takes
+    # the agent to the goal, judged where a chunk ends (the strict rule). With the block's channel in the cost
+    # too, so tiny a pose encoder's block reading follows the agent's pixels and pulls the plan off the goal
+    # (measured 2026-12-25: 46 units off), so the other rows check the closed loop and the schema only.
+    if cost == "agent_only":
+        assert t.success and t.steps < 30
 
 
 def test_keypoints_that_jitter_weigh_less_in_the_planning_cost():

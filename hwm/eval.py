@@ -60,6 +60,12 @@ class Planner(Protocol):
     def advance(self, steps: int, rows: torch.Tensor) -> None: ...
 
 
+def trial_seeds(seed: int, n: int) -> list[int]:
+    """Each trial's planner seed, drawn from the job's: a trial keeps its seed whatever else is planned
+    beside it, as long as it keeps its place in the list."""
+    return [int(s) for s in np.random.SeedSequence(seed % (2**63)).generate_state(n, dtype=np.uint64) % (2**62)]
+
+
 @dataclass
 class EvalTrial:
     start_qpos: np.ndarray  # (Q,) the env's state (maze: world xy)

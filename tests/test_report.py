@@ -329,7 +329,9 @@ def _write_sweep_results(out: Path) -> tuple:
                 "planning_time_s": 1.5, "replan_times_s": [0.5, 0.5, 0.5], "seed": 12}]
     res = EvalResult(records, xy, subgoals, np.full((2, 3, 0, 2), np.nan), [0.5, 0.5, 0.5], [2, 2, 1])
     ctx = JobContext(key="j" * 64, stage="sweep", seed=0, out=out, scratch=out / "scratch", inputs={})
-    sweep.write_results(p, ctx, (3, 6), budget, chosen, eval_trials, res, 8, 2.0, "cpu", "t" * 64)
+    from stages.evaluation import host_record
+
+    sweep.write_results(p, ctx, (3, 6), budget, chosen, eval_trials, res, 8, 2.0, host_record("cpu"), "t" * 64)
     return budget, records
 
 

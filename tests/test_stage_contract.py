@@ -10,7 +10,17 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-STAGES = sorted(p.stem for p in (ROOT / "stages").glob("*.py") if p.stem not in ("__init__", "api", "host"))  # helpers, not stages
+
+def _stage_modules() -> list[str]:
+    """The modules pipeline.yaml names as stage entries (stages/<family>/*.py; the helpers beside them,
+    api, host, evaluation, are not stages)."""
+    import yaml
+
+    spec = yaml.safe_load((ROOT / "pipeline.yaml").read_text())
+    return sorted({s["entry"].split(":")[0].removeprefix("stages.") for s in spec["stages"].values()})
+
+
+STAGES = _stage_modules()
 
 
 def test_stage_modules_are_light_and_typed():
@@ -22,6 +32,7 @@ def test_stage_modules_are_light_and_typed():
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "", f"stage modules import heavy packages at top level: {out.stdout}"
     import importlib
+    assert len(STAGES) >= 12 and "pusht.plan" in STAGES and "maze.sweep" in STAGES  # both families are checked
     for s in STAGES:
         mod = importlib.import_module(f"stages.{s}")
         assert dataclasses.is_dataclass(mod.Params), s

@@ -10,7 +10,7 @@ import torch
 
 from hwm.pusht.results import PushTTrialRecord
 from hwm.pusht.env import PushTEnv, is_success
-from hwm.eval import EvalTrial, evaluate
+from hwm.eval import EvalTrial, evaluate, trial_seeds
 from hwm.planners.frameskip import Frameskip
 from hwm.planners.hierarchical import FlatPlanner, HierarchicalConfig, HierarchicalPlanner
 from hwm.planners.spec import SamplerSpec, build_sampler
@@ -89,9 +89,8 @@ def run_trials(chosen, planner, encode, seed: int, frameskip: int, resolution: i
     DINO-WM's MPC tests it (a pass inside a chunk is kept as the lenient `success_any_step`).
     resolution: rendered frames for a learned encoder, None for state-based planners.
     -> (per-trial records, hwm.eval.EvalResult)."""
-    seeds = np.random.SeedSequence(seed % (2**63)).generate_state(len(chosen), dtype=np.uint64) % (2**62)
-    trials = [EvalTrial(np.array(t.start_qpos), np.array(t.start_qvel), np.array(t.goal_qpos), seed=int(s))
-              for t, s in zip(chosen, seeds)]
+    trials = [EvalTrial(np.array(t.start_qpos), np.array(t.start_qvel), np.array(t.goal_qpos), seed=s)
+              for t, s in zip(chosen, trial_seeds(seed, len(chosen)))]
     envs = []  # kept to read each trial's final state
 
     def make_env(trial):

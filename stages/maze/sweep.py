@@ -18,7 +18,6 @@ import json
 from dataclasses import asdict, dataclass, field
 
 from stages.api import JobContext
-from stages.host import host_description
 
 FLAT_BUDGET_KEYS = ("samples", "horizon")
 METHODS = ("flat", "hierarchical", "random", "oracle", "bfs")
@@ -87,11 +86,10 @@ class Params:
 def resolved_budget(p: Params) -> tuple[dict, dict]:
     """(every budget field after `budget` overrides, the budget stored with the results: the
     method's own keys plus every key given in `budget`)."""
-    unknown = set(p.budget) - set(FLAT_BUDGET_KEYS + HIERARCHICAL_BUDGET_KEYS + ("low_horizon",))
-    if unknown:
-        raise ValueError(f"unknown budget keys {sorted(unknown)}")
-    values = {k: getattr(p, k) for k in FLAT_BUDGET_KEYS + HIERARCHICAL_BUDGET_KEYS + ("low_horizon",)}
-    values.update({k: int(v) for k, v in p.budget.items()})
+    from stages.evaluation import resolve_budget
+
+    all_keys = FLAT_BUDGET_KEYS + HIERARCHICAL_BUDGET_KEYS + ("low_horizon",)
+    values = resolve_budget({k: getattr(p, k) for k in all_keys}, p.budget)
     keys = {"hierarchical": HIERARCHICAL_BUDGET_KEYS, "bfs": ("samples", "low_horizon")}.get(p.method, FLAT_BUDGET_KEYS)
     return values, {**{k: values[k] for k in keys}, **{k: int(v) for k, v in p.budget.items()}}
 
@@ -119,36 +117,31 @@ def planner_spec(p: Params, b: dict):
 
 
 def run(p: Params, ctx: JobContext) -> dict:
-    import time
-
     import numpy as np
     import torch
 
     from hwm.maze.env import MazeEnv, RenderSpec, cell_to_world
     from hwm.maze.trials import load_trials
-    from hwm.eval import EvalTrial, evaluate
+    from hwm.eval import EvalTrial, evaluate, trial_seeds
     from hwm.maze.closed_loop import pldm_action_fn
     from hwm.maze.pldm import load_pldm
     from hwm.maze.build import build_planner
     from hwm.training import resolve_device
+    from stages.evaluation import Evaluation, check_choice, run_evaluation
 
-    if p.method not in METHODS:
-        raise ValueError(f"method must be one of {list(METHODS)}, got {p.method!r}")
-    if p.planner not in ("mppi", "cem"):
-        raise ValueError(f"planner must be 'mppi' or 'cem', got {p.planner!r}")
+    check_choice("method", p.method, METHODS)
+    check_choice("planner", p.planner, ("mppi", "cem"))
     torch.set_num_threads(max(1, ctx.threads))
     device = resolve_device(ctx.device)
     b, budget = resolved_budget(p)
-
     trials_art = ctx.one(p.trials)
     trials = load_trials(trials_art.file("trials.json"))
     band = (int(p.band[0]), int(p.band[1]))
-    chosen = trials.by_band(band)
-    if p.max_trials:
-        chosen = chosen[: p.max_trials]
+    chosen = trials.by_band(band)[: p.max_trials or None]
     if not chosen:
         raise ValueError(f"trials.json has no trials for band {list(band)}; give the trials file trials of "
                          f"that band or drop the band from the sweep's matrix")
+    split = str(trials.meta.get("split", "unknown"))
     # starts and goals are rendered as the training data was (its render spec, recorded in stats.json)
     render = RenderSpec.from_dict(json.loads(ctx.one("stats").file("stats.json").read_text()).get("render"), "stats.json")
     low_model, _ = load_pldm(ctx.one("train_pldm").file("model.npz"), map_location=device)
@@ -163,31 +156,25 @@ def run(p: Params, ctx: JobContext) -> dict:
     setup = build_planner(planner_spec(p, b), low_model, hl_model, [trials.layouts[t.layout] for t in chosen],
                           [tuple(int(v) for v in t.goal) for t in chosen],
                           {t.layout: trials.layouts[t.layout] for t in chosen}, render, ctx.seed, device)
-
-    seeds = np.random.SeedSequence(ctx.seed % (2**63)).generate_state(len(chosen), dtype=np.uint64) % (2**62)
     eval_trials = [EvalTrial(start_qpos=cell_to_world(np.array(t.start)), start_qvel=np.zeros(2),
-                             goal=cell_to_world(np.array(t.goal)), seed=int(s), env_key=trials.layouts[t.layout])
-                   for t, s in zip(chosen, seeds)]
+                             goal=cell_to_world(np.array(t.goal)), seed=s, env_key=trials.layouts[t.layout])
+                   for t, s in zip(chosen, trial_seeds(ctx.seed, len(chosen)))]
     make_env = lambda tr: MazeEnv(tr.env_key, render=render)  # noqa: E731
-    ctx.log.info("%s on band %s: %d trials, budget %s, device %s, %d threads", p.method, list(band), len(chosen),
-                 budget, device, torch.get_num_threads())
-    t0 = time.perf_counter()
-    try:
-        res = evaluate(eval_trials, make_env, setup.encode_fn, pldm_action_fn(low_model), setup.planner, k=p.k,
-                       prober=setup.prober, render=setup.render, device=device,
-                       progress=lambda f, m="": ctx.progress(f, m))
-    finally:
-        setup.close()
-    wall_s = time.perf_counter() - t0
-    return write_results(p, ctx, band, budget, chosen, eval_trials, res, setup.planner.max_steps, wall_s, device,
-                         trials_art.key, str(trials.meta.get("split", "unknown")))
+    return run_evaluation(ctx, Evaluation(
+        describe=f"{p.method} on band {list(band)}: {len(chosen)} {split} trials, budget {budget}, device {device}, "
+                 f"{torch.get_num_threads()} threads",
+        run=lambda progress: evaluate(eval_trials, make_env, setup.encode_fn, pldm_action_fn(low_model), setup.planner,
+                                      k=p.k, prober=setup.prober, render=setup.render, device=device, progress=progress),
+        write=lambda res, host, wall_s: write_results(p, ctx, band, budget, chosen, eval_trials, res,
+                                                      setup.planner.max_steps, wall_s, host, trials_art.key, split),
+        close=setup.close), device)
 
 
 def write_results(p: Params, ctx: JobContext, band, budget, chosen, eval_trials, res, max_steps: int, wall_s: float,
-                  device: str, trials_key: str, trials_split: str = "unknown") -> dict:
-    """results.json (per-trial records) and trajectories.npz; returns the job summary."""
+                  host: dict, trials_key: str, trials_split: str = "unknown") -> dict:
+    """results.json (per-trial records) and trajectories.npz; returns the job summary. host:
+    stages.evaluation.host_record's."""
     import numpy as np
-    import torch
 
     from hwm.maze.results import SweepResults, TrialRecord
     from hwm.maze.env import world_to_cell
@@ -204,9 +191,6 @@ def write_results(p: Params, ctx: JobContext, band, budget, chosen, eval_trials,
             xy=to_cells(res.xy[i, :n]),  # executed path, (row, col) cell units
             subgoals_xy=to_cells(sub) if len(sub) else None,  # decoded first high-level prediction per replan
         ))
-    host = {**host_description(), "threads": torch.get_num_threads(), "device": device}
-    if device == "cuda":
-        host["gpu"] = torch.cuda.get_device_name()
     results = SweepResults(
         method=p.method, planner=p.planner, band=tuple(band), budget=budget, params=asdict(p), host=host,
         trials_key=trials_key, split=trials_split, job_key=ctx.key, max_steps=max_steps, eval_wall_s=wall_s,
@@ -224,5 +208,5 @@ def write_results(p: Params, ctx: JobContext, band, budget, chosen, eval_trials,
         "method": p.method, "planner": p.planner, "band": list(band), "budget": budget, "n": len(chosen),
         "split": trials_split, "successes": int(successes), "success_rate": successes / len(chosen),
         "planning_time_s_mean": float(np.mean([r["planning_time_s"] for r in res.records])),
-        "eval_wall_s": round(wall_s, 2), "device": device,
+        "eval_wall_s": round(wall_s, 2), "device": host["device"],
     }

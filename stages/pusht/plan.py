@@ -86,17 +86,14 @@ def run(p: Params, ctx: JobContext) -> dict:
     from hwm.pusht.highlevel import load_pusht_hwm
     from hwm.pusht.wm import load_pusht_wm
     from hwm.pusht.planning import build_learned_planner, demo_subgoal_planner, load_split_trials, low_level_cem
-    from stages.pusht.common import plan_and_write
+    from stages.evaluation import check_choice, resolve_budget
+    from stages.pusht.evaluation import evaluate_pusht
 
-    if p.method not in METHODS:
-        raise ValueError(f"method must be one of {list(METHODS)}, got {p.method!r}")
-    unknown = set(p.budget) - set(BUDGET_KEYS)
-    if unknown:
-        raise ValueError(f"unknown budget keys {sorted(unknown)}; use {sorted(BUDGET_KEYS)}")
-    if p.keypoint_cost not in KEYPOINT_COSTS:
-        raise ValueError(f"keypoint_cost must be one of {list(KEYPOINT_COSTS)}, got {p.keypoint_cost!r}")
-    b = {k: int(p.budget.get(k, getattr(p, k))) for k in BUDGET_KEYS
-         if p.method == "hierarchical" or not k.startswith("hl_")}
+    check_choice("method", p.method, METHODS)
+    check_choice("keypoint_cost", p.keypoint_cost, KEYPOINT_COSTS)
+    own = [k for k in BUDGET_KEYS if p.method == "hierarchical" or not k.startswith("hl_")]
+    b = resolve_budget({k: getattr(p, k) for k in own}, p.budget, BUDGET_KEYS)
+    b = {k: b[k] for k in own}  # a flat row ignores hl_ overrides, as before
     torch.set_num_threads(max(1, ctx.threads))
     trials_art = ctx.one(p.trials)
     chosen, split = load_split_trials(trials_art.file("trials.json"), p.d, p.max_trials)
@@ -119,4 +116,4 @@ def run(p: Params, ctx: JobContext) -> dict:
             p.budget_mult, p.frameskip, max_steps)
     else:
         planner = build_learned_planner(low, high, planner_spec(p, b), max_steps)
-    return plan_and_write(p, ctx, chosen, planner, encode, low.cfg.image_size, b, trials_art.key, split, max_steps)
+    return evaluate_pusht(p, ctx, chosen, planner, encode, low.cfg.image_size, b, trials_art.key, split, max_steps)

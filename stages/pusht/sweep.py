@@ -55,17 +55,12 @@ def run(p: Params, ctx: JobContext) -> dict:
     from hwm.planners.spec import SamplerSpec
     from hwm.pusht.oracles import PushTDynamics, agent_cost, final_state_cost, state_cost
     from hwm.pusht.planning import demo_subgoal_planner, load_split_trials, low_level_cem
-    from stages.pusht.common import plan_and_write
+    from stages.evaluation import check_choice, resolve_budget
+    from stages.pusht.evaluation import evaluate_pusht
 
-    if p.method not in METHODS:
-        raise ValueError(f"method must be one of {list(METHODS)}, got {p.method!r}")
-    b = {"samples": p.samples, "iterations": p.iterations, "horizon": p.horizon}
-    unknown = set(p.budget) - set(b)
-    if unknown:
-        raise ValueError(f"unknown budget keys {sorted(unknown)}; use {sorted(b)}")
-    b.update({k: int(v) for k, v in p.budget.items()})
-    if p.cost not in ("all", "final"):
-        raise ValueError(f"cost must be 'all' or 'final', got {p.cost!r}")
+    check_choice("method", p.method, METHODS)
+    check_choice("cost", p.cost, ("all", "final"))
+    b = resolve_budget({"samples": p.samples, "iterations": p.iterations, "horizon": p.horizon}, p.budget)
     torch.set_num_threads(max(1, ctx.threads))
     trials_art = ctx.one(p.trials)
     chosen, split = load_split_trials(trials_art.file("trials.json"), p.d, p.max_trials)
@@ -87,4 +82,4 @@ def run(p: Params, ctx: JobContext) -> dict:
         planner = Frameskip(FlatPlanner(cem, max_steps=max_steps), p.frameskip)
     # the goal's zero velocity comes shaped like its qpos (hwm.eval): the state takes the first two
     encode = lambda obs, qpos, qvel, rows: sim.state(qpos, qvel[:, :2])  # noqa: E731
-    return plan_and_write(p, ctx, chosen, planner, encode, None, b, trials_art.key, split, max_steps)
+    return evaluate_pusht(p, ctx, chosen, planner, encode, None, b, trials_art.key, split, max_steps)

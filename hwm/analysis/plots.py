@@ -76,59 +76,16 @@ def pareto_plot(
     """
     labels, short_names = labels or {}, short_names or {}
     fig, ax = plt.subplots(figsize=(9.8, 5.0))
-    any_time, all_t = False, []
+    all_t = []
     for i, (method, points) in enumerate(series.items()):
-        color = _color(method, i)
         pts = [p for p in points if p.get("time") is not None and np.isfinite(p["time"]) and p["time"] > 0]
-        if not pts:
-            continue
-        any_time = True
-        t = np.array([p["time"] for p in pts])
-        all_t += list(t)
-        r = 100 * np.array([p["rate"] for p in pts])
-        lo = 100 * np.array([p["ci"][0] for p in pts])
-        hi = 100 * np.array([p["ci"][1] for p in pts])
-        front = pareto_frontier(list(t), list(r))
-        on = np.zeros(len(pts), bool)
-        on[front] = True
-        yerr = np.vstack([r - lo, hi - r])
-        name = labels.get(method, method)
-        ax.errorbar(t[on], r[on], yerr=yerr[:, on], fmt="o", color=color, capsize=3, ms=7, zorder=3)
-        # The frontier: the best success reachable with at most this much planning time.
-        ft, fr = t[front], r[front]
-        ax.step(np.append(ft, ft[-1] * 1.4), np.append(fr, fr[-1]), where="post", color=color, lw=2,
-                label=f"{name}: Pareto frontier")
-        if (~on).any():
-            ax.errorbar(t[~on], r[~on], yerr=yerr[:, ~on], fmt="o", mfc="white", mec=color, ecolor=color,
-                        alpha=0.6, capsize=3, ms=6, label=f"{name}: other budgets")
-        # Budget labels on the frontier only (the report's tables list every point). Frontier
-        # success rises with time, so labels below-right of each point do not run into the next one.
-        # A point crowded by the previous one (close in time and success) gets its label above-right,
-        # clear of the previous label below-right.
-        prev = None
-        for j in front:
-            crowded = prev is not None and t[j] < 1.25 * t[prev] and r[j] - r[prev] < 8
-            if pts[j].get("label"):
-                ax.annotate(pts[j]["label"], (t[j], r[j]), textcoords="offset points", fontsize=7.5, color=color,
-                            xytext=(6, 8) if crowded else (6, -13),
-                            bbox=dict(boxstyle="round,pad=0.1", fc="white", ec="none", alpha=0.75))
-            prev = None if crowded else j
+        if pts:
+            all_t += _pareto_series(ax, pts, _color(method, i), labels.get(method, method))
         if paper_success and paper_success.get(method) is not None:
-            ax.axhline(100 * paper_success[method], color=color, ls="--", lw=1, alpha=0.8,
+            ax.axhline(100 * paper_success[method], color=_color(method, i), ls="--", lw=1, alpha=0.8,
                        label=f"paper's {short_names.get(method, method)}: {100 * paper_success[method]:.0f}% "
                              "(GPU, its best budget)")
-    if any_time:
-        ax.set_xscale("log")
-        lo, hi = min(all_t) / 1.3, max(all_t) * 1.6
-        if hi / lo < 10:  # show at least one decade, so a few close points do not fill the axis
-            mid = np.sqrt(lo * hi)
-            lo, hi = mid / np.sqrt(10), mid * np.sqrt(10)
-        ax.set_xlim(lo, hi)
-        # plain seconds on the log axis (0.5, 1, 2, 5 ...) rather than 3×10^0
-        ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
-        ax.xaxis.set_minor_formatter(FuncFormatter(lambda v, _: f"{v:g}" if _leading_digit(v) in (2, 3, 5) else ""))
-    else:
-        ax.text(0.5, 0.5, "no planning times recorded", transform=ax.transAxes, ha="center")
+    _time_axis(ax, all_t)
     ax.set_ylim(-4, 104)
     ax.set_xlabel("mean planning time per episode [s] (log scale)")
     ax.set_ylabel("success rate [%] (95% Clopper–Pearson CI)")
@@ -138,6 +95,56 @@ def pareto_plot(
     if ax.get_legend_handles_labels()[0]:
         ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), framealpha=0.9, borderaxespad=0)
     return _save(fig, path, caption)
+
+
+def _pareto_series(ax, pts: list[dict], color, name: str) -> list[float]:
+    """One method's points: its frontier as a step line with filled markers, the other budgets
+    hollow; returns the planning times drawn."""
+    t = np.array([p["time"] for p in pts])
+    r = 100 * np.array([p["rate"] for p in pts])
+    lo = 100 * np.array([p["ci"][0] for p in pts])
+    hi = 100 * np.array([p["ci"][1] for p in pts])
+    front = pareto_frontier(list(t), list(r))
+    on = np.zeros(len(pts), bool)
+    on[front] = True
+    yerr = np.vstack([r - lo, hi - r])
+    ax.errorbar(t[on], r[on], yerr=yerr[:, on], fmt="o", color=color, capsize=3, ms=7, zorder=3)
+    # The frontier: the best success reachable with at most this much planning time.
+    ft, fr = t[front], r[front]
+    ax.step(np.append(ft, ft[-1] * 1.4), np.append(fr, fr[-1]), where="post", color=color, lw=2,
+            label=f"{name}: Pareto frontier")
+    if (~on).any():
+        ax.errorbar(t[~on], r[~on], yerr=yerr[:, ~on], fmt="o", mfc="white", mec=color, ecolor=color,
+                    alpha=0.6, capsize=3, ms=6, label=f"{name}: other budgets")
+    # Budget labels on the frontier only (the report's tables list every point). Frontier
+    # success rises with time, so labels below-right of each point do not run into the next one.
+    # A point crowded by the previous one (close in time and success) gets its label above-right,
+    # clear of the previous label below-right.
+    prev = None
+    for j in front:
+        crowded = prev is not None and t[j] < 1.25 * t[prev] and r[j] - r[prev] < 8
+        if pts[j].get("label"):
+            ax.annotate(pts[j]["label"], (t[j], r[j]), textcoords="offset points", fontsize=7.5, color=color,
+                        xytext=(6, 8) if crowded else (6, -13),
+                        bbox=dict(boxstyle="round,pad=0.1", fc="white", ec="none", alpha=0.75))
+        prev = None if crowded else j
+    return list(t)
+
+
+def _time_axis(ax, all_t: list[float]) -> None:
+    """A log axis of plain seconds spanning at least a decade, or a note that no time was recorded."""
+    if not all_t:
+        ax.text(0.5, 0.5, "no planning times recorded", transform=ax.transAxes, ha="center")
+        return
+    ax.set_xscale("log")
+    lo, hi = min(all_t) / 1.3, max(all_t) * 1.6
+    if hi / lo < 10:  # show at least one decade, so a few close points do not fill the axis
+        mid = np.sqrt(lo * hi)
+        lo, hi = mid / np.sqrt(10), mid * np.sqrt(10)
+    ax.set_xlim(lo, hi)
+    # plain seconds on the log axis (0.5, 1, 2, 5 ...) rather than 3×10^0
+    ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+    ax.xaxis.set_minor_formatter(FuncFormatter(lambda v, _: f"{v:g}" if _leading_digit(v) in (2, 3, 5) else ""))
 
 
 # -- plan pictures ---------------------------------------------------------------------------

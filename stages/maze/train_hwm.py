@@ -12,12 +12,10 @@ from dataclasses import asdict
 
 from hwm.maze.recipes import HighLevelTraining as Params  # the stage's params, typed in one place
 from stages.api import JobContext
+from stages.training import write_training
 
 
 def run(p: Params, ctx: JobContext) -> dict:
-    import json
-
-    import numpy as np
     import torch
 
     from hwm.maze import highlevel as hl
@@ -33,13 +31,9 @@ def run(p: Params, ctx: JobContext) -> dict:
     model, metrics, report = train_highlevel(p, low, [a.file("episodes.npz") for a in ctx.inputs["datagen"]],
                                              held[0].file("episodes.npz"), ctx.seed, device, ctx.scratch,
                                              progress=ctx.progress, log=ctx.log.info)
-    with open(ctx.out / "metrics.npz", "wb") as f:
-        np.savez(f, **metrics)
-    (ctx.out / "diagnostics.json").write_text(json.dumps(report, indent=1))
-    hl.save_hwm(ctx.out / "model.npz", model, meta={"stage": ctx.stage, "key": ctx.key, "params": asdict(p),
-                                                  "lowlevel_key": ctx.one("train_pldm").key,
-                                                  "lowlevel_digest": report["lowlevel_digest"]})
-    ctx.progress(1.0, "done")
+    write_training(ctx, metrics, report, lambda path: hl.save_hwm(path, model, meta={
+        "stage": ctx.stage, "key": ctx.key, "params": asdict(p), "lowlevel_key": ctx.one("train_pldm").key,
+        "lowlevel_digest": report["lowlevel_digest"]}))
     versus = report["highlevel_vs_lowlevel"]
     return {
         "final_loss": report["final"]["loss"],

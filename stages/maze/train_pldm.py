@@ -14,6 +14,7 @@ from dataclasses import asdict
 
 from hwm.maze.recipes import LowLevelTraining as Params  # the stage's params, typed in one place
 from stages.api import JobContext
+from stages.training import write_training
 
 
 def run(p: Params, ctx: JobContext) -> dict:
@@ -45,18 +46,12 @@ def run(p: Params, ctx: JobContext) -> dict:
     model, metrics, report = train_lowlevel(p, stats, [a.file("episodes.npz") for a in ctx.inputs["datagen"]], probe,
                                             walls_by_name, ctx.seed, device, ctx.scratch, render,
                                             progress=ctx.progress, log=ctx.log.info)
-    with open(ctx.out / "metrics.npz", "wb") as f:
-        np.savez(f, **metrics)
-    (ctx.out / "diagnostics.json").write_text(json.dumps(report, indent=1))
-    meta = {"stage": ctx.stage, "key": ctx.key, "params": asdict(p), "plannable": report["plannable"]}
-    if p.arch == "keypoint":
-        from hwm.maze.keypoint import save_keypoint
+    from hwm.maze.keypoint import save_keypoint
 
-        save_keypoint(ctx.out / "model.npz", model, meta)
-    else:
-        save_pldm(ctx.out / "model.npz", model, meta)
-    warnings = [] if report["plannable"] else [_not_plannable(p, report, ctx)]
-    ctx.progress(1.0, "done")
+    meta = {"stage": ctx.stage, "key": ctx.key, "params": asdict(p), "plannable": report["plannable"]}
+    save = save_keypoint if p.arch == "keypoint" else save_pldm
+    warnings = [] if report["plannable"] else [_not_plannable(p, report, ctx)]  # before the files: it may raise
+    write_training(ctx, metrics, report, lambda path: save(path, model, meta))
     return {
         "warnings": warnings,  # printed by `hwm run` at the end of the run
         "plannable": report["plannable"],

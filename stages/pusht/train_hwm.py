@@ -14,12 +14,10 @@ from dataclasses import asdict
 
 from hwm.pusht.recipes import HighLevelTraining as Params  # the stage's params, typed in one place
 from stages.api import JobContext
+from stages.training import write_training
 
 
 def run(p: Params, ctx: JobContext) -> dict:
-    import json
-
-    import numpy as np
     import torch
 
     from hwm.pusht import highlevel as hl
@@ -35,9 +33,6 @@ def run(p: Params, ctx: JobContext) -> dict:
     val = load_episodes([a.file("episodes.npz") for a in ctx.inputs["pusht_valgen"]])
     model, metrics, report = train_highlevel(p, low, train, val, ctx.seed, ctx.scratch, progress=ctx.progress,
                                              log=ctx.log.info)
-    with open(ctx.out / "metrics.npz", "wb") as f:
-        np.savez(f, **metrics)
-    (ctx.out / "diagnostics.json").write_text(json.dumps(report, indent=1))
-    hl.save_pusht_hwm(ctx.out / "model.npz", model, {"stage": ctx.stage, "key": ctx.key, "params": asdict(p)})
-    ctx.progress(1.0, "done")
+    write_training(ctx, metrics, report,
+                   lambda path: hl.save_pusht_hwm(path, model, {"stage": ctx.stage, "key": ctx.key, "params": asdict(p)}))
     return {"pred_vs_copy": round(report["prediction"]["ratio"], 4), "train_seconds": round(report["train_seconds"], 1)}

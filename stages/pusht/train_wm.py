@@ -18,12 +18,10 @@ from dataclasses import asdict
 
 from hwm.pusht.recipes import LowLevelTraining as Params  # the stage's params, typed in one place
 from stages.api import JobContext
+from stages.training import write_training
 
 
 def run(p: Params, ctx: JobContext) -> dict:
-    import json
-
-    import numpy as np
     import torch
 
     from hwm.pusht import wm
@@ -37,11 +35,8 @@ def run(p: Params, ctx: JobContext) -> dict:
     val = load_episodes([a.file("episodes.npz") for a in ctx.inputs["pusht_valgen"]])
     model, metrics, report = train_lowlevel(p, train, val, ctx.seed, ctx.scratch, progress=ctx.progress,
                                             log=ctx.log.info)
-    with open(ctx.out / "metrics.npz", "wb") as f:
-        np.savez(f, **metrics)
-    (ctx.out / "diagnostics.json").write_text(json.dumps(report, indent=1))
-    wm.save_pusht_wm(ctx.out / "model.npz", model, {"stage": ctx.stage, "key": ctx.key, "params": asdict(p)})
-    ctx.progress(1.0, "done")
+    write_training(ctx, metrics, report,
+                   lambda path: wm.save_pusht_wm(path, model, {"stage": ctx.stage, "key": ctx.key, "params": asdict(p)}))
     probe = report["probe"]
     return {"block_pos_err": probe["block_pos_err"], "block_angle_err_deg": probe["block_angle_err_deg"],
             "pred_vs_copy": report["prediction"]["ratio"], "train_seconds": round(report["train_seconds"], 1)}

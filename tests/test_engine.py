@@ -11,6 +11,7 @@ import pytest
 from storage.store import Store
 from workers.cli import main as hwm
 from workers.engine import plan
+from workers.pipeline import PipelineError
 from workers.spec import load_pipeline
 from workers.scheduler import Scheduler
 
@@ -259,3 +260,35 @@ def test_a_hanging_stage_is_killed_at_its_timeout(toy, capsys, executor):
     assert load_pipeline("pipeline.yaml").jobs()[0].timeout_s == 0
 
 
+
+
+def test_a_matrix_axis_two_stages_share_pairs_their_jobs(toy):
+    """b with the axis x of a's matrix: b[x=1] reads a's x = 1 points only (a training seed's model
+    planned by that seed's jobs); c, without the axis, reads every b."""
+    text = (toy / "pipeline.yaml").read_text()
+    (toy / "pipeline.yaml").write_text(text.replace("    deps: [a]\n", "    deps: [a]\n    matrix: {x: [1, 2]}\n"))
+    b_src = (toy / "toystages" / "b.py").read_text()
+    (toy / "toystages" / "b.py").write_text(b_src.replace("    scale: float = 1.0", "    x: int = 0  # the shared axis\n    scale: float = 1.0"))
+    jobs = load_pipeline("pipeline.yaml").jobs()
+    a = {(j.matrix["x"], j.matrix["y"]): j.key for j in jobs if j.stage == "a"}
+    b = {j.matrix["x"]: j for j in jobs if j.stage == "b"}
+    assert sorted(b[1].inputs["a"]) == sorted([a[1, 10], a[1, 20]]) and sorted(b[2].inputs["a"]) == sorted([a[2, 10], a[2, 20]])
+    assert set(b[1].deps) == set(b[1].inputs["a"]) and b[1].key != b[2].key
+    (c,) = [j for j in jobs if j.stage == "c"]
+    assert sorted(c.inputs["b"]) == sorted([b[1].key, b[2].key])
+
+
+def test_a_profile_extends_another_and_replaces_what_it_names(toy):
+    text = (toy / "pipeline.yaml").read_text().replace("  small: {}\n", (
+        "  small: {a: {params: {seed: 3}, matrix: {x: [1, 2], y: [10]}}}\n"
+        "  seeds: {extends: small, a: {params: {y: 20}}, b: {params: {scale: 4}}}\n"
+        "  loop: {extends: loop2}\n  loop2: {extends: loop}\n  orphan: {extends: nowhere}\n"))
+    (toy / "pipeline.yaml").write_text(text)
+    seeds = load_pipeline("pipeline.yaml", "seeds")
+    assert seeds.stages["a"].params["seed"] == 3 and seeds.stages["a"].params["y"] == 20  # params merge
+    assert [j.matrix for j in seeds.jobs() if j.stage == "a"] == [{"x": 1, "y": 10}, {"x": 2, "y": 10}]  # small's matrix
+    assert seeds.stages["b"].params["scale"] == 4
+    with pytest.raises(PipelineError, match="extend each other in a circle"):
+        load_pipeline("pipeline.yaml", "loop")
+    with pytest.raises(PipelineError, match="extends unknown profile 'nowhere'"):
+        load_pipeline("pipeline.yaml", "orphan")

@@ -166,17 +166,17 @@ class Pipeline:
             module = spec.entry.split(":")[0]
             if (digest := digests.get(module)) is None:
                 digest = digests[module] = code_digest(self.code_roots, module)
-            inputs = {d: [j.key for j in by_stage[d]] for d in spec.deps}
-            base_params = dict(spec.params)
+            base_params, file_inputs = dict(spec.params), {}
             for fp in spec.file_params:
                 if spec.params.get(fp):  # the file's content, not its path, enters the key
                     content = sha256_of(Path(spec.params[fp]))
                     base_params[fp] = f"sha256:{content}"
-                    inputs[f"@{fp}"] = [file_artifact_key(content)]
-            deps = tuple(k for d in spec.deps for k in inputs[d])
+                    file_inputs[f"@{fp}"] = [file_artifact_key(content)]
             by_stage[name] = []
             seen: dict[str, str] = {}
             for point in matrix_points(spec.matrix):
+                inputs = {d: [j.key for j in by_stage[d] if matches(point, j.matrix)] for d in spec.deps} | file_inputs
+                deps = tuple(k for d in spec.deps for k in inputs[d])
                 params = used_params(spec.params_cls, {**base_params, **point})
                 key = job_key(name, spec.entry, digest, params, inputs, self.seed)
                 job_id = name if not point else f"{name}[{','.join(f'{k}={_short(v)}' for k, v in point.items())}]"
@@ -235,6 +235,13 @@ def manifest_key_problem(key: str, man: dict[str, Any]) -> str | None:
 
 def job_seed(key: str) -> int:
     return int(key[:16], 16) >> 1
+
+
+def matches(point: dict[str, Any], upstream_point: dict[str, Any]) -> bool:
+    """Whether an upstream job is an input of a job at ``point``: a matrix axis both stages have (a
+    training seed's ``replicate``, say) pairs the jobs whose values agree; an upstream job is
+    otherwise an input of every downstream job (a sweep's report reads every point)."""
+    return all(point[k] == upstream_point[k] for k in point.keys() & upstream_point.keys())
 
 
 def matrix_points(matrix: list[dict[str, list[Any]]]) -> list[dict[str, Any]]:

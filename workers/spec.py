@@ -35,6 +35,7 @@ import yaml
 
 from workers.codedigest import REPO_ROOT
 from workers.pipeline import Pipeline, PipelineError, StageSpec, import_entry, params_defaults, params_fields
+from workers.profiles import profile_overrides
 from workers.safe_yaml import load_yaml_with_lines, safe_load
 
 PROFILES_DEFAULT = "small"
@@ -95,7 +96,9 @@ SCHEMA: dict[str, Any] = {
                 "stages": {"type": "array", "minItems": 1, "items": {"type": "string"}, "uniqueItems": True}}}},
         "profiles": {"type": "object", "additionalProperties": {
             "type": ["object", "null"],
-            "properties": {"description": {"type": "string"}},
+            # extends: another profile whose stage overrides this one starts from (its own replace them
+            # field by field; params merge key by key)
+            "properties": {"description": {"type": "string"}, "extends": {"type": "string"}},
             "additionalProperties": {"type": "object", "additionalProperties": False, "properties": OVERRIDABLE},
         }},
     },
@@ -198,8 +201,8 @@ def load_pipeline(path: Path | str = "pipeline.yaml", profile: str | None = None
     if profile not in profiles and profile != "default":
         known = ", ".join(sorted(profiles)) or "none defined"
         raise PipelineError(f"{path}: unknown profile {profile!r}; known profiles: {known}")
-    prof = {k: v for k, v in profiles.get(profile, {}).items() if k != "description"}
     _check_references(raw_stages, profiles, err, data.get("families") or {})
+    prof = profile_overrides(profiles, profile, err)
     order = _topological_order(raw_stages, err)
     overrides = _overrides(sets, raw_stages)
     code_roots = tuple(dict.fromkeys([path.resolve().parent, REPO_ROOT]))
@@ -271,7 +274,7 @@ def _check_references(raw_stages: dict[str, dict], profiles: dict[str, dict], er
                 raise err(("stages", name, "deps", i), f"unknown stage {d!r}; define it under stages or remove the dep")
     for pname, pbody in profiles.items():
         for sname in pbody:
-            if sname != "description" and sname not in raw_stages:
+            if sname not in ("description", "extends") and sname not in raw_stages:
                 raise err(("profiles", pname, sname), f"profile {pname!r} overrides unknown stage {sname!r}")
 
 

@@ -99,14 +99,15 @@ def test_cem_with_the_simulator_reaches_a_near_goal_that_chance_misses(tmp_path)
     assert out["oracle_subgoals"]["successes"] == 1  # through the halfway state, then to the goal
 
 
-def _results_dir(tmp_path, name, method, split, budget, wins, n=4, lenient=0, cost="predictability"):
+def _results_dir(tmp_path, name, method, split, budget, wins, n=4, lenient=0, cost="predictability", replicate=None):
     """A results.json of `n` trials, the first `wins` solved (strict), the next `lenient` only mid-chunk."""
     from hwm.pusht.results import PushTSweepResults, PushTTrialRecord
 
     q = (150.0, 315.0, 256.0, 300.0, 0.0)
     trials = [PushTTrialRecord(j, 50, q, q, q, j < wins, j < wins + lenient, 5 if j < wins else None, 10, 3.0,
                                0.5 + budget["samples"] / 100, j, [(256.0, 300.0), (258.0, 301.0)]) for j in range(n)]
-    res = PushTSweepResults(method, "cem", 50, budget, {"keypoint_cost": cost}, {"cpu": "Fake CPU", "threads": 1, "device": "cpu"},
+    params = {"keypoint_cost": cost, **({} if replicate is None else {"replicate": replicate})}
+    res = PushTSweepResults(method, "cem", 50, budget, params, {"cpu": "Fake CPU", "threads": 1, "device": "cpu"},
                             "t" * 64, split, name * 64, 100, 1.0, trials)
     d = tmp_path / name
     d.mkdir()
@@ -147,3 +148,21 @@ def test_a_row_with_several_configurations_and_no_validation_is_not_chosen(tmp_p
     stage.run(stage.Params(profile="test"), ctx)
     md = (ctx.out / "report.md").read_text()
     assert "| hierarchical (learned) | not chosen: " in md and "100%" not in md.split("## Lenient")[0]
+
+
+def test_the_report_shows_each_training_seed_and_keeps_the_first_in_its_main_table(tmp_path):
+    """The `seeds` profile: flat and hierarchical planned on the models of seeds 0 and 1; the main table is
+    seed 0's, the per-seed table pairs each seed's hierarchical row with its flat row."""
+    import stages.pusht.report as stage
+
+    b = {"samples": 32, "iterations": 3, "horizon": 5}
+    plan = [_results_dir(tmp_path, "a", "flat", "test", b, 1, replicate=0), _results_dir(tmp_path, "b", "hierarchical", "test", b, 3, replicate=0),
+            _results_dir(tmp_path, "c", "flat", "test", b, 2, replicate=1), _results_dir(tmp_path, "d", "hierarchical", "test", b, 1, replicate=1)]
+    ctx = make_ctx(tmp_path, "pusht_report", 1, {"pusht_plan": plan})
+    stage.run(stage.Params(profile="seeds"), ctx)
+    md = (ctx.out / "report.md").read_text()
+    strict = md.split("## Lenient")[0]
+    assert "| flat (learned) | 25% [0.6, 80.6]" in strict and "| hierarchical (learned) | 75% [19.4, 99.4]" in strict  # seed 0's
+    seeds = md.split("## Per training seed")[1].split("## ")[0]
+    assert "| 0 | 50 | 25% [0.6, 80.6] | 75% [19.4, 99.4] | 2 / 0 of 4 (p = 0.5) — hierarchical ahead |" in seeds
+    assert "| 1 | 50 | 50% [6.8, 93.2] | 25% [0.6, 80.6] | 0 / 1 of 4 (p = 1) |" in seeds

@@ -39,6 +39,9 @@ class LowLevelTraining:
     depth: int = 3  # predictor hidden layers
     weight_decay: float = 1e-6
     ckpt_every: int = 200
+    # a training seed's index (the `seeds` profile's matrix axis): read by nothing but the job key, so each
+    # value trains from its own seed; the planning jobs with the same value plan this model (engine: shared axes)
+    replicate: int = 0
 
 
 @dataclass
@@ -56,3 +59,4 @@ class HighLevelTraining:
     weight_decay: float = 1e-6
     bounds_percentiles: tuple = (2.0, 98.0)
     ckpt_every: int = 200
+    replicate: int = 0  # the low level's training seed this high level is trained on (see LowLevelTraining)

@@ -50,14 +50,17 @@ def summarise(res: PushTSweepResults) -> dict:
             "successes": wins, "rate": wins / n, "ci": clopper_pearson(wins, n),
             "successes_any_step": lenient, "ci_any_step": clopper_pearson(lenient, n), "max_steps": res.max_steps,
             "time": float(np.mean([t.planning_time_s for t in res.trials])), "host": host_label(res.host),
-            "job_key": res.job_key, "solved": {t.trial: t.success for t in res.trials}}
+            "job_key": res.job_key, "solved": {t.trial: t.success for t in res.trials},
+            "replicate": int(res.params.get("replicate", 0))}
 
 
 READ = Reading(split=lambda p: p["split"], config=lambda p: p["config"], rate=lambda p: p["rate"], time=lambda p: p["time"])
 
 
 def build_pusht_report(out_dir: Path, results: list[PushTSweepResults], profile: str, provenance: dict) -> dict:
-    points = [summarise(r) for r in results]
+    every = [summarise(r) for r in results]
+    seeds = sorted({p["replicate"] for p in every})
+    points = [p for p in every if p["replicate"] == seeds[0]]  # the main tables: the first training seed
     test = [p for p in points if p["split"] == TEST]
     ds = sorted({p["d"] for p in test})
     chosen = chosen_by_row(points, lambda p: (p["method"], p["d"]), READ)
@@ -79,6 +82,8 @@ def build_pusht_report(out_dir: Path, results: list[PushTSweepResults], profile:
     _success_table(doc, chosen, ds, "success", "Success on test trials (strict: tested where a chunk ends)")
     _success_table(doc, chosen, ds, "successes_any_step", "Lenient: success at any env step (the same runs)")
     _paired_table(doc, chosen, ds)
+    if len(seeds) > 1:
+        _seeds_table(doc, every, seeds)
     _selection_table(doc, points, chosen)
     figures = []
     for d in ds:
@@ -98,7 +103,7 @@ def build_pusht_report(out_dir: Path, results: list[PushTSweepResults], profile:
     (out_dir / "report.html").write_text(doc.html(out_dir, f"Push-T report ({profile})"))
     strip = lambda p: {**{k: v for k, v in p.items() if k != "solved"}, "ci": list(p["ci"]),  # noqa: E731
                        "ci_any_step": list(p["ci_any_step"])}
-    summary = {"profile": profile, "points": [strip(p) for p in points],
+    summary = {"profile": profile, "points": [strip(p) for p in every],
                "chosen": [{"method": m, "d": d, **({"error": str(c)} if isinstance(c, SelectionError) else strip(c))}
                           for (m, d), c in sorted(chosen.items(), key=lambda kv: (kv[0][1], kv[0][0]))],
                "files": ["report.md", "report.html", "summary.json", *figures]}
@@ -153,6 +158,28 @@ def _paired_table(doc: Doc, chosen: dict, ds: list[int]) -> None:
         doc.p("Each pair of rows on the test trials both planned: trials only the first row solves, only the "
               "second, both; p: exact McNemar test (two-sided binomial of the discordant trials at 1/2).")
         doc.table(["row a", "row b", "d", "shared trials", "a only", "b only", "both", "p"], rows)
+
+
+def _seeds_table(doc: Doc, points: list[dict], seeds: list[int]) -> None:
+    """Per training seed of the low and high level: flat and hierarchical, each chosen on that seed's
+    validation points, and their paired difference on the shared test trials."""
+    chosen = chosen_by_row([p for p in points if p["method"] in ("flat", "hierarchical")],
+                           lambda p: (p["method"], p["d"], p["replicate"]), READ)
+    cell = lambda c: (f"{pct(c['rate'], 0)}% {ci_str(c['ci'])}" if isinstance(c, dict)  # noqa: E731
+                      else "–" if c is None else f"not chosen: {c}")
+    rows = []
+    for r in seeds:
+        for d in sorted({d for (_, d, rr) in chosen if rr == r}):
+            flat, hier = chosen.get(("flat", d, r)), chosen.get(("hierarchical", d, r))
+            diff = "–"
+            if isinstance(flat, dict) and isinstance(hier, dict):
+                q = paired(hier["solved"], flat["solved"])
+                diff = f"{q.only_a} / {q.only_b} of {q.n} (p = {q.p_value:.3g}){' — hierarchical ahead' * (q.only_a > q.only_b)}"
+            rows.append([r, d, cell(flat), cell(hier), diff])
+    doc.h(2, "Per training seed (strict success, test trials)")
+    doc.p("The low and the high level trained again from other seeds (the `replicate` axis); each seed's rows "
+          "chosen on its own validation points. Paired: test trials only hierarchical solves / only flat solves.")
+    doc.table(["seed", "d", ROW_NAMES["flat"], ROW_NAMES["hierarchical"], "paired: hierarchical only / flat only"], rows)
 
 
 def _selection_table(doc: Doc, points: list[dict], chosen: dict) -> None:

@@ -61,6 +61,7 @@ class Params:
     max_trials: int = 0  # only the first N trials of this d (0 = all)
     trials: str = "pusht_trials"  # the upstream stage whose trials.json is planned (test, or pusht_trials_val)
     keypoint_cost: str = "predictability"  # keypoint weights of the cost: the model's kp_weight, "uniform" or "agent_only" (none)
+    replicate: int = 0  # the training seed whose models are planned (the `seeds` profile's axis; the report's per-seed table)
 
 
 def planner_spec(p: Params, b: dict):

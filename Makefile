@@ -18,7 +18,7 @@ FAMILY_ONLY = $(if $(FAMILY),--family $(FAMILY))  # the families: section of pip
 
 .PHONY: all setup test report bench worker clean status explain help handwritten
 help:
-	@echo "make all [PROFILE=quick|small|seeds|paper] [WORKERS=N]  run the pipeline, then the reports (seeds: small + 3 Push-T training seeds)"
+	@echo "make all [PROFILE=quick|small|seeds|paper] [WORKERS=N]  run the pipeline, then the reports (seeds: small + 2 more Push-T training seeds)"
 	@echo "         [PORT=P]                                 coordinator port (default: a free one)"
 	@echo "         [FAMILY=maze|pusht]                      one experiment family only (pipeline.yaml families:; default: all)"
 	@echo "make test                                         run the test suite"

@@ -285,25 +285,32 @@ profiles:
           budget: [{samples: 128, iterations: 10, horizon: 5}]
     pusht_report: {params: {profile: small}}
   seeds:
-    # `make all PROFILE=seeds FAMILY=pusht`: small, with Push-T's low and high level trained from three seeds
-    # and the d = 75 rows planned on each seed's models (the report's per-seed table; about 3 x 20 min more)
-    description: small, plus three training seeds of Push-T's models planned at d = 75
+    # `make all PROFILE=seeds FAMILY=pusht`: small's Push-T rows on the first training seed, and the low and high
+    # level trained from two more seeds, their d = 75 rows planned on each (the report's per-seed table)
+    description: small, plus two more training seeds of Push-T's models planned at d = 75
     extends: small
     pusht_train_wm: {matrix: {replicate: [0, 1, 2]}}
     pusht_train_hwm: {matrix: {replicate: [0, 1, 2]}}
     pusht_plan:
-      matrix:
-        - method: [flat]
-          d: [75]
-          replicate: [0, 1, 2]
-          trials: [pusht_trials_val, pusht_trials]
-          budget: [{samples: 128, iterations: 10, horizon: 5}, {samples: 128, iterations: 10, horizon: 15}]
-        - method: [hierarchical]
-          d: [75]
-          replicate: [0, 1, 2]
-          trials: [pusht_trials_val, pusht_trials]
-          budget: [{hl_samples: 256, hl_iterations: 10, hl_horizon: 5, samples: 128, iterations: 10, horizon: 5},
-                   {hl_samples: 512, hl_iterations: 10, hl_horizon: 5, samples: 300, iterations: 10, horizon: 5}]
+      matrix:  # small's, each block on its seeds (a plan job takes the models of its own replicate)
+        - {method: [flat], d: [25, 50], replicate: [0], trials: [pusht_trials_val, pusht_trials],
+           budget: [{samples: 128, iterations: 10, horizon: 5}]}
+        - {method: [flat], d: [50], replicate: [0], trials: [pusht_trials_val, pusht_trials],
+           budget: [{samples: 128, iterations: 10, horizon: 10}]}
+        - {method: [flat], d: [75], replicate: [0, 1, 2], trials: [pusht_trials_val, pusht_trials],
+           budget: [{samples: 128, iterations: 10, horizon: 5}, {samples: 128, iterations: 10, horizon: 15}]}
+        - {method: [flat], keypoint_cost: [agent_only], d: [25, 50, 75], replicate: [0],
+           budget: [{samples: 128, iterations: 10, horizon: 5}]}
+        - {method: [hierarchical], d: [25], replicate: [0], trials: [pusht_trials_val, pusht_trials],
+           budget: [{hl_samples: 256, hl_iterations: 10, hl_horizon: 2, samples: 128, iterations: 10, horizon: 5},
+                    {hl_samples: 512, hl_iterations: 10, hl_horizon: 2, samples: 300, iterations: 10, horizon: 5}]}
+        - {method: [hierarchical], d: [50], replicate: [0], trials: [pusht_trials_val, pusht_trials],
+           budget: [{hl_samples: 256, hl_iterations: 10, hl_horizon: 4, samples: 128, iterations: 10, horizon: 5},
+                    {hl_samples: 512, hl_iterations: 10, hl_horizon: 4, samples: 300, iterations: 10, horizon: 5}]}
+        - {method: [hierarchical], d: [75], replicate: [0, 1, 2], trials: [pusht_trials_val, pusht_trials],
+           budget: [{hl_samples: 256, hl_iterations: 10, hl_horizon: 5, samples: 128, iterations: 10, horizon: 5},
+                    {hl_samples: 512, hl_iterations: 10, hl_horizon: 5, samples: 300, iterations: 10, horizon: 5}]}
+        - {method: [subgoals], d: [50, 75], replicate: [0], budget: [{samples: 128, iterations: 10, horizon: 5}]}
     pusht_report: {params: {profile: seeds}}
   quick:
     description: smoke run of every stage, < 5 min on 2 cores

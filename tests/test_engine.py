@@ -292,3 +292,12 @@ def test_a_profile_extends_another_and_replaces_what_it_names(toy):
         load_pipeline("pipeline.yaml", "loop")
     with pytest.raises(PipelineError, match="extends unknown profile 'nowhere'"):
         load_pipeline("pipeline.yaml", "orphan")
+
+
+def test_a_param_given_at_its_default_is_the_job_that_does_not_name_it(toy):
+    """`replicate: 0` in the seeds profile must reuse small's models: a value equal to the stage's default
+    leaves the key as it is (the default itself is in the code digest)."""
+    plain = {j.stage: j.key for j in load_pipeline("pipeline.yaml").jobs()}
+    same = {j.stage: j.key for j in load_pipeline("pipeline.yaml", sets=["b.scale=1.0", "c.note="]).jobs()}
+    other = {j.stage: j.key for j in load_pipeline("pipeline.yaml", sets=["b.scale=2.0"]).jobs()}
+    assert same == plain and other["b"] != plain["b"] and other["c"] != plain["c"]

@@ -51,12 +51,16 @@ def used_params(params_cls: type, params: dict[str, Any]) -> dict[str, Any]:
     """The params a job reads. A field declared with ``metadata={"when": {"method": ("flat",)}}``
     is read only when each named param has one of the listed values; otherwise it stays out of
     the job (the stage sees its default) and so out of the key: changing a hierarchical-only
-    param does not re-run the flat jobs."""
+    param does not re-run the flat jobs. A param given at its default value is left out too (the
+    default is in the code digest): `replicate: 0` is the job that names no replicate."""
     fields = params_fields(params_cls)
+    defaults = {k: canonical_json(v) for k, v in params_defaults(params_cls).items()}
     out = {}
     for k, v in params.items():
         when = fields[k][1].metadata.get("when") if k in fields else None
         if when and any(params.get(sel) not in vals for sel, vals in when.items()):
+            continue
+        if k in defaults and canonical_json(v) == defaults[k]:
             continue
         out[k] = v
     return out

@@ -15,7 +15,7 @@ from pathlib import Path
 
 from storage.errors import CorruptArtifactError
 from storage.store import Store
-from workers.pipeline import EXPECTED_INPUTS, Pipeline, content_key
+from workers.pipeline import EXPECTED_INPUTS, Pipeline, content_key, params_fields
 from workers.runner import execute_job
 
 
@@ -49,7 +49,7 @@ def _build(pipeline: Pipeline, store: Store, name: str, publish_dir: Path | None
               f"not built (`hwm run --only {name}` computes them)", file=sys.stderr)
         return 1 if named else 0
     if missing:
-        if EXPECTED_INPUTS in job["params"]:  # the stage's Params asks to be told what was planned
+        if EXPECTED_INPUTS in params_fields(spec.params_cls):  # the stage's Params asks to be told what was planned
             upstream = {j.key: j for j in pipeline.jobs()}
             job["params"][EXPECTED_INPUTS] = {s: [upstream[k].matrix for k in keys if k in upstream]
                                               for s, keys in job["inputs"].items() if not s.startswith("@")}

@@ -1,0 +1,98 @@
+"""Scripted experts: waypoints for the end effector and the gripper, followed by the env's own
+action space (end-effector deltas through the IK), so their episodes are data the world model
+can be trained on and their actions are what a planner would send.
+
+Each expert is a list of phases; a phase moves the end effector toward a point (at most one unit
+action a step) with a gripper command, and ends once the end effector is within `tolerance_m` of
+the point (and, for `wait` steps more, held there: the fingers close slower than one step).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from hwm.franka.env import FrankaEnv, cube_xy
+from hwm.franka.scene import handle_position
+
+CLEAR_Z = 0.15  # carrying height: the cube's bottom 8 cm above the table
+GRASP_Z = 0.055  # the end-effector site when grasping the cube: fingertips 5 mm above the table
+PLACE_Z = 0.058  # ... when placing: the held cube's bottom about 3 mm above the table
+HANDLE_GRIP_Z = 0.028  # the site above the handle bar's axis when gripping it (tips below the bar)
+HALF_OPEN = 0.5  # the gripper command for the handle: a finger 2 cm from the bar, clear of the drawer face
+
+
+@dataclass
+class Phase:
+    target: np.ndarray  # end-effector point (world xyz)
+    gripper: float  # command, 0 open … 1 closed
+    wait: int = 0  # steps to hold once there
+    tolerance_m: float = 0.004
+
+
+class WaypointExpert:
+    """Follow phases; `act(env) -> action (4,)`; `done` once the last phase is over."""
+
+    def __init__(self, phases: list[Phase]):
+        self.phases, self.index, self.held = phases, 0, 0
+
+    @property
+    def done(self) -> bool:
+        return self.index >= len(self.phases)
+
+    def act(self, env: FrankaEnv) -> np.ndarray:
+        while not self.done:
+            ph = self.phases[self.index]
+            there = np.linalg.norm(ph.target - env.ee) < ph.tolerance_m and abs(env.gripper - ph.gripper) < 1e-9
+            if not there or self.held < ph.wait:
+                self.held += int(there)
+                move = np.clip((ph.target - env.ee) / env.p.max_step_m, -1.0, 1.0)
+                return np.r_[move, np.clip(ph.gripper - env.gripper, -1.0, 1.0)]
+            self.index, self.held = self.index + 1, 0
+        return np.zeros(4)
+
+
+def pick_place(qpos, goal_xy) -> WaypointExpert:
+    """Above the cube, down, close, lift, above the goal, down, open, up."""
+    c, g = cube_xy(qpos), np.asarray(goal_xy, float)
+    return WaypointExpert([
+        Phase(np.r_[c, CLEAR_Z], 0.0),
+        Phase(np.r_[c, GRASP_Z], 0.0),
+        Phase(np.r_[c, GRASP_Z], 1.0, wait=3),
+        Phase(np.r_[c, CLEAR_Z], 1.0, tolerance_m=0.01),
+        Phase(np.r_[g, CLEAR_Z], 1.0, tolerance_m=0.01),
+        Phase(np.r_[g, PLACE_Z], 1.0),
+        Phase(np.r_[g, PLACE_Z], 0.0, wait=3),
+        Phase(np.r_[g, CLEAR_Z], 0.0, tolerance_m=0.01),
+    ])
+
+
+def drawer(env: FrankaEnv, opening_to: float) -> WaypointExpert:
+    """From the current opening: above the handle, down, grip, slide to `opening_to`, let go, up."""
+    p = env.p.scene
+    start, end = handle_position(p, env.qpos[16]), handle_position(p, opening_to)
+    grip = np.array([0.0, 0.0, HANDLE_GRIP_Z])
+    return WaypointExpert([
+        Phase(start + [0, 0, 0.1], HALF_OPEN),
+        Phase(start + grip, HALF_OPEN),
+        Phase(start + grip, 1.0, wait=3),
+        Phase(end + grip, 1.0, tolerance_m=0.006),
+        Phase(end + grip, HALF_OPEN, wait=1),
+        Phase(end + [0, 0, 0.1], HALF_OPEN, tolerance_m=0.01),
+    ])
+
+
+def rollout(env: FrankaEnv, expert: WaypointExpert, max_steps: int, render: bool = False) -> dict:
+    """Run an expert to its end (or max_steps): arrays of the states, end-effector points, measured
+    actions and success per step, and the first step that succeeded (-1: none)."""
+    qpos, ee, actions, success, frames = [env.qpos], [env.ee], [], [], []
+    for _ in range(max_steps):
+        if expert.done:
+            break
+        obs, info = env.step(expert.act(env), render=render)
+        qpos.append(info["qpos"]), ee.append(info["ee"]), actions.append(info["action"]), success.append(info["success"])
+        if render:
+            frames.append(obs)
+    hits = np.flatnonzero(success)
+    return {"qpos": np.array(qpos), "ee": np.array(ee), "action": np.array(actions), "success": np.array(success),
+            "first_success": int(hits[0]) + 1 if len(hits) else -1, "frames": frames}

@@ -6,9 +6,10 @@ chain, ``assets.xml`` its meshes and defaults, ``actuator.xml`` its joint positi
 folder has no ``franka_panda.xml``, so the scene below includes the three parts around a table of
 its own. Edits made on the compiled spec, not on the shipped files:
 
-- the visual meshes are deleted and the collision meshes are drawn instead: the visual meshes cost
-  ~13 ms a frame at 64-128 px, the collision ones ~1 ms (measured, docs/experiments.md); the
-  fingers' collision capsules stay hidden (group 3) and their mesh shape is drawn;
+- the visual meshes are deleted and the collision meshes are drawn instead (the visual meshes cost
+  ~13 ms a frame at 64-128 px in software rendering); the fingers' 26 collision capsules and boxes
+  stay hidden (group 3: they cost ~11 ms a frame) and their 32-face mesh is drawn; a frame then
+  takes ~2 ms (docs/experiments.md, 2026-12-25);
 - every arm body is gravity-compensated (``gravcomp=1``), so the servos only track their targets
   and a held pose does not sag; the arm's servos are stiffer and less damped than shipped
   (`SceneParams.arm_kp_scale`, `arm_damping`), so a step's move is done by the step's end.

@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
+from hwm.envbase import EnvBase
 from hwm.franka.ik import R_DOWN, DiffIK, IKParams, rotation_error, smoothstep
 from hwm.franka.scene import ARM_JOINTS, CAMERA, EE_SITE, SceneParams, build_model
 
@@ -87,7 +88,7 @@ def default_qpos(p: EnvParams = EnvParams(), cube_xy=None, drawer: float = 0.0) 
     return np.r_[HOME_Q, FINGER_OPEN, FINGER_OPEN, xy[0], xy[1], p.scene.cube_half, 1.0, 0.0, 0.0, 0.0, drawer, 0.0]
 
 
-class FrankaEnv:
+class FrankaEnv(EnvBase):
     """`reset_to`, `set_goal`, `step`, `render`, `render_at`; `step` returns (obs or None, info) with
     `qpos`, `vel` (= qvel), `xy` (the cube's), `distance`, `success`, `ee` and `action` (measured)."""
 
@@ -204,21 +205,7 @@ class FrankaEnv:
         self._renderer.update_scene(self.data, camera=CAMERA)
         return self._renderer.render().copy()
 
-    def render_at(self, qpos, qvel=None) -> np.ndarray:
-        """Render a given state (e.g. the goal observation) and restore the current one."""
-        q0, v0 = self.qpos, self.qvel
-        self.reset_to(qpos, qvel)
-        img = self.render()
-        self.reset_to(q0, v0)
-        return img
-
     def close(self) -> None:
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()

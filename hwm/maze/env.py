@@ -30,6 +30,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np
 
+from hwm.envbase import EnvBase
 from hwm.maze.layouts import to_maze_map, to_walls
 
 ACTION_REPEAT = 4
@@ -108,7 +109,7 @@ def world_to_pixel(xy: np.ndarray, resolution: int, shape: tuple[int, int] = (10
 # ---- environment ---------------------------------------------------------------------------
 
 
-class MazeEnv:
+class MazeEnv(EnvBase):
     """PointMaze on one layout. `step` returns (obs or None, info); info has `xy`, `vel`, `success`."""
 
     def __init__(
@@ -210,12 +211,6 @@ class MazeEnv:
             self._renderer.close()
             self._renderer = None
         self._point.close()
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
 
 
 # ---- random-action episodes (the Diverse Maze dataset) -------------------------------------

@@ -28,6 +28,8 @@ import math
 
 import numpy as np
 
+from hwm.envbase import EnvBase
+
 WINDOW = 512  # table size in simulation units (= pixels of the reference renderer)
 SIM_HZ, CONTROL_HZ = 100, 10
 K_P, K_V = 100.0, 20.0
@@ -81,7 +83,7 @@ def is_success(goal_qpos, qpos) -> bool:
     return bool(pos < SUCCESS_POS and angle_difference(goal_qpos[4], qpos[4]) < SUCCESS_ANGLE)
 
 
-class PushTEnv:
+class PushTEnv(EnvBase):
     """Push-T with the project's env interface: `reset_to`, `set_goal`, `step`, `render`, `render_at`.
     `step` returns (obs or None, info); info has `qpos`, `vel`, `xy` (the block's), `distance`
     (`goal_distance`), `success`."""
@@ -187,23 +189,6 @@ class PushTEnv:
         if self.resolution != WINDOW:
             img = cv2.resize(img, (self.resolution, self.resolution), interpolation=cv2.INTER_AREA)
         return img
-
-    def render_at(self, qpos, qvel=(0.0, 0.0)) -> np.ndarray:
-        """Render a given state (e.g. the goal observation) and restore the current one."""
-        q0, v0 = self.qpos, self.qvel
-        self.reset_to(qpos, qvel)
-        img = self.render()
-        self.reset_to(q0, v0)
-        return img
-
-    def close(self) -> None:
-        pass
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
 
 
 def _world_polys(x: float, y: float, angle: float) -> list[np.ndarray]:

@@ -149,7 +149,10 @@ def test_sigterm_says_interrupted_not_failed(toy, executor):  # noqa: F811
             proc.kill()
     assert proc.returncode == 143, err
     assert "0 failed or skipped, 1 interrupted" in err and "  interrupted: h " in err, err
-    assert "running: h" not in err
+    # the summary does not call it running (a progress line before the signal may: a loaded machine
+    # prints one when the job took a progress interval to start)
+    summary = err[err.index(" jobs ran, "):]
+    assert "running: h" not in summary and "worker" not in summary.split("\n", 1)[1], err
 
 
 TOY_KILLS_ITSELF = '''

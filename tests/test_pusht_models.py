@@ -94,9 +94,10 @@ def test_the_high_level_predicts_waypoints_better_than_nothing_moves(trained):
 
 
 @pytest.mark.parametrize("method", ["flat", "hierarchical", "subgoals", "agent_only"])
-def test_learned_planners_take_the_agent_to_its_goal_closed_loop_and_write_the_ceiling_schema(trained, method):
+def test_learned_planners_run_closed_loop_and_the_agent_only_row_takes_the_agent_to_its_goal(trained, method):
     """Every learned method plans closed loop through the tiny trained models and writes the results
-    schema; flat CEM on the agent's channel takes the agent 40 units to its goal. The block stays put: so tiny a model does not push (whether the `small` models
+    schema; flat CEM on the agent's channel takes the agent 40 units to its goal (a goal that needs the
+    block moved, through a learned model that pushes: tests/test_pusht_push.py). The block stays put: so tiny a model does not push (whether the `small` models
     do is what the pipeline's closed-loop rows measure); the simulator's push test is in test_pusht_stages."""
     import stages.pusht.plan as stage
     from hwm.pusht.report import row_of

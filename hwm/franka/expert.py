@@ -67,19 +67,26 @@ def pick_place(qpos, goal_xy) -> WaypointExpert:
     ])
 
 
+def handle_approach(env: FrankaEnv) -> list[Phase]:
+    """Above the handle (at the current opening), down, grip."""
+    start = handle_position(env.p.scene, env.qpos[16])
+    return [Phase(start + [0, 0, 0.1], HALF_OPEN),
+            Phase(start + [0, 0, HANDLE_GRIP_Z], HALF_OPEN),
+            Phase(start + [0, 0, HANDLE_GRIP_Z], 1.0, wait=3)]
+
+
+def handle_slide(env: FrankaEnv, opening_to: float, release: bool = True) -> list[Phase]:
+    """Slide the gripped handle to `opening_to`; with `release`, let go and go up 10 cm."""
+    end = handle_position(env.p.scene, opening_to) + [0, 0, HANDLE_GRIP_Z]
+    slide = [Phase(end, 1.0, tolerance_m=0.006)]
+    if not release:
+        return slide
+    return slide + [Phase(end, HALF_OPEN, wait=1), Phase(end + [0, 0, 0.1 - HANDLE_GRIP_Z], HALF_OPEN, tolerance_m=0.01)]
+
+
 def drawer(env: FrankaEnv, opening_to: float) -> WaypointExpert:
     """From the current opening: above the handle, down, grip, slide to `opening_to`, let go, up."""
-    p = env.p.scene
-    start, end = handle_position(p, env.qpos[16]), handle_position(p, opening_to)
-    grip = np.array([0.0, 0.0, HANDLE_GRIP_Z])
-    return WaypointExpert([
-        Phase(start + [0, 0, 0.1], HALF_OPEN),
-        Phase(start + grip, HALF_OPEN),
-        Phase(start + grip, 1.0, wait=3),
-        Phase(end + grip, 1.0, tolerance_m=0.006),
-        Phase(end + grip, HALF_OPEN, wait=1),
-        Phase(end + [0, 0, 0.1], HALF_OPEN, tolerance_m=0.01),
-    ])
+    return WaypointExpert(handle_approach(env) + handle_slide(env, opening_to))
 
 
 def rollout(env: FrankaEnv, expert: WaypointExpert, max_steps: int, render: bool = False) -> dict:

@@ -61,7 +61,9 @@ def probe(samples: int, names: list[str]) -> None:
                                         steps=tr.expert_steps + 10, samples=samples, rng=np.random.default_rng(0))
             d = out["distance"]
             print(f"greedy {name} ({samples} samples, {len(d) - 1} steps): success {out['success']} at {out['first_success']}, "
-                  f"distance {d[0]:.3f} -> min {d.min():.3f} -> last {d[-1]:.3f} m ({time.perf_counter() - t:.1f} s)")
+                  f"distance {d[0]:.3f} -> min {d.min():.3f} -> last {d[-1]:.3f} m; at the end drawer {env.qpos[16]:.3f} m "
+                  f"(goal {tr.goal_qpos[16]:.3f}), cube moved {np.linalg.norm(env.qpos[9:11] - tr.start_qpos[9:11]):.3f} m, "
+                  f"end effector {env.ee.round(3).tolist()} ({time.perf_counter() - t:.1f} s)")
 
 
 def main(argv: list[str]) -> None:

@@ -100,8 +100,8 @@ def _at_handle(env: FrankaEnv) -> bool:
     return bool(np.linalg.norm(env.ee - grip) < 0.02)
 
 
-# the noise's scale per primitive: the fine ones (near the cube or the handle) get less, else
-# almost no grasp held (a 4.5 cm cube between fingers 8 cm apart leaves ~1.5 cm of slack)
+# the noise's scale per primitive: the fine ones (near the cube or the handle) get less; at full
+# noise none of 10 episodes lifted the cube (a 4.5 cm cube between fingers 8 cm apart leaves ~1.5 cm of slack)
 FINE = {"descend": 0.3, "grasp": 0.3, "release": 0.3, "pull": 0.5, "push": 0.5}
 
 

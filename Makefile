@@ -20,7 +20,7 @@ FAMILY_ONLY = $(if $(FAMILY),--family $(FAMILY))  # the families: section of pip
 help:
 	@echo "make all [PROFILE=quick|small|seeds|paper] [WORKERS=N]  run the pipeline, then the reports (seeds: small + 2 more Push-T training seeds)"
 	@echo "         [PORT=P]                                 coordinator port (default: a free one)"
-	@echo "         [FAMILY=maze|pusht]                      one experiment family only (pipeline.yaml families:; default: all)"
+	@echo "         [FAMILY=maze|pusht|franka]               one experiment family only (pipeline.yaml families:; default: all)"
 	@echo "make test                                         run the test suite"
 	@echo "make report                                       rebuild reports/ from stored results"
 	@echo "make bench [QUICK=1]                              benchmarks -> reports/bench/*.json (QUICK: seconds)"

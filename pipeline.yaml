@@ -14,6 +14,7 @@ seed: 0
 families:
   maze: {description: "Diverse Maze (paper §4.3, appendix)", stages: [report]}
   pusht: {description: "Push-T (paper §4.2)", stages: [pusht_report]}
+  franka: {description: "Franka arm in simulation (paper §4.1)", stages: [franka_report, franka_datagen]}  # the data: for the world models next
 
 stages:
   layouts:
@@ -177,6 +178,44 @@ stages:
     publish: reports/pusht
     partial_inputs: true  # hwm report builds it from the points stored so far and lists the missing ones
 
+  # ---- Franka (§4.1) in MuJoCo: scripted play, 17 task configurations, the simulator's rows and chance
+  franka_datagen:
+    description: scripted Franka play episodes (primitives with correlated noise), one job per shard (MCAP + npz)
+    entry: stages.franka.datagen:run
+    params: {n_episodes: 400, n_shards: 4}
+    matrix: {shard: {range: 4}}
+    outs: [episodes.mcap, episodes.npz]
+
+  franka_trials:
+    description: test trials, 10 pick-and-place and 7 drawer configurations with start noise, the expert's end state as goal (hwm-franka-trials/1)
+    entry: stages.franka.trials:run
+    params: {split: test}
+    outs: [trials.json]
+
+  franka_trials_val:
+    description: validation trials from the other half of the seeds (choices are made on them)
+    entry: stages.franka.trials:run
+    params: {split: validation}
+    outs: [trials.json]
+
+  franka_sweep:
+    description: closed-loop Franka evaluation with the simulator and chance, one job per (method, task family, CEM budget)
+    entry: stages.franka.sweep:run
+    deps: [franka_trials, franka_trials_val]
+    matrix:
+      - method: [random, oracle, oracle_subgoals]
+        family: [pick_place, drawer]
+        budget: [{samples: 32, iterations: 3, horizon: 2}]
+    outs: [results.json]
+
+  franka_report:
+    description: Franka success per task family and per configuration beside the paper's
+    entry: stages.franka.report:run
+    deps: [franka_sweep]
+    outs: [report.md, report.html, summary.json]
+    publish: reports/franka
+    partial_inputs: true
+
 profiles:
   paper:
     description: the paper's scale (GPU or many workers)
@@ -284,6 +323,12 @@ profiles:
           d: [50, 75]
           budget: [{samples: 128, iterations: 10, horizon: 5}]
     pusht_report: {params: {profile: small}}
+    # Franka: two test trials per configuration (one validation); the simulator's rows plan the first of each,
+    # so every row is paired on them (a simulated step with its IK costs ~6 ms: 192 of them per action)
+    franka_trials: {params: {per_config: 2}}
+    franka_trials_val: {params: {per_config: 1}}
+    franka_sweep: {params: {max_trials: 1}}
+    franka_report: {params: {profile: small}}
   seeds:
     # `make all PROFILE=seeds FAMILY=pusht`: small's Push-T rows on the first training seed, and the low and high
     # level trained from two more seeds, their d = 75 rows planned on each (the report's per-seed table)
@@ -354,3 +399,11 @@ profiles:
         - {method: [subgoals], d: [50], budget: [{samples: 16, iterations: 2, horizon: 3}]}
         - {method: [flat], keypoint_cost: [agent_only], d: [25], budget: [{samples: 16, iterations: 2, horizon: 3}]}
     pusht_report: {params: {profile: quick}}
+    franka_datagen: {params: {n_episodes: 4, n_shards: 2, steps: 20}, matrix: {shard: [0, 1]}}
+    franka_trials: {params: {per_config: 1, tasks: [pick_place_0, drawer_0]}}
+    franka_trials_val: {params: {per_config: 1, tasks: [pick_place_0, drawer_0]}}
+    franka_sweep:
+      params: {max_steps: 12}
+      matrix: [{method: [random, oracle, oracle_subgoals], family: [pick_place, drawer],
+                budget: [{samples: 8, iterations: 1, horizon: 2}]}]
+    franka_report: {params: {profile: quick}}

@@ -85,6 +85,9 @@ def test_success_on_hand_made_states():
     moving[9] = 0.2  # still sliding
     assert not is_success(p, goal, on_pad, moving)
     assert not is_success(p, goal, default_qpos(p, cube_xy=(0.5, -0.22)), rest)  # 7 cm off
+    held = on_pad.copy()
+    held[17] = 1.0  # on the pad, the gripper still closed on it: not placed yet
+    assert not is_success(p, goal, held, rest)
     opened, closed = EnvParams(task="drawer_open"), EnvParams(task="drawer_close")
     for opening, is_open, is_closed in ((0.0, False, True), (0.05, False, False), (0.15, True, False)):
         q = default_qpos(p, drawer=opening)

@@ -61,13 +61,14 @@ def cube_xy(qpos) -> np.ndarray:
 
 
 def is_success(p: EnvParams, goal_qpos, qpos, qvel) -> bool:
-    """Pick-and-place: the cube on the table (resting height, slow) within `place_radius` of the goal
-    cube's xy. Drawer: opening past `drawer_open_m` / under `drawer_closed_m`."""
+    """Pick-and-place: the cube on the table (resting height, slow), released (gripper command
+    under one half), within `place_radius` of the goal cube's xy. Drawer: opening past `drawer_open_m` / under `drawer_closed_m`."""
     qpos, qvel = np.asarray(qpos, float), np.asarray(qvel, float)
     if p.task == "pick_place":
         near = np.linalg.norm(cube_xy(qpos) - cube_xy(goal_qpos)) < p.place_radius
         resting = abs(qpos[11] - p.scene.cube_half) < p.rest_height_tol and np.linalg.norm(qvel[9:12]) < p.rest_speed
-        return bool(near and resting)
+        released = qpos[17] < 0.5  # a cube still gripped on the pad is not placed (the planner could stop there)
+        return bool(near and resting and released)
     if p.task == "drawer_open":
         return bool(qpos[16] > p.drawer_open_m)
     if p.task == "drawer_close":

@@ -31,10 +31,13 @@ class Phase:
 
 
 class WaypointExpert:
-    """Follow phases; `act(env) -> action (4,)`; `done` once the last phase is over."""
+    """Follow phases; `act(env) -> action (4,)`; `done` once the last phase is over.
+    `subgoal_phases`: the phases whose start state is a manual subgoal (the paper's §5.1 control:
+    e.g. the gripper at the cube, the cube grasped, the cube carried above the goal)."""
 
-    def __init__(self, phases: list[Phase]):
+    def __init__(self, phases: list[Phase], subgoal_phases: tuple[int, ...] = ()):
         self.phases, self.index, self.held = phases, 0, 0
+        self.subgoal_phases = subgoal_phases
 
     @property
     def done(self) -> bool:
@@ -64,7 +67,7 @@ def pick_place(qpos, goal_xy) -> WaypointExpert:
         Phase(np.r_[g, PLACE_Z], 1.0),
         Phase(np.r_[g, PLACE_Z], 0.0, wait=3),
         Phase(np.r_[g, CLEAR_Z], 0.0, tolerance_m=0.01),
-    ])
+    ], subgoal_phases=(2, 3, 5, 6))  # at the cube open, grasped, carried above the goal, lowered onto it
 
 
 def handle_approach(env: FrankaEnv) -> list[Phase]:
@@ -86,20 +89,28 @@ def handle_slide(env: FrankaEnv, opening_to: float, release: bool = True) -> lis
 
 def drawer(env: FrankaEnv, opening_to: float) -> WaypointExpert:
     """From the current opening: above the handle, down, grip, slide to `opening_to`, let go, up."""
-    return WaypointExpert(handle_approach(env) + handle_slide(env, opening_to))
+    # above the handle, at it, gripped: straight at the handle, CEM caught the half-open fingers on the bar
+    return WaypointExpert(handle_approach(env) + handle_slide(env, opening_to), subgoal_phases=(1, 2, 3))
 
 
 def rollout(env: FrankaEnv, expert: WaypointExpert, max_steps: int, render: bool = False) -> dict:
     """Run an expert to its end (or max_steps): arrays of the states, end-effector points, measured
-    actions and success per step, and the first step that succeeded (-1: none)."""
+    actions and success per step, the first step that succeeded (-1: none), and the (qpos, qvel)
+    where each of its `subgoal_phases` began (`subgoals`, in order; a phase not reached is absent)."""
     qpos, ee, actions, success, frames = [env.qpos], [env.ee], [], [], []
+    entered = {}  # phase -> (qpos, qvel) where it began: the state its predecessor ended in
     for _ in range(max_steps):
         if expert.done:
             break
-        obs, info = env.step(expert.act(env), render=render)
+        before = expert.index
+        action = expert.act(env)
+        for phase in range(before + 1, expert.index + 1):
+            entered.setdefault(phase, (env.qpos, env.qvel))
+        obs, info = env.step(action, render=render)
         qpos.append(info["qpos"]), ee.append(info["ee"]), actions.append(info["action"]), success.append(info["success"])
         if render:
             frames.append(obs)
     hits = np.flatnonzero(success)
     return {"qpos": np.array(qpos), "ee": np.array(ee), "action": np.array(actions), "success": np.array(success),
-            "first_success": int(hits[0]) + 1 if len(hits) else -1, "frames": frames}
+            "first_success": int(hits[0]) + 1 if len(hits) else -1, "frames": frames,
+            "subgoals": [entered[k] for k in expert.subgoal_phases if k in entered]}

@@ -11,12 +11,23 @@ closed on the handle (a straight pull or push reaches the goal: greedy), four fr
 
 A trial is a task with injected start noise (cube ±3 mm, arm joints N(0, 0.01 rad)) and, as its
 goal, the full state the scripted expert reaches from that start, so the goal observation can be
-rendered (`FrankaEnv.render_at`). Trial seeds of the validation split are even, of the test split
-odd: the two never share a start.
+rendered (`FrankaEnv.render_at`), and as manual subgoals the states where the expert's subgoal
+phases began (`via_qpos`: at the cube, grasped, carried above the goal, lowered; at the handle,
+gripped; none for a start already on the handle). Trial seeds of the validation split are even,
+of the test split odd: the two never share a start.
+
+The file format `hwm-franka-trials/1` (`save_trials` / `load_trials`):
+
+    {"format": "hwm-franka-trials/1", "meta": {"split": "test", ...},
+     "trials": [{"id": 0, "task": "pick_place_0", "split": "test", "seed": 7, "start_qpos": [18],
+                 "start_qvel": [16], "goal_qpos": [18], "goal_qvel": [16], "expert_steps": 41,
+                 "expert_success": true, "via_qpos": [[18], ...], "via_qvel": [[16], ...]}]}
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -88,6 +99,12 @@ class FrankaTrial:
     expert_steps: int  # the expert's steps to the goal (settling included)
     expert_success: bool  # its end state passes the test against the task's nominal goal
     id: int = 0
+    via_qpos: tuple[tuple[float, ...], ...] = ()  # manual subgoals: the expert's states where its subgoal phases began
+    via_qvel: tuple[tuple[float, ...], ...] = ()
+
+    @property
+    def kind(self) -> str:
+        return TASKS[self.task].kind
 
 
 def noisy_start(env: FrankaEnv, task: Task, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
@@ -118,9 +135,11 @@ def make_trial(env: FrankaEnv, task: Task, seed: int, split: str, max_steps: int
         env.step(np.zeros(4), render=False)
     goal_qpos, goal_qvel = env.qpos, env.qvel
     ok = task.success(task.nominal_goal(), goal_qpos, goal_qvel)
-    return FrankaTrial(task.name, split, int(seed), tuple(map(float, start_qpos)), tuple(map(float, start_qvel)),
-                       tuple(map(float, goal_qpos)), tuple(map(float, goal_qvel)),
-                       len(out["action"]) + SETTLE_STEPS, bool(ok), id)
+    floats = lambda v: tuple(map(float, v))  # noqa: E731
+    return FrankaTrial(task.name, split, int(seed), floats(start_qpos), floats(start_qvel), floats(goal_qpos),
+                       floats(goal_qvel), len(out["action"]) + SETTLE_STEPS, bool(ok), id,
+                       via_qpos=tuple(floats(q) for q, _ in out["subgoals"]),
+                       via_qvel=tuple(floats(v) for _, v in out["subgoals"]))
 
 
 def split_seed(rng: np.random.Generator, split: str) -> int:
@@ -131,8 +150,9 @@ def split_seed(rng: np.random.Generator, split: str) -> int:
 
 
 def trials(task: Task | str, n: int, rng: np.random.Generator, split: str = "validation",
-           env: FrankaEnv | None = None) -> list[FrankaTrial]:
-    """`n` trials of one task configuration, seeds from `rng` in the split's half (distinct)."""
+           env: FrankaEnv | None = None, max_steps: int = 80, first_id: int = 0) -> list[FrankaTrial]:
+    """`n` trials of one task configuration, seeds from `rng` in the split's half (distinct), ids
+    from `first_id`; the expert makes each goal in at most `max_steps` steps."""
     task = TASKS[task] if isinstance(task, str) else task
     seeds: list[int] = []
     while len(seeds) < n:
@@ -142,7 +162,48 @@ def trials(task: Task | str, n: int, rng: np.random.Generator, split: str = "val
     own = env is None
     env = FrankaEnv(task.params, render=False) if own else env
     try:
-        return [make_trial(env, task, s, split, id=i) for i, s in enumerate(seeds)]
+        return [make_trial(env, task, s, split, max_steps, id=first_id + i) for i, s in enumerate(seeds)]
     finally:
         if own:
             env.close()
+
+
+FORMAT = "hwm-franka-trials/1"
+
+
+class FrankaTrialsError(ValueError):
+    """A trials file that cannot be used; the message is one line naming the problem."""
+
+
+def save_trials(path: Path, trials: list[FrankaTrial], meta: dict) -> None:
+    rows = [{**asdict(t), "via_qpos": [list(q) for q in t.via_qpos], "via_qvel": [list(v) for v in t.via_qvel]}
+            for t in trials]
+    Path(path).write_text(json.dumps({"format": FORMAT, "meta": meta, "trials": rows}))
+
+
+def load_trials(path: Path) -> tuple[list[FrankaTrial], dict]:
+    """-> (trials, meta); a file of another format, an unknown task or a state of the wrong size
+    is a one-line FrankaTrialsError."""
+    from hwm.franka.env import NQ, NV
+
+    try:
+        doc = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as e:
+        raise FrankaTrialsError(f"{path}: not a readable JSON trials file ({e}); rebuild it with the franka_trials stage") from None
+    if not isinstance(doc, dict) or doc.get("format") != FORMAT:
+        raise FrankaTrialsError(f"{path}: format is {doc.get('format') if isinstance(doc, dict) else None!r}, "
+                                f"expected {FORMAT!r}; rebuild it with the franka_trials stage")
+    out = []
+    for i, t in enumerate(doc.get("trials", [])):
+        if t.get("task") not in TASKS:
+            raise FrankaTrialsError(f"{path}: trial {i} names task {t.get('task')!r}; known: {sorted(TASKS)}")
+        sizes = {"start_qpos": NQ, "goal_qpos": NQ, "start_qvel": NV, "goal_qvel": NV}
+        for key, n in sizes.items():
+            if len(t.get(key) or ()) != n or not np.isfinite(t[key]).all():
+                raise FrankaTrialsError(f"{path}: trial {i} {key} must be {n} finite numbers")
+        if any(len(q) != NQ for q in t.get("via_qpos", [])) or any(len(v) != NV for v in t.get("via_qvel", [])):
+            raise FrankaTrialsError(f"{path}: trial {i} via states must be {NQ} / {NV} numbers each")
+        out.append(FrankaTrial(**{**t, **{k: tuple(map(float, t[k])) for k in sizes},
+                                  "via_qpos": tuple(tuple(map(float, q)) for q in t.get("via_qpos", [])),
+                                  "via_qvel": tuple(tuple(map(float, v)) for v in t.get("via_qvel", []))}))
+    return out, doc.get("meta", {})

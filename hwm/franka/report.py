@@ -1,0 +1,111 @@
+"""The Franka report: success per task family and per configuration beside the paper's §4.1.
+
+Input: the `hwm-franka-results/1` documents of the sweep (and, later, the learned rows). A row
+(method × family) with several planner configurations is read at the test point of the one that
+did best on validation trials (hwm.analysis.selection); the tables show test trials only, with
+95% Clopper-Pearson intervals, the chance row first and the simulator's ceiling beside the rest.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from hwm.analysis.document import Doc
+from hwm.analysis.selection import Reading, choose
+from hwm.analysis.stats import paired, success_stats
+
+# method -> (row label, the paper's pick-and-place and drawer figures (Tables 1 and 6), or None)
+ROWS = {
+    "random": ("chance (goal-blind CEM)", None),
+    "oracle": ("simulator, flat", ("0 / 0%", "30%")),
+    "oracle_subgoals": ("simulator + manual subgoals (ceiling)", ("80 / 80%", "–")),
+}
+COLUMNS = (("pick_place", "pick-and-place"), ("drawer_at_handle", "drawer, from the handle (greedy)"),
+           ("drawer_from_home", "drawer, from home (non-greedy)"))
+READ = Reading(split=lambda d: d["split"], config=lambda d: json.dumps(d["budget"], sort_keys=True),
+               rate=lambda d: sum(r["success"] for r in d["trials"]) / max(1, len(d["trials"])),
+               time=lambda d: sum(r["planning_time_s"] for r in d["trials"]) / max(1, len(d["trials"])))
+
+
+def family_of(doc: dict) -> str:
+    return doc["params"]["family"]
+
+
+def chosen_rows(docs: list[dict]) -> dict[str, list[dict]]:
+    """method -> its chosen test documents (one per task family)."""
+    rows: dict[str, list[dict]] = {}
+    for method in dict.fromkeys(d["method"] for d in docs):
+        for family in dict.fromkeys(family_of(d) for d in docs if d["method"] == method):
+            mine = [d for d in docs if d["method"] == method and family_of(d) == family]
+            tests = [d for d in mine if d["split"] == "test"]
+            if tests:
+                rows.setdefault(method, []).append(choose(tests, [d for d in mine if d["split"] == "validation"], READ,
+                                                          f"{method} on {family}"))
+    return rows
+
+
+def cell(records: list[dict]) -> str:
+    if not records:
+        return "–"
+    s = success_stats([r["success"] for r in records])
+    return f"{s.successes}/{s.n} ({100 * s.success_rate:.0f}%, [{100 * s.ci95[0]:.0f}, {100 * s.ci95[1]:.0f}])"
+
+
+def trial_outcomes(docs: list[dict]) -> dict[tuple, bool]:
+    return {(r["task"], r["trial_seed"]): r["success"] for d in docs for r in d["trials"]}
+
+
+def build_franka_report(out_dir: Path, docs: list[dict], profile: str, provenance: dict) -> dict:
+    rows = chosen_rows(docs)
+    doc = Doc()
+    doc.h(1, f"Franka in simulation (paper §4.1), profile `{profile}`")
+    doc.p("Strict success on test trials (tested where an executed chunk ends), 95% Clopper-Pearson intervals. "
+          "Pick-and-place: the cube released on the table within 3 cm of the goal's; drawer: open past 12 cm / "
+          "closed under 2 cm. Rows with several planner configurations show the one chosen on validation trials.")
+    header = ["row"] + [name for _, name in COLUMNS] + ["lenient (any step)", "planning s / trial", "paper P&P cup / box", "paper drawer"]
+    table = []
+    for method, (label, paper) in ROWS.items():
+        if method not in rows:
+            continue
+        recs = [r for d in rows[method] for r in d["trials"]]
+        table.append([label] + [cell([r for r in recs if r["config"] == c]) for c, _ in COLUMNS]
+                     + [f"{sum(r['success_any_step'] for r in recs)}/{len(recs)}",
+                        f"{sum(r['planning_time_s'] for r in recs) / max(1, len(recs)):.1f}"]
+                     + (list(paper) if paper else ["–", "–"]))
+    doc.table(header, table)
+    doc.h(2, "Per configuration (successes / trials)")
+    configs = list(dict.fromkeys((r["task"], r["config"]) for ds in rows.values() for d in ds for r in d["trials"]))
+    present = [m for m in ROWS if m in rows]
+    per = [[task] + [_count([r for d in rows[m] for r in d["trials"] if r["task"] == task]) for m in present]
+           for task, _ in configs]
+    doc.table(["configuration"] + [ROWS[m][0] for m in present], per)
+    doc.items(_claims(rows))
+    doc.h(2, "Provenance")
+    doc.items([f"{k}: {v}" for k, v in provenance.items()])
+    (out_dir / "report.md").write_text(doc.markdown())
+    (out_dir / "report.html").write_text(doc.html(out_dir, "hwm Franka report"))
+    summary = {"profile": profile, "rows": {m: {c: _rate([r for d in ds for r in d["trials"] if r["config"] == c])
+                                                for c, _ in COLUMNS} for m, ds in rows.items()},
+               "points": [{"method": d["method"], "family": family_of(d), "split": d["split"], "budget": d["budget"],
+                           "successes": sum(r["success"] for r in d["trials"]), "n": len(d["trials"])} for d in docs]}
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=1))
+    return summary
+
+
+def _count(records: list[dict]) -> str:
+    return f"{sum(r['success'] for r in records)}/{len(records)}" if records else "–"
+
+
+def _rate(records: list[dict]) -> float | None:
+    return sum(r["success"] for r in records) / len(records) if records else None
+
+
+def _claims(rows: dict[str, list[dict]]) -> list[str]:
+    """Paired differences on the trials two rows share (McNemar): the ceiling against flat."""
+    out = []
+    if "oracle_subgoals" in rows and "oracle" in rows:
+        a, b = trial_outcomes(rows["oracle_subgoals"]), trial_outcomes(rows["oracle"])
+        pp = paired(a, b)
+        out.append(f"simulator + manual subgoals vs simulator flat, paired on {pp.n} trials: {pp.only_a} solved by the "
+                   f"subgoal row only, {pp.only_b} by flat only (McNemar p = {pp.p_value:.3g})")
+    return out

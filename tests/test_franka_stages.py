@@ -1,0 +1,85 @@
+"""Franka stages without the engine: the trials file, the simulator's rows on a non-greedy and a
+greedy task, and the report that reads them."""
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from stages.api import InputArtifact  # noqa: E402
+from tests.test_pusht_stages import make_ctx  # noqa: E402
+
+BUDGET = {"samples": 32, "iterations": 3, "horizon": 2}
+
+
+def trials_artifact(tmp_path, tasks: list[str], split: str = "test", seed: int = 3) -> InputArtifact:
+    import stages.franka.trials as stage
+
+    ctx = make_ctx(tmp_path, f"trials-{split}-{seed}", seed, {})
+    stage.run(stage.Params(per_config=1, tasks=tasks, split=split), ctx)
+    return InputArtifact("franka_trials", f"{seed:064d}", ctx.out, {})
+
+
+def sweep(tmp_path, trials: InputArtifact, method: str, family: str, **kw) -> dict:
+    import stages.franka.sweep as stage
+
+    ctx = make_ctx(tmp_path, f"sweep-{method}-{family}-{kw.get('max_steps', 0)}", 5, {"franka_trials": [trials]})
+    stage.run(stage.Params(method=method, family=family, **{**BUDGET, **kw}), ctx)
+    return json.loads((ctx.out / "results.json").read_text())
+
+
+def test_a_trials_file_round_trips_and_a_foreign_or_broken_one_is_refused_in_one_line(tmp_path):
+    from hwm.franka.tasks import FrankaTrialsError, load_trials
+
+    art = trials_artifact(tmp_path, ["drawer_0", "drawer_3"], split="validation")
+    trials, meta = load_trials(art.file("trials.json"))
+    assert [t.task for t in trials] == ["drawer_0", "drawer_3"] and meta["split"] == "validation"
+    assert all(t.seed % 2 == 0 and t.expert_success for t in trials)  # validation seeds are even
+    assert len(trials[0].via_qpos) == 0 and len(trials[1].via_qpos) == 3  # from home: above the handle, at it, gripped
+    doc = json.loads(art.file("trials.json").read_text())
+    for broken, words in (({**doc, "format": "hwm-pusht-trials/1"}, "format"),
+                          ({**doc, "trials": [{**doc["trials"][0], "task": "open_the_fridge"}]}, "open_the_fridge"),
+                          ({**doc, "trials": [{**doc["trials"][0], "start_qpos": [0.0] * 5}]}, "start_qpos")):
+        path = tmp_path / "broken.json"
+        path.write_text(json.dumps(broken))
+        with pytest.raises(FrankaTrialsError) as e:
+            load_trials(path)
+        assert words in str(e.value) and "\n" not in str(e.value)
+
+
+def test_the_flat_simulator_leaves_the_cube_on_pick_and_place_and_manual_subgoals_place_it(tmp_path):
+    """The task is non-greedy by measurement: CEM on the true physics toward the goal state moves
+    the gripper and never picks the cube up; the same planner through the expert's subgoals places it."""
+    import stages.franka.report as report
+
+    art = trials_artifact(tmp_path, ["pick_place_1"])
+    start = np.array(json.loads(art.file("trials.json").read_text())["trials"][0]["start_qpos"])
+    flat = sweep(tmp_path, art, "oracle", "pick_place", max_steps=20)
+    cube = np.array(flat["trials"][0]["final_cube_xyz"])
+    assert not flat["trials"][0]["success"] and np.linalg.norm(cube[:2] - start[9:11]) < 0.02 and cube[2] < 0.03
+    ceiling = sweep(tmp_path, art, "oracle_subgoals", "pick_place", max_steps=60)
+    assert ceiling["trials"][0]["success"] and ceiling["trials"][0]["steps"] <= 60
+
+    ctx = make_ctx(tmp_path, "franka_report", 1, {"franka_sweep": [
+        InputArtifact("franka_sweep", f"{i:064d}", d, {}) for i, d in enumerate([_dump(tmp_path, flat, "f"), _dump(tmp_path, ceiling, "c")])]})
+    report.run(report.Params(profile="test"), ctx)
+    md = (ctx.out / "report.md").read_text()
+    assert "| simulator, flat | 0/1" in md and "| simulator + manual subgoals (ceiling) | 1/1" in md
+    assert "1 solved by the subgoal row only, 0 by flat only" in md
+
+
+def test_the_flat_simulator_opens_the_drawer_from_the_handle_where_chance_does_not(tmp_path):
+    art = trials_artifact(tmp_path, ["drawer_0"])
+    assert sweep(tmp_path, art, "oracle", "drawer", max_steps=24)["trials"][0]["success"]
+    assert not sweep(tmp_path, art, "random", "drawer", max_steps=24)["trials"][0]["success"]
+
+
+def _dump(tmp_path, doc: dict, name: str):
+    d = tmp_path / f"results-{name}"
+    d.mkdir()
+    (d / "results.json").write_text(json.dumps(doc))
+    return d

@@ -36,6 +36,19 @@ def test_a_play_episode_is_deterministic_and_records_the_measured_change(env):
     assert not np.allclose(a["action"], a["command"])  # measured, not what was sent
 
 
+@pytest.mark.parametrize("opening", [-0.0005, 0.2005])
+def test_a_drawer_a_hair_past_either_end_still_gets_a_pull_and_a_push(env, opening):
+    """The slide's contact lets the opening sit a hair outside [0, travel]; drawing the push's or
+    the pull's end between it and the limit failed a data shard (numpy: high - low < 0)."""
+    q = env.qpos
+    q[16] = opening
+    env.reset_to(q)
+    env.data.qpos[16] = opening  # where the contact solver leaves it, not where a reset settles it
+    for name in ("pull", "push"):
+        (target, _, _), = data._waypoints(env, name, np.random.default_rng(0))
+        assert np.isfinite(target).all()
+
+
 def test_coverage_sees_a_moved_cube_in_a_handful_of_episodes(env):
     q = np.stack([data.play_episode(env, np.random.default_rng(i), 50)["qpos"] for i in range(5)])
     c = data.coverage(q)

@@ -89,7 +89,8 @@ def _waypoints(env: FrankaEnv, name: str, rng: np.random.Generator) -> list[tupl
         grip = handle + [0, 0, HANDLE_GRIP_Z]
         return [(handle + [0, 0, 0.1], HALF_OPEN, 0), (grip, HALF_OPEN, 0)]
     if name in ("pull", "push"):
-        now, travel = env.qpos[16], scene.drawer_travel
+        travel = scene.drawer_travel
+        now = float(np.clip(env.qpos[16], 0.0, travel))  # the slide's contact lets it sit a hair past either end
         to = rng.uniform(now, travel) if name == "pull" else rng.uniform(0.0, now)
         return [(handle_position(scene, to) + [0, 0, HANDLE_GRIP_Z], g, 0)]
     raise ValueError(f"unknown primitive {name!r}; one of {PRIMITIVES}")

@@ -32,6 +32,25 @@ def sweep(tmp_path, trials: InputArtifact, method: str, family: str, **kw) -> di
     return json.loads((ctx.out / "results.json").read_text())
 
 
+def test_a_play_shard_is_seeded_and_its_mcap_holds_the_npz_arrays(tmp_path):
+    import stages.franka.datagen as stage
+    from storage.mcap_codec import EpisodeSchema, read_episodes
+
+    def shard(seed):
+        ctx = make_ctx(tmp_path, f"datagen-{seed}-{len(list(tmp_path.iterdir()))}", seed, {})
+        summary = stage.run(stage.Params(n_shards=2, n_episodes=4, steps=12, resolution=32), ctx)
+        return ctx.out, summary
+
+    (a, summary), (b, _), (c, _) = shard(3), shard(3), shard(4)
+    za, zb, zc = (np.load(x / "episodes.npz", allow_pickle=False) for x in (a, b, c))
+    assert za["obs"].shape == (2, 13, 32, 32, 3) and za["qpos"].shape == (2, 13, 18) and za["action"].shape == (2, 12, 4)
+    assert za["qpos"].tobytes() == zb["qpos"].tobytes() and za["qpos"].tobytes() != zc["qpos"].tobytes()
+    data, meta = read_episodes(a / "episodes.mcap", EpisodeSchema(stage.EPISODE_FORMAT, **stage.EPISODE_FIELDS))
+    for k in ("obs", "qpos", "qvel", "action", "command"):
+        assert np.array_equal(data[k], za[k]), k
+    assert summary["episodes"] == 2 and 0 < summary["coverage"]["cube_xy_cells"] <= 1
+
+
 def test_a_trials_file_round_trips_and_a_foreign_or_broken_one_is_refused_in_one_line(tmp_path):
     from hwm.franka.tasks import FrankaTrialsError, load_trials
 

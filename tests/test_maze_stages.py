@@ -44,7 +44,7 @@ def run_datagen(tmp_path, layouts_artifact, seed, **kw):
 
 
 def test_shard_ranges_cover_all_episodes_once():
-    from stages.maze.datagen import shard_range
+    from stages.episodes import shard_range
 
     parts = [list(shard_range(103, s, 7)) for s in range(7)]
     assert sum(parts, []) == list(range(103))

@@ -13,9 +13,7 @@ Outputs:
 """
 from __future__ import annotations
 
-import json
-import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 from stages.api import JobContext
 
@@ -33,43 +31,20 @@ class Params:
 
 
 def validate(params: dict, matrix: list[dict]) -> str | None:
-    from stages.maze.datagen import validate as same_rule
+    from stages.episodes import validate as shard_rule
 
-    return same_rule(params, matrix)
+    return shard_rule(params, matrix)
 
 
 def run(p: Params, ctx: JobContext) -> dict:
-    import numpy as np
-
     from hwm.franka.data import coverage, play_episode
-    from hwm.franka.env import NQ, NV, EnvParams, FrankaEnv
-    from stages.maze.datagen import shard_range
-    from storage.mcap_codec import EpisodeSchema, EpisodeWriter
+    from hwm.franka.env import EnvParams, FrankaEnv
+    from stages.episodes import write_shard
+    from storage.mcap_codec import EpisodeSchema
 
-    if not 0 <= p.shard < p.n_shards:
-        raise ValueError(f"shard {p.shard} not in [0, {p.n_shards})")
-    episodes = shard_range(p.n_episodes, p.shard, p.n_shards)
-    E, T, S = len(episodes), p.steps, p.resolution
-    rng = np.random.default_rng(ctx.seed)
-    meta = {"params": asdict(p), "job_key": ctx.key, "seed": str(ctx.seed), "first_episode": str(episodes.start)}
-    writer = EpisodeWriter(ctx.out / "episodes.mcap", EpisodeSchema(EPISODE_FORMAT, **EPISODE_FIELDS, frame_id="franka"),
-                           E, T, (S, S), meta)
-    data = {"obs": np.empty((E, T + 1, S, S, 3), np.uint8), "qpos": np.empty((E, T + 1, NQ), np.float32),
-            "qvel": np.empty((E, T + 1, NV), np.float32), "action": np.empty((E, T, 4), np.float32),
-            "command": np.empty((E, T, 4), np.float32)}
-    t0 = time.perf_counter()
-    with FrankaEnv(EnvParams(resolution=S)) as env:
-        for e in range(E):
-            ep = play_episode(env, rng, T)
-            for k, v in ep.items():
-                data[k][e] = v
-            writer.add_episode(ep)
-            if e % 5 == 4 or e == E - 1:
-                ctx.progress((e + 1) / E, f"{e + 1}/{E} episodes")
-    seconds = time.perf_counter() - t0
-    writer.close()
-    data["meta"] = np.array(json.dumps(meta, sort_keys=True))
-    with open(ctx.out / "episodes.npz", "wb") as f:  # a handle: np.savez would append ".npz" to a name
-        np.savez_compressed(f, **data)
-    return {"episodes": E, "frames": E * (T + 1), "seconds": round(seconds, 2), "render": {"resolution": S},
-            "coverage": coverage(data["qpos"])}
+    schema = EpisodeSchema(EPISODE_FORMAT, **EPISODE_FIELDS, frame_id="franka")
+    with FrankaEnv(EnvParams(resolution=p.resolution)) as env:
+        data, seconds = write_shard(p, ctx, schema, lambda rng: play_episode(env, rng, p.steps), every=5)
+    E = len(data["obs"])
+    return {"episodes": E, "frames": E * (p.steps + 1), "seconds": round(seconds, 2),
+            "render": {"resolution": p.resolution}, "coverage": coverage(data["qpos"])}

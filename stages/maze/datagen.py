@@ -36,17 +36,9 @@ class Params:
 
 
 def validate(params: dict, matrix: list[dict]) -> str | None:
-    """Called by the pipeline loader: the shard matrix must cover 0..n_shards-1 exactly."""
-    shards = sorted({s for block in matrix for s in block.get("shard", [params["shard"]])})
-    if shards != list(range(params["n_shards"])) and len(shards) > 1:
-        return (f"the shard matrix has {len(shards)} values but n_shards is {params['n_shards']}; "
-                f"list shard: [0, ..., {params['n_shards'] - 1}] or set n_shards: {len(shards)}")
-    return None
+    from stages.episodes import validate as shard_rule
 
-
-def shard_range(n_total: int, shard: int, n_shards: int) -> range:
-    """Global episode indices of one shard: contiguous, sizes differ by at most one."""
-    return range(shard * n_total // n_shards, (shard + 1) * n_total // n_shards)
+    return shard_rule(params, matrix)
 
 
 def run(p: Params, ctx: JobContext) -> dict:
@@ -54,6 +46,7 @@ def run(p: Params, ctx: JobContext) -> dict:
 
     from hwm.maze.layouts import load_layouts
     from hwm.maze.env import EPISODE_FIELDS, EPISODE_FORMAT, MazeEnv, RenderSpec, random_episode
+    from stages.episodes import shard_range
     from storage.mcap_codec import EpisodeSchema, EpisodeWriter
 
     if not 0 <= p.shard < p.n_shards:

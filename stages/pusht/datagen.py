@@ -11,9 +11,7 @@ Outputs:
 """
 from __future__ import annotations
 
-import json
-import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 from stages.api import JobContext
 
@@ -29,42 +27,20 @@ class Params:
 
 
 def validate(params: dict, matrix: list[dict]) -> str | None:
-    from stages.maze.datagen import validate as same_rule
+    from stages.episodes import validate as shard_rule
 
-    return same_rule(params, matrix)
+    return shard_rule(params, matrix)
 
 
 def run(p: Params, ctx: JobContext) -> dict:
-    import numpy as np
-
-    from hwm.pusht.env import EPISODE_FIELDS, EPISODE_FORMAT, PushTEnv
     from hwm.pusht.data import coverage, scripted_episode
-    from stages.maze.datagen import shard_range
-    from storage.mcap_codec import EpisodeSchema, EpisodeWriter
+    from hwm.pusht.env import EPISODE_FIELDS, EPISODE_FORMAT, PushTEnv
+    from stages.episodes import write_shard
+    from storage.mcap_codec import EpisodeSchema
 
-    if not 0 <= p.shard < p.n_shards:
-        raise ValueError(f"shard {p.shard} not in [0, {p.n_shards})")
-    episodes = shard_range(p.n_episodes, p.shard, p.n_shards)
-    E, T, S = len(episodes), p.steps, p.resolution
-    rng = np.random.default_rng(ctx.seed)
-    meta = {"params": asdict(p), "job_key": ctx.key, "seed": str(ctx.seed), "first_episode": str(episodes.start)}
-    writer = EpisodeWriter(ctx.out / "episodes.mcap", EpisodeSchema(EPISODE_FORMAT, **EPISODE_FIELDS, frame_id="pusht"),
-                           E, T, (S, S), meta)
-    data = {"obs": np.empty((E, T + 1, S, S, 3), np.uint8), "qpos": np.empty((E, T + 1, 5), np.float32),
-            "qvel": np.empty((E, T + 1, 2), np.float32), "action": np.empty((E, T, 2), np.float32)}
-    env = PushTEnv(resolution=S)
-    t0 = time.perf_counter()
-    for e in range(E):
-        ep = scripted_episode(env, rng, T, noise=p.noise)
-        for k, v in ep.items():
-            data[k][e] = v
-        writer.add_episode(ep)
-        if e % 10 == 9 or e == E - 1:
-            ctx.progress((e + 1) / E, f"{e + 1}/{E} episodes")
-    seconds = time.perf_counter() - t0
-    writer.close()
-    data["meta"] = np.array(json.dumps(meta, sort_keys=True))
-    with open(ctx.out / "episodes.npz", "wb") as f:  # a handle: np.savez would append ".npz" to a name
-        np.savez_compressed(f, **data)
-    return {"episodes": E, "frames": E * (T + 1), "seconds": round(seconds, 2),
-            "render": {"resolution": S}, "coverage": coverage(data["qpos"])}
+    env = PushTEnv(resolution=p.resolution)
+    schema = EpisodeSchema(EPISODE_FORMAT, **EPISODE_FIELDS, frame_id="pusht")
+    data, seconds = write_shard(p, ctx, schema, lambda rng: scripted_episode(env, rng, p.steps, noise=p.noise))
+    E = len(data["obs"])
+    return {"episodes": E, "frames": E * (p.steps + 1), "seconds": round(seconds, 2),
+            "render": {"resolution": p.resolution}, "coverage": coverage(data["qpos"])}

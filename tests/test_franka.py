@@ -7,8 +7,10 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+import cvxpy as cp  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
+import torch  # noqa: E402
 
 from hwm.franka import expert  # noqa: E402
 from hwm.franka.env import HOME_Q, EnvParams, FrankaEnv, default_qpos, is_success  # noqa: E402
@@ -144,3 +146,32 @@ def test_the_cube_is_in_the_frame_and_the_arm_is_home():
         assert red.sum() >= 8
         assert np.allclose(e.ee, [0.4, 0.0, 0.25], atol=1e-3)
         assert np.array_equal(e.data.qpos[e.arm_qpos], HOME_Q)
+
+
+def test_the_numpy_active_set_solves_the_ik_qp_as_cvxpy_does():
+    """The planners' simulator solves the env's QP with hwm.franka.ik.box_qp: the same minimiser
+    as cvxpy's (bounds active or not), and the same states along a random walk."""
+    from dataclasses import replace
+
+    from hwm.franka.ik import box_qp
+    from hwm.franka.oracles import FrankaDynamics
+
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        A = rng.normal(size=(7, 7))
+        P, c = A @ A.T + 0.1 * np.eye(7), rng.normal(size=7) * 3
+        lo, hi = -rng.uniform(0.05, 1, 7), rng.uniform(0.05, 1, 7)
+        x = cp.Variable(7)
+        cp.Problem(cp.Minimize(0.5 * cp.quad_form(x, P) + c @ x), [x >= lo, x <= hi]).solve(solver="CLARABEL")
+        assert np.abs(box_qp(P, c, lo, hi) - x.value).max() < 1e-6
+    p = EnvParams()
+    with FrankaEnv(p, render=False) as env:
+        sim = FrankaDynamics(p)
+        z0 = sim.state(env.qpos, env.qvel)
+        actions = rng.uniform(-1, 1, (1, 6, 4))
+        predicted = sim.rollout(z0, torch.as_tensor(actions, dtype=torch.float32))[0].numpy()
+        for t in range(6):
+            env.advance(actions[0, t].astype(np.float32).astype(float))
+            assert np.abs(predicted[t, 34:] - env.ee).max() < 1e-4  # metres: the same end effector
+        assert sim.env.p == replace(p, ik=replace(p.ik, solver="active_set"))
+        sim.close()

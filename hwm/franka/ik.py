@@ -40,7 +40,9 @@ class IKParams:
     joint_margin: float = 0.05  # rad kept from each joint limit
     ramp_s: float = 0.16  # the joint targets reach q + dq after this much of the 0.2 s step; the rest settles
     iterations: int = 2  # Gauss-Newton: one linearisation missed a 5 cm move by 4 mm (median), 14 mm (max)
-    solver: str = "CLARABEL"  # interior point: the same answer whatever was solved before (OSQP warm-starts)
+    solver: str = "CLARABEL"  # interior point: the same answer whatever was solved before (OSQP warm-starts);
+    # "active_set": the same QP solved exactly in numpy (`box_qp`), 20x faster than cvxpy's round trip,
+    # checked against its KKT conditions and handed to cvxpy when they fail: the planners' simulator
 
 
 def rotation_error(r_current: np.ndarray, r_target: np.ndarray) -> np.ndarray:
@@ -88,10 +90,41 @@ class DiffIK:
         self.to_home.value = self.q_home - q - done
         lower, upper = self.bounds(q)
         self.lower.value, self.upper.value = lower - done, upper - done
-        self.problem.solve(solver=self.p.solver)
+        if self.p.solver == "active_set":
+            x = box_qp(*self._quadratic(q, jac_pos, jac_rot, e_pos, e_rot, done), lower - done, upper - done)
+            if x is not None:
+                return x
+        self.problem.solve(solver="CLARABEL" if self.p.solver == "active_set" else self.p.solver)
         if self.dq.value is None:
             raise RuntimeError(f"differential IK failed: {self.problem.status}")
         return np.clip(self.dq.value, self.lower.value, self.upper.value)  # the solver's tolerance off
+
+
+    def _quadratic(self, q, jac_pos, jac_rot, e_pos, e_rot, done) -> tuple[np.ndarray, np.ndarray]:
+        """The cost as ½ xᵀPx + cᵀx (+ const) in the increment x: the cvxpy problem's objective."""
+        p = self.p
+        P = 2 * (p.w_pos * jac_pos.T @ jac_pos + p.w_rot * jac_rot.T @ jac_rot + (p.damping + p.w_posture) * np.eye(len(q)))
+        c = -2 * (p.w_pos * jac_pos.T @ e_pos + p.w_rot * jac_rot.T @ e_rot + p.w_posture * (self.q_home - q - done))
+        return P, c
+
+
+def box_qp(P: np.ndarray, c: np.ndarray, lo: np.ndarray, hi: np.ndarray, iterations: int = 30,
+           tol: float = 1e-9) -> np.ndarray | None:
+    """argmin ½ xᵀPx + cᵀx subject to lo ≤ x ≤ hi, P positive definite: an active-set iteration
+    (solve for the free coordinates with the others at their bounds, move bounds in and out by
+    the gradient's sign); None if it has not met the KKT conditions within `iterations`."""
+    x = np.clip(np.linalg.solve(P, -c), lo, hi)
+    for _ in range(iterations):
+        g = P @ x + c
+        at_lo, at_hi = x <= lo + tol, x >= hi - tol
+        fixed = (at_lo & (g > 0)) | (at_hi & (g < 0))  # bounds that hold the minimum back
+        free = ~fixed
+        if np.all(np.abs(g[free]) <= 1e-7 * (1 + np.abs(c).max())):
+            return x
+        y = x.copy()
+        y[free] = np.linalg.solve(P[np.ix_(free, free)], -(c[free] + P[np.ix_(free, fixed)] @ x[fixed]))
+        x = np.clip(y, lo, hi)
+    return None
 
 
 def smoothstep(s: np.ndarray | float) -> np.ndarray:

@@ -11,6 +11,8 @@ cube left where it was); given the expert's manual subgoals one after another it
 """
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import torch
 
@@ -24,7 +26,9 @@ GRIPPER_M = 0.2
 
 class FrankaDynamics:
     def __init__(self, p: EnvParams = EnvParams()):
-        self.env = FrankaEnv(p, render=False)
+        # the env's own QP, solved in numpy (hwm.franka.ik.box_qp): the same joint targets to the
+        # solver's tolerance (6e-6 rad measured), a simulated step 3x cheaper than through cvxpy
+        self.env = FrankaEnv(replace(p, ik=replace(p.ik, solver="active_set")), render=False)
 
     def state(self, qpos: np.ndarray, qvel: np.ndarray) -> torch.Tensor:
         """qpos (b, 18), qvel (b, ≥ 16) (a goal's zero velocity may come shaped like its qpos) -> z (b, 37)."""

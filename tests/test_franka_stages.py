@@ -102,3 +102,29 @@ def _dump(tmp_path, doc: dict, name: str):
     d.mkdir()
     (d / "results.json").write_text(json.dumps(doc))
     return d
+
+
+def _doc(method, split, budget, outcomes, config="pick_place"):
+    trials = [{"task": f"{config}_{i}", "config": config, "trial_seed": 2 * i + (split == "test"), "success": ok,
+               "success_any_step": ok, "planning_time_s": 1.0 + budget["samples"] / 10} for i, ok in enumerate(outcomes)]
+    return {"format": "hwm-franka-results/1", "method": method, "split": split, "budget": budget,
+            "params": {"family": "pick_place" if config == "pick_place" else "drawer"}, "trials": trials}
+
+
+def test_the_report_scores_on_test_trials_the_budget_chosen_on_validation(tmp_path):
+    from hwm.analysis.selection import SelectionError
+    from hwm.franka.report import build_franka_report
+
+    small, big = {"samples": 8}, {"samples": 32}
+    docs = [_doc("oracle_subgoals", "validation", small, [True, False, False]),
+            _doc("oracle_subgoals", "validation", big, [True, True, False]),
+            _doc("oracle_subgoals", "test", small, [True, True, True, True]),  # better on test, not chosen
+            _doc("oracle_subgoals", "test", big, [True, False, False, False]),
+            _doc("random", "test", small, [False] * 4), _doc("random", "test", small, [False, False], "drawer_from_home")]
+    summary = build_franka_report(tmp_path, docs, "test", {"commit": "x"})
+    assert summary["rows"]["oracle_subgoals"]["pick_place"] == 0.25  # the budget validation chose
+    assert summary["rows"]["random"]["drawer_from_home"] == 0.0
+    md = (tmp_path / "report.md").read_text()
+    assert "| simulator + manual subgoals (ceiling) | 1/4 (25%" in md and (tmp_path / "pareto_pick_place.png").exists()
+    with pytest.raises(SelectionError):  # two test configurations and no validation point for one of them
+        build_franka_report(tmp_path, docs[2:], "test", {})

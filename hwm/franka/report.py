@@ -80,6 +80,10 @@ def build_franka_report(out_dir: Path, docs: list[dict], profile: str, provenanc
            for task, _ in configs]
     doc.table(["configuration"] + [ROWS[m][0] for m in present], per)
     doc.items(_claims(rows))
+    if any(d["split"] == "test" for d in docs):
+        name = _pareto(out_dir, docs, profile)
+        doc.img(name, "Pick-and-place success vs planning time per episode: every test point of every row (its frontier "
+                      "drawn), one CPU; dashed: the paper's flat and manual-subgoal rows (a real robot, a GPU)")
     doc.h(2, "Provenance")
     doc.items([f"{k}: {v}" for k, v in provenance.items()])
     (out_dir / "report.md").write_text(doc.markdown())
@@ -90,6 +94,24 @@ def build_franka_report(out_dir: Path, docs: list[dict], profile: str, provenanc
                            "successes": sum(r["success"] for r in d["trials"]), "n": len(d["trials"])} for d in docs]}
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=1))
     return summary
+
+
+def _pareto(out_dir: Path, docs: list[dict], profile: str) -> str:
+    from hwm.analysis.plots import pareto_plot
+
+    series: dict[str, list[dict]] = {}
+    for d in docs:
+        recs = [r for r in d["trials"] if r["config"] == "pick_place"]
+        if d["split"] != "test" or not recs:
+            continue
+        s = success_stats([r["success"] for r in recs])
+        series.setdefault(d["method"], []).append({"time": READ.time(d), "rate": s.success_rate, "ci": s.ci95,
+                                                   "label": ",".join(f"{k}{v}" for k, v in sorted(d["budget"].items()))})
+    name = "pareto_pick_place.png"
+    pareto_plot(series, out_dir / name, f"Franka pick-and-place ({profile}, test trials)",
+                "success vs planning time", paper_success={"oracle": 0.0, "oracle_subgoals": 0.8},
+                labels={m: ROWS[m][0] for m in series}, short_names={"oracle": "flat", "oracle_subgoals": "manual subgoals"})
+    return name
 
 
 def _count(records: list[dict]) -> str:

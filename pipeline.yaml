@@ -322,6 +322,14 @@ profiles:
         - method: [subgoals]  # the ladder: a perfect high level (the demonstration's states) over the learned low level
           d: [50, 75]
           budget: [{samples: 128, iterations: 10, horizon: 5}]
+        - method: [flat, subgoals]  # the ablation: the low level's actions in the env's whole box, not its data's
+          action_box: [env]
+          d: [75]
+          budget: [{samples: 128, iterations: 10, horizon: 5}]
+        - method: [flat]
+          action_box: [env]
+          d: [25, 50]
+          budget: [{samples: 128, iterations: 10, horizon: 5}]
     pusht_report: {params: {profile: small}}
     # Franka: two test trials per configuration (one validation); the simulator's rows plan the first of each,
     # so every row is paired on them (a simulated step with its IK costs ~6 ms: 192 of them per action)

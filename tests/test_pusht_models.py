@@ -154,3 +154,29 @@ def test_keypoints_that_jitter_weigh_less_in_the_planning_cost():
     off0, off1 = torch.zeros(1, 1, 8), torch.zeros(1, 1, 8)
     off0[..., 0], off1[..., 2] = 0.5, 0.5  # the same error, on keypoint 0 or on keypoint 1
     assert model.cost(off0, goal) > 100 * model.cost(off1, goal)
+
+
+def test_the_planners_keep_a_learned_models_actions_where_its_data_had_them():
+    """CEM searched actions the scripted data never holds (|a| up to 0.64 against 0.36) and the model's
+    errors there steered it; a learned model carries its data's box and the low level plans inside it."""
+    import torch
+
+    from hwm.planners.spec import SamplerSpec
+    from hwm.pusht.planning import low_level_cem
+    from hwm.pusht.training import action_box
+
+    data = np.random.default_rng(0).uniform(-0.3, 0.25, (10, 50, 2))
+    box = action_box(data, 0.995)
+    assert torch.allclose(box, torch.tensor([[-0.3, -0.3], [0.25, 0.25]]), atol=0.01)
+    assert torch.equal(action_box(data, 0.0), torch.tensor([[-1.0, -1.0], [1.0, 1.0]]))
+    # a world model in which bigger actions always pay: the plan goes to the box's edge, not the env's
+    rollout = lambda z0, a: z0[:, None] + a.cumsum(1)  # noqa: E731
+    cost = lambda states, goal: -states.sum(dim=(1, 2))  # noqa: E731
+    spec = SamplerSpec(planner="cem", samples=32, horizon=2, iterations=3, std=0.5, elites=4)
+    plans = {}
+    for name, b in (("data", box.tolist()), ("env", None)):
+        cem = low_level_cem(spec, rollout, cost, 10, b)  # 5 env actions of 2 per planned step
+        cem.reset([0])
+        plans[name] = cem.plan(torch.zeros(1, 10), torch.zeros(1, 10), torch.tensor([0]))
+    assert 0.2 < plans["data"].max() <= float(box[1].max()) + 1e-6 and plans["data"].min() >= float(box[0].min()) - 1e-6
+    assert plans["env"].max() > 0.5  # without the box the same search goes past the data

@@ -28,9 +28,13 @@ class PushTPlannerSpec:
     frameskip: int = 5  # env actions per planned step
 
 
-def low_level_cem(spec: SamplerSpec, rollout, cost, action_dim: int):
-    """A level over env actions: each of them kept inside [-1, 1] (the reference's action box)."""
-    return build_sampler(spec, rollout, cost, action_dim, lower=[-1.0] * action_dim, upper=[1.0] * action_dim)
+def low_level_cem(spec: SamplerSpec, rollout, cost, action_dim: int, box=None):
+    """A level over env actions: each of them kept inside [-1, 1] (the reference's action box), or
+    inside a learned model's `box` (2, 2): where its training data has actions (PushTWM.action_box)."""
+    if box is None:
+        return build_sampler(spec, rollout, cost, action_dim, lower=[-1.0] * action_dim, upper=[1.0] * action_dim)
+    reps = action_dim // len(box[0])  # one box per env action of a planned step (frameskip)
+    return build_sampler(spec, rollout, cost, action_dim, lower=list(box[0]) * reps, upper=list(box[1]) * reps)
 
 
 def demo_subgoal_planner(low, chosen, encode_states, budget_mult: float, frameskip: int,
@@ -49,7 +53,7 @@ def demo_subgoal_planner(low, chosen, encode_states, budget_mult: float, framesk
 def build_learned_planner(low, high, spec: PushTPlannerSpec, max_steps: int) -> Frameskip:
     """low: hwm.pusht.wm.PushTWM; high: hwm.pusht.highlevel.PushTHWM or None (flat).
     -> a planner in env steps (hwm.eval's interface)."""
-    low_cem = low_level_cem(spec.low, low.rollout, low.cost, low.cfg.step_action_dim)
+    low_cem = low_level_cem(spec.low, low.rollout, low.cost, low.cfg.step_action_dim, low.action_box.tolist())
     if high is None:
         return Frameskip(FlatPlanner(low_cem, max_steps=max_steps), spec.frameskip)
     lo, hi = high.code_low.tolist(), high.code_high.tolist()

@@ -38,6 +38,10 @@ class LowLevelTraining:
     hidden: int = 256  # predictor MLP width
     depth: int = 3  # predictor hidden layers
     weight_decay: float = 1e-6
+    # the planners' action box: each action dimension's [1 - q, q] quantile of the training actions (0: the
+    # env's [-1, 1]); CEM searched up to |a| 0.64 (p90) where the scripted data stays under 0.36 (p99) and the
+    # model's errors there steered it (docs/experiments.md, 2026-12-25: 6 -> 12-15 of 20 through subgoals)
+    action_quantile: float = 0.995
     ckpt_every: int = 200
     # a training seed's index (the `seeds` profile's matrix axis): read by nothing but the job key, so each
     # value trains from its own seed; the planning jobs with the same value plan this model (engine: shared axes)

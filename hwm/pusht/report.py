@@ -24,18 +24,23 @@ ROW_NAMES = {"random": "chance (CEM, goal-blind cost)",
              "oracle": "simulator + state cost (ceiling)",
              "oracle_subgoals": "simulator + state cost, demonstration subgoals",
              "flat": "flat (learned)", "subgoals": "demonstration subgoals → learned low level",
-             "hierarchical": "hierarchical (learned)"}
+             "hierarchical": "hierarchical (learned)",
+             "flat_env_box": "ablation: flat (learned), actions in the env's whole box, not its data's",
+             "subgoals_env_box": "ablation: demonstration subgoals → learned low level, the env's whole action box"}
 LADDER = tuple(ROW_NAMES)  # the table's row order
 # (row a, row b): the comparisons the report makes, each shown as paired differences on shared trials
 PAIRS = (("hierarchical", "flat"), ("flat", "flat_agent_only"), ("hierarchical", "flat_agent_only"),
-         ("subgoals", "flat"), ("oracle_subgoals", "subgoals"), ("oracle", "flat"), ("oracle_agent_only", "flat_agent_only"))
+         ("subgoals", "flat"), ("oracle_subgoals", "subgoals"), ("oracle", "flat"), ("oracle_agent_only", "flat_agent_only"),
+         ("flat", "flat_env_box"), ("subgoals", "subgoals_env_box"))
 
 
 def row_of(res: PushTSweepResults) -> str:
     """The table row: the method; the agent-only cost is its own row (a baseline), the plain and the
-    weighted keypoint costs are candidates of one flat row (a choice made on validation trials)."""
+    weighted keypoint costs are candidates of one flat row (a choice made on validation trials); a
+    learned row planned in the env's whole action box, not its data's, is its own row (an ablation)."""
     cost = res.params.get("keypoint_cost", "predictability")
-    return f"{res.method}_agent_only" if cost == "agent_only" else res.method
+    row = f"{res.method}_agent_only" if cost == "agent_only" else res.method
+    return f"{row}_env_box" if res.params.get("action_box", "data") == "env" else row
 
 
 def config_of(res: PushTSweepResults) -> str:

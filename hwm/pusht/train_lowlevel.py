@@ -24,7 +24,7 @@ from hwm.models.common import count_params
 from hwm.pusht import wm
 from hwm.pusht.pose import pose_loss
 from hwm.pusht.recipes import LowLevelTraining
-from hwm.pusht.training import (best_of_restarts, encode_episodes, pose_probe, predictability_weights,
+from hwm.pusht.training import (action_box, best_of_restarts, encode_episodes, pose_probe, predictability_weights,
                                 prediction_error, predictor_batches)
 from hwm.training import OptimConfig, train_loop
 
@@ -60,6 +60,7 @@ def train_lowlevel(p: LowLevelTraining, train: dict, val: dict, seed: int, scrat
                               log=log)
     if p.encoder == "keypoints":  # the planning cost's weights (the pose's single weight stays 1)
         model.kp_weight.copy_(predictability_weights(model, z, action, p.frameskip))
+    model.action_box.copy_(action_box(train["action"], p.action_quantile))
     train_s = time.perf_counter() - t0
     metrics.update({f"predictor/{k}": v for k, v in pred_metrics.items()})
     progress(0.9, "diagnostics")
@@ -68,6 +69,7 @@ def train_lowlevel(p: LowLevelTraining, train: dict, val: dict, seed: int, scrat
         "probe": pose_probe(z[..., : cfg.block_dims], train["qpos"], z_val[..., : cfg.block_dims], val["qpos"]),
         "prediction": prediction_error(model, z_val, torch.from_numpy(val["action"]), p.horizon, p.frameskip),
         "keypoint_weights": [round(float(w), 4) for w in model.kp_weight],
+        "action_box": model.action_box.tolist(),
         "encoder_restarts": {"chosen": chosen, "scores": [round(v, 6) for v in scores]},
         "params": {"encoder": count_params(model.encoder), "decoder": count_params(model.decoder),
                    "predictor": count_params(model.predictor)},

@@ -96,6 +96,17 @@ def prediction_error(model, z: torch.Tensor, action: torch.Tensor, horizon: int,
 
 
 @torch.no_grad()
+def action_box(action: np.ndarray, quantile: float) -> torch.Tensor:
+    """action (..., A) -> (2, A): each dimension's [1 - quantile, quantile] quantile, the box a
+    planner's actions are kept in so that it asks the model only for what the data showed it
+    (quantile 0: the env's whole [-1, 1])."""
+    a = np.asarray(action, dtype=np.float64).reshape(-1, np.shape(action)[-1])
+    if quantile <= 0:
+        return torch.tensor([[-1.0] * a.shape[1], [1.0] * a.shape[1]])
+    lo, hi = np.quantile(a, 1 - quantile, axis=0), np.quantile(a, quantile, axis=0)
+    return torch.as_tensor(np.stack([np.minimum(lo, 0.0), np.maximum(hi, 0.0)]), dtype=torch.float32)
+
+
 def predictability_weights(model, z: torch.Tensor, action: torch.Tensor, frameskip: int, n: int = 4096) -> torch.Tensor:
     """(K,) weights, mean 1, proportional to 1 / each keypoint's 1-step prediction MSE on windows of z:
     a diagonal-Gaussian planning cost. Keypoints parked on the empty table jitter from frame to frame

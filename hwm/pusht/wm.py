@@ -168,6 +168,9 @@ class PushTWM(nn.Module):
         # error on training windows, set after training: hwm.pusht.training.predictability_weights) or
         # one for the pose; ones = the plain distance, zeros = the agent alone
         self.register_buffer("kp_weight", torch.ones(1 if pose else cfg.keypoints))
+        # (2, action_dim): the lowest and highest env action the planners may send it, where its training
+        # data has them (set after training: hwm.pusht.training.action_box); [-1, 1] = the env's whole box
+        self.register_buffer("action_box", torch.tensor([[-1.0] * cfg.action_dim, [1.0] * cfg.action_dim]))
 
     def encode(self, obs: torch.Tensor, qpos: torch.Tensor, qvel: torch.Tensor) -> torch.Tensor:
         """obs (B, H, W, 3) uint8, qpos (B, >=2), qvel (B, 2) -> z (B, D)."""

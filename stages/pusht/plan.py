@@ -61,6 +61,7 @@ class Params:
     max_trials: int = 0  # only the first N trials of this d (0 = all)
     trials: str = "pusht_trials"  # the upstream stage whose trials.json is planned (test, or pusht_trials_val)
     keypoint_cost: str = "predictability"  # keypoint weights of the cost: the model's kp_weight, "uniform" or "agent_only" (none)
+    action_box: str = "data"  # the low level's actions: inside the model's data box (PushTWM.action_box) or the "env"'s [-1, 1]
     replicate: int = 0  # the training seed whose models are planned (the `seeds` profile's axis; the report's per-seed table)
 
 
@@ -92,6 +93,7 @@ def run(p: Params, ctx: JobContext) -> dict:
 
     check_choice("method", p.method, METHODS)
     check_choice("keypoint_cost", p.keypoint_cost, KEYPOINT_COSTS)
+    check_choice("action_box", p.action_box, ("data", "env"))
     own = [k for k in BUDGET_KEYS if p.method == "hierarchical" or not k.startswith("hl_")]
     b = resolve_budget({k: getattr(p, k) for k in own}, p.budget, BUDGET_KEYS)
     b = {k: b[k] for k in own}  # a flat row ignores hl_ overrides, as before
@@ -101,6 +103,8 @@ def run(p: Params, ctx: JobContext) -> dict:
     low, _ = load_pusht_wm(ctx.one("pusht_train_wm").file("model.npz"))
     if p.keypoint_cost != "predictability":
         low.kp_weight.fill_(1.0 if p.keypoint_cost == "uniform" else 0.0)
+    if p.action_box == "env":
+        low.action_box.copy_(torch.tensor([[-1.0, -1.0], [1.0, 1.0]]))
     high = load_pusht_hwm(ctx.one("pusht_train_hwm").file("model.npz"))[0] if p.method == "hierarchical" else None
     max_steps = int(round(p.budget_mult * p.d))
     env = PushTEnv(resolution=low.cfg.image_size)
@@ -112,7 +116,8 @@ def run(p: Params, ctx: JobContext) -> dict:
 
     if p.method == "subgoals":  # the demonstration's states, rendered and encoded as the goal is
         planner = demo_subgoal_planner(
-            low_level_cem(planner_spec(p, b).low, low.rollout, low.cost, low.cfg.step_action_dim), chosen,
+            low_level_cem(planner_spec(p, b).low, low.rollout, low.cost, low.cfg.step_action_dim, low.action_box.tolist()),
+            chosen,
             lambda q: encode(np.stack([env.render_at(x) for x in q]), q, np.zeros_like(q), None),
             p.budget_mult, p.frameskip, max_steps)
     else:

@@ -33,7 +33,7 @@ def test_a_family_of_the_pipeline_file_selects_its_stages_and_what_they_need(cap
     stages = {ln.split("[")[0].split()[0] for ln in capsys.readouterr().out.splitlines() if ln and not ln[0].isdigit()}
     assert "pusht_report" in stages and "pusht_train_wm" in stages and not {"report", "layouts", "train_pldm"} & stages
     assert hwm([*args, "--family", "cube"]) == 2
-    assert "unknown family; families: maze, pusht" in capsys.readouterr().err
+    assert "unknown family; families: franka, maze, pusht" in capsys.readouterr().err
 
 
 def test_gc_keeps_referenced_and_asks_before_deleting(toy, capsys):  # noqa: F811

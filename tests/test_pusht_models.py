@@ -119,7 +119,9 @@ def test_learned_planners_run_closed_loop_and_the_agent_only_row_takes_the_agent
         budget.update(hl_samples=32, hl_iterations=3, hl_horizon=2)
     cost = "agent_only" if method == "agent_only" else "predictability"  # the baseline: flat, no block in the cost
     method = "flat" if method == "agent_only" else method
-    summary = stage.run(stage.Params(method=method, d=10, budget=budget, budget_mult=3.0, elites=8, keypoint_cost=cost), ctx)
+    # 50 env steps: inside its data's action box (|a| <= 0.32, a target <= 32 units ahead) the agent walks slower than with
+    # the env's whole box, which reached the goal inside 30
+    summary = stage.run(stage.Params(method=method, d=10, budget=budget, budget_mult=5.0, elites=8, keypoint_cost=cost), ctx)
     res = PushTSweepResults.from_json((ctx.out / "results.json").read_text())
     assert res.method == method and len(res.trials) == 1 and summary["n"] == 1
     assert row_of(res) == ("flat_agent_only" if cost == "agent_only" else method)
@@ -130,7 +132,7 @@ def test_learned_planners_run_closed_loop_and_the_agent_only_row_takes_the_agent
     # too, so tiny a pose encoder's block reading follows the agent's pixels and pulls the plan off the goal
     # (measured 2026-12-25: 46 units off), so the other rows check the closed loop and the schema only.
     if cost == "agent_only":
-        assert t.success and t.steps < 30
+        assert t.success and t.steps < 50
 
 
 def test_keypoints_that_jitter_weigh_less_in_the_planning_cost():

@@ -16,7 +16,6 @@ import torch
 from hwm.eval import EvalTrial, evaluate, trial_seeds
 from hwm.franka.env import EnvParams, FrankaEnv
 from hwm.franka.tasks import TASKS, FrankaTrial
-from hwm.planners.hierarchical import FlatPlanner
 from hwm.planners.spec import SamplerSpec, build_sampler
 from hwm.planners.subgoals import ScheduledSubgoalPlanner
 
@@ -43,10 +42,6 @@ def action_cem(spec: SamplerSpec, rollout, cost):
     return build_sampler(spec, rollout, cost, ACTION_DIM, lower=[-1.0] * ACTION_DIM, upper=[1.0] * ACTION_DIM)
 
 
-def flat_planner(low, max_steps: int) -> FlatPlanner:
-    return FlatPlanner(low, max_steps=max_steps)
-
-
 def subgoal_planner(low, chosen: list[FrankaTrial], encode_states, reached, steps_per: int,
                     max_steps: int) -> ScheduledSubgoalPlanner:
     """`low` toward each trial's manual subgoals (its `via_qpos`, at most `steps_per` actions
@@ -61,13 +56,12 @@ def run_trials(chosen: list[FrankaTrial], planner, encode, seed: int, k: int, re
                progress=None) -> list[dict]:
     """Every trial closed loop, planned together, each with its own planner seed drawn from `seed`.
     resolution: rendered frames for a learned encoder, None for the state-based rows."""
-    trials = [EvalTrial(np.array(t.start_qpos), np.array(t.start_qvel), np.array(t.goal_qpos), seed=s)
+    trials = [EvalTrial(np.array(t.start_qpos), np.array(t.start_qvel), np.array(t.goal_qpos), seed=s, env_key=t.kind)
               for t, s in zip(chosen, trial_seeds(seed, len(chosen)))]
     envs: list[FrankaEnv] = []
 
     def make_env(trial):
-        kind = TASKS[chosen[len(envs)].task].kind
-        envs.append(FrankaEnv(EnvParams(task=kind, resolution=resolution or 64), render=resolution is not None))
+        envs.append(FrankaEnv(EnvParams(task=trial.env_key, resolution=resolution or 64), render=resolution is not None))
         return envs[-1]
 
     res = evaluate(trials, make_env, encode, lambda a: a.detach().cpu().numpy(), planner, k=k,

@@ -31,8 +31,7 @@ class PushTPlannerSpec:
 def low_level_cem(spec: SamplerSpec, rollout, cost, action_dim: int, box=None):
     """A level over env actions: each of them kept inside [-1, 1] (the reference's action box), or
     inside a learned model's `box` (2, 2): where its training data has actions (PushTWM.action_box)."""
-    if box is None:
-        return build_sampler(spec, rollout, cost, action_dim, lower=[-1.0] * action_dim, upper=[1.0] * action_dim)
+    box = [[-1.0] * action_dim, [1.0] * action_dim] if box is None else box
     reps = action_dim // len(box[0])  # one box per env action of a planned step (frameskip)
     return build_sampler(spec, rollout, cost, action_dim, lower=list(box[0]) * reps, upper=list(box[1]) * reps)
 

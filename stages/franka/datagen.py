@@ -16,6 +16,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from stages.api import JobContext
+from stages.episodes import validate  # noqa: F401 - the shard rule, read by the pipeline loader
 
 EPISODE_FORMAT = "hwm-franka-episodes/1"
 EPISODE_FIELDS = {"frame": {"qpos": 18, "qvel": 16}, "step": {"action": 4, "command": 4}, "step_ns": 200_000_000}
@@ -28,12 +29,6 @@ class Params:
     n_episodes: int = 400  # episodes of the split (the paper: DROID + RoboSet clips; scripted play here)
     steps: int = 60  # control steps (0.2 s) per episode (T); T+1 frames
     resolution: int = 64  # rendered image side in pixels (the cube is ~17 px wide at 64)
-
-
-def validate(params: dict, matrix: list[dict]) -> str | None:
-    from stages.episodes import validate as shard_rule
-
-    return shard_rule(params, matrix)
 
 
 def run(p: Params, ctx: JobContext) -> dict:

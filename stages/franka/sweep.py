@@ -45,9 +45,10 @@ def run(p: Params, ctx: JobContext) -> dict:
     import torch
 
     from hwm.franka.oracles import FrankaDynamics, state_cost
-    from hwm.franka.planning import action_cem, family_trials, flat_planner, results_json, run_trials, subgoal_planner
+    from hwm.franka.planning import action_cem, family_trials, results_json, run_trials, subgoal_planner
     from hwm.franka.tasks import load_trials
     from hwm.planners.costs import RandomCost
+    from hwm.planners.hierarchical import FlatPlanner
     from hwm.planners.spec import SamplerSpec
     from stages.evaluation import Evaluation, check_choice, resolve_budget, run_evaluation
 
@@ -69,7 +70,7 @@ def run(p: Params, ctx: JobContext) -> dict:
     if p.method == "oracle_subgoals":
         planner = subgoal_planner(low, chosen, sim.state, sim.reached, p.subgoal_steps, p.max_steps)
     else:
-        planner = flat_planner(low, p.max_steps)
+        planner = FlatPlanner(low, max_steps=p.max_steps)
     encode = lambda obs, qpos, qvel, rows: sim.state(qpos, qvel)  # noqa: E731
 
     def write(records, host, wall_s):

@@ -19,6 +19,7 @@ from dataclasses import asdict, dataclass
 from typing import Literal
 
 from stages.api import JobContext
+from stages.episodes import validate  # noqa: F401 - the shard rule, read by the pipeline loader
 
 
 @dataclass
@@ -33,12 +34,6 @@ class Params:
     agent_radius: float = 0.2  # drawn agent disc radius in cells (physics radius stays 0.1)
     render_samples: int = 4  # MSAA samples per pixel (MuJoCo default 4; 0 renders ~1.8x faster on CPU)
     compress_npz: bool = True  # deflate episodes.npz: ~60x smaller, loads about as fast at 64 px
-
-
-def validate(params: dict, matrix: list[dict]) -> str | None:
-    from stages.episodes import validate as shard_rule
-
-    return shard_rule(params, matrix)
 
 
 def run(p: Params, ctx: JobContext) -> dict:

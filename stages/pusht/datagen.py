@@ -14,6 +14,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from stages.api import JobContext
+from stages.episodes import validate  # noqa: F401 - the shard rule, read by the pipeline loader
 
 
 @dataclass
@@ -24,12 +25,6 @@ class Params:
     steps: int = 100  # control steps per episode (T); T+1 frames
     resolution: int = 64  # rendered image side in pixels (DINO-WM: 224 for DINOv2)
     noise: float = 0.05  # std of the noise added to the scripted actions
-
-
-def validate(params: dict, matrix: list[dict]) -> str | None:
-    from stages.episodes import validate as shard_rule
-
-    return shard_rule(params, matrix)
 
 
 def run(p: Params, ctx: JobContext) -> dict:

@@ -14,7 +14,7 @@ seed: 0
 families:
   maze: {description: "Diverse Maze (paper §4.3, appendix)", stages: [report]}
   pusht: {description: "Push-T (paper §4.2)", stages: [pusht_report]}
-  franka: {description: "Franka arm in simulation (paper §4.1)", stages: [franka_report, franka_datagen]}  # the data: for the world models next
+  franka: {description: "Franka arm in simulation (paper §4.1)", stages: [franka_report]}
 
 stages:
   layouts:
@@ -186,6 +186,13 @@ stages:
     matrix: {shard: {range: 4}}
     outs: [episodes.mcap, episodes.npz]
 
+  franka_valgen:
+    description: held-out scripted Franka play (the world model's diagnostics), one shard
+    entry: stages.franka.datagen:run
+    params: {n_episodes: 40, n_shards: 1}
+    matrix: {shard: [0]}
+    outs: [episodes.mcap, episodes.npz]
+
   franka_trials:
     description: test trials, 10 pick-and-place and 7 drawer configurations with start noise, the expert's end state as goal (hwm-franka-trials/1)
     entry: stages.franka.trials:run
@@ -208,10 +215,27 @@ stages:
         budget: [{samples: 32, iterations: 3, horizon: 2}]
     outs: [results.json]
 
+  franka_train_wm:
+    description: Franka low level from pixels and proprioception (keypoint autoencoder, frozen; then the predictor), with diagnostics
+    entry: stages.franka.train_wm:run
+    deps: [franka_datagen, franka_valgen]
+    outs: [model.npz, metrics.npz, diagnostics.json]
+    resources: {cpu: 2}
+
+  franka_plan:
+    description: closed-loop Franka evaluation with the learned low level (flat; flat through the manual subgoals), one job per (method, family, budget, trial set)
+    entry: stages.franka.plan:run
+    deps: [franka_trials, franka_trials_val, franka_train_wm]
+    matrix:
+      - method: [flat, subgoals]
+        family: [pick_place, drawer]
+        budget: [{samples: 128, iterations: 5, horizon: 2}]
+    outs: [results.json]
+
   franka_report:
     description: Franka success per task family and per configuration beside the paper's
     entry: stages.franka.report:run
-    deps: [franka_sweep]
+    deps: [franka_sweep, franka_plan]
     outs: [report.md, report.html, summary.json]
     publish: reports/franka
     partial_inputs: true
@@ -336,6 +360,7 @@ profiles:
     franka_trials: {params: {per_config: 2}}
     franka_trials_val: {params: {per_config: 1}}
     franka_sweep: {params: {max_trials: 1}}
+    franka_plan: {params: {max_trials: 1}}  # the simulator rows' trials: every row paired
     franka_report: {params: {profile: small}}
   seeds:
     # `make all PROFILE=seeds FAMILY=pusht`: small's Push-T rows on the first training seed, and the low and high
@@ -408,6 +433,11 @@ profiles:
         - {method: [flat], keypoint_cost: [agent_only], d: [25], budget: [{samples: 16, iterations: 2, horizon: 3}]}
     pusht_report: {params: {profile: quick}}
     franka_datagen: {params: {n_episodes: 4, n_shards: 2, steps: 20}, matrix: {shard: [0, 1]}}
+    franka_valgen: {params: {n_episodes: 2, steps: 20}}
+    franka_train_wm: {params: {ae_steps: 20, ae_batch: 8, pred_steps: 20, pred_batch: 16, horizon: 2, hidden: 32, depth: 1}}
+    franka_plan:
+      params: {max_steps: 12}
+      matrix: [{method: [flat, subgoals], family: [pick_place], budget: [{samples: 8, iterations: 1, horizon: 2}]}]
     franka_trials: {params: {per_config: 1, tasks: [pick_place_0, drawer_0]}}
     franka_trials_val: {params: {per_config: 1, tasks: [pick_place_0, drawer_0]}}
     franka_sweep:

@@ -117,6 +117,44 @@ class WindowStream:
         return sum(self._batches_in_visit(self._group(v)) for v in range(self.visits_per_epoch))
 
 
+# --- predictor windows over encoded episodes (z (E, T+1, D), action (E, T, A)) ----------
+
+def windows(z: torch.Tensor, action: torch.Tensor, start: np.ndarray, ep: np.ndarray, horizon: int,
+            frameskip: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """-> latents every `frameskip` frames (B, horizon+1, D) and the actions between them
+    flattened per planned step (B, horizon, frameskip * action_dim)."""
+    e = torch.from_numpy(ep)[:, None]
+    frames = torch.from_numpy(start[:, None] + np.arange(0, frameskip * horizon + 1, frameskip)[None])
+    steps = torch.from_numpy(start[:, None] + np.arange(frameskip * horizon)[None])
+    return z[e, frames], action[e, steps].reshape(len(ep), horizon, -1)
+
+
+def predictor_batches(z: torch.Tensor, action: torch.Tensor, horizon: int, frameskip: int, batch: int,
+                      seed: int) -> Callable[[int], tuple[torch.Tensor, torch.Tensor]]:
+    """batch(step) -> windows of that step: a pure function of (seed, step), so a resumed run
+    sees the batches the killed one would have."""
+    E, T1 = z.shape[:2]
+    if T1 <= frameskip * horizon:
+        raise ValueError(f"episodes of {T1} frames are too short for {horizon} planned steps of {frameskip}")
+
+    def at(step: int):
+        rng = np.random.default_rng([seed % 2**63, 2, step])
+        return windows(z, action, rng.integers(0, T1 - frameskip * horizon, batch), rng.integers(0, E, batch),
+                       horizon, frameskip)
+    return at
+
+
+def action_box(action: np.ndarray, quantile: float) -> torch.Tensor:
+    """action (..., A) -> (2, A): each dimension's [1 - quantile, quantile] quantile, the box a
+    planner's actions are kept in so that it asks the model only for what the data showed it
+    (quantile 0: the env's whole [-1, 1])."""
+    a = np.asarray(action, dtype=np.float64).reshape(-1, np.shape(action)[-1])
+    if quantile <= 0:
+        return torch.tensor([[-1.0] * a.shape[1], [1.0] * a.shape[1]])
+    lo, hi = np.quantile(a, 1 - quantile, axis=0), np.quantile(a, quantile, axis=0)
+    return torch.as_tensor(np.stack([np.minimum(lo, 0.0), np.maximum(hi, 0.0)]), dtype=torch.float32)
+
+
 # --- optimisation ---------------------------------------------------------------------------
 
 @dataclass

@@ -1,6 +1,7 @@
 """The Franka report: success per task family and per configuration beside the paper's §4.1.
 
-Input: the `hwm-franka-results/1` documents of the sweep (and, later, the learned rows). A row
+Input: the `hwm-franka-results/1` documents of the sweep (the simulator's rows, chance) and of
+`franka_plan` (the learned low level's rows). A row
 (method × family) with several planner configurations is read at the test point of the one that
 did best on validation trials (hwm.analysis.selection); the tables show test trials only, with
 95% Clopper-Pearson intervals, the chance row first and the simulator's ceiling beside the rest.
@@ -19,6 +20,8 @@ ROWS = {
     "random": ("chance (goal-blind CEM)", None),
     "oracle": ("simulator, flat", ("0 / 0%", "30%")),
     "oracle_subgoals": ("simulator + manual subgoals (ceiling)", ("80 / 80%", "–")),
+    "flat": ("learned low level, flat", ("0 / 0%", "30%")),
+    "subgoals": ("learned low level + manual subgoals", ("80 / 80%", "–")),
 }
 COLUMNS = (("pick_place", "pick-and-place"), ("drawer_at_handle", "drawer, from the handle (greedy)"),
            ("drawer_from_home", "drawer, from home (non-greedy)"))
@@ -109,8 +112,9 @@ def _pareto(out_dir: Path, docs: list[dict], profile: str) -> str:
                                                    "label": ",".join(f"{k}{v}" for k, v in sorted(d["budget"].items()))})
     name = "pareto_pick_place.png"
     pareto_plot(series, out_dir / name, f"Franka pick-and-place ({profile}, test trials)",
-                "success vs planning time", paper_success={"oracle": 0.0, "oracle_subgoals": 0.8},
-                labels={m: ROWS[m][0] for m in series}, short_names={"oracle": "flat", "oracle_subgoals": "manual subgoals"})
+                "success vs planning time", paper_success={"oracle": 0.0, "oracle_subgoals": 0.8, "flat": 0.0, "subgoals": 0.8},
+                labels={m: ROWS[m][0] for m in series},
+                short_names={"oracle": "sim flat", "oracle_subgoals": "sim subgoals", "flat": "flat", "subgoals": "subgoals"})
     return name
 
 
@@ -125,9 +129,9 @@ def _rate(records: list[dict]) -> float | None:
 def _claims(rows: dict[str, list[dict]]) -> list[str]:
     """Paired differences on the trials two rows share (McNemar): the ceiling against flat."""
     out = []
-    if "oracle_subgoals" in rows and "oracle" in rows:
-        a, b = trial_outcomes(rows["oracle_subgoals"]), trial_outcomes(rows["oracle"])
-        pp = paired(a, b)
-        out.append(f"simulator + manual subgoals vs simulator flat, paired on {pp.n} trials: {pp.only_a} solved by the "
-                   f"subgoal row only, {pp.only_b} by flat only (McNemar p = {pp.p_value:.3g})")
+    for a_row, b_row in (("oracle_subgoals", "oracle"), ("subgoals", "flat"), ("oracle_subgoals", "subgoals")):
+        if a_row in rows and b_row in rows:
+            pp = paired(trial_outcomes(rows[a_row]), trial_outcomes(rows[b_row]))
+            out.append(f"{ROWS[a_row][0]} vs {ROWS[b_row][0]}, paired on {pp.n} trials: {pp.only_a} solved by the "
+                       f"first only, {pp.only_b} by the second only (McNemar p = {pp.p_value:.3g})")
     return out

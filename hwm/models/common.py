@@ -2,6 +2,8 @@
 parameter counts and the no-pickle checkpoint arrays. Imports no family."""
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import torch
 import torch.nn as nn
@@ -61,3 +63,21 @@ def state_arrays(module: nn.Module, prefix: str = "") -> dict[str, np.ndarray]:
 def load_state_arrays(module: nn.Module, arrays: dict[str, np.ndarray], prefix: str = "") -> None:
     sd = {k[len(prefix):]: torch.from_numpy(np.array(v)) for k, v in arrays.items() if k.startswith(prefix)}
     module.load_state_dict(sd, strict=True)
+
+
+def save_model(path, model: nn.Module, meta: dict | None = None) -> None:
+    """Weights under 'w/', `model.cfg` and `meta` as JSON strings (np.savez keeps float32 bits; no pickle)."""
+    arrays = state_arrays(model, "w/")
+    arrays["config_json"] = np.array(model.cfg.to_json())
+    arrays["meta_json"] = np.array(json.dumps(meta or {}, sort_keys=True))
+    with open(path, "wb") as f:
+        np.savez(f, **arrays)
+
+
+def load_model(path, build) -> tuple[nn.Module, dict]:
+    """build(config dict) -> the module; -> (the module with the stored weights, in eval mode; meta)."""
+    with np.load(path, allow_pickle=False) as data:
+        arrays = {k: data[k] for k in data.files}
+    model = build(json.loads(str(arrays["config_json"])))
+    load_state_arrays(model, arrays, "w/")
+    return model.eval(), json.loads(str(arrays["meta_json"]))

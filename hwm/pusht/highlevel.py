@@ -19,8 +19,9 @@ import numpy as np
 import torch
 import torch.nn as nn
 
-from hwm.models.common import MacroActionEncoder, autoregressive
-from hwm.pusht.wm import Predictor, PushTWMConfig, load_model, save_model
+from hwm.models.common import MacroActionEncoder, autoregressive, load_model, save_model
+from hwm.models.keypoints import Predictor
+from hwm.pusht.wm import PushTWMConfig
 
 
 @dataclass

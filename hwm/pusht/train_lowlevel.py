@@ -24,9 +24,9 @@ from hwm.models.common import count_params
 from hwm.pusht import wm
 from hwm.pusht.pose import pose_loss
 from hwm.pusht.recipes import LowLevelTraining
-from hwm.pusht.training import (action_box, best_of_restarts, encode_episodes, pose_probe, predictability_weights,
-                                prediction_error, predictor_batches)
-from hwm.training import OptimConfig, train_loop
+from hwm.pusht.training import (best_of_restarts, encode_episodes, pose_probe, predictability_weights,
+                                prediction_error)
+from hwm.training import OptimConfig, action_box, predictor_batches, train_loop
 
 
 def train_lowlevel(p: LowLevelTraining, train: dict, val: dict, seed: int, scratch: Path,

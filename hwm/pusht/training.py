@@ -5,10 +5,10 @@ high level then train on windows of those vectors (milliseconds per batch, not a
 """
 from __future__ import annotations
 
-from typing import Callable
-
 import numpy as np
 import torch
+
+from hwm.training import windows
 
 KEYS = ("obs", "qpos", "qvel", "action")
 
@@ -33,31 +33,6 @@ def encode_episodes(model, obs: np.ndarray, qpos: np.ndarray, qvel: np.ndarray, 
     v = torch.from_numpy(qvel.reshape(E * T1, -1)).float()
     z = torch.cat([model.encode(o[i:i + chunk], q[i:i + chunk], v[i:i + chunk]) for i in range(0, E * T1, chunk)])
     return z.view(E, T1, -1)
-
-
-def windows(z: torch.Tensor, action: torch.Tensor, start: np.ndarray, ep: np.ndarray, horizon: int,
-            frameskip: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """-> latents every `frameskip` frames (B, horizon+1, D) and the actions between them
-    flattened per planned step (B, horizon, frameskip * 2)."""
-    e = torch.from_numpy(ep)[:, None]
-    frames = torch.from_numpy(start[:, None] + np.arange(0, frameskip * horizon + 1, frameskip)[None])
-    steps = torch.from_numpy(start[:, None] + np.arange(frameskip * horizon)[None])
-    return z[e, frames], action[e, steps].reshape(len(ep), horizon, -1)
-
-
-def predictor_batches(z: torch.Tensor, action: torch.Tensor, horizon: int, frameskip: int, batch: int,
-                      seed: int) -> Callable[[int], tuple[torch.Tensor, torch.Tensor]]:
-    """batch(step) -> windows of that step: a pure function of (seed, step), so a resumed run
-    sees the batches the killed one would have."""
-    E, T1 = z.shape[:2]
-    if T1 <= frameskip * horizon:
-        raise ValueError(f"episodes of {T1} frames are too short for {horizon} planned steps of {frameskip}")
-
-    def at(step: int):
-        rng = np.random.default_rng([seed % 2**63, 2, step])
-        return windows(z, action, rng.integers(0, T1 - frameskip * horizon, batch), rng.integers(0, E, batch),
-                       horizon, frameskip)
-    return at
 
 
 def _ridge(x: np.ndarray, y: np.ndarray, ridge: float = 1e-4) -> np.ndarray:
@@ -93,18 +68,6 @@ def prediction_error(model, z: torch.Tensor, action: torch.Tensor, horizon: int,
     rng = np.random.default_rng(0)
     zz, aa = windows(z, action, rng.integers(0, T1 - frameskip * horizon, n), rng.integers(0, E, n), horizon, frameskip)
     return rollout_vs_copy(model.rollout(zz[:, 0], aa), zz, model.cfg.block_dims)
-
-
-@torch.no_grad()
-def action_box(action: np.ndarray, quantile: float) -> torch.Tensor:
-    """action (..., A) -> (2, A): each dimension's [1 - quantile, quantile] quantile, the box a
-    planner's actions are kept in so that it asks the model only for what the data showed it
-    (quantile 0: the env's whole [-1, 1])."""
-    a = np.asarray(action, dtype=np.float64).reshape(-1, np.shape(action)[-1])
-    if quantile <= 0:
-        return torch.tensor([[-1.0] * a.shape[1], [1.0] * a.shape[1]])
-    lo, hi = np.quantile(a, 1 - quantile, axis=0), np.quantile(a, quantile, axis=0)
-    return torch.as_tensor(np.stack([np.minimum(lo, 0.0), np.maximum(hi, 0.0)]), dtype=torch.float32)
 
 
 def predictability_weights(model, z: torch.Tensor, action: torch.Tensor, frameskip: int, n: int = 4096) -> torch.Tensor:

@@ -21,14 +21,13 @@ from __future__ import annotations
 import json
 from dataclasses import asdict, dataclass
 
-import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
 from hwm.pusht.env import SUCCESS_ANGLE, SUCCESS_POS
-from hwm.models.common import soft_argmax
-from hwm.models.common import autoregressive, load_state_arrays, state_arrays
+from hwm.models.common import autoregressive, load_model, save_model
+from hwm.models.keypoints import BlobDecoder, KeypointEncoder, Predictor, spread_terms
 from hwm.pusht.pose import PoseEncoder, SpriteDecoder, pose_distance
 
 TABLE_HALF = 256.0  # table units -> [-1, 1]: xy / 256 - 1
@@ -88,72 +87,6 @@ def proprio(qpos: torch.Tensor, qvel: torch.Tensor) -> torch.Tensor:
     return torch.cat([qpos[:, :2] / TABLE_HALF - 1, qvel[:, :2] / VEL_SCALE], dim=1)
 
 
-def blobs(points: torch.Tensor, size: int, std: float) -> torch.Tensor:
-    """points (B, N, 2) in [-1, 1] (x right, y down) -> Gaussian maps (B, N, size, size)."""
-    c = (torch.arange(size, dtype=points.dtype, device=points.device) + 0.5) / size * 2 - 1
-    gx = torch.exp(-(c[None, None, :] - points[..., :1]) ** 2 / (2 * std**2))  # (B, N, size) over columns
-    gy = torch.exp(-(c[None, None, :] - points[..., 1:]) ** 2 / (2 * std**2))  # over rows
-    return gy[..., :, None] * gx[..., None, :]
-
-
-def _convs(c_in: int, layers, kernel: int | None = None) -> tuple[nn.Sequential, int]:
-    mods: list[nn.Module] = []
-    for spec in layers:
-        c_out, k, stride, pad = spec if kernel is None else (spec, kernel, 1, kernel // 2)
-        mods += [nn.Conv2d(c_in, c_out, k, stride, pad), nn.GroupNorm(max(1, c_out // 4), c_out), nn.ReLU()]
-        c_in = c_out
-    return nn.Sequential(*mods), c_in
-
-
-class KeypointEncoder(nn.Module):
-    def __init__(self, cfg: PushTWMConfig):
-        super().__init__()
-        self.trunk, c = _convs(3, cfg.trunk_layers)
-        self.heat = nn.Conv2d(c, cfg.keypoints, 1)
-        self.heat_gain = nn.Parameter(torch.tensor(float(cfg.heat_gain)))
-
-    def forward(self, obs: torch.Tensor, with_logits: bool = False):
-        """obs (B, H, W, 3) uint8 -> keypoints (B, 2K) in [-1, 1], x right, y down[, heatmap logits (B, K, s, s)]."""
-        x = obs.permute(0, 3, 1, 2).float() / 255.0 - 0.5
-        logits = self.heat_gain * self.heat(self.trunk(x))
-        p, _ = soft_argmax(logits, 1.0)  # y up
-        p = (p * torch.tensor([1.0, -1.0], device=p.device)).flatten(1)
-        return (p, logits) if with_logits else p
-
-
-class BlobDecoder(nn.Module):
-    """Keypoints and the agent's xy -> the frame at recon_size² (RGB in [0, 1])."""
-
-    def __init__(self, cfg: PushTWMConfig):
-        super().__init__()
-        self.cfg = cfg
-        self.net, c = _convs(cfg.keypoints + 1, cfg.decoder_channels, cfg.decoder_kernel)
-        self.out = nn.Conv2d(c, 3, cfg.decoder_kernel, 1, cfg.decoder_kernel // 2)
-
-    def forward(self, p: torch.Tensor, agent_xy: torch.Tensor) -> torch.Tensor:
-        pts = torch.cat([p.view(len(p), -1, 2), agent_xy[:, None]], dim=1)  # (B, K+1, 2)
-        return torch.sigmoid(self.out(self.net(blobs(pts, self.cfg.recon_size, self.cfg.blob_std))))
-
-
-class Predictor(nn.Module):
-    """(z (B, D), a (B, fs * 2)) -> z' = z + MLP(z, a)."""
-
-    def __init__(self, cfg: PushTWMConfig, cond_dim: int | None = None):
-        super().__init__()
-        d_in = cfg.state_dim + (cfg.step_action_dim if cond_dim is None else cond_dim)
-        layers: list[nn.Module] = []
-        for _ in range(cfg.depth):
-            layers += [nn.Linear(d_in, cfg.hidden), nn.ReLU()]
-            d_in = cfg.hidden
-        layers.append(nn.Linear(d_in, cfg.state_dim))
-        self.net = nn.Sequential(*layers)
-        nn.init.zeros_(self.net[-1].weight)  # starts as "nothing moves"
-        nn.init.zeros_(self.net[-1].bias)
-
-    def forward(self, z: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
-        return z + self.net(torch.cat([z, cond], dim=1))
-
-
 class PushTWM(nn.Module):
     def __init__(self, cfg: PushTWMConfig):
         super().__init__()
@@ -169,7 +102,7 @@ class PushTWM(nn.Module):
         # one for the pose; ones = the plain distance, zeros = the agent alone
         self.register_buffer("kp_weight", torch.ones(1 if pose else cfg.keypoints))
         # (2, action_dim): the lowest and highest env action the planners may send it, where its training
-        # data has them (set after training: hwm.pusht.training.action_box); [-1, 1] = the env's whole box
+        # data has them (set after training: hwm.training.action_box); [-1, 1] = the env's whole box
         self.register_buffer("action_box", torch.tensor([[-1.0] * cfg.action_dim, [1.0] * cfg.action_dim]))
 
     def encode(self, obs: torch.Tensor, qpos: torch.Tensor, qvel: torch.Tensor) -> torch.Tensor:
@@ -218,11 +151,7 @@ def autoencoder_loss(model: PushTWM, obs: torch.Tensor, qpos: torch.Tensor, std_
     # moves a fraction of those, too little of a plain MSE to be learned in minutes (measured)
     weight = 1 + (fg_weight - 1) * (target.min(dim=1, keepdim=True).values < 0.95).float()
     recon = (weight * (model.decoder(p, qpos[:, :2] / TABLE_HALF - 1) - target) ** 2).mean()
-    std = F.relu(std_target - p.std(dim=0)).mean()
-    pts = p.view(len(p), -1, 2)
-    d2 = ((pts[:, :, None] - pts[:, None]) ** 2).sum(-1)  # (B, K, K)
-    K = pts.shape[1]
-    sep = (torch.exp(-d2 / (2 * sep_sigma**2)).sum(dim=(1, 2)) - K).mean() / max(1, K * (K - 1))
+    std, sep = spread_terms(p, std_target, sep_sigma)
     s = logits.shape[-1]
     empty = (F.interpolate(obs.permute(0, 3, 1, 2).float() / 255.0, size=(s, s), mode="area").min(dim=1).values > 0.95)
     prob = torch.softmax(logits.flatten(2), dim=2)  # (B, K, s*s)
@@ -241,24 +170,6 @@ def rollout_loss(model: PushTWM, z: torch.Tensor, actions: torch.Tensor) -> tupl
     copy = ((z[:, :1] - z[:, 1:]) ** 2)
     return loss, {"block": err[..., :k2].mean().detach(), "proprio": err[..., k2:].mean().detach(),
                   "copy_block": copy[..., :k2].mean().detach()}
-
-
-def save_model(path, model: nn.Module, meta: dict | None = None) -> None:
-    """Weights under 'w/', `model.cfg` and `meta` as JSON strings (np.savez keeps float32 bits; no pickle)."""
-    arrays = state_arrays(model, "w/")
-    arrays["config_json"] = np.array(model.cfg.to_json())
-    arrays["meta_json"] = np.array(json.dumps(meta or {}, sort_keys=True))
-    with open(path, "wb") as f:
-        np.savez(f, **arrays)
-
-
-def load_model(path, build) -> tuple[nn.Module, dict]:
-    """build(config dict) -> the module; -> (the module with the stored weights, in eval mode; meta)."""
-    with np.load(path, allow_pickle=False) as data:
-        arrays = {k: data[k] for k in data.files}
-    model = build(json.loads(str(arrays["config_json"])))
-    load_state_arrays(model, arrays, "w/")
-    return model.eval(), json.loads(str(arrays["meta_json"]))
 
 
 def save_pusht_wm(path, model: PushTWM, meta: dict | None = None) -> None:

@@ -1,5 +1,5 @@
 """Stage `franka_report`: the Franka success tables (per task family, per configuration) beside
-the paper's §4.1 from the `franka_sweep` results (hwm.franka.report). Writes only into ctx.out."""
+the paper's §4.1 from the `franka_sweep` and `franka_plan` results (hwm.franka.report). Writes only into ctx.out."""
 from __future__ import annotations
 
 import time
@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 
 from stages.api import JobContext
 
-SOURCES = ("franka_sweep",)
+SOURCES = ("franka_sweep", "franka_plan")
 
 
 @dataclass

@@ -147,7 +147,9 @@ def train_lowlevel(p: LowLevelTraining, train: dict, val: dict, seed: int, scrat
                       ckpt_path=scratch / "predictor.npz", ckpt_every=p.ckpt_every,
                       progress=lambda f, m="": progress(0.9 * (p.ae_steps + f * p.pred_steps) / total, "predictor " + m),
                       log=log)
-    model.action_box.copy_(action_box(train["action"], p.action_quantile))
+    box = action_box(train["action"], p.action_quantile)
+    box[:, 3] = torch.tensor([-1.0, 1.0])  # the gripper's command change is a rare jump (a grasp, a release): all of it
+    model.action_box.copy_(box)
     metrics.update({f"predictor/{k}": v for k, v in pred.items()})
     train_s = time.perf_counter() - t0
     progress(0.9, "diagnostics")

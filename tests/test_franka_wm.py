@@ -1,0 +1,101 @@
+"""The Franka learned low level (hwm.franka.wm) on a little real play: the hand's projection, a
+short training that must lower its losses, and CEM through it that must move the real arm."""
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+import torch
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from hwm.franka.env import EnvParams, FrankaEnv, default_qpos  # noqa: E402
+from hwm.franka.wm import Proprioception  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """Six 30-step play episodes to train on, two held out; a short training of both phases."""
+    from hwm.franka.data import play_episode
+    from hwm.franka.recipes import LowLevelTraining
+    from hwm.franka.train_lowlevel import load_play, train_lowlevel
+
+    torch.set_num_threads(2)
+    root = tmp_path_factory.mktemp("franka_wm")
+    env, rng = FrankaEnv(EnvParams()), np.random.default_rng(0)
+    paths = []
+    for name, n in (("train", 6), ("val", 2)):
+        eps = [play_episode(env, rng, steps=30) for _ in range(n)]
+        paths.append(root / f"{name}.npz")
+        np.savez(paths[-1], **{k: np.stack([e[k] for e in eps]) for k in ("obs", "qpos", "qvel", "action")})
+    env.close()
+    p = LowLevelTraining(ae_steps=150, ae_batch=16, pred_steps=400, pred_batch=64, horizon=2, hidden=64, depth=2)
+    model, metrics, report = train_lowlevel(p, load_play([paths[0]]), load_play([paths[1]]), 7, root, log=lambda m: None)
+    return model, metrics, report
+
+
+def test_the_camera_projection_lands_on_the_cubes_pixels():
+    env, prop = FrankaEnv(EnvParams()), Proprioception()
+    for xy in ((0.35, -0.2), (0.5, 0.0), (0.6, 0.15)):
+        img = env.reset_to(default_qpos(EnvParams(), cube_xy=xy))
+        red = (img[..., 0] > 150) & (img[..., 1] < 80) & (img[..., 2] < 80)
+        ys, xs = np.nonzero(red)
+        px = (prop.project(env.qpos[None, 9:12])[0] + 1) / 2 * img.shape[0]
+        assert np.hypot(px[0] - (xs.mean() + 0.5), px[1] - (ys.mean() + 0.5)) < 1.0  # pixels
+    env.close()
+
+
+def test_a_short_training_lowers_its_losses_and_predicts_better_than_nothing_moves(trained):
+    model, metrics, report = trained
+    recon = metrics["recon"]
+    assert recon[-20:].mean() < 0.8 * recon[:10].mean()
+    pred = metrics["predictor/loss"]
+    assert pred[-20:].mean() < pred[:10].mean()
+    # the keypoints' rollout error on its windows: below "nothing moves" (six episodes are too few to
+    # ask it of held-out ones; the stage's diagnostics report that at the real data's size)
+    assert metrics["predictor/keypoints"][-20:].mean() < metrics["predictor/copy_keypoints"][-20:].mean()
+    box = np.asarray(report["action_box"])  # the motion inside the data's quantiles, the gripper's whole range
+    assert np.all(box[0, :3] < 0) and np.all(box[1, :3] > 0) and box[:, 3].tolist() == [-1.0, 1.0]
+
+
+def _hand_error_after(model, actions_of, steps: int = 12) -> float:
+    """From home to a goal where only the arm moved (10 cm in x and y): the hand's final distance (m)."""
+    env, prop = FrankaEnv(EnvParams()), Proprioception()
+    goal = default_qpos(EnvParams())
+    target = env.ee + np.array([0.1, 0.1, 0.0])
+    for _ in range(10):  # the goal state: the arm driven there by the env itself
+        env.step(np.r_[np.clip((target - env.ee) / env.p.max_step_m, -1, 1), 0.0])
+    goal, goal_ee, goal_obs = env.qpos, env.ee, env.render()
+    enc = lambda obs, q: model.encode(torch.from_numpy(obs[None]), torch.from_numpy(prop(q[None])[0]))  # noqa: E731
+    z_goal = enc(goal_obs, goal)
+    obs = env.reset_to(default_qpos(EnvParams()))
+    for _ in range(steps):
+        a = actions_of(enc(obs, env.qpos), z_goal)
+        obs, _ = env.step(a)
+    err = float(np.linalg.norm(env.ee - goal_ee))
+    env.close()
+    return err
+
+
+def test_cem_through_the_learned_model_moves_the_real_arm_to_the_goal_and_chance_does_not(trained):
+    from hwm.planners.spec import SamplerSpec, build_sampler
+
+    model = trained[0]
+    box = model.action_box.tolist()
+    cem = build_sampler(SamplerSpec(planner="cem", samples=64, horizon=2, iterations=4, std=0.5, elites=8),
+                        model.rollout, model.cost, 4, lower=box[0], upper=box[1])
+    cem.reset([0])
+    rows = torch.tensor([0])
+
+    def plan(z, z_goal):
+        with torch.no_grad():
+            a = cem.plan(z, z_goal, rows)[0, 0].numpy()
+        cem.advance(1, rows)
+        return a
+
+    rng = np.random.default_rng(1)
+    planned = _hand_error_after(model, plan)
+    chance = _hand_error_after(model, lambda z, g: rng.uniform(-1, 1, 4))
+    assert planned < 0.03, f"the hand ended {100 * planned:.1f} cm from the goal's"
+    assert chance > 0.05

@@ -227,8 +227,14 @@ stages:
     entry: stages.franka.plan:run
     deps: [franka_trials, franka_trials_val, franka_train_wm]
     matrix:
-      - method: [flat, subgoals]
+      - method: [flat]
         family: [pick_place, drawer]
+        trials: [franka_trials_val, franka_trials]
+        budget: [{samples: 128, iterations: 5, horizon: 2}]
+      - method: [subgoals]  # how long a manual subgoal may take before the next: chosen on validation
+        family: [pick_place, drawer]
+        trials: [franka_trials_val, franka_trials]
+        subgoal_steps: [10, 25]
         budget: [{samples: 128, iterations: 5, horizon: 2}]
     outs: [results.json]
 
@@ -357,10 +363,12 @@ profiles:
     pusht_report: {params: {profile: small}}
     # Franka: two test trials per configuration (one validation); the simulator's rows plan the first of each,
     # so every row is paired on them (a simulated step with its IK costs ~6 ms: 192 of them per action)
+    # Franka: two test trials per configuration (one validation); the simulator's rows plan the first of each
+    # (a simulated step with its IK costs ~6 ms: 192 of them per action), the learned rows all of them (every
+    # row is paired on the first)
     franka_trials: {params: {per_config: 2}}
     franka_trials_val: {params: {per_config: 1}}
     franka_sweep: {params: {max_trials: 1}}
-    franka_plan: {params: {max_trials: 1}}  # the simulator rows' trials: every row paired
     franka_report: {params: {profile: small}}
   seeds:
     # `make all PROFILE=seeds FAMILY=pusht`: small's Push-T rows on the first training seed, and the low and high
@@ -437,7 +445,8 @@ profiles:
     franka_train_wm: {params: {ae_steps: 20, ae_batch: 8, pred_steps: 20, pred_batch: 16, horizon: 2, hidden: 32, depth: 1}}
     franka_plan:
       params: {max_steps: 12}
-      matrix: [{method: [flat, subgoals], family: [pick_place], budget: [{samples: 8, iterations: 1, horizon: 2}]}]
+      matrix: [{method: [flat, subgoals], family: [pick_place], trials: [franka_trials_val, franka_trials],
+                budget: [{samples: 8, iterations: 1, horizon: 2}]}]
     franka_trials: {params: {per_config: 1, tasks: [pick_place_0, drawer_0]}}
     franka_trials_val: {params: {per_config: 1, tasks: [pick_place_0, drawer_0]}}
     franka_sweep:

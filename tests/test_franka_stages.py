@@ -104,11 +104,11 @@ def _dump(tmp_path, doc: dict, name: str):
     return d
 
 
-def _doc(method, split, budget, outcomes, config="pick_place"):
+def _doc(method, split, budget, outcomes, config="pick_place", **params):
     trials = [{"task": f"{config}_{i}", "config": config, "trial_seed": 2 * i + (split == "test"), "success": ok,
                "success_any_step": ok, "planning_time_s": 1.0 + budget["samples"] / 10} for i, ok in enumerate(outcomes)]
     return {"format": "hwm-franka-results/1", "method": method, "split": split, "budget": budget,
-            "params": {"family": "pick_place" if config == "pick_place" else "drawer"}, "trials": trials}
+            "params": {"family": "pick_place" if config == "pick_place" else "drawer", **params}, "trials": trials}
 
 
 def test_the_report_scores_on_test_trials_the_budget_chosen_on_validation(tmp_path):
@@ -128,3 +128,18 @@ def test_the_report_scores_on_test_trials_the_budget_chosen_on_validation(tmp_pa
     assert "| simulator + manual subgoals (ceiling) | 1/4 (25%" in md and (tmp_path / "pareto_pick_place.png").exists()
     with pytest.raises(SelectionError):  # two test configurations and no validation point for one of them
         build_franka_report(tmp_path, docs[2:], "test", {})
+
+
+def test_a_subgoal_rows_time_per_subgoal_is_a_configuration_chosen_on_validation(tmp_path):
+    from hwm.franka.report import build_franka_report
+
+    b = {"samples": 128}
+    docs = [_doc("subgoals", "validation", b, [True, True, False], subgoal_steps=10),
+            _doc("subgoals", "validation", b, [False, False, False], subgoal_steps=25),
+            _doc("subgoals", "test", b, [True, False, False, False], subgoal_steps=10),
+            _doc("subgoals", "test", b, [True, True, True, False], subgoal_steps=25),  # better on test, not chosen
+            _doc("flat", "validation", b, [False] * 3), _doc("flat", "test", b, [False] * 4)]
+    summary = build_franka_report(tmp_path, docs, "test", {"commit": "x"})
+    assert summary["rows"]["subgoals"]["pick_place"] == 0.25
+    md = (tmp_path / "report.md").read_text()
+    assert "learned low level + manual subgoals vs learned low level, flat, paired on 4 trials: 1 solved" in md

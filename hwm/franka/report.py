@@ -25,7 +25,13 @@ ROWS = {
 }
 COLUMNS = (("pick_place", "pick-and-place"), ("drawer_at_handle", "drawer, from the handle (greedy)"),
            ("drawer_from_home", "drawer, from home (non-greedy)"))
-READ = Reading(split=lambda d: d["split"], config=lambda d: json.dumps(d["budget"], sort_keys=True),
+def config_of(doc: dict) -> str:
+    """A row's configuration: its CEM budget, and for a subgoal row how long a subgoal may take."""
+    sub = {"subgoal_steps": doc["params"].get("subgoal_steps")} if doc["method"].endswith("subgoals") else {}
+    return json.dumps({**doc["budget"], **sub}, sort_keys=True)
+
+
+READ = Reading(split=lambda d: d["split"], config=config_of,
                rate=lambda d: sum(r["success"] for r in d["trials"]) / max(1, len(d["trials"])),
                time=lambda d: sum(r["planning_time_s"] for r in d["trials"]) / max(1, len(d["trials"])))
 

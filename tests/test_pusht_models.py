@@ -165,7 +165,7 @@ def test_the_planners_keep_a_learned_models_actions_where_its_data_had_them():
 
     from hwm.planners.spec import SamplerSpec
     from hwm.pusht.planning import low_level_cem
-    from hwm.pusht.training import action_box
+    from hwm.training import action_box
 
     data = np.random.default_rng(0).uniform(-0.3, 0.25, (10, 50, 2))
     box = action_box(data, 0.995)

@@ -222,10 +222,17 @@ stages:
     outs: [model.npz, metrics.npz, diagnostics.json]
     resources: {cpu: 2}
 
+  franka_train_hwm:
+    description: Franka HWM high level (4-D macro-actions, N = 3 waypoints with a random middle one) over the frozen low-level latent
+    entry: stages.franka.train_hwm:run
+    deps: [franka_train_wm, franka_datagen, franka_valgen]
+    outs: [model.npz, metrics.npz, diagnostics.json]
+    resources: {cpu: 2}
+
   franka_plan:
-    description: closed-loop Franka evaluation with the learned low level (flat; flat through the manual subgoals), one job per (method, family, budget, trial set)
+    description: closed-loop Franka evaluation with the learned models (flat; flat through the manual subgoals; hierarchical), one job per (method, family, budget, trial set)
     entry: stages.franka.plan:run
-    deps: [franka_trials, franka_trials_val, franka_train_wm]
+    deps: [franka_trials, franka_trials_val, franka_train_wm, franka_train_hwm]
     matrix:
       - method: [flat]
         family: [pick_place, drawer]
@@ -235,6 +242,10 @@ stages:
         family: [pick_place, drawer]
         trials: [franka_trials_val, franka_trials]
         subgoal_steps: [10, 25]
+        budget: [{samples: 128, iterations: 5, horizon: 2}]
+      - method: [hierarchical]
+        family: [pick_place, drawer]
+        trials: [franka_trials_val, franka_trials]
         budget: [{samples: 128, iterations: 5, horizon: 2}]
     outs: [results.json]
 
@@ -443,9 +454,10 @@ profiles:
     franka_datagen: {params: {n_episodes: 4, n_shards: 2, steps: 20}, matrix: {shard: [0, 1]}}
     franka_valgen: {params: {n_episodes: 2, steps: 20}}
     franka_train_wm: {params: {ae_steps: 20, ae_batch: 8, pred_steps: 20, pred_batch: 16, horizon: 2, hidden: 32, depth: 1}}
+    franka_train_hwm: {params: {min_gap: 2, max_gap: 6, steps: 20, batch_size: 16, hidden: 32, depth: 1}}
     franka_plan:
       params: {max_steps: 12}
-      matrix: [{method: [flat, subgoals], family: [pick_place], trials: [franka_trials_val, franka_trials],
+      matrix: [{method: [flat, subgoals, hierarchical], family: [pick_place], trials: [franka_trials_val, franka_trials],
                 budget: [{samples: 8, iterations: 1, horizon: 2}]}]
     franka_trials: {params: {per_config: 1, tasks: [pick_place_0, drawer_0]}}
     franka_trials_val: {params: {per_config: 1, tasks: [pick_place_0, drawer_0]}}

@@ -99,3 +99,58 @@ def test_cem_through_the_learned_model_moves_the_real_arm_to_the_goal_and_chance
     chance = _hand_error_after(model, lambda z, g: rng.uniform(-1, 1, 4))
     assert planned < 0.03, f"the hand ended {100 * planned:.1f} cm from the goal's"
     assert chance > 0.05
+
+
+@pytest.fixture(scope="module")
+def high(trained, tmp_path_factory):
+    """A short training of the HWM high level over the trained low level's latents."""
+    from hwm.franka.recipes import HighLevelTraining
+    from hwm.franka.train_highlevel import train_highlevel
+
+    from hwm.franka.train_lowlevel import load_play
+
+    model, _, _ = trained
+    root = tmp_path_factory.getbasetemp()
+    paths = [next(root.glob(f"franka_wm*/{n}.npz")) for n in ("train", "val")]
+    p = HighLevelTraining(min_gap=3, max_gap=8, steps=300, batch_size=64, hidden=64, depth=2)
+    return train_highlevel(p, model, load_play([paths[0]]), load_play([paths[1]]), 3, tmp_path_factory.mktemp("hwm"),
+                           log=lambda m: None)
+
+
+def test_the_high_level_learns_its_waypoints_and_bounds_its_macro_actions(high):
+    hwm, metrics, report = high
+    assert metrics["roll"][-20:].mean() < 0.7 * metrics["roll"][:10].mean()
+    assert metrics["roll"][-20:].mean() < metrics["copy"][-20:].mean()  # better than "nothing moves"
+    assert np.all(hwm.code_low.numpy() < hwm.code_high.numpy())
+
+
+def test_the_receding_hierarchy_moves_the_real_arm_toward_the_goal(trained, high):
+    from hwm.franka.learned import receding_hierarchy
+    from hwm.planners.macro import macro_cem
+    from hwm.planners.spec import SamplerSpec, build_sampler
+
+    model, hwm = trained[0], high[0]
+    box = model.action_box.tolist()
+    low = build_sampler(SamplerSpec(planner="cem", samples=64, horizon=2, iterations=4, std=0.5, elites=8),
+                        model.rollout, model.cost, 4, lower=box[0], upper=box[1])
+    top = macro_cem(SamplerSpec(planner="cem", samples=64, horizon=2, iterations=4, std=0.0, elites=8), hwm, model.cost)
+    planner = receding_hierarchy(top, low, hwm.rollout, horizon=2, max_steps=12, hl_every=2)
+    planner.reset([0])
+    rows, t = torch.tensor([0]), [0]
+    seen = []
+
+    def plan(z, z_goal):
+        with torch.no_grad():
+            out = planner.plan(z, z_goal, t[0], rows)
+        seen.append(out.subgoal is not None)
+        planner.advance(1, rows)
+        t[0] += 1
+        return out.actions[0, 0].numpy()
+
+    err = _hand_error_after(model, plan)
+    rng = np.random.default_rng(1)
+    chance = _hand_error_after(model, lambda z, g: rng.uniform(-1, 1, 4))
+    assert all(seen)  # every step planned toward a high-level subgoal: no flat phase
+    # the goal starts 14 cm away; a high level trained for seconds on six episodes gets the hand a
+    # third of the way or more (8.5 cm measured), chance nowhere
+    assert err < 0.10 and err < chance, f"the hand ended {100 * err:.1f} cm from the goal's, chance {100 * chance:.1f}"

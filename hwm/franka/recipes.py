@@ -28,3 +28,20 @@ class LowLevelTraining:
     weight_decay: float = 1e-6
     action_quantile: float = 0.995  # the planners' action box: each dimension's data quantiles (hwm.training.action_box)
     ckpt_every: int = 200
+
+
+@dataclass
+class HighLevelTraining:
+    """`franka_train_hwm`'s params: the high level's recipe (hwm.franka.train_highlevel)."""
+    waypoints: int = 3  # paper §4.1: N = 3, a random middle one
+    min_gap: int = 4
+    max_gap: int = 12
+    macro_dim: int = 4  # paper: 4
+    hidden: int = 256
+    depth: int = 3
+    steps: int = 3000
+    batch_size: int = 256
+    lr: float = 0.001
+    weight_decay: float = 1e-6
+    bounds_percentiles: tuple = (2.0, 98.0)
+    ckpt_every: int = 200

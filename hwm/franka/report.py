@@ -22,6 +22,7 @@ ROWS = {
     "oracle_subgoals": ("simulator + manual subgoals (ceiling)", ("80 / 80%", "–")),
     "flat": ("learned low level, flat", ("0 / 0%", "30%")),
     "subgoals": ("learned low level + manual subgoals", ("80 / 80%", "–")),
+    "hierarchical": ("learned, hierarchical (HWM)", ("70 / 60%", "70%")),
 }
 COLUMNS = (("pick_place", "pick-and-place"), ("drawer_at_handle", "drawer, from the handle (greedy)"),
            ("drawer_from_home", "drawer, from home (non-greedy)"))
@@ -118,9 +119,9 @@ def _pareto(out_dir: Path, docs: list[dict], profile: str) -> str:
                                                    "label": ",".join(f"{k}{v}" for k, v in sorted(d["budget"].items()))})
     name = "pareto_pick_place.png"
     pareto_plot(series, out_dir / name, f"Franka pick-and-place ({profile}, test trials)",
-                "success vs planning time", paper_success={"oracle": 0.0, "oracle_subgoals": 0.8, "flat": 0.0, "subgoals": 0.8},
+                "success vs planning time", paper_success={"oracle": 0.0, "oracle_subgoals": 0.8, "flat": 0.0, "subgoals": 0.8, "hierarchical": 0.65},
                 labels={m: ROWS[m][0] for m in series},
-                short_names={"oracle": "sim flat", "oracle_subgoals": "sim subgoals", "flat": "flat", "subgoals": "subgoals"})
+                short_names={"oracle": "sim flat", "oracle_subgoals": "sim subgoals", "flat": "flat", "subgoals": "subgoals", "hierarchical": "HWM"})
     return name
 
 
@@ -135,7 +136,8 @@ def _rate(records: list[dict]) -> float | None:
 def _claims(rows: dict[str, list[dict]]) -> list[str]:
     """Paired differences on the trials two rows share (McNemar): the ceiling against flat."""
     out = []
-    for a_row, b_row in (("oracle_subgoals", "oracle"), ("subgoals", "flat"), ("oracle_subgoals", "subgoals")):
+    for a_row, b_row in (("oracle_subgoals", "oracle"), ("subgoals", "flat"), ("hierarchical", "flat"),
+                         ("subgoals", "hierarchical"), ("oracle_subgoals", "subgoals")):
         if a_row in rows and b_row in rows:
             pp = paired(trial_outcomes(rows[a_row]), trial_outcomes(rows[b_row]))
             out.append(f"{ROWS[a_row][0]} vs {ROWS[b_row][0]}, paired on {pp.n} trials: {pp.only_a} solved by the "

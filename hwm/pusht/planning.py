@@ -13,6 +13,7 @@ from hwm.pusht.env import PushTEnv, is_success
 from hwm.eval import EvalTrial, evaluate, trial_seeds
 from hwm.planners.frameskip import Frameskip
 from hwm.planners.hierarchical import FlatPlanner, HierarchicalConfig, HierarchicalPlanner
+from hwm.planners.macro import macro_cem
 from hwm.planners.spec import SamplerSpec, build_sampler
 from hwm.planners.subgoals import ScheduledSubgoalPlanner
 
@@ -55,9 +56,7 @@ def build_learned_planner(low, high, spec: PushTPlannerSpec, max_steps: int) -> 
     low_cem = low_level_cem(spec.low, low.rollout, low.cost, low.cfg.step_action_dim, low.action_box.tolist())
     if high is None:
         return Frameskip(FlatPlanner(low_cem, max_steps=max_steps), spec.frameskip)
-    lo, hi = high.code_low.tolist(), high.code_high.tolist()
-    high_cem = build_sampler(spec.high, high.rollout, low.cost, len(lo), lower=lo, upper=hi,
-                             std=[(h - l) / 4 for l, h in zip(lo, hi)])
+    high_cem = macro_cem(spec.high, high, low.cost)
     horizon = spec.high.horizon
     cfg = HierarchicalConfig(stride=spec.hl_stride, hl_horizon_max=horizon, hl_horizon_min=1,
                              final_flat_steps=max(0, max_steps - spec.hl_stride * horizon), hl_every=spec.hl_every)

@@ -8,6 +8,9 @@ one job per (method, task family, CEM budget, trial set): the paper's learned ro
 - `subgoals`: the same planner toward the expert's manual subgoals one after another (the trials'
   via_qpos, rendered and encoded as the goal is; at most `subgoal_steps` actions each), then the
   goal: the paper's manual-subgoal control (§5.1) with the learned model.
+- `hierarchical`: CEM over `hl_horizon` 4-D macro-actions through the HWM high level
+  (hwm.franka.highlevel) toward the goal, replanned every `hl_every` actions for the whole
+  budget; its first predicted waypoint is the low level's subgoal (hwm.franka.learned).
 CEM's actions stay inside the model's data box (FrankaWM.action_box). Success is tested where an
 executed chunk ends; the any-step figure is kept, named as lenient. Observations are rendered and
 encoded at every replan; proprioception is the arm's forward kinematics (hwm.franka.wm.Proprioception).
@@ -19,7 +22,7 @@ from dataclasses import asdict, dataclass, field
 
 from stages.api import JobContext
 
-METHODS = ("flat", "subgoals")
+METHODS = ("flat", "subgoals", "hierarchical")
 FAMILIES = ("pick_place", "drawer")
 
 
@@ -35,7 +38,12 @@ class Params:
     init_std: float = 0.5
     k: int = 1
     max_steps: int = 60
-    subgoal_steps: int = 25
+    subgoal_steps: int = field(default=25, metadata={"when": {"method": ("subgoals",)}})
+    hl_samples: int = field(default=256, metadata={"when": {"method": ("hierarchical",)}})
+    hl_iterations: int = field(default=5, metadata={"when": {"method": ("hierarchical",)}})
+    hl_horizon: int = field(default=2, metadata={"when": {"method": ("hierarchical",)}})  # N = 3 waypoints: 2 macro-steps
+    hl_elites: int = field(default=16, metadata={"when": {"method": ("hierarchical",)}})
+    hl_every: int = field(default=4, metadata={"when": {"method": ("hierarchical",)}})  # actions between high-level replans
     max_trials: int = 0
     trials: str = "franka_trials"
 
@@ -45,11 +53,14 @@ def run(p: Params, ctx: JobContext) -> dict:
     import torch
 
     from hwm.franka.env import EnvParams, FrankaEnv
+    from hwm.franka.highlevel import load_franka_hwm
+    from hwm.franka.learned import receding_hierarchy
     from hwm.franka.oracles import FrankaDynamics
     from hwm.franka.planning import family_trials, results_json, run_trials, subgoal_planner
     from hwm.franka.tasks import load_trials
     from hwm.franka.wm import Proprioception, load_franka_wm
     from hwm.planners.hierarchical import FlatPlanner
+    from hwm.planners.macro import macro_cem
     from hwm.planners.spec import SamplerSpec, build_sampler
     from stages.evaluation import Evaluation, check_choice, resolve_budget, run_evaluation
 
@@ -80,6 +91,12 @@ def run(p: Params, ctx: JobContext) -> dict:
         frames = lambda q, v: np.stack([camera.reset_to(qi, vi) for qi, vi in zip(q, v)])  # noqa: E731
         planner = subgoal_planner(low, chosen, lambda q, v: encode(frames(q, v), q, v, None), sim.reached,
                                   p.subgoal_steps, p.max_steps)
+    elif p.method == "hierarchical":
+        high, _ = load_franka_hwm(ctx.one("franka_train_hwm").file("model.npz"))
+        hl = SamplerSpec(planner="cem", samples=p.hl_samples, horizon=p.hl_horizon, iterations=p.hl_iterations,
+                         std=0.0, elites=p.hl_elites)
+        planner = receding_hierarchy(macro_cem(hl, high, model.cost), low, high.rollout, p.hl_horizon, p.max_steps,
+                                     p.hl_every)
     else:
         planner = FlatPlanner(low, max_steps=p.max_steps)
 

@@ -252,7 +252,7 @@ stages:
   franka_report:
     description: Franka success per task family and per configuration beside the paper's
     entry: stages.franka.report:run
-    deps: [franka_sweep, franka_plan]
+    deps: [franka_sweep, franka_plan, franka_trials]
     outs: [report.md, report.html, summary.json]
     publish: reports/franka
     partial_inputs: true

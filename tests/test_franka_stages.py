@@ -106,6 +106,7 @@ def _dump(tmp_path, doc: dict, name: str):
 
 def _doc(method, split, budget, outcomes, config="pick_place", **params):
     trials = [{"task": f"{config}_{i}", "config": config, "trial_seed": 2 * i + (split == "test"), "success": ok,
+               "final_cube_xyz": [0.5, 0.01 * i, 0.0225],
                "success_any_step": ok, "planning_time_s": 1.0 + budget["samples"] / 10} for i, ok in enumerate(outcomes)]
     return {"format": "hwm-franka-results/1", "method": method, "split": split, "budget": budget,
             "params": {"family": "pick_place" if config == "pick_place" else "drawer", **params}, "trials": trials}
@@ -139,7 +140,15 @@ def test_a_subgoal_rows_time_per_subgoal_is_a_configuration_chosen_on_validation
             _doc("subgoals", "test", b, [True, False, False, False], subgoal_steps=10),
             _doc("subgoals", "test", b, [True, True, True, False], subgoal_steps=25),  # better on test, not chosen
             _doc("flat", "validation", b, [False] * 3), _doc("flat", "test", b, [False] * 4)]
-    summary = build_franka_report(tmp_path, docs, "test", {"commit": "x"})
+    from hwm.franka.env import default_qpos
+    from hwm.franka.tasks import FrankaTrial
+
+    q = tuple(default_qpos())
+    trials = [FrankaTrial(task=f"pick_place_{i}", split="test", seed=2 * i + 1, start_qpos=q, start_qvel=(0.0,) * 16,
+                          goal_qpos=q, goal_qvel=(0.0,) * 16, expert_steps=30, expert_success=True, via_qpos=(q,))
+              for i in range(4)]
+    summary = build_franka_report(tmp_path, docs, "test", {"commit": "x"}, trials)
     assert summary["rows"]["subgoals"]["pick_place"] == 0.25
     md = (tmp_path / "report.md").read_text()
     assert "learned low level + manual subgoals vs learned low level, flat, paired on 4 trials: 1 solved" in md
+    assert "(outcomes_pick_place.png)" in md and (tmp_path / "outcomes_pick_place.png").stat().st_size > 10_000

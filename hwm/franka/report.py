@@ -11,6 +11,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
+
 from hwm.analysis.document import Doc
 from hwm.analysis.selection import Reading, choose
 from hwm.analysis.stats import paired, success_stats
@@ -65,7 +67,9 @@ def trial_outcomes(docs: list[dict]) -> dict[tuple, bool]:
     return {(r["task"], r["trial_seed"]): r["success"] for d in docs for r in d["trials"]}
 
 
-def build_franka_report(out_dir: Path, docs: list[dict], profile: str, provenance: dict) -> dict:
+def build_franka_report(out_dir: Path, docs: list[dict], profile: str, provenance: dict, trials=None) -> dict:
+    """trials: the test trials (hwm.franka.tasks.FrankaTrial) the rows planned, for the picture of
+    where each row left the cube; None: no picture."""
     rows = chosen_rows(docs)
     doc = Doc()
     doc.h(1, f"Franka in simulation (paper §4.1), profile `{profile}`")
@@ -94,6 +98,11 @@ def build_franka_report(out_dir: Path, docs: list[dict], profile: str, provenanc
         name = _pareto(out_dir, docs, profile)
         doc.img(name, "Pick-and-place success vs planning time per episode: every test point of every row (its frontier "
                       "drawn), one CPU; dashed: the paper's flat and manual-subgoal rows (a real robot, a GPU)")
+    if trials:
+        name = outcomes_figure(out_dir, rows, trials, profile)
+        doc.img(name, "Pick-and-place test trials from above: the cube's start (grey square), the manual subgoals' cube "
+                      "positions (grey dots), the goal (green square, the 3 cm success radius), and where each row left the "
+                      "cube (filled: success)")
     doc.h(2, "Provenance")
     doc.items([f"{k}: {v}" for k, v in provenance.items()])
     (out_dir / "report.md").write_text(doc.markdown())
@@ -143,3 +152,44 @@ def _claims(rows: dict[str, list[dict]]) -> list[str]:
             out.append(f"{ROWS[a_row][0]} vs {ROWS[b_row][0]}, paired on {pp.n} trials: {pp.only_a} solved by the "
                        f"first only, {pp.only_b} by the second only (McNemar p = {pp.p_value:.3g})")
     return out
+
+
+def outcomes_figure(out_dir: Path, rows: dict[str, list[dict]], trials, profile: str) -> str:
+    """One panel per pick-and-place test trial (its configuration's first ones): start, goal and
+    each row's final cube position, seen from above (x forward, y left; metres)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    shown = [t for t in trials if t.kind == "pick_place"][:10]
+    final = {(r["task"], r["trial_seed"], m): r for m, ds in rows.items() for d in ds for r in d["trials"]}
+    present = [m for m in ROWS if m in rows and m != "random"]
+    fig, axes = plt.subplots(2, 5, figsize=(15, 6.4), squeeze=False)
+    for ax, t in zip(axes.flat, shown):
+        start, goal = np.asarray(t.start_qpos)[9:11], np.asarray(t.goal_qpos)[9:11]
+        via = np.asarray(t.via_qpos, dtype=float).reshape(-1, 18)[:, 9:11]
+        ax.plot(-via[:, 1], via[:, 0], ".", color="0.6")
+        ax.plot(-start[1], start[0], "s", color="0.5", ms=9)
+        ax.add_patch(plt.Circle((-goal[1], goal[0]), 0.03, color="tab:green", alpha=0.3))
+        for i, m in enumerate(present):
+            r = final.get((t.task, t.seed, m))
+            if r:
+                x, y = r["final_cube_xyz"][:2]
+                ax.plot(-y, x, "o" if r["success"] else "x", color=f"C{i}", mfc=f"C{i}" if r["success"] else "none",
+                        label=ROWS[m][0])
+        ax.set_title(f"{t.task} (seed {t.seed})", fontsize=9)
+        ax.set_xlim(-0.4, 0.4)
+        ax.set_ylim(0.22, 0.72)
+        ax.set_aspect("equal")
+        ax.tick_params(labelsize=7)
+    for ax in list(axes.flat)[len(shown):]:
+        ax.axis("off")
+    handles, labels = axes.flat[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=len(labels), fontsize=9)
+    fig.suptitle(f"Franka pick-and-place ({profile}): where each row left the cube (−y right, x up)")
+    fig.tight_layout(rect=(0, 0.06, 1, 0.96))
+    name = "outcomes_pick_place.png"
+    fig.savefig(out_dir / name, dpi=90)
+    plt.close(fig)
+    return name

@@ -38,5 +38,10 @@ def run(p: Params, ctx: JobContext) -> dict:
     if p.expected_inputs:
         planned = sum(len(p.expected_inputs.get(stage, [])) for stage in SOURCES)
         provenance["missing points"] = f"{planned - len(docs)} of {planned} planned (a partial run)"
-    summary = build_franka_report(ctx.out, docs, p.profile, provenance)
+    trials = None
+    if ctx.inputs.get("franka_trials"):  # the test trials: the picture of where each row left the cube
+        from hwm.franka.tasks import load_trials
+
+        trials = load_trials(ctx.one("franka_trials").file("trials.json"))[0]
+    summary = build_franka_report(ctx.out, docs, p.profile, provenance, trials)
     return {"points": len(summary["points"])}

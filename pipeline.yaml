@@ -223,9 +223,10 @@ stages:
     resources: {cpu: 2}
 
   franka_train_hwm:
-    description: Franka HWM high level (4-D macro-actions, N = 3 waypoints with a random middle one) over the frozen low-level latent
+    description: Franka HWM high level (4-D macro-actions, N = 3 waypoints with a random middle one; or the delta-pose baseline) over the frozen low-level latent
     entry: stages.franka.train_hwm:run
     deps: [franka_train_wm, franka_datagen, franka_valgen]
+    matrix: {action_mode: [macro, delta]}
     outs: [model.npz, metrics.npz, diagnostics.json]
     resources: {cpu: 2}
 
@@ -246,6 +247,7 @@ stages:
       - method: [hierarchical]
         family: [pick_place, drawer]
         trials: [franka_trials_val, franka_trials]
+        action_mode: [macro, delta]  # HWM's learned macro-actions, the paper's delta-pose baseline
         budget: [{samples: 128, iterations: 5, horizon: 2}]
     outs: [results.json]
 
@@ -457,7 +459,9 @@ profiles:
     franka_train_hwm: {params: {min_gap: 2, max_gap: 6, steps: 20, batch_size: 16, hidden: 32, depth: 1}}
     franka_plan:
       params: {max_steps: 12}
-      matrix: [{method: [flat, subgoals, hierarchical], family: [pick_place], trials: [franka_trials_val, franka_trials],
+      matrix: [{method: [flat, subgoals], family: [pick_place], trials: [franka_trials_val, franka_trials],
+                budget: [{samples: 8, iterations: 1, horizon: 2}]},
+               {method: [hierarchical], action_mode: [macro, delta], family: [pick_place], trials: [franka_trials],
                 budget: [{samples: 8, iterations: 1, horizon: 2}]}]
     franka_trials: {params: {per_config: 1, tasks: [pick_place_0, drawer_0]}}
     franka_trials_val: {params: {per_config: 1, tasks: [pick_place_0, drawer_0]}}

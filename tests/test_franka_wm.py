@@ -154,3 +154,15 @@ def test_the_receding_hierarchy_moves_the_real_arm_toward_the_goal(trained, high
     # the goal starts 14 cm away; a high level trained for seconds on six episodes gets the hand a
     # third of the way or more (8.5 cm measured), chance nowhere
     assert err < 0.10 and err < chance, f"the hand ended {100 * err:.1f} cm from the goal's, chance {100 * chance:.1f}"
+
+
+def test_the_delta_pose_high_level_reads_the_chunks_summed_motion_and_refuses_another_size():
+    from hwm.franka.highlevel import FrankaHighConfig, FrankaHWM
+    from hwm.franka.wm import FrankaWMConfig
+
+    cfg = FrankaHighConfig(low_json=FrankaWMConfig().to_json(), max_gap=4, action_mode="delta")
+    chunks = torch.tensor([[[[0.5, 0.0, -1.0, 1.0], [0.5, 0.2, 0.0, 0.0], [0.0] * 4, [0.0] * 4]]])  # (1, 1, 4, 4)
+    mask = torch.tensor([[[1.0, 1.0, 0.0, 0.0]]])
+    assert FrankaHWM(cfg).macro_actions(chunks, mask)[0, 0].tolist() == pytest.approx([0.25, 0.05, -0.25, 0.25])
+    with pytest.raises(ValueError, match="4 dimensions"):
+        FrankaHWM(FrankaHighConfig(low_json=FrankaWMConfig().to_json(), macro_dim=8, action_mode="delta"))

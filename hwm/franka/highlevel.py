@@ -3,6 +3,9 @@
 between two waypoints, and a predictor of the next waypoint's latent, trained on segments of
 N = 3 waypoints with a random middle one (the paper's Franka recipe). The model is the families'
 shared one (hwm.models.macro.MacroWM); this file holds its Franka config.
+
+`action_mode: delta` is the paper's delta-pose baseline: the high-level action is the chunk's
+summed end-effector displacement and gripper change (4-D, no encoder to learn), the predictor the same.
 """
 from __future__ import annotations
 
@@ -24,6 +27,7 @@ class FrankaHighConfig:
     encoder_hidden: tuple = (128, 128)
     hidden: int = 256
     depth: int = 3
+    action_mode: str = "macro"  # "macro" (a learned A_psi) or "delta" (the summed delta pose: the paper's baseline)
 
     @property
     def low(self) -> FrankaWMConfig:
@@ -37,10 +41,24 @@ class FrankaHighConfig:
         return cls(**{**d, "encoder_hidden": tuple(d["encoder_hidden"])})
 
 
+ACTION_MODES = ("macro", "delta")
+
+
 class FrankaHWM(MacroWM):
     def __init__(self, cfg: FrankaHighConfig):
+        if cfg.action_mode not in ACTION_MODES:
+            raise ValueError(f"action_mode must be one of {ACTION_MODES}, got {cfg.action_mode!r}")
+        if cfg.action_mode == "delta" and cfg.macro_dim != 4:
+            raise ValueError(f"the delta pose has 4 dimensions (dx, dy, dz, gripper), not macro_dim = {cfg.macro_dim}")
         low = cfg.low
         super().__init__(cfg, low.state_dim, low.action_dim)
+
+    def macro_actions(self, chunks, mask):
+        """chunks (B, N, max_gap, 4) zero-padded -> (B, N, 4): the learned A_psi, or the delta pose (the
+        chunk's summed actions, / max_gap so that a full-speed chunk reads about 1)."""
+        if self.cfg.action_mode == "delta":
+            return chunks.sum(dim=2) / self.cfg.max_gap
+        return super().macro_actions(chunks, mask)
 
 
 def save_franka_hwm(path, model: FrankaHWM, meta: dict | None = None) -> None:

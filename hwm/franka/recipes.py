@@ -37,6 +37,7 @@ class HighLevelTraining:
     min_gap: int = 4
     max_gap: int = 12
     macro_dim: int = 4  # paper: 4
+    action_mode: str = "macro"  # "macro" (learned macro-actions) or "delta" (the summed delta pose: the paper's baseline)
     hidden: int = 256
     depth: int = 3
     steps: int = 3000

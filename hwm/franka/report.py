@@ -25,6 +25,7 @@ ROWS = {
     "flat": ("learned low level, flat", ("0 / 0%", "30%")),
     "subgoals": ("learned low level + manual subgoals", ("80 / 80%", "–")),
     "hierarchical": ("learned, hierarchical (HWM)", ("70 / 60%", "70%")),
+    "hierarchical_delta": ("learned, hierarchical, delta-pose high level (baseline)", None),
 }
 COLUMNS = (("pick_place", "pick-and-place"), ("drawer_at_handle", "drawer, from the handle (greedy)"),
            ("drawer_from_home", "drawer, from home (non-greedy)"))
@@ -43,12 +44,17 @@ def family_of(doc: dict) -> str:
     return doc["params"]["family"]
 
 
+def row_of(doc: dict) -> str:
+    """The table row a document belongs to: its method, the delta-pose high level apart."""
+    return "hierarchical_delta" if doc["params"].get("action_mode") == "delta" else doc["method"]
+
+
 def chosen_rows(docs: list[dict]) -> dict[str, list[dict]]:
-    """method -> its chosen test documents (one per task family)."""
+    """row -> its chosen test documents (one per task family)."""
     rows: dict[str, list[dict]] = {}
-    for method in dict.fromkeys(d["method"] for d in docs):
-        for family in dict.fromkeys(family_of(d) for d in docs if d["method"] == method):
-            mine = [d for d in docs if d["method"] == method and family_of(d) == family]
+    for method in dict.fromkeys(row_of(d) for d in docs):
+        for family in dict.fromkeys(family_of(d) for d in docs if row_of(d) == method):
+            mine = [d for d in docs if row_of(d) == method and family_of(d) == family]
             tests = [d for d in mine if d["split"] == "test"]
             if tests:
                 rows.setdefault(method, []).append(choose(tests, [d for d in mine if d["split"] == "validation"], READ,
@@ -124,13 +130,13 @@ def _pareto(out_dir: Path, docs: list[dict], profile: str) -> str:
         if d["split"] != "test" or not recs:
             continue
         s = success_stats([r["success"] for r in recs])
-        series.setdefault(d["method"], []).append({"time": READ.time(d), "rate": s.success_rate, "ci": s.ci95,
+        series.setdefault(row_of(d), []).append({"time": READ.time(d), "rate": s.success_rate, "ci": s.ci95,
                                                    "label": ",".join(f"{k}{v}" for k, v in sorted(d["budget"].items()))})
     name = "pareto_pick_place.png"
     pareto_plot(series, out_dir / name, f"Franka pick-and-place ({profile}, test trials)",
                 "success vs planning time", paper_success={"oracle": 0.0, "oracle_subgoals": 0.8, "flat": 0.0, "subgoals": 0.8, "hierarchical": 0.65},
                 labels={m: ROWS[m][0] for m in series},
-                short_names={"oracle": "sim flat", "oracle_subgoals": "sim subgoals", "flat": "flat", "subgoals": "subgoals", "hierarchical": "HWM"})
+                short_names={"oracle": "sim flat", "oracle_subgoals": "sim subgoals", "flat": "flat", "subgoals": "subgoals", "hierarchical": "HWM", "hierarchical_delta": "delta pose"})
     return name
 
 
@@ -146,7 +152,8 @@ def _claims(rows: dict[str, list[dict]]) -> list[str]:
     """Paired differences on the trials two rows share (McNemar): the ceiling against flat."""
     out = []
     for a_row, b_row in (("oracle_subgoals", "oracle"), ("subgoals", "flat"), ("hierarchical", "flat"),
-                         ("subgoals", "hierarchical"), ("oracle_subgoals", "subgoals")):
+                         ("hierarchical", "hierarchical_delta"), ("subgoals", "hierarchical"),
+                         ("oracle_subgoals", "subgoals")):
         if a_row in rows and b_row in rows:
             pp = paired(trial_outcomes(rows[a_row]), trial_outcomes(rows[b_row]))
             out.append(f"{ROWS[a_row][0]} vs {ROWS[b_row][0]}, paired on {pp.n} trials: {pp.only_a} solved by the "

@@ -31,7 +31,7 @@ def train_highlevel(p: HighLevelTraining, low, train: dict, val: dict, seed: int
     """low: the frozen FrankaWM; train, val: hwm.franka.train_lowlevel.load_play dicts."""
     low.requires_grad_(False)
     cfg = FrankaHighConfig(low_json=low.cfg.to_json(), waypoints=p.waypoints, min_gap=p.min_gap, max_gap=p.max_gap,
-                           macro_dim=p.macro_dim, hidden=p.hidden, depth=p.depth)
+                           macro_dim=p.macro_dim, hidden=p.hidden, depth=p.depth, action_mode=p.action_mode)
     k2 = 2 * low.cfg.keypoints
     model, metrics, report = train_macro(FrankaHWM(cfg), encode_play(low, train), torch.from_numpy(train["action"]),
                                          encode_play(low, val), torch.from_numpy(val["action"]), p, seed, scratch,

@@ -11,6 +11,8 @@ one job per (method, task family, CEM budget, trial set): the paper's learned ro
 - `hierarchical`: CEM over `hl_horizon` 4-D macro-actions through the HWM high level
   (hwm.franka.highlevel) toward the goal, replanned every `hl_every` actions for the whole
   budget; its first predicted waypoint is the low level's subgoal (hwm.franka.learned).
+  `action_mode: delta` plans the paper's delta-pose high level instead (the summed end-effector
+  change), the model of the franka_train_hwm job with the same action_mode.
 CEM's actions stay inside the model's data box (FrankaWM.action_box). Success is tested where an
 executed chunk ends; the any-step figure is kept, named as lenient. Observations are rendered and
 encoded at every replan; proprioception is the arm's forward kinematics (hwm.franka.wm.Proprioception).
@@ -44,6 +46,8 @@ class Params:
     hl_horizon: int = field(default=2, metadata={"when": {"method": ("hierarchical",)}})  # N = 3 waypoints: 2 macro-steps
     hl_elites: int = field(default=16, metadata={"when": {"method": ("hierarchical",)}})
     hl_every: int = field(default=4, metadata={"when": {"method": ("hierarchical",)}})  # actions between high-level replans
+    # the high level planned (a matrix axis shared with franka_train_hwm's): "macro" or the "delta"-pose baseline
+    action_mode: str = field(default="macro", metadata={"when": {"method": ("hierarchical",)}})
     max_trials: int = 0
     trials: str = "franka_trials"
 
@@ -93,6 +97,9 @@ def run(p: Params, ctx: JobContext) -> dict:
                                   p.subgoal_steps, p.max_steps)
     elif p.method == "hierarchical":
         high, _ = load_franka_hwm(ctx.one("franka_train_hwm").file("model.npz"))
+        if high.cfg.action_mode != p.action_mode:
+            raise ValueError(f"franka_plan asks for the {p.action_mode!r} high level but its franka_train_hwm input is "
+                             f"{high.cfg.action_mode!r}; give both stages the same action_mode axis")
         hl = SamplerSpec(planner="cem", samples=p.hl_samples, horizon=p.hl_horizon, iterations=p.hl_iterations,
                          std=0.0, elites=p.hl_elites)
         planner = receding_hierarchy(macro_cem(hl, high, model.cost), low, high.rollout, p.hl_horizon, p.max_steps,

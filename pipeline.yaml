@@ -251,10 +251,16 @@ stages:
         budget: [{samples: 128, iterations: 5, horizon: 2}]
     outs: [results.json]
 
+  franka_alignment:
+    description: the paper's action-alignment table (first plans vs the expert's delta pose to the grasp point), learned macro-actions vs delta pose
+    entry: stages.franka.alignment:run
+    deps: [franka_trials, franka_train_wm, franka_train_hwm]
+    outs: [alignment.json]
+
   franka_report:
     description: Franka success per task family and per configuration beside the paper's
     entry: stages.franka.report:run
-    deps: [franka_sweep, franka_plan, franka_trials]
+    deps: [franka_sweep, franka_plan, franka_trials, franka_alignment]
     outs: [report.md, report.html, summary.json]
     publish: reports/franka
     partial_inputs: true
@@ -469,4 +475,5 @@ profiles:
       params: {max_steps: 12}
       matrix: [{method: [random, oracle, oracle_subgoals], family: [pick_place, drawer],
                 budget: [{samples: 8, iterations: 1, horizon: 2}]}]
+    franka_alignment: {params: {samples: 8, iterations: 1, hl_samples: 8, hl_iterations: 1, seeds: 1}}
     franka_report: {params: {profile: quick}}

@@ -152,3 +152,18 @@ def test_a_subgoal_rows_time_per_subgoal_is_a_configuration_chosen_on_validation
     md = (tmp_path / "report.md").read_text()
     assert "learned low level + manual subgoals vs learned low level, flat, paired on 4 trials: 1 solved" in md
     assert "(outcomes_pick_place.png)" in md and (tmp_path / "outcomes_pick_place.png").stat().st_size > 10_000
+
+
+def test_action_alignment_scores_a_plan_that_heads_for_the_grasp_point_above_one_that_heads_for_the_goal(tmp_path):
+    from hwm.franka.alignment import alignment, summarise
+    from hwm.franka.report import build_franka_report
+
+    grasp = np.array([0.0, 0.2, -0.2])  # the expert's delta pose to the cube: sideways and down
+    toward_cube, toward_goal = alignment(np.array([0.0, 0.05, -0.05]), grasp), alignment(np.array([0.1, -0.05, 0.0]), grasp)
+    assert toward_cube[0] == pytest.approx(1.0) and toward_goal[0] < 0
+    assert toward_cube[1] == pytest.approx(0.3) and toward_goal[1] > toward_cube[1]
+    s = summarise({"hierarchical": [{"cos": 1.0, "l1": 0.3}, {"cos": 0.5, "l1": 0.5}]})["hierarchical"]
+    assert (s["n"], s["cos"], s["l1"]) == (2, 0.75, 0.4) and s["cos_se"] == pytest.approx(0.25)
+    docs = [_doc("flat", "test", {"samples": 8}, [False, False])]
+    build_franka_report(tmp_path, docs, "test", {}, aligned={"hierarchical": s})
+    assert "| hierarchical, learned macro-actions (HWM) | 0.75 ± 0.25 | 0.400 ± 0.100 | 2 | 0.88 ± 0.03" in (tmp_path / "report.md").read_text()

@@ -73,9 +73,18 @@ def trial_outcomes(docs: list[dict]) -> dict[tuple, bool]:
     return {(r["task"], r["trial_seed"]): r["success"] for d in docs for r in d["trials"]}
 
 
-def build_franka_report(out_dir: Path, docs: list[dict], profile: str, provenance: dict, trials=None) -> dict:
+# the paper's action-alignment table (appendix, Franka): mean ± SE of cosine and ℓ1
+PAPER_ALIGNMENT = {"hierarchical_delta": "0.80 ± 0.02 / 0.088 ± 0.005", "hierarchical": "0.88 ± 0.03 / 0.080 ± 0.002"}
+ALIGNMENT_ROWS = {"flat": "learned low level, flat (toward the goal)",
+                  "hierarchical": "hierarchical, learned macro-actions (HWM)",
+                  "hierarchical_delta": "hierarchical, delta-pose high level",
+                  "subgoal_reference": "reference: the low level toward the true grasp point"}
+
+
+def build_franka_report(out_dir: Path, docs: list[dict], profile: str, provenance: dict, trials=None,
+                        aligned: dict | None = None) -> dict:
     """trials: the test trials (hwm.franka.tasks.FrankaTrial) the rows planned, for the picture of
-    where each row left the cube; None: no picture."""
+    where each row left the cube; aligned: franka_alignment's summary (the action-alignment table)."""
     rows = chosen_rows(docs)
     doc = Doc()
     doc.h(1, f"Franka in simulation (paper §4.1), profile `{profile}`")
@@ -104,6 +113,16 @@ def build_franka_report(out_dir: Path, docs: list[dict], profile: str, provenanc
         name = _pareto(out_dir, docs, profile)
         doc.img(name, "Pick-and-place success vs planning time per episode: every test point of every row (its frontier "
                       "drawn), one CPU; dashed: the paper's flat and manual-subgoal rows (a real robot, a GPU)")
+    if aligned:
+        doc.h(2, "Action alignment to the expert (the paper's offline test)")
+        doc.p("From each pick-and-place test trial's start, each planner's first plan toward the goal, its primitive "
+              "actions summed, against the expert's delta pose to the grasp point: cosine similarity (higher: the plan "
+              "heads for the cube first) and ℓ1 in metres (the low level plans 2 actions, so its sum is short of the "
+              "expert's whole displacement); mean ± standard error over trials × plan seeds.")
+        doc.table(["planner", "cosine", "ℓ1 (m)", "plans", "paper: cosine / ℓ1"],
+                  [[label, f"{aligned[k]['cos']:.2f} ± {aligned[k]['cos_se']:.2f}",
+                    f"{aligned[k]['l1']:.3f} ± {aligned[k]['l1_se']:.3f}", str(aligned[k]["n"]), PAPER_ALIGNMENT.get(k, "–")]
+                   for k, label in ALIGNMENT_ROWS.items() if k in aligned])
     if trials:
         name = outcomes_figure(out_dir, rows, trials, profile)
         doc.img(name, "Pick-and-place test trials from above: the cube's start (grey square), the manual subgoals' cube "
@@ -113,7 +132,7 @@ def build_franka_report(out_dir: Path, docs: list[dict], profile: str, provenanc
     doc.items([f"{k}: {v}" for k, v in provenance.items()])
     (out_dir / "report.md").write_text(doc.markdown())
     (out_dir / "report.html").write_text(doc.html(out_dir, "hwm Franka report"))
-    summary = {"profile": profile, "rows": {m: {c: _rate([r for d in ds for r in d["trials"] if r["config"] == c])
+    summary = {"profile": profile, "alignment": aligned or {}, "rows": {m: {c: _rate([r for d in ds for r in d["trials"] if r["config"] == c])
                                                 for c, _ in COLUMNS} for m, ds in rows.items()},
                "points": [{"method": d["method"], "family": family_of(d), "split": d["split"], "budget": d["budget"],
                            "successes": sum(r["success"] for r in d["trials"]), "n": len(d["trials"])} for d in docs]}

@@ -43,5 +43,13 @@ def run(p: Params, ctx: JobContext) -> dict:
         from hwm.franka.tasks import load_trials
 
         trials = load_trials(ctx.one("franka_trials").file("trials.json"))[0]
-    summary = build_franka_report(ctx.out, docs, p.profile, provenance, trials)
+    aligned = None
+    if ctx.inputs.get("franka_alignment"):
+        from hwm.franka.alignment import ALIGNMENT_FORMAT
+
+        a = json.loads(ctx.one("franka_alignment").file("alignment.json").read_text())
+        if a.get("format") != ALIGNMENT_FORMAT:
+            raise ValueError(f"franka_alignment: format {a.get('format')!r}, expected {ALIGNMENT_FORMAT!r}")
+        aligned = a["summary"]
+    summary = build_franka_report(ctx.out, docs, p.profile, provenance, trials, aligned)
     return {"points": len(summary["points"])}

@@ -88,7 +88,7 @@ def test_the_flat_simulator_leaves_the_cube_on_pick_and_place_and_manual_subgoal
     report.run(report.Params(profile="test"), ctx)
     md = (ctx.out / "report.md").read_text()
     assert "| simulator, flat | 0/1" in md and "| simulator + manual subgoals (ceiling) | 1/1" in md
-    assert "1 solved by the subgoal row only, 0 by flat only" in md
+    assert "simulator + manual subgoals (ceiling) vs simulator, flat, paired on 1 trials: 1 solved by the first only, 0 by the second only" in md
 
 
 def test_the_flat_simulator_opens_the_drawer_from_the_handle_where_chance_does_not(tmp_path):

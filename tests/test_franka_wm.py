@@ -15,14 +15,12 @@ from hwm.franka.wm import Proprioception  # noqa: E402
 
 
 @pytest.fixture(scope="module")
-def trained(tmp_path_factory):
-    """Six 30-step play episodes to train on, two held out; a short training of both phases."""
+def play(tmp_path_factory):
+    """Six 30-step play episodes to train on, two held out (hwm.franka.train_lowlevel.load_play dicts)."""
     from hwm.franka.data import play_episode
-    from hwm.franka.recipes import LowLevelTraining
-    from hwm.franka.train_lowlevel import load_play, train_lowlevel
+    from hwm.franka.train_lowlevel import load_play
 
-    torch.set_num_threads(2)
-    root = tmp_path_factory.mktemp("franka_wm")
+    root = tmp_path_factory.mktemp("franka_play")
     env, rng = FrankaEnv(EnvParams()), np.random.default_rng(0)
     paths = []
     for name, n in (("train", 6), ("val", 2)):
@@ -30,9 +28,18 @@ def trained(tmp_path_factory):
         paths.append(root / f"{name}.npz")
         np.savez(paths[-1], **{k: np.stack([e[k] for e in eps]) for k in ("obs", "qpos", "qvel", "action")})
     env.close()
+    return load_play([paths[0]]), load_play([paths[1]])
+
+
+@pytest.fixture(scope="module")
+def trained(play, tmp_path_factory):
+    """A short training of both phases of the low level."""
+    from hwm.franka.recipes import LowLevelTraining
+    from hwm.franka.train_lowlevel import train_lowlevel
+
+    torch.set_num_threads(2)
     p = LowLevelTraining(ae_steps=150, ae_batch=16, pred_steps=400, pred_batch=64, horizon=2, hidden=64, depth=2)
-    model, metrics, report = train_lowlevel(p, load_play([paths[0]]), load_play([paths[1]]), 7, root, log=lambda m: None)
-    return model, metrics, report
+    return train_lowlevel(p, *play, 7, tmp_path_factory.mktemp("franka_wm"), log=lambda m: None)
 
 
 def test_the_camera_projection_lands_on_the_cubes_pixels():
@@ -102,19 +109,13 @@ def test_cem_through_the_learned_model_moves_the_real_arm_to_the_goal_and_chance
 
 
 @pytest.fixture(scope="module")
-def high(trained, tmp_path_factory):
+def high(trained, play, tmp_path_factory):
     """A short training of the HWM high level over the trained low level's latents."""
     from hwm.franka.recipes import HighLevelTraining
     from hwm.franka.train_highlevel import train_highlevel
 
-    from hwm.franka.train_lowlevel import load_play
-
-    model, _, _ = trained
-    root = tmp_path_factory.getbasetemp()
-    paths = [next(root.glob(f"franka_wm*/{n}.npz")) for n in ("train", "val")]
     p = HighLevelTraining(min_gap=3, max_gap=8, steps=300, batch_size=64, hidden=64, depth=2)
-    return train_highlevel(p, model, load_play([paths[0]]), load_play([paths[1]]), 3, tmp_path_factory.mktemp("hwm"),
-                           log=lambda m: None)
+    return train_highlevel(p, trained[0], *play, 3, tmp_path_factory.mktemp("hwm"), log=lambda m: None)
 
 
 def test_the_high_level_learns_its_waypoints_and_bounds_its_macro_actions(high):

@@ -332,7 +332,7 @@ profiles:
           budget: [{samples: 128, iterations: 5, horizon: 5}]
     pusht_datagen: {params: {n_episodes: 1000, n_shards: 2}, matrix: {shard: [0, 1]}}
     pusht_train_wm: {params: {ae_steps: 1200, pred_steps: 3000}}
-    pusht_train_hwm: {params: {steps: 8000}}  # 3000: 6.5 / 20 validation trials at d = 75 (2 plan seeds), 8000: 8.5 (docs/experiments.md)
+    pusht_train_hwm: {params: {steps: 4000}}  # 8000 gave +2 / 20 validation trials on one training, not on the next (docs/experiments.md); 4000 keeps the seeds profile in a session
     pusht_plan:
       # rows with several configurations plan them on the validation trials too: the report shows the test
       # point of the one that did best there (hwm.analysis.selection); the high-level horizon is the paper's per d

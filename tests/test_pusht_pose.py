@@ -4,6 +4,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 import torch
 
 from hwm.pusht.pose import pose_distance
@@ -78,3 +79,50 @@ def test_the_pose_cost_is_the_success_tests_distance_and_drops_the_block_for_the
     model = _pose_model()
     model.kp_weight.fill_(0.0)  # what pusht_plan's agent_only does
     assert abs(float(model.cost(block_off[None, None], goal)) - 1.0) < 1e-4
+
+
+def _turn(x: torch.Tensor, phi: float) -> torch.Tensor:
+    """(..., 2) vectors turned by phi in the table's (x right, y down) coordinates, as hwm.pusht.pose.rotation turns."""
+    c, s = math.cos(phi), math.sin(phi)
+    return torch.stack([c * x[..., 0] - s * x[..., 1], s * x[..., 0] + c * x[..., 1]], -1)
+
+
+def test_the_block_frame_predictor_predicts_a_turned_push_turned():
+    """The scene turned about the block (agent, its velocity, the actions and the block's angle)
+    must give the same step turned: a push learned at one block angle holds at every other."""
+    torch.manual_seed(0)
+    model = PushTWM(PushTWMConfig(encoder="pose", predictor_frame="block"))
+    for m in model.predictor.net:  # a random net: the zero-initialised last layer would predict nothing at all
+        if isinstance(m, torch.nn.Linear):
+            torch.nn.init.normal_(m.weight, std=0.2)
+    B, fs = 16, model.cfg.frameskip
+    b = torch.rand(B, 2) - 0.5
+    ang = torch.rand(B) * 6.28
+    z = torch.cat([b, torch.stack([ang.cos(), ang.sin()], 1), b + 0.2 * torch.randn(B, 2), 0.3 * torch.randn(B, 2)], 1)
+    a = 0.3 * torch.randn(B, fs, 2)
+    phi = 1.1
+
+    def turned(x):  # positions turned about the input's block position b
+        return torch.cat([b + _turn(x[:, :2] - b, phi), _turn(x[:, 2:4], phi), b + _turn(x[:, 4:6] - b, phi),
+                          _turn(x[:, 6:8], phi)], 1)
+
+    with torch.no_grad():
+        out = model.predictor(z, a.flatten(1))
+        out_turned = model.predictor(turned(z), _turn(a, phi).flatten(1))
+    assert (out - z).abs().max() > 0.05  # it predicts motion, so the check below can fail
+    assert torch.allclose(out_turned, turned(out), rtol=1e-4, atol=1e-4)
+    table = PushTWM(PushTWMConfig(encoder="pose"))  # the table-frame MLP has no such symmetry
+    for m in table.predictor.net:
+        if isinstance(m, torch.nn.Linear):
+            torch.nn.init.normal_(m.weight, std=0.2)
+    with torch.no_grad():
+        t_out, t_turned = table.predictor(z, a.flatten(1)), table.predictor(turned(z), _turn(a, phi).flatten(1))
+    assert not torch.allclose(t_turned, turned(t_out), atol=1e-2)
+
+
+def test_the_block_frame_predictor_starts_as_nothing_moves_and_needs_the_pose():
+    model = PushTWM(PushTWMConfig(encoder="pose", predictor_frame="block"))
+    z = torch.cat([torch.zeros(3, 2), torch.tensor([[0.6, 0.8]] * 3), torch.rand(3, 4)], 1)
+    assert torch.allclose(model.predictor(z, torch.rand(3, 10)), z, atol=1e-6)
+    with pytest.raises(ValueError, match="predictor_frame"):
+        PushTWM(PushTWMConfig(encoder="keypoints", predictor_frame="block"))

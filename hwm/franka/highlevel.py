@@ -53,7 +53,7 @@ class FrankaHWM(MacroWM):
         low = cfg.low
         super().__init__(cfg, low.state_dim, low.action_dim)
 
-    def macro_actions(self, chunks, mask):
+    def macro_actions(self, chunks, mask, starts=None):
         """chunks (B, N, max_gap, 4) zero-padded -> (B, N, 4): the learned A_psi, or the delta pose (the
         chunk's summed actions, / max_gap so that a full-speed chunk reads about 1)."""
         if self.cfg.action_mode == "delta":

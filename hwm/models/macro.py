@@ -39,8 +39,9 @@ class MacroWM(nn.Module):
         self.register_buffer("code_low", torch.full((cfg.macro_dim,), -float("inf")))
         self.register_buffer("code_high", torch.full((cfg.macro_dim,), float("inf")))
 
-    def macro_actions(self, chunks: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        """chunks (B, N, max_gap, A) zero-padded, mask (B, N, max_gap) -> (B, N, macro_dim)."""
+    def macro_actions(self, chunks: torch.Tensor, mask: torch.Tensor, starts: torch.Tensor | None = None) -> torch.Tensor:
+        """chunks (B, N, max_gap, A) zero-padded, mask (B, N, max_gap) -> (B, N, macro_dim); starts
+        (B, N, D): the state each chunk starts from (a family may read its chunks in that state's frame)."""
         B, N = chunks.shape[:2]
         flat = torch.cat([chunks.reshape(B * N, -1), mask.reshape(B * N, -1).to(chunks.dtype)], dim=1)
         return self.action_encoder(flat).reshape(B, N, -1)
@@ -71,13 +72,17 @@ def waypoint_windows(z: torch.Tensor, action: torch.Tensor, cfg, batch: int,
 
 def high_level_loss(model: MacroWM, zw: torch.Tensor, chunks: torch.Tensor, mask: torch.Tensor):
     """Teacher forcing (the paper's gamma_tf = 1) plus the rollout over all macro-steps."""
-    codes = model.macro_actions(chunks, mask)  # (B, N-1, macro_dim)
+    codes = model.macro_actions(chunks, mask, zw[:, :-1])  # (B, N-1, macro_dim)
     B, n = codes.shape[:2]
     tf = model.predictor(zw[:, :-1].reshape(B * n, -1), codes.reshape(B * n, -1)).view(B, n, -1)
     roll = model.rollout(zw[:, 0], codes)
     terms = {"tf": ((tf - zw[:, 1:]) ** 2).mean(), "roll": ((roll - zw[:, 1:]) ** 2).mean(),
              "copy": ((zw[:, :1] - zw[:, 1:]) ** 2).mean()}
     return terms["tf"] + terms["roll"], {k: v.detach() for k, v in terms.items()}
+
+
+def _codes(model: MacroWM, zw: torch.Tensor, chunks: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    return model.macro_actions(chunks, mask, zw[:, :-1])
 
 
 def train_macro(model: MacroWM, z: torch.Tensor, action: torch.Tensor, z_val: torch.Tensor, action_val: torch.Tensor,
@@ -103,14 +108,13 @@ def train_macro(model: MacroWM, z: torch.Tensor, action: torch.Tensor, z_val: to
     train_s = time.perf_counter() - t0
     model.eval()
     with torch.no_grad():  # the planner's box: where training macro-actions lie
-        codes = torch.cat([model.macro_actions(*waypoint_windows(z, action, cfg, 1024,
-                                                                 np.random.default_rng([seed % 2**63, 4, i]))[1:])
+        codes = torch.cat([_codes(model, *waypoint_windows(z, action, cfg, 1024, np.random.default_rng([seed % 2**63, 4, i])))
                            for i in range(8)]).reshape(-1, cfg.macro_dim).numpy()
         lo, hi = np.percentile(codes, p.bounds_percentiles, axis=0)
         model.code_low.copy_(torch.as_tensor(lo, dtype=torch.float32))
         model.code_high.copy_(torch.as_tensor(hi, dtype=torch.float32))
         zw, chunks, mask = waypoint_windows(z_val, action_val, cfg, 512, np.random.default_rng(0))
-        prediction = score(model.rollout(zw[:, 0], model.macro_actions(chunks, mask)), zw)
+        prediction = score(model.rollout(zw[:, 0], _codes(model, zw, chunks, mask)), zw)
     report = {"prediction": prediction, "code_low": lo.tolist(), "code_high": hi.tolist(), "train_seconds": train_s,
               "threads": torch.get_num_threads(),
               "params": {"action_encoder": count_params(model.action_encoder), "predictor": count_params(model.predictor)}}

@@ -13,11 +13,12 @@ Waypoint gaps are drawn uniformly in [min_gap, max_gap] env steps (4 gaps of 5-1
 from __future__ import annotations
 
 import json
+from types import SimpleNamespace
 from dataclasses import asdict, dataclass
 
 from hwm.models.common import load_model, save_model
 from hwm.models.macro import MacroWM
-from hwm.pusht.wm import PushTWMConfig
+from hwm.pusht.wm import BlockFramePredictor, PushTWMConfig, to_block_frame
 
 
 @dataclass
@@ -30,6 +31,8 @@ class PushTHighConfig:
     encoder_hidden: tuple = (128, 128)
     hidden: int = 512  # F2's MLP width (the paper scales the low level's ViT 25M -> 75M)
     depth: int = 3
+    frame: str = "table"  # "block": A_psi reads each chunk in the block's frame at its start and F2 predicts in
+    # the block's frame (the low level's pose latent only: hwm.pusht.wm.BlockFramePredictor)
 
     @property
     def low(self) -> PushTWMConfig:
@@ -47,6 +50,23 @@ class PushTHWM(MacroWM):
     def __init__(self, cfg: PushTHighConfig):
         low = cfg.low
         super().__init__(cfg, low.state_dim, low.action_dim)
+        if cfg.frame not in ("table", "block") or (cfg.frame == "block" and low.encoder != "pose"):
+            raise ValueError(f"the high level's frame must be 'table', or 'block' over the pose encoder; got "
+                             f"{cfg.frame!r} over {low.encoder!r}")
+        if cfg.frame == "block":
+            self.predictor = BlockFramePredictor(SimpleNamespace(frameskip=0, hidden=cfg.hidden, depth=cfg.depth),
+                                                 cond_dim=cfg.macro_dim)
+
+    def macro_actions(self, chunks, mask, starts=None):
+        """chunks (B, N, max_gap, 2) table-frame env actions; block frame: turned into the block's frame
+        of each chunk's start state (B, N, D), so a macro-action means the same push at every pose."""
+        if self.cfg.frame == "block":
+            if starts is None:
+                raise ValueError("a block-frame high level reads its chunks from their start states; pass starts")
+            B, N, G, A = chunks.shape
+            u = starts[..., 2:4].reshape(B * N, 2)
+            chunks = to_block_frame(u, chunks.reshape(B * N, G, A)).view(B, N, G, A)
+        return super().macro_actions(chunks, mask)
 
 
 def save_pusht_hwm(path, model: PushTHWM, meta: dict | None = None) -> None:

@@ -37,6 +37,7 @@ class LowLevelTraining:
     frameskip: int = 5  # env actions per planned step (DINO-WM: 5)
     hidden: int = 256  # predictor MLP width
     depth: int = 3  # predictor hidden layers
+    predictor_frame: str = "block"  # pose: the predictor reads and writes in the block's frame (hwm.pusht.wm.BlockFramePredictor); "table": as z is
     weight_decay: float = 1e-6
     # the planners' action box: each action dimension's [1 - q, q] quantile of the training actions (0: the
     # env's [-1, 1]); CEM searched up to |a| 0.64 (p90) where the scripted data stays under 0.36 (p99) and the
@@ -57,6 +58,7 @@ class HighLevelTraining:
     macro_dim: int = 4  # paper: 4
     hidden: int = 512
     depth: int = 3
+    frame: str = "table"  # pose: "block" reads macro-actions and predicts in the block's frame (hwm.pusht.highlevel)
     steps: int = 4000
     batch_size: int = 256
     lr: float = 0.001

@@ -36,7 +36,7 @@ def train_lowlevel(p: LowLevelTraining, train: dict, val: dict, seed: int, scrat
     S = train["obs"].shape[2]
     cfg = wm.PushTWMConfig(image_size=S, recon_size=min(32, S), keypoints=p.keypoints, blob_std=p.blob_std,
                            heat_gain=p.heat_gain, frameskip=p.frameskip, hidden=p.hidden, depth=p.depth,
-                           encoder=p.encoder)
+                           encoder=p.encoder, predictor_frame=p.predictor_frame if p.encoder == "pose" else "table")
     frames = torch.from_numpy(train["obs"].reshape(-1, S, S, 3))
     qpos = torch.from_numpy(train["qpos"].reshape(-1, 5))
     total = p.ae_steps + p.pred_steps

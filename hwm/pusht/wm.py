@@ -7,7 +7,9 @@ proprioception (DINO-WM conditions its Push-T predictor on the agent's position 
         encoder "keypoints": K soft-argmax keypoints (B, 2K), the autoencoder below
     state z = [b | agent xy (2, /256 - 1) | agent velocity (2, /VEL_SCALE)]       (B, D = block_dims + 4)
     predictor(z, a): a = `frameskip` env actions flattened (B, 2 fs) -> MLP -> z + dz (one planned
-        step = fs env steps, DINO-WM's frameskip 5)
+        step = fs env steps, DINO-WM's frameskip 5); `predictor_frame: block` (pose encoder) feeds
+        the MLP the agent, its velocity and the actions in the block's own frame and turns its
+        output back (BlockFramePredictor): a push reads the same wherever the block lies
 
 The encoder is trained first, alone, as a keypoint autoencoder (Jakab et al. 2018; Finn et al.
 2016's deep spatial autoencoder for pushing): a decoder redraws the frame at `recon_size`² from
@@ -28,7 +30,7 @@ import torch.nn.functional as F
 from hwm.pusht.env import SUCCESS_ANGLE, SUCCESS_POS
 from hwm.models.common import autoregressive, load_model, save_model
 from hwm.models.keypoints import BlobDecoder, KeypointEncoder, Predictor, spread_terms
-from hwm.pusht.pose import PoseEncoder, SpriteDecoder, pose_distance
+from hwm.pusht.pose import PoseEncoder, SpriteDecoder, pose_distance, rotation, unit
 
 TABLE_HALF = 256.0  # table units -> [-1, 1]: xy / 256 - 1
 VEL_SCALE = 250.0  # agent speed in units/s at a demonstrator's pace (25 units per 0.1 s step)
@@ -49,6 +51,7 @@ class PushTWMConfig:
     action_dim: int = 2  # per env action
     hidden: int = 256  # predictor MLP width
     depth: int = 3  # predictor hidden layers
+    predictor_frame: str = "table"  # "table": z as it is; "block" (pose only): in the block's frame
     agent_weight: float = 1.0  # weight of the agent's xy in the planning cost, beside the block's channel
     encoder: str = "keypoints"  # the block's channel: "keypoints" or "pose" (hwm.pusht.pose)
     crop_half: float = 0.375  # pose: half-width of the angle head's crop, [-1, 1] units (96 table units: the T fits)
@@ -82,6 +85,47 @@ class PushTWMConfig:
         return cls(**d)
 
 
+class BlockFramePredictor(nn.Module):
+    """The predictor in the block's frame, over the pose latent z = [b xy, u = (cos, sin) | agent
+    xy, v]: the MLP reads the agent's offset from the block, its velocity and the step's actions,
+    all turned into the block's frame (R(u)^T, hwm.pusht.pose.rotation), beside the block's table
+    position (the walls are fixed in the table's frame); it writes the step's change in that frame,
+    turned back by R(u). Planar contact does not change when the whole scene turns or moves, so
+    a push learned at one pose holds at every other; the table-frame MLP has to see each one (its
+    5-step error on the block is ~21 units / 12°, docs/experiments.md). Zero last layer: starts as
+    "nothing moves", as Predictor."""
+
+    def __init__(self, cfg, cond_dim: int | None = None):
+        """cfg: frameskip, hidden, depth. cond_dim: a condition already in the block's frame (the high
+        level's macro-action, hwm.pusht.highlevel) instead of the step's frameskip env actions."""
+        super().__init__()
+        self.fs, self.cond = cfg.frameskip if cond_dim is None else 0, cond_dim
+        d_in = 2 + 2 + (2 * cfg.frameskip if cond_dim is None else cond_dim) + 2  # offset, velocity, actions; block xy
+        layers: list[nn.Module] = []
+        for _ in range(cfg.depth):
+            layers += [nn.Linear(d_in, cfg.hidden), nn.ReLU()]
+            d_in = cfg.hidden
+        layers.append(nn.Linear(d_in, 8))  # d block xy, d u, d agent xy, d v: all in the block's frame
+        self.net = nn.Sequential(*layers)
+        nn.init.zeros_(self.net[-1].weight)
+        nn.init.zeros_(self.net[-1].bias)
+
+    def forward(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        """z (B, 8), a (B, 2 fs) table-frame actions, or (B, cond_dim) -> z' (B, 8)."""
+        b, u, agent, v = z[:, :2], unit(z[:, 2:4]), z[:, 4:6], z[:, 6:8]
+        cond = a if self.cond else to_block_frame(u, a.reshape(len(a), self.fs, 2)).flatten(1)
+        rel = torch.cat([to_block_frame(u, torch.stack([agent - b, v], 1)).flatten(1), cond, b], 1)
+        R = rotation(u)  # (B, 2, 2) block -> table
+        d = torch.einsum("bij,bnj->bni", R, self.net(rel).view(-1, 4, 2))  # (B, 4, 2) back in the table frame
+        u_new = unit(u + d[:, 1])  # R (e1 + du): the block turned by the step
+        return torch.cat([b + d[:, 0], u_new, agent + d[:, 2], v + d[:, 3]], 1)
+
+
+def to_block_frame(u: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """u (B, 2) the block's (cos, sin), x (B, n, 2) table-frame vectors -> the same in the block's frame."""
+    return torch.einsum("bji,bnj->bni", rotation(u), x)
+
+
 def proprio(qpos: torch.Tensor, qvel: torch.Tensor) -> torch.Tensor:
     """qpos (B, >=2) table units, qvel (B, 2) units/s -> (B, 4) normalised agent xy and velocity."""
     return torch.cat([qpos[:, :2] / TABLE_HALF - 1, qvel[:, :2] / VEL_SCALE], dim=1)
@@ -96,7 +140,10 @@ class PushTWM(nn.Module):
         pose = cfg.encoder == "pose"
         self.encoder = PoseEncoder(cfg) if pose else KeypointEncoder(cfg)
         self.decoder = SpriteDecoder(cfg) if pose else BlobDecoder(cfg)
-        self.predictor = Predictor(cfg)
+        if cfg.predictor_frame not in ("table", "block") or (cfg.predictor_frame == "block" and not pose):
+            raise ValueError(f"predictor_frame must be 'table', or 'block' with the pose encoder; got "
+                             f"{cfg.predictor_frame!r} with encoder {cfg.encoder!r}")
+        self.predictor = BlockFramePredictor(cfg) if cfg.predictor_frame == "block" else Predictor(cfg)
         # weight of the block's channel in the planning cost, per keypoint (1 / the predictor's 1-step
         # error on training windows, set after training: hwm.pusht.training.predictability_weights) or
         # one for the pose; ones = the plain distance, zeros = the agent alone

@@ -50,14 +50,13 @@ def demo_subgoal_planner(low, chosen, encode_states, budget_mult: float, framesk
     return Frameskip(ScheduledSubgoalPlanner(low, latents, states, is_success, steps_per, max_steps), frameskip)
 
 
-def build_learned_planner(low, high, spec: PushTPlannerSpec, max_steps: int, high_cost=None) -> Frameskip:
-    """low: hwm.pusht.wm.PushTWM; high: hwm.pusht.highlevel.PushTHWM or None (flat); high_cost: the
-    high level's cost over its predicted waypoints (default: the low level's, summed over them).
+def build_learned_planner(low, high, spec: PushTPlannerSpec, max_steps: int) -> Frameskip:
+    """low: hwm.pusht.wm.PushTWM; high: hwm.pusht.highlevel.PushTHWM or None (flat).
     -> a planner in env steps (hwm.eval's interface)."""
     low_cem = low_level_cem(spec.low, low.rollout, low.cost, low.cfg.step_action_dim, low.action_box.tolist())
     if high is None:
         return Frameskip(FlatPlanner(low_cem, max_steps=max_steps), spec.frameskip)
-    high_cem = macro_cem(spec.high, high, high_cost or low.cost)
+    high_cem = macro_cem(spec.high, high, low.cost)
     horizon = spec.high.horizon
     cfg = HierarchicalConfig(stride=spec.hl_stride, hl_horizon_max=horizon, hl_horizon_min=1,
                              final_flat_steps=max(0, max_steps - spec.hl_stride * horizon), hl_every=spec.hl_every)

@@ -173,7 +173,7 @@ stages:
   pusht_report:
     description: Push-T success table beside the paper's, Pareto plot at d = 50, plan pictures
     entry: stages.pusht.report:run
-    deps: [pusht_sweep, pusht_plan]
+    deps: [pusht_sweep, pusht_plan, pusht_train_hwm]
     outs: [report.md, report.html, summary.json]
     publish: reports/pusht
     partial_inputs: true  # hwm report builds it from the points stored so far and lists the missing ones

@@ -93,6 +93,16 @@ def test_the_high_level_predicts_waypoints_better_than_nothing_moves(trained):
     assert all(lo < hi for lo, hi in zip(diag["code_low"], diag["code_high"])) and len(diag["code_low"]) == 4
 
 
+def test_the_high_levels_errors_by_horizon_stand_beside_the_low_levels(trained):
+    """The §5.2 comparison in table units: both levels predict the agent far better than nothing moves."""
+    _, _, high = trained
+    v = json.loads((high.path / "diagnostics.json").read_text())["vs_low_level"]
+    assert v["env_steps"] == [10, 20, 30, 40]
+    for level in ("high", "low"):
+        assert v[level]["agent_units"][-1] < 0.5 * v["copy"]["agent_units"][-1]
+        assert len(v[level]["block_units"]) == len(v[level]["angle_deg"]) == 4
+
+
 @pytest.mark.parametrize("method", ["flat", "hierarchical", "subgoals", "agent_only"])
 def test_learned_planners_run_closed_loop_and_the_agent_only_row_takes_the_agent_to_its_goal(trained, method):
     """Every learned method plans closed loop through the tiny trained models and writes the results

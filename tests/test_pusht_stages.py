@@ -166,3 +166,23 @@ def test_the_report_shows_each_training_seed_and_keeps_the_first_in_its_main_tab
     seeds = md.split("## Per training seed")[1].split("## ")[0]
     assert "| 0 | 50 | 25% [0.6, 80.6] | 75% [19.4, 99.4] | 2 / 0 of 4 (p = 0.5) — hierarchical ahead |" in seeds
     assert "| 1 | 50 | 50% [6.8, 93.2] | 25% [0.6, 80.6] | 0 / 1 of 4 (p = 1) |" in seeds
+
+
+def test_the_report_sets_each_seeds_high_level_beside_its_low_level_by_horizon(tmp_path):
+    import stages.pusht.report as stage
+
+    b = {"samples": 32, "iterations": 3, "horizon": 5}
+    plan = [_results_dir(tmp_path, "a", "flat", "test", b, 1)]
+    errs = lambda x: {"block_units": [x, 2 * x], "angle_deg": [x / 2, x], "agent_units": [x / 4, x / 2]}  # noqa: E731
+    train = []
+    for seed, high in ((0, 12.0), (1, 6.0)):
+        d = tmp_path / f"hwm{seed}"
+        d.mkdir()
+        (d / "diagnostics.json").write_text(json.dumps({"vs_low_level": {
+            "env_steps": [10, 20], "high": errs(high), "low": errs(8.0), "copy": errs(20.0)}}))
+        train.append(InputArtifact("pusht_train_hwm", str(seed) * 64, d, {"replicate": seed}))
+    ctx = make_ctx(tmp_path, "pusht_report", 1, {"pusht_plan": plan, "pusht_train_hwm": train})
+    stage.run(stage.Params(profile="seeds"), ctx)
+    table = (ctx.out / "report.md").read_text().split("## Prediction error by horizon")[1].split("## ")[0]
+    assert "| 0 | 20 (2 s) | 24.0 / 12.0° / 6.0 | 16.0 / 8.0° / 4.0 | 40.0 / 20.0° / 10.0 |" in table
+    assert "| 1 | 10 (1 s) | 6.0 / 3.0° / 1.5 | 8.0 / 4.0° / 2.0 |" in table

@@ -62,7 +62,9 @@ def summarise(res: PushTSweepResults) -> dict:
 READ = Reading(split=lambda p: p["split"], config=lambda p: p["config"], rate=lambda p: p["rate"], time=lambda p: p["time"])
 
 
-def build_pusht_report(out_dir: Path, results: list[PushTSweepResults], profile: str, provenance: dict) -> dict:
+def build_pusht_report(out_dir: Path, results: list[PushTSweepResults], profile: str, provenance: dict,
+                       horizons: dict | None = None) -> dict:
+    """horizons: {training seed: hwm.pusht.training.highlevel_vs_lowlevel's dict} (the §5.2 table)."""
     every = [summarise(r) for r in results]
     seeds = sorted({p["replicate"] for p in every})
     points = [p for p in every if p["replicate"] == seeds[0]]  # the main tables: the first training seed
@@ -90,6 +92,8 @@ def build_pusht_report(out_dir: Path, results: list[PushTSweepResults], profile:
     if len(seeds) > 1:
         _seeds_table(doc, every, seeds)
     _selection_table(doc, points, chosen)
+    if horizons:
+        _horizon_table(doc, horizons)
     figures = []
     for d in ds:
         figures.append(_pareto(out_dir, [p for p in test if p["d"] == d], profile, d))
@@ -114,6 +118,23 @@ def build_pusht_report(out_dir: Path, results: list[PushTSweepResults], profile:
                "files": ["report.md", "report.html", "summary.json", *figures]}
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
     return summary
+
+
+def _horizon_table(doc: Doc, horizons: dict) -> None:
+    """The paper's §5.2 question on held-out windows: does the high level predict far frames better
+    than the low level's own rollout? (Where it does not, its subgoals cannot beat flat planning.)"""
+    doc.h(2, "Prediction error by horizon: the high level vs the low level's rollout (§5.2)")
+    doc.p("Held-out windows; the high level's waypoints every 10 env steps (its macro-actions encoded from the "
+          "window's own actions) against the low level rolled out over the same actions, and nothing moving; "
+          "mean error of the block's position (table units) and angle, and of the agent's position, against the "
+          "encoded frame there. The paper: the low level is better up to 1 s, the high level from 1.5 s.")
+    rows = []
+    for seed, h in sorted(horizons.items()):
+        for i, t in enumerate(h["env_steps"]):
+            rows.append([str(seed), f"{t} ({t / 10:.0f} s)"] + [
+                f"{h[k]['block_units'][i]:.1f} / {h[k]['angle_deg'][i]:.1f}° / {h[k]['agent_units'][i]:.1f}"
+                for k in ("high", "low", "copy")])
+    doc.table(["training seed", "env steps", "high level", "low level", "nothing moves"], rows)
 
 
 def _budget(b: dict) -> str:

@@ -15,13 +15,14 @@ import torch
 from hwm.models.macro import train_macro
 from hwm.pusht import highlevel as hl
 from hwm.pusht.recipes import HighLevelTraining
-from hwm.pusht.training import encode_episodes, rollout_vs_copy
+from hwm.pusht.training import encode_episodes, highlevel_vs_lowlevel, rollout_vs_copy
 
 
 def train_highlevel(p: HighLevelTraining, low, train: dict, val: dict, seed: int, scratch: Path,
                     progress: Callable = lambda f, m="": None, log: Callable = print):
     """low: the frozen PushTWM; train, val: hwm.pusht.training.load_episodes dicts -> (model with its
-    planner's box set, metrics {name: array}, report: held-out waypoint error beside "nothing moves")."""
+    planner's box set, metrics {name: array}, report: held-out waypoint error beside "nothing moves",
+    and beside the low level's rollout to the same frames, in table units: `vs_low_level`)."""
     low.requires_grad_(False)
     cfg = hl.PushTHighConfig(low_json=low.cfg.to_json(), waypoints=p.waypoints, min_gap=p.min_gap, max_gap=p.max_gap,
                              macro_dim=p.macro_dim, hidden=p.hidden, depth=p.depth,
@@ -32,4 +33,5 @@ def train_highlevel(p: HighLevelTraining, low, train: dict, val: dict, seed: int
                                          torch.from_numpy(val["action"]), p, seed, scratch,
                                          lambda pred, zw: rollout_vs_copy(pred, zw, low.cfg.block_dims), progress, log)
     report["config"] = json.loads(cfg.to_json())
+    report["vs_low_level"] = highlevel_vs_lowlevel(low, model, z_val, torch.from_numpy(val["action"]))
     return model, metrics, report

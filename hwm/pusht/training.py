@@ -114,3 +114,41 @@ def best_of_restarts(make_model, train, restarts: int, trial_steps: int, score_t
         models.append(model)
     best = int(np.argmin(scores)) if scores else 0
     return models[best], train(models[best], best, None), best, scores
+
+
+def _pose_errors(pred: torch.Tensor, true: torch.Tensor) -> dict:
+    """pred, true (B, m, D) pose latents -> per step: block position and agent position error in
+    table units, block angle error in degrees (the success test's quantities), means over B."""
+    def units(x):
+        return [round(float(v), 2) for v in x.norm(dim=-1).mul(256.0).mean(0)]
+    u, g = pred[..., 2:4], true[..., 2:4]
+    angle = torch.atan2(u[..., 1] * g[..., 0] - u[..., 0] * g[..., 1], (u * g).sum(-1)).abs().rad2deg().mean(0)
+    return {"block_units": units(pred[..., :2] - true[..., :2]), "angle_deg": [round(float(v), 2) for v in angle],
+            "agent_units": units(pred[..., 4:6] - true[..., 4:6])}
+
+
+@torch.no_grad()
+def highlevel_vs_lowlevel(low, high, z: torch.Tensor, action: torch.Tensor, gap: int = 10, steps: int = 4,
+                          n: int = 1024) -> dict:
+    """The paper's §5.2 comparison on held-out windows (z (E, T+1, D) encoded, action (E, T, 2)): the
+    high level's waypoint after m = 1..steps macro-steps of `gap` env steps each, the low level's
+    rollout over the same m·gap env actions, and "nothing moves", each against the encoded frame
+    there, in the success test's units (pose latent only; {} for keypoints). The hierarchy can only
+    help where the high level predicts the far frames better than the low level's own rollout."""
+    fs = low.cfg.frameskip
+    if low.cfg.encoder != "pose" or gap % fs or gap > high.cfg.max_gap:
+        return {}
+    per = gap // fs
+    E, T1 = z.shape[:2]
+    rng = np.random.default_rng(5)
+    zz, aa = windows(z, action, rng.integers(0, T1 - gap * steps, n), rng.integers(0, E, n), per * steps, fs)
+    waypoints = zz[:, ::per]  # (n, steps + 1, D)
+    chunks = torch.zeros(n, steps, high.cfg.max_gap, 2)
+    chunks[:, :, :gap] = aa.reshape(n, steps, gap, 2)
+    mask = torch.zeros(n, steps, high.cfg.max_gap)
+    mask[:, :, :gap] = 1.0
+    high_pred = high.rollout(waypoints[:, 0], high.macro_actions(chunks, mask, waypoints[:, :-1]))
+    low_pred = low.rollout(zz[:, 0], aa)[:, per - 1::per]
+    true = waypoints[:, 1:]
+    return {"env_steps": [gap * (m + 1) for m in range(steps)], "high": _pose_errors(high_pred, true),
+            "low": _pose_errors(low_pred, true), "copy": _pose_errors(waypoints[:, :1].expand_as(true), true)}

@@ -1,7 +1,10 @@
 """Stage `pusht_report`: the Push-T success table, Pareto plot at d = 50 and plan pictures from
-the `pusht_sweep` (ceiling, chance) and `pusht_plan` (learned models) results (hwm.pusht.report). Writes only into ctx.out."""
+the `pusht_sweep` (ceiling, chance) and `pusht_plan` (learned models) results, and the high level's
+prediction error by horizon beside the low level's from `pusht_train_hwm`'s diagnostics
+(hwm.pusht.report). Writes only into ctx.out."""
 from __future__ import annotations
 
+import json
 import time
 from dataclasses import dataclass, field
 
@@ -29,5 +32,10 @@ def run(p: Params, ctx: JobContext) -> dict:
     if p.expected_inputs:  # `hwm report` on a partial store: say how many planned points are not in yet
         planned = sum(len(p.expected_inputs.get(stage, [])) for stage in ("pusht_sweep", "pusht_plan"))
         provenance["missing points"] = f"{planned - len(results)} of {planned} planned (a partial run)"
-    summary = build_pusht_report(ctx.out, results, p.profile, provenance)
+    horizons = {}  # each training seed's high level vs its low level by horizon (hwm.pusht.training.highlevel_vs_lowlevel)
+    for a in ctx.inputs.get("pusht_train_hwm", []):
+        diag = json.loads(a.file("diagnostics.json").read_text()).get("vs_low_level")
+        if diag:
+            horizons[int(a.params.get("replicate", 0))] = diag
+    summary = build_pusht_report(ctx.out, results, p.profile, provenance, horizons)
     return {"points": len(summary["points"])}

@@ -330,7 +330,7 @@ profiles:
         - method: [oracle_subgoals]  # the ladder: the ceiling through the demonstration's states every 25 steps
           d: [50, 75]
           budget: [{samples: 128, iterations: 5, horizon: 5}]
-    pusht_datagen: {params: {n_episodes: 1000, n_shards: 2}, matrix: {shard: [0, 1]}}
+    pusht_datagen: {params: {n_episodes: 4000, n_shards: 2}, matrix: {shard: [0, 1]}}  # 1000: flat 84 / 42 / 56%, demonstration subgoals -> learned 54% at d = 75 against the simulator's 77 (docs/experiments.md)
     pusht_train_wm: {params: {ae_steps: 1200, pred_steps: 3000}}
     pusht_train_hwm: {params: {steps: 4000}}  # 8000 gave +2 / 20 validation trials on one training, not on the next (docs/experiments.md); 4000 keeps the seeds profile in a session
     pusht_plan:

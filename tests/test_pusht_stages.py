@@ -6,6 +6,7 @@ import logging
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from stages.api import InputArtifact, JobContext
 
@@ -25,6 +26,19 @@ def datagen(tmp_path, seed, **kw):
     ctx = make_ctx(tmp_path, "pusht_datagen", seed, {})
     summary = stage.run(p, ctx)
     return InputArtifact("pusht_valgen", f"{seed:064d}", ctx.out, {"shard": p.shard}, summary)
+
+
+def test_training_shards_load_in_order_and_shards_of_another_resolution_are_refused(tmp_path):
+    from hwm.pusht.training import load_episodes
+
+    a, b = datagen(tmp_path / "a", 3), datagen(tmp_path / "b", 4, shard=1)
+    both = load_episodes([a.path / "episodes.npz", b.path / "episodes.npz"])
+    for k in ("obs", "qpos", "qvel", "action"):
+        parts = [np.load(x.path / "episodes.npz", allow_pickle=False)[k] for x in (a, b)]
+        assert both[k].dtype == parts[0].dtype and np.array_equal(both[k], np.concatenate(parts))
+    other = datagen(tmp_path / "c", 5, resolution=24)
+    with pytest.raises(ValueError, match="different episode lengths or resolutions"):
+        load_episodes([a.path / "episodes.npz", other.path / "episodes.npz"])
 
 
 def test_a_data_shard_is_seeded_and_its_mcap_holds_the_npz_arrays(tmp_path):

@@ -14,14 +14,28 @@ KEYS = ("obs", "qpos", "qvel", "action")
 
 
 def load_episodes(paths) -> dict[str, np.ndarray]:
-    """Concatenate `episodes.npz` shards: obs (E, T+1, S, S, 3) uint8, qpos (E, T+1, 5), qvel, action."""
-    parts = []
+    """Concatenate `episodes.npz` shards: obs (E, T+1, S, S, 3) uint8, qpos (E, T+1, 5), qvel, action.
+    Each shard is copied into arrays allocated once, so the peak is the data plus one shard (a plain
+    concatenate holds every shard twice: 9.4 GB for 4000 episodes of 64-px frames)."""
+    paths = list(paths)
+    counts = []
     for p in paths:
         with np.load(p, allow_pickle=False) as d:
-            parts.append({k: d[k] for k in KEYS})
-    if len({x["obs"].shape[1:] for x in parts}) != 1:
-        raise ValueError("Push-T shards of different episode lengths or resolutions; regenerate them with one setting")
-    return {k: np.concatenate([x[k] for x in parts]) for k in KEYS}
+            counts.append(len(d["qpos"]))
+    out: dict[str, np.ndarray] = {}
+    at = 0
+    for p, n in zip(paths, counts):
+        with np.load(p, allow_pickle=False) as d:
+            for k in KEYS:
+                x = d[k]
+                if k not in out:
+                    out[k] = np.empty((sum(counts), *x.shape[1:]), dtype=x.dtype)
+                elif x.shape[1:] != out[k].shape[1:]:
+                    raise ValueError("Push-T shards of different episode lengths or resolutions; regenerate them with one setting")
+                out[k][at:at + n] = x
+                del x
+        at += n
+    return out
 
 
 @torch.no_grad()

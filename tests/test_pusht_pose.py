@@ -126,3 +126,23 @@ def test_the_block_frame_predictor_starts_as_nothing_moves_and_needs_the_pose():
     assert torch.allclose(model.predictor(z, torch.rand(3, 10)), z, atol=1e-6)
     with pytest.raises(ValueError, match="predictor_frame"):
         PushTWM(PushTWMConfig(encoder="keypoints", predictor_frame="block"))
+
+
+def test_a_block_frame_high_level_reads_a_turned_chunk_from_a_turned_block_as_the_same_macro_action():
+    from hwm.pusht.highlevel import PushTHighConfig, PushTHWM
+
+    torch.manual_seed(0)
+    high = PushTHWM(PushTHighConfig(low_json=PushTWMConfig(encoder="pose").to_json(), max_gap=6, frame="block"))
+    chunks, mask = torch.randn(3, 2, 6, 2), torch.ones(3, 2, 6)
+    ang = torch.rand(3, 2) * 6.28
+    starts = torch.zeros(3, 2, 8)
+    starts[..., 2], starts[..., 3] = ang.cos(), ang.sin()
+    turned = starts.clone()
+    turned[..., 2], turned[..., 3] = (ang + 0.7).cos(), (ang + 0.7).sin()
+    with torch.no_grad():
+        codes = high.macro_actions(chunks, mask, starts)
+        codes_turned = high.macro_actions(_turn(chunks, 0.7), mask, turned)
+        other = high.macro_actions(_turn(chunks, 0.7), mask, starts)
+    assert torch.allclose(codes, codes_turned, atol=1e-5) and not torch.allclose(codes, other, atol=1e-3)
+    with pytest.raises(ValueError, match="start states"):
+        high.macro_actions(chunks, mask)

@@ -72,6 +72,19 @@ class BlobDecoder(nn.Module):
         return torch.sigmoid(self.out(self.net(blobs(pts, self.cfg.recon_size, self.cfg.blob_std))))
 
 
+def residual_mlp(d_in: int, hidden: int, depth: int, d_out: int) -> nn.Sequential:
+    """`depth` ReLU layers of `hidden`, then a linear head initialised to zero: a predictor of z + net(.)
+    built on it starts as "nothing moves"."""
+    layers: list[nn.Module] = []
+    for _ in range(depth):
+        layers += [nn.Linear(d_in, hidden), nn.ReLU()]
+        d_in = hidden
+    layers.append(nn.Linear(d_in, d_out))
+    nn.init.zeros_(layers[-1].weight)
+    nn.init.zeros_(layers[-1].bias)
+    return nn.Sequential(*layers)
+
+
 class Predictor(nn.Module):
     """(z (B, D), a (B, step_action_dim) or a condition (B, cond_dim)) -> z' = z + MLP(z, a).
     cfg: state_dim, step_action_dim, hidden, depth."""
@@ -79,14 +92,7 @@ class Predictor(nn.Module):
     def __init__(self, cfg: PushTWMConfig, cond_dim: int | None = None):
         super().__init__()
         d_in = cfg.state_dim + (cfg.step_action_dim if cond_dim is None else cond_dim)
-        layers: list[nn.Module] = []
-        for _ in range(cfg.depth):
-            layers += [nn.Linear(d_in, cfg.hidden), nn.ReLU()]
-            d_in = cfg.hidden
-        layers.append(nn.Linear(d_in, cfg.state_dim))
-        self.net = nn.Sequential(*layers)
-        nn.init.zeros_(self.net[-1].weight)  # starts as "nothing moves"
-        nn.init.zeros_(self.net[-1].bias)
+        self.net = residual_mlp(d_in, cfg.hidden, cfg.depth, cfg.state_dim)
 
     def forward(self, z: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         return z + self.net(torch.cat([z, cond], dim=1))

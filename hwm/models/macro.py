@@ -72,7 +72,7 @@ def waypoint_windows(z: torch.Tensor, action: torch.Tensor, cfg, batch: int,
 
 def high_level_loss(model: MacroWM, zw: torch.Tensor, chunks: torch.Tensor, mask: torch.Tensor):
     """Teacher forcing (the paper's gamma_tf = 1) plus the rollout over all macro-steps."""
-    codes = model.macro_actions(chunks, mask, zw[:, :-1])  # (B, N-1, macro_dim)
+    codes = _codes(model, zw, chunks, mask)  # (B, N-1, macro_dim)
     B, n = codes.shape[:2]
     tf = model.predictor(zw[:, :-1].reshape(B * n, -1), codes.reshape(B * n, -1)).view(B, n, -1)
     roll = model.rollout(zw[:, 0], codes)

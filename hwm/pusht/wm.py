@@ -29,7 +29,7 @@ import torch.nn.functional as F
 
 from hwm.pusht.env import SUCCESS_ANGLE, SUCCESS_POS
 from hwm.models.common import autoregressive, load_model, save_model
-from hwm.models.keypoints import BlobDecoder, KeypointEncoder, Predictor, spread_terms
+from hwm.models.keypoints import BlobDecoder, KeypointEncoder, Predictor, residual_mlp, spread_terms
 from hwm.pusht.pose import PoseEncoder, SpriteDecoder, pose_distance, rotation, unit
 
 TABLE_HALF = 256.0  # table units -> [-1, 1]: xy / 256 - 1
@@ -101,14 +101,7 @@ class BlockFramePredictor(nn.Module):
         super().__init__()
         self.fs, self.cond = cfg.frameskip if cond_dim is None else 0, cond_dim
         d_in = 2 + 2 + (2 * cfg.frameskip if cond_dim is None else cond_dim) + 2  # offset, velocity, actions; block xy
-        layers: list[nn.Module] = []
-        for _ in range(cfg.depth):
-            layers += [nn.Linear(d_in, cfg.hidden), nn.ReLU()]
-            d_in = cfg.hidden
-        layers.append(nn.Linear(d_in, 8))  # d block xy, d u, d agent xy, d v: all in the block's frame
-        self.net = nn.Sequential(*layers)
-        nn.init.zeros_(self.net[-1].weight)
-        nn.init.zeros_(self.net[-1].bias)
+        self.net = residual_mlp(d_in, cfg.hidden, cfg.depth, 8)  # d block xy, d u, d agent xy, d v: in the block's frame
 
     def forward(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         """z (B, 8), a (B, 2 fs) table-frame actions, or (B, cond_dim) -> z' (B, 8)."""

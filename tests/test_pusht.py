@@ -61,6 +61,29 @@ def test_reference_style_actions_near_a_wall_replay_as_the_reference_does():
     assert path[:5, 0].min() < 0  # past the left wall (x = 5), where a clip to the table would stop it
 
 
+def test_advance_through_chipmunk_handles_matches_pymunks_public_step():
+    """env.advance calls chipmunk through pymunk's cffi handles (speed); the same pushes stepped
+    through pymunk's public Space.step and Body properties give the same states, bit for bit."""
+    from hwm.pusht import env as E
+
+    rng = np.random.default_rng(0)
+    actions = np.c_[rng.uniform(0.1, 0.4, 40), rng.uniform(-0.3, 0.3, 40)]  # pushes the T along +x
+    fast, public = PushTEnv(render=False), PushTEnv(render=False)
+    for env in (fast, public):
+        env.reset_to(START)
+    fast.advance(actions)
+    agent, dt = public.agent, 1.0 / E.SIM_HZ
+    for ax, ay in actions:
+        target = (agent.position[0] + E.ACTION_SCALE * ax, agent.position[1] + E.ACTION_SCALE * ay)
+        for _ in range(E.SIM_HZ // E.CONTROL_HZ):
+            vx, vy = agent.velocity
+            agent.velocity = (vx + (E.K_P * (target[0] - agent.position[0]) - E.K_V * vx) * dt,
+                              vy + (E.K_P * (target[1] - agent.position[1]) - E.K_V * vy) * dt)
+            public.space.step(dt)
+    assert fast.qpos[2] - START[2] > 40  # the block was pushed: contacts were solved
+    assert fast.qpos.tolist() == public.qpos.tolist() and fast.qvel.tolist() == public.qvel.tolist()
+
+
 def test_same_actions_give_the_same_states_and_frames():
     actions = np.random.default_rng(0).uniform(-0.5, 0.5, size=(15, 2))
     runs = []

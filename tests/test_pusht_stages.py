@@ -148,7 +148,7 @@ def test_the_report_scores_on_test_trials_the_configuration_chosen_on_validation
     assert "d = 50 (100 env steps)" in strict and "chance (CEM, goal-blind cost) | 0% [0.0, 60.2]" in strict
     assert "| simulator + state cost (ceiling) | 75%" in strict and "hierarchical (DINO-WM features, GPU) | 78%" in strict
     # the paired comparison of flat with the agent-only baseline on the 4 shared test trials: 1 vs 2 solved
-    assert "| flat (learned) | baseline: flat (learned), the agent's goal position only | 50 | 4 | 0 | 1 | 1 |" in md
+    assert "| flat (learned) | baseline: flat (learned), the agent's goal position only | 50 | 4 | 25% | 50% | 0 | 1 | 1 |" in md
     assert md.count("| flat (learned) | 50 | test |") == 2  # every configuration's test point is listed
     assert (ctx.out / "pusht_pareto_d50.png").stat().st_size > 1000 and (ctx.out / "pusht_plans_flat_d50.png").exists()
 

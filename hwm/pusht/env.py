@@ -146,17 +146,27 @@ class PushTEnv(EnvBase):
 
     def advance(self, actions) -> None:
         """The physics alone (no state read-out, no success test): per action, the agent tracks
-        position + 100·action (unclipped, as the reference) for 10 substeps. actions: (k, 2) floats."""
+        position + 100·action (unclipped, as the reference) for 10 substeps. actions: (k, 2) floats.
+        The simulator rows spend their time here: the substeps call chipmunk through pymunk's cffi
+        handles, whose Python wrappers cost more than the physics (1.5× faster, the same numbers:
+        tests/test_pusht.py); pymunk's own `Space.step` runs where it has a check pending (a new block)."""
+        from pymunk._chipmunk import lib
+
         agent, space, dt = self.agent, self.space, 1.0 / SIM_HZ
+        body, cspace, set_velocity, get_position = agent._body, space._space, lib.cpBodySetVelocity, lib.cpBodyGetPosition
         (x, y), (vx, vy) = agent.position, agent.velocity
         for ax, ay in actions:  # plain floats: numpy per substep cost more than the physics
             tx, ty = x + ACTION_SCALE * float(ax), y + ACTION_SCALE * float(ay)
             for _ in range(SIM_HZ // CONTROL_HZ):
                 vx += (K_P * (tx - x) - K_V * vx) * dt
                 vy += (K_P * (ty - y) - K_V * vy) * dt
-                agent.velocity = (vx, vy)
-                space.step(dt)
-                x, y = agent.position
+                set_velocity(body, (vx, vy))
+                if space._bodies_to_check:  # after reset_to: pymunk's mass check of the new block, once
+                    space.step(dt)
+                else:
+                    lib.cpSpaceStep(cspace, dt)
+                p = get_position(body)
+                x, y = p.x, p.y
 
     def step(self, action, render: bool = True) -> tuple[np.ndarray | None, dict]:
         """One control step: the agent tracks position + 100·action for 10 physics substeps."""

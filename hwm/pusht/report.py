@@ -178,12 +178,17 @@ def _paired_table(doc: Doc, chosen: dict, ds: list[int]) -> None:
             pa, pb = chosen.get((a, d)), chosen.get((b, d))
             if isinstance(pa, dict) and isinstance(pb, dict):
                 r = paired(pa["solved"], pb["solved"])
-                rows.append([ROW_NAMES[a], ROW_NAMES[b], d, r.n, r.only_a, r.only_b, r.both, f"{r.p_value:.3g}"])
+                rate_a, rate_b = (f"{100 * (r.both + k) / r.n:.0f}%" for k in (r.only_a, r.only_b))
+                rows.append([ROW_NAMES[a], ROW_NAMES[b], d, r.n, rate_a, rate_b, r.only_a, r.only_b, r.both,
+                             f"{r.p_value:.3g}"])
     if rows:
         doc.h(2, "Paired differences on shared test trials (strict success)")
-        doc.p("Each pair of rows on the test trials both planned: trials only the first row solves, only the "
-              "second, both; p: exact McNemar test (two-sided binomial of the discordant trials at 1/2).")
-        doc.table(["row a", "row b", "d", "shared trials", "a only", "b only", "both", "p"], rows)
+        doc.p("Each pair of rows on the test trials both planned (the simulator rows plan the first 30, so a "
+              "learned row is compared with them there): each row's success on those trials, trials only the "
+              "first row solves, only the second, both; p: exact McNemar test (two-sided binomial of the "
+              "discordant trials at 1/2).")
+        doc.table(["row a", "row b", "d", "shared trials", "a on them", "b on them", "a only", "b only", "both", "p"],
+                  rows)
 
 
 def _seeds_table(doc: Doc, points: list[dict], seeds: list[int]) -> None:

@@ -16,11 +16,12 @@ STAMP := $(VENV)/.installed
 TRIALS ?= docs/trials/handwritten.json
 FAMILY_ONLY = $(if $(FAMILY),--family $(FAMILY))  # the families: section of pipeline.yaml
 
-.PHONY: all setup test report bench worker clean status explain help handwritten
+.PHONY: all analyses setup test report bench worker clean status explain help handwritten
 help:
 	@echo "make all [PROFILE=quick|small|seeds|paper] [WORKERS=N]  run the pipeline, then the reports (seeds: small + 2 more Push-T training seeds)"
 	@echo "         [PORT=P]                                 coordinator port (default: a free one)"
 	@echo "         [FAMILY=maze|pusht|franka]               one experiment family only (pipeline.yaml families:; default: all)"
+	@echo "make analyses [PROFILE=...] [WORKERS=N]           the maze's §5 analyses over make all's models -> reports/analyses/"
 	@echo "make test                                         run the test suite"
 	@echo "make report                                       rebuild reports/ from stored results"
 	@echo "make bench [QUICK=1]                              benchmarks -> reports/bench/*.json (QUICK: seconds)"
@@ -37,6 +38,10 @@ setup: $(STAMP)
 
 all: $(STAMP)
 	$(HWM) run --profile $(PROFILE) $(if $(WORKERS),--workers $(WORKERS)) $(if $(PORT),--port $(PORT)) $(FAMILY_ONLY)
+
+# The analyses (an optional family): their own trainings and sweeps, the maze's models of `make all` reused
+analyses: $(STAMP)
+	$(HWM) run --profile $(PROFILE) $(if $(WORKERS),--workers $(WORKERS)) $(if $(PORT),--port $(PORT)) --family analyses
 
 # The trained models are reused (same keys); only the trials, the sweep and the report run again.
 handwritten: $(STAMP)

@@ -15,6 +15,8 @@ families:
   maze: {description: "Diverse Maze (paper §4.3, appendix)", stages: [report]}
   pusht: {description: "Push-T (paper §4.2)", stages: [pusht_report]}
   franka: {description: "Franka arm in simulation (paper §4.1)", stages: [franka_report]}
+  # `make analyses`: the maze's §5 analyses over the models `make all` trained, run only when named
+  analyses: {description: "the paper's analyses on the maze (§5, appendix)", optional: true, stages: [maze_analyses]}
 
 stages:
   layouts:
@@ -100,6 +102,65 @@ stages:
     outs: [report.md, report.html, summary.json, trials.csv]
     publish: reports  # hwm run / hwm report copy the finished (hash-verified) artifact here
     partial_inputs: true  # hwm report builds it from the sweep points stored so far and lists the missing ones
+
+  # ---- the maze's analyses (`make analyses`): each varies one thing of the models above, planned on the
+  # same test trials at one budget; the default rows are the main sweep's (hwm.maze.analyses)
+  analysis_train_pldm:
+    description: low levels with larger predictors (the model-size analysis; keypoint arch)
+    entry: stages.maze.train_pldm:run
+    deps: [datagen, stats, probegen]
+    matrix: {pred_hidden: [256, 512]}
+    outs: [model.npz, metrics.npz, diagnostics.json]
+    resources: {cpu: 1}
+
+  analysis_train_hwm:
+    description: high levels of other strides, macro-action dimensions, or the chunk's primitive actions concatenated
+    entry: stages.maze.train_hwm:run
+    deps: [train_pldm, datagen, stats]
+    # every block names all three axes: the analysis sweep's points pair with one high level each
+    matrix:
+      - {stride: [6, 8, 12, 14], macro_dim: [8], action_mode: [macro]}
+      - {stride: [10], macro_dim: [2, 4, 16], action_mode: [macro]}
+      - {stride: [10], macro_dim: [8], action_mode: [concat]}
+    outs: [model.npz, metrics.npz, diagnostics.json]
+
+  analysis_sweep_hl:
+    description: closed-loop evaluation of the analyses' high levels on the test trials, one job per (variant, band)
+    entry: stages.maze.sweep:run
+    deps: [train_pldm, analysis_train_hwm, trials, stats]
+    matrix:  # the high level's horizon keeps stride x H_max = 350 env steps
+      - {method: [hierarchical], highlevel: [analysis_train_hwm], stride: [6], macro_dim: [8], action_mode: [macro],
+         band: [[9, 12], [13, 16]], budget: [{samples: 500, hl_samples: 2000, hl_horizon_max: 58}]}
+      - {method: [hierarchical], highlevel: [analysis_train_hwm], stride: [8], macro_dim: [8], action_mode: [macro],
+         band: [[9, 12], [13, 16]], budget: [{samples: 500, hl_samples: 2000, hl_horizon_max: 44}]}
+      - {method: [hierarchical], highlevel: [analysis_train_hwm], stride: [12], macro_dim: [8], action_mode: [macro],
+         band: [[9, 12], [13, 16]], budget: [{samples: 500, hl_samples: 2000, hl_horizon_max: 29}]}
+      - {method: [hierarchical], highlevel: [analysis_train_hwm], stride: [14], macro_dim: [8], action_mode: [macro],
+         band: [[9, 12], [13, 16]], budget: [{samples: 500, hl_samples: 2000, hl_horizon_max: 25}]}
+      - {method: [hierarchical], highlevel: [analysis_train_hwm], stride: [10], macro_dim: [2, 4, 16], action_mode: [macro],
+         band: [[9, 12], [13, 16]], budget: [{samples: 500, hl_samples: 2000, hl_horizon_max: 35}]}
+      - {method: [hierarchical], highlevel: [analysis_train_hwm], stride: [10], macro_dim: [8], action_mode: [concat],
+         band: [[9, 12], [13, 16]], budget: [{samples: 500, hl_samples: 2000, hl_horizon_max: 35}]}
+    outs: [results.json, trajectories.npz]
+
+  analysis_sweep_size:
+    description: closed-loop evaluation of flat planners over the larger low levels on the test trials
+    entry: stages.maze.sweep:run
+    deps: [analysis_train_pldm, trials, stats]
+    matrix:
+      - {method: [flat], lowlevel: [analysis_train_pldm], pred_hidden: [256, 512], band: [[9, 12], [13, 16]],
+         budget: [{samples: 250, horizon: 200}]}
+    outs: [results.json, trajectories.npz]
+
+  maze_analyses:
+    description: the analyses' tables and figures beside the paper's (stride, macro-actions, their dimension, model size, §5.2)
+    entry: stages.maze.analyses:run
+    deps: [sweep, analysis_sweep_hl, analysis_sweep_size, train_pldm, train_hwm, analysis_train_pldm, analysis_train_hwm]
+    params: {profile: paper, hierarchical_budget: {samples: 500, hl_samples: 2000, hl_horizon_max: 35},
+             flat_budget: {samples: 250, horizon: 200}}
+    outs: [report.md, report.html, summary.json]
+    publish: reports/analyses
+    partial_inputs: true
 
   # ---- Push-T (§4.2): the simulator's ceiling and chance (pusht_sweep), the learned models (pusht_plan)
   pusht_datagen:
@@ -284,16 +345,16 @@ profiles:
     trials_val: {params: {trials_per_band: 10, bands: [[1, 4], [5, 8], [9, 12], [13, 16]]}}
     # the keypoint low level (hwm.maze.keypoint): the paper's conv predictor does not learn to move the agent in
     # the minutes 2 cores give it (docs/experiments.md)
-    train_pldm: {params: {arch: keypoint, steps: 1500, batch_size: 32, lr: 0.003}, resources: {cpu: 2}}
-    train_hwm: {params: {steps: 3000, batch_size: 32, lr: 0.003}, resources: {cpu: 2}}
+    train_pldm: {params: &small_pldm {arch: keypoint, steps: 1500, batch_size: 32, lr: 0.003}, resources: {cpu: 2}}
+    train_hwm: {params: &small_hwm {steps: 3000, batch_size: 32, lr: 0.003}, resources: {cpu: 2}}
     sweep:
       # every method gets the paper's 500 env steps (hierarchical: 10 x 30 high-level steps + 200 flat ones);
       # the cost is summed over all predicted steps (the code sums the last 3 of 150+), the high level's is L1 on
       # its final prediction with sampling variance 1 (measured better than the code's MSE sum / variance 10)
       # the high level replans once per macro-step (10 env steps): the same success on D in [13,16] at a
       # quarter of the planning time (docs/experiments.md, 2026-12-16)
-      params: {flat_steps: 500, flat_cost_last: 0, final_flat_steps: 200, low_horizon: 10,
-               hl_cost: l1_final, hl_noise_var: 1.0, hl_every: 10, max_rows: 8192, prober_frames: 200}
+      params: &small_sweep {flat_steps: 500, flat_cost_last: 0, final_flat_steps: 200, low_horizon: 10,
+                            hl_cost: l1_final, hl_noise_var: 1.0, hl_every: 10, max_rows: 8192, prober_frames: 200}
       matrix:
         - method: [random, oracle]  # the chance row and the ceiling at the learned flat planner's first budget
           band: [[1, 4], [5, 8], [9, 12], [13, 16]]
@@ -313,6 +374,32 @@ profiles:
           planner: [cem]
           band: [[1, 4], [5, 8]]
           budget: [{samples: 128, horizon: 48}]
+    # `make analyses`: the same recipes, one thing changed; hierarchical rows at the main sweep's 512-sample
+    # budget with stride x H_max = 300 env steps, flat rows at its 128 x 48 budget
+    analysis_train_pldm: {params: *small_pldm, resources: {cpu: 2}}
+    analysis_train_hwm: {params: *small_hwm, resources: {cpu: 2}}
+    analysis_sweep_hl:
+      params: *small_sweep
+      matrix:
+        - {method: [hierarchical], highlevel: [analysis_train_hwm], stride: [6], macro_dim: [8], action_mode: [macro],
+           band: [[9, 12], [13, 16]], budget: [{samples: 64, hl_samples: 512, hl_horizon_max: 50}]}
+        - {method: [hierarchical], highlevel: [analysis_train_hwm], stride: [8], macro_dim: [8], action_mode: [macro],
+           band: [[9, 12], [13, 16]], budget: [{samples: 64, hl_samples: 512, hl_horizon_max: 38}]}
+        - {method: [hierarchical], highlevel: [analysis_train_hwm], stride: [12], macro_dim: [8], action_mode: [macro],
+           band: [[9, 12], [13, 16]], budget: [{samples: 64, hl_samples: 512, hl_horizon_max: 25}]}
+        - {method: [hierarchical], highlevel: [analysis_train_hwm], stride: [14], macro_dim: [8], action_mode: [macro],
+           band: [[9, 12], [13, 16]], budget: [{samples: 64, hl_samples: 512, hl_horizon_max: 21}]}
+        - {method: [hierarchical], highlevel: [analysis_train_hwm], stride: [10], macro_dim: [2, 4, 16], action_mode: [macro],
+           band: [[9, 12], [13, 16]], budget: [{samples: 64, hl_samples: 512, hl_horizon_max: 30}]}
+        - {method: [hierarchical], highlevel: [analysis_train_hwm], stride: [10], macro_dim: [8], action_mode: [concat],
+           band: [[9, 12], [13, 16]], budget: [{samples: 64, hl_samples: 512, hl_horizon_max: 30}]}
+    analysis_sweep_size:
+      params: *small_sweep
+      matrix:
+        - {method: [flat], lowlevel: [analysis_train_pldm], pred_hidden: [256, 512], band: [[9, 12], [13, 16]],
+           budget: [{samples: 128, horizon: 48}]}
+    maze_analyses: {params: {profile: small, hierarchical_budget: {samples: 64, hl_samples: 512, hl_horizon_max: 30},
+                             flat_budget: {samples: 128, horizon: 48}}}
     report: {params: {profile: small}}
     pusht_valgen: {params: {n_episodes: 60, n_shards: 2}}  # halves: validation trials, test trials
     # 50 test trials per d (DINO-WM's count); the simulator rows plan the first 30 of them, so every row is paired
@@ -427,11 +514,11 @@ profiles:
       params: {episodes_per_layout: 4, steps: 30, resolution: 64}
     trials: {params: {trials_per_band: 4}}
     trials_val: {params: {trials_per_band: 2}}
-    train_pldm: {params: {steps: 30, batch_size: 8, window: 8, probe_episodes: 8, prober_steps: 30, pred_horizon: 8, predictor_steps: 10,
+    train_pldm: {params: &quick_pldm {steps: 30, batch_size: 8, window: 8, probe_episodes: 8, prober_steps: 30, pred_horizon: 8, predictor_steps: 10,
                           closed_loop_trials: 2, closed_loop_steps: 20}}
-    train_hwm: {params: {steps: 20, batch_size: 8, stride: 4, n_waypoints: 3, diag_starts: 8}}
+    train_hwm: {params: &quick_hwm {steps: 20, batch_size: 8, stride: 4, n_waypoints: 3, diag_starts: 8}}
     sweep:
-      params: {max_trials: 2, flat_steps: 20, final_flat_steps: 4, prober_frames: 50}
+      params: &quick_sweep {max_trials: 2, flat_steps: 20, final_flat_steps: 4, prober_frames: 50}
       matrix:
         - {method: [flat], band: [[5, 8]], trials: [trials_val, trials], budget: [{samples: 16, horizon: 8}, {samples: 16, horizon: 12}]}
         - {method: [hierarchical], band: [[5, 8]], budget: [{samples: 16, hl_samples: 16, hl_horizon_max: 3}]}
@@ -439,6 +526,23 @@ profiles:
         - {method: [random, oracle], band: [[5, 8]], budget: [{samples: 8, horizon: 8}]}
         - {method: [bfs], band: [[5, 8]], budget: [{samples: 8, low_horizon: 8}]}
     report: {params: {profile: quick}}
+    # `make analyses PROFILE=quick`: one variant of each kind, a smoke run
+    analysis_train_pldm: {params: *quick_pldm, matrix: {pred_hidden: [32]}}
+    analysis_train_hwm:
+      params: *quick_hwm
+      matrix: [{stride: [3], macro_dim: [8], action_mode: [macro]}, {stride: [4], macro_dim: [8], action_mode: [concat]}]
+    analysis_sweep_hl:
+      params: *quick_sweep
+      matrix:
+        - {method: [hierarchical], highlevel: [analysis_train_hwm], stride: [3], macro_dim: [8], action_mode: [macro],
+           band: [[5, 8]], budget: [{samples: 16, hl_samples: 16, hl_horizon_max: 3}]}
+        - {method: [hierarchical], highlevel: [analysis_train_hwm], stride: [4], macro_dim: [8], action_mode: [concat],
+           band: [[5, 8]], budget: [{samples: 16, hl_samples: 16, hl_horizon_max: 3}]}
+    analysis_sweep_size:
+      params: *quick_sweep
+      matrix: [{method: [flat], lowlevel: [analysis_train_pldm], pred_hidden: [32], band: [[5, 8]], budget: [{samples: 16, horizon: 8}]}]
+    maze_analyses: {params: {profile: quick, hierarchical_budget: {samples: 16, hl_samples: 16, hl_horizon_max: 3},
+                             flat_budget: {samples: 16, horizon: 8}, bands: [[5, 8]]}}
     pusht_valgen: {params: {n_episodes: 2, n_shards: 2, steps: 60, resolution: 16}}
     pusht_trials: {params: {per_distance: 2, distances: [25, 50]}}
     pusht_trials_val: {params: {per_distance: 1, distances: [25, 50]}}

@@ -33,7 +33,19 @@ def test_a_family_of_the_pipeline_file_selects_its_stages_and_what_they_need(cap
     stages = {ln.split("[")[0].split()[0] for ln in capsys.readouterr().out.splitlines() if ln and not ln[0].isdigit()}
     assert "pusht_report" in stages and "pusht_train_wm" in stages and not {"report", "layouts", "train_pldm"} & stages
     assert hwm([*args, "--family", "cube"]) == 2
-    assert "unknown family; families: franka, maze, pusht" in capsys.readouterr().err
+    assert "unknown family; families: analyses, franka, maze, pusht" in capsys.readouterr().err
+
+
+def test_a_plain_run_leaves_out_the_optional_family_and_naming_it_runs_it(capsys):
+    """The analyses (families: analyses, optional) run only when named: `make all` does not train their models."""
+    args = ["explain", "--pipeline", str(ROOT / "pipeline.yaml"), "--profile", "quick", "--store", "/nonexistent-hwm-store"]
+    stages = lambda: {ln.split("[")[0].split()[0] for ln in capsys.readouterr().out.splitlines() if ln and not ln[0].isdigit()}  # noqa: E731
+    assert hwm(args) == 0
+    plain = stages()
+    assert {"report", "pusht_report", "franka_report", "train_hwm"} <= plain
+    assert not {"maze_analyses", "analysis_train_hwm", "analysis_sweep_hl"} & plain
+    assert hwm([*args, "--family", "analyses"]) == 0
+    assert {"maze_analyses", "analysis_train_hwm", "analysis_sweep_size", "train_hwm", "sweep"} <= stages()
 
 
 def test_gc_keeps_referenced_and_asks_before_deleting(toy, capsys):  # noqa: F811

@@ -54,8 +54,7 @@ def _load(args):
     pipeline = load_pipeline(args.pipeline, args.profile, args.sets, args.seed, getattr(args, "timeout", 0) or 0)
     targets = [s for s in (getattr(args, "only", None) or "").split(",") if s]
     targets += pipeline.family_stages([f for f in (getattr(args, "family", None) or "").split(",") if f])
-    if targets:
-        pipeline = pipeline.select(targets)
+    pipeline = pipeline.select(targets) if targets else pipeline.default_selection()
     return pipeline, store
 
 

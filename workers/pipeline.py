@@ -128,7 +128,16 @@ class Pipeline:
     stages: dict[str, StageSpec]  # in topological order
     code_roots: tuple[Path, ...]
     families: dict[str, tuple[str, ...]] = dataclasses.field(default_factory=dict)  # name -> its result stages
+    optional_families: tuple[str, ...] = ()  # run only when named (--family)
     _jobs: list[Job] | None = None
+
+    def default_selection(self) -> "Pipeline":
+        """What a run that names no stage or family runs: every stage but those that only the optional
+        families' stages need (the analyses' own trainings and sweeps; the models they share stay)."""
+        if not self.optional_families:
+            return self
+        optional = set(self.select(self.family_stages(list(self.optional_families))).stages)
+        return self.select([s for s in self.stages if s not in optional])
 
     def family_stages(self, names: list[str]) -> list[str]:
         """The stages of the named families (``hwm run --family``)."""

@@ -93,6 +93,8 @@ SCHEMA: dict[str, Any] = {
         "families": {"type": "object", "propertyNames": {"pattern": "^[a-z][a-z0-9_]*$"}, "additionalProperties": {
             "type": "object", "additionalProperties": False, "required": ["stages"], "properties": {
                 "description": {"type": "string"},
+                # optional: run only when named (`--family NAME`), not by a plain `hwm run` (the analyses)
+                "optional": {"type": "boolean"},
                 "stages": {"type": "array", "minItems": 1, "items": {"type": "string"}, "uniqueItems": True}}}},
         "profiles": {"type": "object", "additionalProperties": {
             "type": ["object", "null"],
@@ -209,8 +211,9 @@ def load_pipeline(path: Path | str = "pipeline.yaml", profile: str | None = None
     stages = {name: _stage_spec(name, raw_stages[name], prof.get(name, {}), profile, overrides.get(name, {}),
                                 code_roots, err, default_timeout_s) for name in order}
     families = {name: tuple(f["stages"]) for name, f in (data.get("families") or {}).items()}
+    optional = tuple(name for name, f in (data.get("families") or {}).items() if f.get("optional"))
     return Pipeline(path=path, profile=profile, seed=int(seed if seed is not None else data.get("seed", 0)),
-                    stages=stages, code_roots=code_roots, families=families)
+                    stages=stages, code_roots=code_roots, families=families, optional_families=optional)
 
 
 def _read(path: Path) -> tuple[dict, Callable[[tuple, str], PipelineError]]:

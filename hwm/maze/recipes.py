@@ -15,6 +15,8 @@ class LowLevelTraining:
     # or "keypoint" (64x64 -> keypoint + layout map, hwm.maze.keypoint: the CPU default, the one that plans)
     latent_channels: int = 0  # override the latent channel count C (0 = the arch's)
     latent_blur: float = -1.0  # fixed Gaussian blur of the latent, std in latent px (-1 = the arch's)
+    pred_hidden: int = 0  # keypoint arch: the predictor MLP's width (0 = the arch's 128; the size analysis sweeps it)
+    pred_depth: int = 0  # keypoint arch: its hidden layers (0 = the arch's 2)
     steps: int = 1000  # optimiser steps (~10 min at batch 32 on one core for the cpu arch)
     batch_size: int = 32  # windows per step (paper: 128)
     window: int = 15  # frames per window (14 actions; rollout from frame 1)

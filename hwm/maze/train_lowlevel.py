@@ -93,7 +93,9 @@ def build_model(p: LowLevelTraining, stats: dict, seed: int, device: str):
     if p.arch == "keypoint":
         from hwm.maze.keypoint import KeypointWM, keypoint_loss, maze_config, spread_schedule
 
-        model = KeypointWM(maze_config(), stats=norm).to(device)
+        cfg = maze_config()
+        cfg.hidden, cfg.depth = p.pred_hidden or cfg.hidden, p.pred_depth or cfg.depth
+        model = KeypointWM(cfg, stats=norm).to(device)
         return model, lambda step, obs, vel, act: keypoint_loss(
             model, obs, vel, act, spread_coeff=spread_schedule(step, p.spread_start, p.spread_ramp, p.spread_coeff),
             idm_found=p.spread_idm_found)

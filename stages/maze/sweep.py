@@ -75,6 +75,15 @@ class Params:
     keep_nominal: str = field(default="", metadata=when(planner=("mppi",)))
     # map sampled macro-actions onto the macro-action encoder's LayerNorm sphere
     hl_project: bool = field(default=False, metadata=when(*HIER))
+    # the upstream stages holding the models: the analyses plan models of their own training stages
+    # (pipeline.yaml: analysis_train_pldm / analysis_train_hwm)
+    lowlevel: str = "train_pldm"
+    highlevel: str = field(default="train_hwm", metadata=when(*HIER))
+    # what the planned models are: the analyses' matrix axes, shared with their training stages, pair each
+    # job with its models (workers.pipeline.matches); checked against the loaded models
+    pred_hidden: int = 0  # the low level's predictor width (0: not checked)
+    macro_dim: int = field(default=8, metadata=when(*HIER))  # the high level's macro-action dimension
+    action_mode: str = field(default="macro", metadata=when(*HIER))  # its macro-actions: "macro" or "concat"
     bfs_spacing: int = field(default=2, metadata=when("bfs"))  # bfs: subgoal this many cells ahead on the shortest path
     prober_frames: int = field(default=400, metadata=when(*HIER))  # frames for the subgoal prober (0 = no decoding)
     max_floats: int = 2**26  # memory bound of one planning rollout chunk, in floats
@@ -144,7 +153,7 @@ def run(p: Params, ctx: JobContext) -> dict:
     split = str(trials.meta.get("split", "unknown"))
     # starts and goals are rendered as the training data was (its render spec, recorded in stats.json)
     render = RenderSpec.from_dict(json.loads(ctx.one("stats").file("stats.json").read_text()).get("render"), "stats.json")
-    low_model, _ = load_pldm(ctx.one("train_pldm").file("model.npz"), map_location=device)
+    low_model, _ = load_pldm(ctx.one(p.lowlevel).file("model.npz"), map_location=device)
     if render.resolution != low_model.cfg.image_size:
         raise ValueError(f"the model expects {low_model.cfg.image_size}px frames, the data was rendered at "
                          f"{render.resolution}px")
@@ -152,7 +161,8 @@ def run(p: Params, ctx: JobContext) -> dict:
     if p.method == "hierarchical":
         from hwm.maze.highlevel import load_hwm
 
-        hl_model, _ = load_hwm(ctx.one("train_hwm").file("model.npz"), map_location=device)
+        hl_model, _ = load_hwm(ctx.one(p.highlevel).file("model.npz"), map_location=device)
+    check_models(p, low_model, hl_model)
     setup = build_planner(planner_spec(p, b), low_model, hl_model, [trials.layouts[t.layout] for t in chosen],
                           [tuple(int(v) for v in t.goal) for t in chosen],
                           {t.layout: trials.layouts[t.layout] for t in chosen}, render, ctx.seed, device)
@@ -168,6 +178,21 @@ def run(p: Params, ctx: JobContext) -> dict:
         write=lambda res, host, wall_s: write_results(p, ctx, band, budget, chosen, eval_trials, res,
                                                       setup.planner.max_steps, wall_s, host, trials_art.key, split),
         close=setup.close), device)
+
+
+def check_models(p: Params, low_model, hl_model) -> None:
+    """The models a job loaded are the ones its params name (a pipeline that pairs a job with another
+    stage's models fails here, not in a table)."""
+    hidden = getattr(low_model.cfg, "hidden", None)
+    if p.pred_hidden and hidden != p.pred_hidden:
+        raise ValueError(f"sweep pred_hidden = {p.pred_hidden}, but the low level of {p.lowlevel!r} has predictor width "
+                         f"{hidden}: name the same pred_hidden in both stages' matrix")
+    if hl_model is not None:
+        for name in ("macro_dim", "action_mode"):
+            want, got = getattr(p, name), getattr(hl_model.cfg, name)
+            if want != got:
+                raise ValueError(f"sweep {name} = {want!r}, but the high level of {p.highlevel!r} has {name} = {got!r}: "
+                                 f"name the same {name} in both stages' matrix")
 
 
 def write_results(p: Params, ctx: JobContext, band, budget, chosen, eval_trials, res, max_steps: int, wall_s: float,

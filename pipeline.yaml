@@ -377,19 +377,21 @@ profiles:
     # `make analyses`: the same recipes, one thing changed; hierarchical rows at the main sweep's 512-sample
     # budget with stride x H_max = 300 env steps, flat rows at its 128 x 48 budget
     analysis_train_pldm: {params: *small_pldm, resources: {cpu: 2}}
-    analysis_train_hwm: {params: *small_hwm, resources: {cpu: 2}}
+    analysis_train_hwm:  # the paper's extremes of the stride, Push-T's and Franka's macro-action dimension, concat
+      params: *small_hwm
+      resources: {cpu: 2}
+      matrix:
+        - {stride: [6, 14], macro_dim: [8], action_mode: [macro]}
+        - {stride: [10], macro_dim: [4], action_mode: [macro]}
+        - {stride: [10], macro_dim: [8], action_mode: [concat]}
     analysis_sweep_hl:
       params: *small_sweep
       matrix:
         - {method: [hierarchical], highlevel: [analysis_train_hwm], stride: [6], macro_dim: [8], action_mode: [macro],
            band: [[9, 12], [13, 16]], budget: [{samples: 64, hl_samples: 512, hl_horizon_max: 50}]}
-        - {method: [hierarchical], highlevel: [analysis_train_hwm], stride: [8], macro_dim: [8], action_mode: [macro],
-           band: [[9, 12], [13, 16]], budget: [{samples: 64, hl_samples: 512, hl_horizon_max: 38}]}
-        - {method: [hierarchical], highlevel: [analysis_train_hwm], stride: [12], macro_dim: [8], action_mode: [macro],
-           band: [[9, 12], [13, 16]], budget: [{samples: 64, hl_samples: 512, hl_horizon_max: 25}]}
         - {method: [hierarchical], highlevel: [analysis_train_hwm], stride: [14], macro_dim: [8], action_mode: [macro],
            band: [[9, 12], [13, 16]], budget: [{samples: 64, hl_samples: 512, hl_horizon_max: 21}]}
-        - {method: [hierarchical], highlevel: [analysis_train_hwm], stride: [10], macro_dim: [2, 4, 16], action_mode: [macro],
+        - {method: [hierarchical], highlevel: [analysis_train_hwm], stride: [10], macro_dim: [4], action_mode: [macro],
            band: [[9, 12], [13, 16]], budget: [{samples: 64, hl_samples: 512, hl_horizon_max: 30}]}
         - {method: [hierarchical], highlevel: [analysis_train_hwm], stride: [10], macro_dim: [8], action_mode: [concat],
            band: [[9, 12], [13, 16]], budget: [{samples: 64, hl_samples: 512, hl_horizon_max: 30}]}

@@ -34,7 +34,7 @@ def test_the_analyses_run_only_when_named_and_reuse_the_main_runs_models(small):
 def test_each_analysis_planning_job_takes_the_one_model_its_axes_name(small):
     jobs = {j.key: j for j in small.select(["analysis_sweep_hl", "analysis_sweep_size"]).jobs()}
     planning = [j for j in jobs.values() if j.stage.startswith("analysis_sweep")]
-    assert len(planning) == 20  # 8 high levels and 2 low levels, each on 2 bands
+    assert len(planning) == 12  # 4 high levels and 2 low levels, each on 2 bands
     for j in planning:
         stage, axes = (("analysis_train_hwm", ("stride", "macro_dim", "action_mode")) if j.stage == "analysis_sweep_hl"
                        else ("analysis_train_pldm", ("pred_hidden",)))

@@ -93,6 +93,31 @@ def test_the_high_level_predicts_waypoints_better_than_nothing_moves(trained):
     assert all(lo < hi for lo, hi in zip(diag["code_low"], diag["code_high"])) and len(diag["code_low"]) == 4
 
 
+def test_a_layernormed_4d_macro_action_keeps_two_degrees_of_freedom_and_none_keeps_four(trained):
+    """A_psi's LayerNorm centres and scales each 4-D code (2 of its 4 degrees of freedom); the Push-T
+    option code_norm "none" keeps the MLP's output, whose codes of random chunks span 4 dimensions."""
+    import torch
+
+    from hwm.pusht import highlevel as hl
+    from hwm.pusht.wm import load_pusht_wm
+
+    _, low_art, high_art = trained
+    low, _ = load_pusht_wm(low_art.path / "model.npz")
+    chunks, mask = torch.randn(1, 256, 10, 2) * 0.3, torch.ones(1, 256, 10)
+    ranks = {}
+    for norm in ("layernorm", "none"):
+        torch.manual_seed(0)
+        model = hl.PushTHWM(hl.PushTHighConfig(low_json=low.cfg.to_json(), max_gap=10, code_norm=norm))
+        codes = model.macro_actions(chunks, mask)[0].detach()  # (256, 4)
+        ranks[norm] = int((torch.linalg.svdvals(codes) > 1e-3 * torch.linalg.svdvals(codes)[0]).sum())
+        if norm == "layernorm":  # on the sphere of zero-mean, unit-variance 4-vectors (up to the affine)
+            assert torch.allclose(codes.mean(1), codes.mean(1)[:1].expand(256), atol=1e-4)
+    assert ranks == {"layernorm": 3, "none": 4}
+    with pytest.raises(ValueError, match="code_norm must be"):
+        hl.PushTHWM(hl.PushTHighConfig(low_json=low.cfg.to_json(), code_norm="batch"))
+    assert hl.load_pusht_hwm(high_art.path / "model.npz")[0].cfg.code_norm == "layernorm"  # the recipe's default
+
+
 def test_the_high_levels_errors_by_horizon_stand_beside_the_low_levels(trained):
     """The §5.2 comparison in table units: both levels predict the agent far better than nothing moves."""
     _, _, high = trained

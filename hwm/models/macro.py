@@ -33,6 +33,13 @@ class MacroWM(nn.Module):
         # the chunk between two waypoints, zero-padded to max_gap, and its validity mask (variable spacing)
         self.action_encoder = MacroActionEncoder(cfg.max_gap * (action_dim + 1), cfg.encoder_hidden,
                                                  max(16, cfg.macro_dim), cfg.macro_dim)
+        # LayerNorm over a d-dimensional code leaves d - 2 degrees of freedom (zero mean, unit variance):
+        # 2 of Push-T's 4 (docs/experiments.md, stop 37); "none" keeps the MLP's output as it is
+        code_norm = getattr(cfg, "code_norm", "layernorm")
+        if code_norm not in ("layernorm", "none"):
+            raise ValueError(f"code_norm must be 'layernorm' or 'none', got {code_norm!r}")
+        if code_norm == "none":
+            self.action_encoder.norm = nn.Identity()
         self.predictor = Predictor(SimpleNamespace(state_dim=state_dim, hidden=cfg.hidden, depth=cfg.depth),
                                    cond_dim=cfg.macro_dim)
         # per-dimension percentiles of training macro-actions: the planner's box (train_macro sets them)

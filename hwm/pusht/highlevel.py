@@ -31,6 +31,7 @@ class PushTHighConfig:
     encoder_hidden: tuple = (128, 128)
     hidden: int = 512  # F2's MLP width (the paper scales the low level's ViT 25M -> 75M)
     depth: int = 3
+    code_norm: str = "layernorm"  # A_psi's output: "layernorm" (the released code's) or "none" (hwm.models.macro)
     frame: str = "table"  # "block": A_psi reads each chunk in the block's frame at its start and F2 predicts in
     # the block's frame (the low level's pose latent only: hwm.pusht.wm.BlockFramePredictor)
 

@@ -56,6 +56,12 @@ class HighLevelTraining:
     min_gap: int = 5  # env steps between waypoints, at least
     max_gap: int = 17  # ... at most (segments of up to 4 x 17 = 68 steps; paper: 25-70)
     macro_dim: int = 4  # paper: 4
+    # A_psi's output: "layernorm" (the released code's), which leaves a 4-D code 2 degrees of freedom, or "none":
+    # at small's scale "none" took the high level's block error at 1 / 2 / 3 / 4 s from 10.3 / 15.4 / 20.7 / 26.0
+    # to 8.4 / 12.1 / 16.8 / 21.1 units (the low level's rollout: 7.7 / 13.3 / 20.5 / 30.1) and validation d = 75
+    # from 12 to 15 of 40; in the tests' 400-step training it predicted the agent worse: not the default until
+    # a full run measures it on test trials (docs/experiments.md, stop 37)
+    code_norm: str = "layernorm"
     hidden: int = 512
     depth: int = 3
     frame: str = "table"  # pose: "block" reads macro-actions and predicts in the block's frame (hwm.pusht.highlevel)

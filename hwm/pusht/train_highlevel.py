@@ -25,7 +25,7 @@ def train_highlevel(p: HighLevelTraining, low, train: dict, val: dict, seed: int
     and beside the low level's rollout to the same frames, in table units: `vs_low_level`)."""
     low.requires_grad_(False)
     cfg = hl.PushTHighConfig(low_json=low.cfg.to_json(), waypoints=p.waypoints, min_gap=p.min_gap, max_gap=p.max_gap,
-                             macro_dim=p.macro_dim, hidden=p.hidden, depth=p.depth,
+                             macro_dim=p.macro_dim, code_norm=p.code_norm, hidden=p.hidden, depth=p.depth,
                              frame=p.frame if low.cfg.encoder == "pose" else "table")
     z = encode_episodes(low, train["obs"], train["qpos"], train["qvel"])
     z_val = encode_episodes(low, val["obs"], val["qpos"], val["qvel"])

@@ -125,30 +125,31 @@ stages:
     outs: [model.npz, metrics.npz, diagnostics.json]
 
   analysis_sweep_hl:
-    description: closed-loop evaluation of the analyses' high levels on the test trials, one job per (variant, band)
+    description: closed-loop evaluation of the analyses' high levels on validation and test trials, one job per (variant, band, split)
     entry: stages.maze.sweep:run
-    deps: [train_pldm, analysis_train_hwm, trials, stats]
+    deps: [train_pldm, analysis_train_hwm, trials, trials_val, stats]
     matrix:  # the high level's horizon keeps stride x H_max = 350 env steps
       - {method: [hierarchical], highlevel: [analysis_train_hwm], stride: [6], macro_dim: [8], action_mode: [macro],
-         band: [[9, 12], [13, 16]], budget: [{samples: 500, hl_samples: 2000, hl_horizon_max: 58}]}
+         trials: [trials_val, trials], band: [[9, 12], [13, 16]], budget: [{samples: 500, hl_samples: 2000, hl_horizon_max: 58}]}
       - {method: [hierarchical], highlevel: [analysis_train_hwm], stride: [8], macro_dim: [8], action_mode: [macro],
-         band: [[9, 12], [13, 16]], budget: [{samples: 500, hl_samples: 2000, hl_horizon_max: 44}]}
+         trials: [trials_val, trials], band: [[9, 12], [13, 16]], budget: [{samples: 500, hl_samples: 2000, hl_horizon_max: 44}]}
       - {method: [hierarchical], highlevel: [analysis_train_hwm], stride: [12], macro_dim: [8], action_mode: [macro],
-         band: [[9, 12], [13, 16]], budget: [{samples: 500, hl_samples: 2000, hl_horizon_max: 29}]}
+         trials: [trials_val, trials], band: [[9, 12], [13, 16]], budget: [{samples: 500, hl_samples: 2000, hl_horizon_max: 29}]}
       - {method: [hierarchical], highlevel: [analysis_train_hwm], stride: [14], macro_dim: [8], action_mode: [macro],
-         band: [[9, 12], [13, 16]], budget: [{samples: 500, hl_samples: 2000, hl_horizon_max: 25}]}
+         trials: [trials_val, trials], band: [[9, 12], [13, 16]], budget: [{samples: 500, hl_samples: 2000, hl_horizon_max: 25}]}
       - {method: [hierarchical], highlevel: [analysis_train_hwm], stride: [10], macro_dim: [2, 4, 16], action_mode: [macro],
          band: [[9, 12], [13, 16]], budget: [{samples: 500, hl_samples: 2000, hl_horizon_max: 35}]}
       - {method: [hierarchical], highlevel: [analysis_train_hwm], stride: [10], macro_dim: [8], action_mode: [concat],
-         band: [[9, 12], [13, 16]], budget: [{samples: 500, hl_samples: 2000, hl_horizon_max: 35}]}
+         trials: [trials_val, trials], band: [[9, 12], [13, 16]], budget: [{samples: 500, hl_samples: 2000, hl_horizon_max: 35}]}
     outs: [results.json, trajectories.npz]
 
   analysis_sweep_size:
-    description: closed-loop evaluation of flat planners over the larger low levels on the test trials
+    description: closed-loop evaluation of flat planners over the larger low levels on validation and test trials
     entry: stages.maze.sweep:run
-    deps: [analysis_train_pldm, trials, stats]
+    deps: [analysis_train_pldm, trials, trials_val, stats]
     matrix:
-      - {method: [flat], lowlevel: [analysis_train_pldm], pred_hidden: [256, 512], band: [[9, 12], [13, 16]],
+      - {method: [flat], lowlevel: [analysis_train_pldm], pred_hidden: [256, 512], trials: [trials_val, trials],
+         band: [[9, 12], [13, 16]],
          budget: [{samples: 250, horizon: 200}]}
     outs: [results.json, trajectories.npz]
 
@@ -388,17 +389,18 @@ profiles:
       params: *small_sweep
       matrix:
         - {method: [hierarchical], highlevel: [analysis_train_hwm], stride: [6], macro_dim: [8], action_mode: [macro],
-           band: [[9, 12], [13, 16]], budget: [{samples: 64, hl_samples: 512, hl_horizon_max: 50}]}
+           trials: [trials_val, trials], band: [[9, 12], [13, 16]], budget: [{samples: 64, hl_samples: 512, hl_horizon_max: 50}]}
         - {method: [hierarchical], highlevel: [analysis_train_hwm], stride: [14], macro_dim: [8], action_mode: [macro],
-           band: [[9, 12], [13, 16]], budget: [{samples: 64, hl_samples: 512, hl_horizon_max: 21}]}
+           trials: [trials_val, trials], band: [[9, 12], [13, 16]], budget: [{samples: 64, hl_samples: 512, hl_horizon_max: 21}]}
         - {method: [hierarchical], highlevel: [analysis_train_hwm], stride: [10], macro_dim: [4], action_mode: [macro],
-           band: [[9, 12], [13, 16]], budget: [{samples: 64, hl_samples: 512, hl_horizon_max: 30}]}
+           trials: [trials_val, trials], band: [[9, 12], [13, 16]], budget: [{samples: 64, hl_samples: 512, hl_horizon_max: 30}]}
         - {method: [hierarchical], highlevel: [analysis_train_hwm], stride: [10], macro_dim: [8], action_mode: [concat],
-           band: [[9, 12], [13, 16]], budget: [{samples: 64, hl_samples: 512, hl_horizon_max: 30}]}
+           trials: [trials_val, trials], band: [[9, 12], [13, 16]], budget: [{samples: 64, hl_samples: 512, hl_horizon_max: 30}]}
     analysis_sweep_size:
       params: *small_sweep
       matrix:
-        - {method: [flat], lowlevel: [analysis_train_pldm], pred_hidden: [256, 512], band: [[9, 12], [13, 16]],
+        - {method: [flat], lowlevel: [analysis_train_pldm], pred_hidden: [256, 512], trials: [trials_val, trials],
+           band: [[9, 12], [13, 16]],
            budget: [{samples: 128, horizon: 48}]}
     maze_analyses: {params: {profile: small, hierarchical_budget: {samples: 64, hl_samples: 512, hl_horizon_max: 30},
                              flat_budget: {samples: 128, horizon: 48}}}
@@ -523,7 +525,7 @@ profiles:
       params: &quick_sweep {max_trials: 2, flat_steps: 20, final_flat_steps: 4, prober_frames: 50}
       matrix:
         - {method: [flat], band: [[5, 8]], trials: [trials_val, trials], budget: [{samples: 16, horizon: 8}, {samples: 16, horizon: 12}]}
-        - {method: [hierarchical], band: [[5, 8]], budget: [{samples: 16, hl_samples: 16, hl_horizon_max: 3}]}
+        - {method: [hierarchical], band: [[5, 8]], trials: [trials_val, trials], budget: [{samples: 16, hl_samples: 16, hl_horizon_max: 3}]}
         - {method: [flat], planner: [cem], band: [[5, 8]], budget: [{samples: 16, horizon: 8}]}
         - {method: [random, oracle], band: [[5, 8]], budget: [{samples: 8, horizon: 8}]}
         - {method: [bfs], band: [[5, 8]], budget: [{samples: 8, low_horizon: 8}]}
@@ -537,12 +539,13 @@ profiles:
       params: *quick_sweep
       matrix:
         - {method: [hierarchical], highlevel: [analysis_train_hwm], stride: [3], macro_dim: [8], action_mode: [macro],
-           band: [[5, 8]], budget: [{samples: 16, hl_samples: 16, hl_horizon_max: 3}]}
+           trials: [trials_val, trials], band: [[5, 8]], budget: [{samples: 16, hl_samples: 16, hl_horizon_max: 3}]}
         - {method: [hierarchical], highlevel: [analysis_train_hwm], stride: [4], macro_dim: [8], action_mode: [concat],
-           band: [[5, 8]], budget: [{samples: 16, hl_samples: 16, hl_horizon_max: 3}]}
+           trials: [trials_val, trials], band: [[5, 8]], budget: [{samples: 16, hl_samples: 16, hl_horizon_max: 3}]}
     analysis_sweep_size:
       params: *quick_sweep
-      matrix: [{method: [flat], lowlevel: [analysis_train_pldm], pred_hidden: [32], band: [[5, 8]], budget: [{samples: 16, horizon: 8}]}]
+      matrix: [{method: [flat], lowlevel: [analysis_train_pldm], pred_hidden: [32], trials: [trials_val, trials],
+                band: [[5, 8]], budget: [{samples: 16, horizon: 8}]}]
     maze_analyses: {params: {profile: quick, hierarchical_budget: {samples: 16, hl_samples: 16, hl_horizon_max: 3},
                              flat_budget: {samples: 16, horizon: 8}, bands: [[5, 8]]}}
     pusht_valgen: {params: {n_episodes: 2, n_shards: 2, steps: 60, resolution: 16}}

@@ -34,7 +34,7 @@ def test_the_analyses_run_only_when_named_and_reuse_the_main_runs_models(small):
 def test_each_analysis_planning_job_takes_the_one_model_its_axes_name(small):
     jobs = {j.key: j for j in small.select(["analysis_sweep_hl", "analysis_sweep_size"]).jobs()}
     planning = [j for j in jobs.values() if j.stage.startswith("analysis_sweep")]
-    assert len(planning) == 12  # 4 high levels and 2 low levels, each on 2 bands
+    assert len(planning) == 24  # 4 high levels and 2 low levels, each on 2 bands, validation and test trials
     for j in planning:
         stage, axes = (("analysis_train_hwm", ("stride", "macro_dim", "action_mode")) if j.stage == "analysis_sweep_hl"
                        else ("analysis_train_pldm", ("pred_hidden",)))
@@ -56,13 +56,13 @@ def test_a_sweep_refuses_models_that_are_not_the_ones_it_names():
         check_models(Params(method="flat", pred_hidden=512), low, None)
 
 
-def _results(method: str, budget: dict, solved: set[int], n: int = 10, **params) -> SweepResults:
+def _results(method: str, budget: dict, solved: set[int], n: int = 10, split: str = "test", **params) -> SweepResults:
     trials = [TrialRecord(trial=i, layout="L", band=BAND, distance=14, start=(0.5, 0.5), goal=(9.5, 9.5),
                           success=i in solved, steps_to_success=100 if i in solved else None,
                           success_any_step=i in solved, steps=100, final_distance=0.1, planning_time_s=1.0,
                           replan_times_s=[0.1], seed=i, xy=[(0.5, 0.5)], subgoals_xy=None) for i in range(n)]
     return SweepResults(method=method, planner="mppi", band=BAND, budget=budget, params={"method": method, **params},
-                        host={"cpu": "Fake"}, trials_key="ab" * 32, split="test", job_key="cd" * 32, max_steps=500,
+                        host={"cpu": "Fake"}, trials_key="ab" * 32, split=split, job_key="cd" * 32, max_steps=500,
                         eval_wall_s=1.0, batch_replan_s=[0.1], batch_sizes=[n], trials=trials)
 
 
@@ -92,3 +92,29 @@ def test_the_report_pairs_each_variant_with_the_default_row_at_the_analyses_budg
     assert "| hierarchical (297k params: low + high level) | 60%" in md
     assert "| chance (goal-blind cost) | 0% [0, 31] (n=10) |" in md and "| stride 10, macro 8-D | 20 |" in md
     assert (tmp_path / "horizon.png").stat().st_size > 1000
+
+
+def test_the_analyses_choose_the_high_level_on_validation_trials_and_score_it_on_test_trials(tmp_path):
+    hier, flat = {"samples": 64, "hl_samples": 512, "hl_horizon_max": 30}, {"samples": 128, "horizon": 48}
+    s6 = {"highlevel": "analysis_train_hwm", "stride": 6}
+    s14 = {"highlevel": "analysis_train_hwm", "stride": 14}
+    results = [
+        _results("hierarchical", hier, set(range(5))), _results("hierarchical", hier, set(range(4)), split="validation"),
+        # stride 6 is the best on test (9 / 10) but not on validation: it must not be chosen
+        _results("hierarchical", hier, set(range(9)), **s6), _results("hierarchical", hier, {0}, split="validation", **s6),
+        _results("hierarchical", hier, set(range(7)), **s14), _results("hierarchical", hier, set(range(8)), split="validation", **s14),
+        _results("flat", flat, {0}), _results("flat", flat, {0}, split="validation")]
+    summary = build_analyses(tmp_path, results, [], [], AnalysisBudgets(bands=(BAND,)), "test", {})
+    assert summary["chosen"] == {"hier": "hierarchical, stride 14, 8-D macro-actions", "flat": "flat, predictor width 128"}
+    md = (tmp_path / "report.md").read_text()
+    assert "| hierarchical, stride 14, 8-D macro-actions | **chosen** | 8 / 10 | 70% [35, 93] (n=10); +2 / −0 vs default" in md
+    assert "| hierarchical, stride 6, 8-D macro-actions |  | 1 / 10 | 90%" in md
+
+
+def test_a_model_without_validation_trials_stops_the_choice_with_the_fix(tmp_path):
+    hier = {"samples": 64, "hl_samples": 512, "hl_horizon_max": 30}
+    results = [_results("hierarchical", hier, {0}), _results("hierarchical", hier, {0}, split="validation"),
+               _results("hierarchical", hier, {0, 1}, highlevel="analysis_train_hwm", stride=6)]
+    summary = build_analyses(tmp_path, results, [], [], AnalysisBudgets(bands=(BAND,)), "test", {})
+    assert "hier" not in summary["chosen"]
+    assert "plan every configuration of the row on the validation trials too" in (tmp_path / "report.md").read_text()

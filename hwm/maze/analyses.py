@@ -5,8 +5,9 @@ larger low levels beside the hierarchy), and §5.2's prediction error by horizon
 
 Every row is a test point on the main table's test trials, so rows are paired; each analysis
 varies one thing at one budget, the default row read from the main sweep at that same budget
-(`AnalysisBudgets`). Nothing here is chosen by looking at success, so no validation point is
-needed (choosing the `small` profile's high level from these rows would be: issue 30).
+(`AnalysisBudgets`). The last section uses them: it chooses the high level (and the flat low
+level's width) on the validation trials, through hwm.analysis.selection, and scores the choice on
+the test trials.
 """
 from __future__ import annotations
 
@@ -19,6 +20,7 @@ import numpy as np
 
 from hwm.analysis.document import Doc
 from hwm.analysis.plots import line_plot
+from hwm.analysis.selection import TEST, VALIDATION, Reading, SelectionError, choose
 from hwm.analysis.stats import clopper_pearson, paired
 from hwm.maze.results import SweepResults
 
@@ -57,13 +59,14 @@ def _matches(budget: dict, want: dict) -> bool:
     return all(budget.get(k) == v for k, v in want.items())
 
 
-def collect(results: list[SweepResults], budgets: AnalysisBudgets, default_stride: int, default_hidden: int) -> dict:
-    """Test points by analysis: {("hier", stride, macro_dim, mode, band) | ("flat", hidden, band) |
+def collect(results: list[SweepResults], budgets: AnalysisBudgets, default_stride: int, default_hidden: int,
+            split: str = TEST) -> dict:
+    """One split's points by analysis: {("hier", stride, macro_dim, mode, band) | ("flat", hidden, band) |
     ("random" | "oracle" | "bfs", band): Row}. Default-model points count at the analysis budget only."""
     rows: dict[tuple, Row] = {}
     for res in results:
         band, prm = tuple(res.band), res.params
-        if res.split != "test" or band not in budgets.bands:
+        if res.split != split or band not in budgets.bands:
             continue
         if res.method == "hierarchical":
             variant = prm.get("highlevel", "train_hwm") != "train_hwm"
@@ -102,6 +105,7 @@ def build_analyses(out_dir: Path, results: list[SweepResults], hl_diags: list[di
     default_stride = next((int(d["params"].get("stride", 10)) for d in hl_diags if d.get("default")), 10)
     default_hidden = 128
     rows = collect(results, budgets, default_stride, default_hidden)
+    val_rows = collect(results, budgets, default_stride, default_hidden, VALIDATION)
     doc = Doc()
     doc.h(1, f"Maze analyses (profile {profile})")
     doc.p(f"Commit {provenance.get('commit', '?')}, built {provenance.get('built_utc', '?')}. Strict success on the "
@@ -119,9 +123,11 @@ def build_analyses(out_dir: Path, results: list[SweepResults], hl_diags: list[di
     _dimension_section(doc, rows, default, band_cols, default_stride, out_dir)
     _size_section(doc, rows, band_cols, hl_diags, ll_diags, default_hidden, default)
     _horizon_section(doc, hl_diags, out_dir)
+    chosen = _choice_section(doc, rows, val_rows, band_cols, default, ("flat", default_hidden))
     (out_dir / "report.md").write_text(doc.markdown())
     (out_dir / "report.html").write_text(doc.html(out_dir, f"HWM maze analyses ({profile})"))
-    summary = {"points": len(rows), "rows": {" ".join(map(str, k)): v.cell for k, v in rows.items()}}
+    summary = {"points": len(rows), "validation_points": len(val_rows), "chosen": chosen,
+               "rows": {" ".join(map(str, k)): v.cell for k, v in rows.items()}}
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
     return summary
 
@@ -203,3 +209,64 @@ def _horizon_section(doc: Doc, hl_diags: list[dict], out_dir: Path) -> None:
 def _hl_name(params: dict[str, Any]) -> str:
     return (f"stride {params.get('stride', 10)}, {params.get('action_mode', 'macro')}"
             + (f" {params.get('macro_dim', 8)}-D" if params.get("action_mode", "macro") == "macro" else ""))
+
+
+@dataclass(frozen=True)
+class Variant:
+    """One model over every reported band of one split: what the choice compares."""
+    split: str
+    config: tuple  # the row key without its band
+    solved: int
+    n: int
+    planning_s: float
+
+
+def _variants(rows: dict, split: str, kind: str) -> list[Variant]:
+    """The `kind` rows ("hier" / "flat") that have every band, summed over the bands."""
+    bands = sorted({k[-1] for k in rows})
+    out = []
+    for config in sorted({k[:-1] for k in rows if k[0] == kind}, key=str):
+        got = [rows.get((*config, b)) for b in bands]
+        if all(got):
+            out.append(Variant(split, config, sum(sum(r.solved.values()) for r in got), sum(len(r.solved) for r in got),
+                               float(np.mean([r.planning_s for r in got]))))
+    return out
+
+
+READ = Reading(split=lambda v: v.split, config=lambda v: v.config, rate=lambda v: v.solved / max(1, v.n),
+               time=lambda v: v.planning_s)
+
+
+def _name(config: tuple) -> str:
+    if config[0] == "flat":
+        return f"flat, predictor width {config[1]}"
+    _, stride, dim, mode = config
+    return f"hierarchical, stride {stride}, " + (f"{dim}-D macro-actions" if mode == "macro" else "concatenated actions")
+
+
+def _choice_section(doc: Doc, rows: dict, val_rows: dict, band_cols: list[str], default_hier: tuple,
+                    default_flat: tuple) -> dict:
+    """The analyses used: the high level (and the flat low level) with the most validation successes over
+    the reported bands, scored on the test trials against the default. -> {kind: chosen config's name}."""
+    doc.h(2, "The analyses used: models chosen on validation trials, scored on test trials")
+    chosen, table = {}, []
+    for kind, default in (("hier", default_hier), ("flat", default_flat)):
+        test, val = _variants(rows, TEST, kind), _variants(val_rows, VALIDATION, kind)
+        if not test:
+            continue
+        try:
+            pick = choose(test, val, READ, f"the {kind} model")
+        except SelectionError as e:
+            doc.p(str(e))
+            continue
+        chosen[kind] = _name(pick.config)
+        for v in test:
+            vv = next((x for x in val if x.config == v.config), None)
+            mark = "**chosen**" if v.config == pick.config else ""
+            table.append([_name(v.config), mark, f"{vv.solved} / {vv.n}" if vv else "–"]
+                         + _cells(rows, v.config, default))
+    if table:
+        doc.table(["model", "", "validation, all bands"] + band_cols, table)
+        doc.p("Ties go to the faster planner. The issue's target for the chosen high level at `small`: "
+              "≥ 90% on D ∈ [9, 12] and ≥ 75% on [13, 16].")
+    return chosen

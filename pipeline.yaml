@@ -281,6 +281,7 @@ stages:
     description: Franka low level from pixels and proprioception (keypoint autoencoder, frozen; then the predictor), with diagnostics
     entry: stages.franka.train_wm:run
     deps: [franka_datagen, franka_valgen]
+    params: {ae_restarts: 3}  # the best cube read-out of 3 encoders after 400 steps: one training in five missed the cube
     outs: [model.npz, metrics.npz, diagnostics.json]
     resources: {cpu: 2}
 
@@ -322,7 +323,7 @@ stages:
   franka_report:
     description: Franka success per task family and per configuration beside the paper's
     entry: stages.franka.report:run
-    deps: [franka_sweep, franka_plan, franka_trials, franka_alignment]
+    deps: [franka_sweep, franka_plan, franka_trials, franka_alignment, franka_train_wm]
     outs: [report.md, report.html, summary.json]
     publish: reports/franka
     partial_inputs: true

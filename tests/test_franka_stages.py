@@ -122,11 +122,14 @@ def test_the_report_scores_on_test_trials_the_budget_chosen_on_validation(tmp_pa
             _doc("oracle_subgoals", "test", small, [True, True, True, True]),  # better on test, not chosen
             _doc("oracle_subgoals", "test", big, [True, False, False, False]),
             _doc("random", "test", small, [False] * 4), _doc("random", "test", small, [False, False], "drawer_from_home")]
-    summary = build_franka_report(tmp_path, docs, "test", {"commit": "x"})
+    encoder = {"probe": {"cube_m": 0.045, "cube_mean_m": 0.169, "drawer_m": 0.013, "drawer_mean_m": 0.1},
+               "encoder_restarts": {"chosen": 1, "scores_cube_m": [0.135, 0.042]}}
+    summary = build_franka_report(tmp_path, docs, "test", {"commit": "x"}, encoder=encoder)
     assert summary["rows"]["oracle_subgoals"]["pick_place"] == 0.25  # the budget validation chose
     assert summary["rows"]["random"]["drawer_from_home"] == 0.0
     md = (tmp_path / "report.md").read_text()
     assert "| simulator + manual subgoals (ceiling) | 1/4 (25%" in md and (tmp_path / "pareto_pick_place.png").exists()
+    assert "4.5 cm off on held-out play (predicting the mean: 16.9 cm)" in md and "13.5 cm, 4.2 cm; candidate 1 went on" in md
     with pytest.raises(SelectionError):  # two test configurations and no validation point for one of them
         build_franka_report(tmp_path, docs[2:], "test", {})
 

@@ -167,3 +167,41 @@ def test_the_delta_pose_high_level_reads_the_chunks_summed_motion_and_refuses_an
     assert FrankaHWM(cfg).macro_actions(chunks, mask)[0, 0].tolist() == pytest.approx([0.25, 0.05, -0.25, 0.25])
     with pytest.raises(ValueError, match="4 dimensions"):
         FrankaHWM(FrankaHighConfig(low_json=FrankaWMConfig().to_json(), macro_dim=8, action_mode="delta"))
+
+
+class _Keypoints(torch.nn.Module):
+    """A stand-in encoder: K keypoints at the red cube's pixel centroid (`sees`) or at random."""
+    def __init__(self, sees: bool, k: int = 4):
+        super().__init__()
+        self.sees, self.cfg, self.rng = sees, type("Cfg", (), {"keypoints": k})(), np.random.default_rng(0)
+
+    def encode(self, obs, prop):
+        x = obs.numpy().astype(np.int32)
+        red = (x[..., 0] > 150) & (x[..., 1] < 80) & (x[..., 2] < 80)
+        out = []
+        for m in red:
+            ys, xs = np.nonzero(m)
+            c = np.array([xs.mean(), ys.mean()]) / m.shape[0] if self.sees and len(xs) else self.rng.uniform(0, 1, 2)
+            out.append(np.tile(c, self.cfg.keypoints))
+        return torch.from_numpy(np.asarray(out, dtype=np.float32))
+
+
+def test_the_restarts_score_tells_an_encoder_that_sees_the_cube_from_one_that_does_not(play):
+    from hwm.franka.train_lowlevel import cube_readout
+
+    train = {k: np.concatenate([v, v]) for k, v in play[0].items()}  # 12 episodes: fit on 6, score on 6 others
+    seeing, blind = cube_readout(_Keypoints(True), train), cube_readout(_Keypoints(False), train)
+    assert blind > 2 * seeing  # metres (measured 0.07 vs 0.21: a centroid reads the 3-D cube through perspective)
+
+
+def test_encoder_restarts_go_on_with_the_best_scored_candidate(play, tmp_path):
+    from hwm.franka.recipes import LowLevelTraining
+    from hwm.franka.train_lowlevel import train_lowlevel
+
+    p = LowLevelTraining(ae_steps=30, ae_restarts=2, restart_steps=10, ae_batch=8, pred_steps=5, pred_batch=16,
+                         horizon=2, hidden=32, depth=1)
+    _, metrics, report = train_lowlevel(p, *play, 7, tmp_path, log=lambda m: None)
+    r = report["encoder_restarts"]
+    assert len(r["scores_cube_m"]) == 2 and r["chosen"] == int(np.argmin(r["scores_cube_m"]))
+    assert len(metrics["recon"]) == 30  # the chosen candidate's 10 trial steps, then the rest of its schedule
+    assert {f.name for f in tmp_path.glob("autoencoder_*.npz")} == {"autoencoder_0.npz", "autoencoder_1.npz"}

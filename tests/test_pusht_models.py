@@ -53,7 +53,7 @@ def test_the_encoder_goes_on_from_the_restart_with_the_lowest_training_loss(trai
 
 
 def test_best_of_restarts_resumes_the_best_candidate_and_trains_no_other_further():
-    from hwm.pusht.training import best_of_restarts
+    from hwm.restarts import best_of_restarts, loss_score
 
     calls = []
 
@@ -61,7 +61,8 @@ def test_best_of_restarts_resumes_the_best_candidate_and_trains_no_other_further
         calls.append((r, stop))
         return {"recon": [model["loss"]] * (stop or 10), "eq": [0.0] * (stop or 10)}
 
-    model, metrics, best, scores = best_of_restarts(lambda r: {"loss": [0.5, 0.1, 0.3][r]}, train, 3, 4)
+    model, metrics, best, scores = best_of_restarts(lambda r: {"loss": [0.5, 0.1, 0.3][r]}, train, 3, 4,
+                                                    loss_score(("recon", "eq")))
     assert best == 1 and model == {"loss": 0.1} and scores == [0.5, 0.1, 0.3]
     assert calls == [(0, 4), (1, 4), (2, 4), (1, None)] and len(metrics["recon"]) == 10
 

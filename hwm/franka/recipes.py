@@ -15,6 +15,8 @@ class LowLevelTraining:
     sep_coeff: float = 0.1  # keypoint separation
     fg_weight: float = 20.0  # weight of pixels that differ from the data's median frame (what moves)
     ae_steps: int = 2000  # phase 1: autoencoder steps
+    ae_restarts: int = 1  # encoder initialisations tried; the best cube read-out after restart_steps goes on
+    restart_steps: int = 400
     ae_batch: int = 64
     ae_lr: float = 0.003
     pred_steps: int = 3000  # phase 2: predictor steps on the frozen latents

@@ -82,9 +82,10 @@ ALIGNMENT_ROWS = {"flat": "learned low level, flat (toward the goal)",
 
 
 def build_franka_report(out_dir: Path, docs: list[dict], profile: str, provenance: dict, trials=None,
-                        aligned: dict | None = None) -> dict:
+                        aligned: dict | None = None, encoder: dict | None = None) -> dict:
     """trials: the test trials (hwm.franka.tasks.FrankaTrial) the rows planned, for the picture of
-    where each row left the cube; aligned: franka_alignment's summary (the action-alignment table)."""
+    where each row left the cube; aligned: franka_alignment's summary (the action-alignment table);
+    encoder: franka_train_wm's diagnostics (does its encoder see the cube: the learned rows need it)."""
     rows = chosen_rows(docs)
     doc = Doc()
     doc.h(1, f"Franka in simulation (paper §4.1), profile `{profile}`")
@@ -113,6 +114,8 @@ def build_franka_report(out_dir: Path, docs: list[dict], profile: str, provenanc
         name = _pareto(out_dir, docs, profile)
         doc.img(name, "Pick-and-place success vs planning time per episode: every test point of every row (its frontier "
                       "drawn), one CPU; dashed: the paper's flat and manual-subgoal rows (a real robot, a GPU)")
+    if encoder:
+        _encoder_section(doc, encoder)
     if aligned:
         doc.h(2, "Action alignment to the expert (the paper's offline test)")
         doc.p("From each pick-and-place test trial's start, each planner's first plan toward the goal, its primitive "
@@ -138,6 +141,19 @@ def build_franka_report(out_dir: Path, docs: list[dict], profile: str, provenanc
                            "successes": sum(r["success"] for r in d["trials"]), "n": len(d["trials"])} for d in docs]}
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=1))
     return summary
+
+
+def _encoder_section(doc: Doc, diag: dict) -> None:
+    probe, restarts = diag.get("probe", {}), diag.get("encoder_restarts", {})
+    doc.h(2, "Does the learned encoder see the cube?")
+    text = (f"A linear read-out of the cube's position from the low level's keypoints is {100 * probe.get('cube_m', float('nan')):.1f} cm "
+            f"off on held-out play (predicting the mean: {100 * probe.get('cube_mean_m', float('nan')):.1f} cm); the drawer's "
+            f"opening {100 * probe.get('drawer_m', float('nan')):.1f} cm (mean: {100 * probe.get('drawer_mean_m', float('nan')):.1f} cm). "
+            "A training whose read-out is near the mean's error planned no pick-and-place trial (docs/experiments.md).")
+    if restarts.get("scores_cube_m"):
+        text += (" Encoder restarts, each one's read-out after its trial steps: "
+                 + ", ".join(f"{100 * v:.1f} cm" for v in restarts["scores_cube_m"]) + f"; candidate {restarts['chosen']} went on.")
+    doc.p(text)
 
 
 def _pareto(out_dir: Path, docs: list[dict], profile: str) -> str:

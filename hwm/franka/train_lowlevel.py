@@ -3,7 +3,10 @@ the arm's proprioception: the recipe `franka_train_wm` runs (hwm.franka.recipes.
 
 Phase 1 trains the keypoint encoder alone as an autoencoder (frames and the hand's projected
 position in, the frame redrawn at 32², pixels that differ from the data's median frame weighted
-`fg_weight`: the cube is 3 px of a 64² frame). Phase 2 freezes it, encodes every frame once and
+`fg_weight`: the cube is 3 px of a 64² frame); with `ae_restarts` > 1, the best of that many
+initialisations by how well their keypoints read the cube (a linear probe on training episodes the
+probe was not fit on) after `restart_steps`
+(one training in five missed the cube: docs/experiments.md). Phase 2 freezes it, encodes every frame once and
 trains the predictor on rollouts of `horizon` steps. Both phases checkpoint into `scratch`.
 
     model, metrics, report = train_lowlevel(p, train, val, seed, scratch)
@@ -23,6 +26,7 @@ from hwm.franka.recipes import LowLevelTraining
 from hwm.franka.wm import FrankaWM, FrankaWMConfig, Proprioception
 from hwm.models.common import count_params
 from hwm.models.keypoints import spread_terms
+from hwm.restarts import best_of_restarts
 from hwm.training import OptimConfig, action_box, predictor_batches, train_loop, windows
 
 KEYS = ("obs", "qpos", "qvel", "action")
@@ -99,6 +103,18 @@ def object_probe(z_train: torch.Tensor, train: dict, z_val: torch.Tensor, val: d
             "drawer_m": float(err[:, 3].mean()), "drawer_mean_m": float(base[:, 3].mean())}
 
 
+def cube_readout(model: FrankaWM, train: dict, episodes: int = 64) -> float:
+    """The restarts' score: the object probe's cube error (metres), fit on the first `episodes` training
+    episodes and scored on the next ones (the held-out play stays for the diagnostics)."""
+    n = min(episodes, len(train["qpos"]) // 2)
+    fit = {k: v[:n] for k, v in train.items()}
+    score = {k: v[n:2 * n] for k, v in train.items()}
+    model.eval()
+    out = object_probe(encode_play(model, fit), fit, encode_play(model, score), score, 2 * model.cfg.keypoints)["cube_m"]
+    model.train()
+    return out
+
+
 def prediction_error(model: FrankaWM, z: torch.Tensor, action: torch.Tensor, horizon: int, frameskip: int, n: int = 512) -> dict:
     """The keypoints' MSE after 1..horizon steps on held-out windows, beside "nothing moves"."""
     E, T1 = z.shape[:2]
@@ -119,22 +135,28 @@ def train_lowlevel(p: LowLevelTraining, train: dict, val: dict, seed: int, scrat
     cfg = FrankaWMConfig(image_size=S, recon_size=min(32, S), keypoints=p.keypoints, blob_std=p.blob_std,
                          heat_gain=p.heat_gain, frameskip=p.frameskip, hidden=p.hidden, depth=p.depth,
                          proprio_weight=p.proprio_weight)
-    torch.manual_seed(seed % 2**63)
-    model = FrankaWM(cfg)
     frames = torch.from_numpy(train["obs"].reshape(-1, S, S, 3))
     hand = torch.from_numpy(train["hand"].reshape(-1, 2))
     background = median_frame(train["obs"], cfg.recon_size, seed=seed % 2**32)
     total = p.ae_steps + p.pred_steps
     t0 = time.perf_counter()
 
-    def ae_loss(step: int):
-        i = torch.from_numpy(np.random.default_rng([seed % 2**63, 1, step]).integers(0, len(frames), p.ae_batch))
-        return autoencoder_loss(model, frames[i], hand[i], background, p.std_coeff, p.sep_coeff, p.fg_weight)
+    def make_model(r: int) -> FrankaWM:
+        torch.manual_seed((seed + 7919 * r) % 2**63)  # each candidate its own initialisation (r = 0: the seed's)
+        return FrankaWM(cfg)
 
-    metrics = train_loop(ae_loss, {"model": model}, list(model.encoder.parameters()) + list(model.decoder.parameters()),
-                         OptimConfig(lr=p.ae_lr, weight_decay=p.weight_decay, warmup_frac=0.05, steps=p.ae_steps),
-                         ckpt_path=scratch / "autoencoder.npz", ckpt_every=p.ckpt_every,
-                         progress=lambda f, m="": progress(0.9 * f * p.ae_steps / total, "encoder " + m), log=log)
+    def train_ae(model: FrankaWM, r: int, stop):
+        def ae_loss(step: int):
+            i = torch.from_numpy(np.random.default_rng([seed % 2**63, 1, step]).integers(0, len(frames), p.ae_batch))
+            return autoencoder_loss(model, frames[i], hand[i], background, p.std_coeff, p.sep_coeff, p.fg_weight)
+        return train_loop(ae_loss, {"model": model}, list(model.encoder.parameters()) + list(model.decoder.parameters()),
+                          OptimConfig(lr=p.ae_lr, weight_decay=p.weight_decay, warmup_frac=0.05, steps=p.ae_steps),
+                          ckpt_path=scratch / ("autoencoder.npz" if p.ae_restarts <= 1 else f"autoencoder_{r}.npz"),
+                          ckpt_every=p.ckpt_every, stop=stop,
+                          progress=lambda f, m="": progress(0.9 * f * p.ae_steps / total, f"encoder {r} " + m), log=log)
+
+    model, metrics, chosen, scores = best_of_restarts(make_model, train_ae, p.ae_restarts, min(p.restart_steps, p.ae_steps),
+                                                      lambda m, _: cube_readout(m, train))
     log(f"Franka WM: encoder {count_params(model.encoder)} + decoder {count_params(model.decoder)} + predictor "
         f"{count_params(model.predictor)} params, {len(frames)} training frames")
     model.encoder.requires_grad_(False)
@@ -158,6 +180,7 @@ def train_lowlevel(p: LowLevelTraining, train: dict, val: dict, seed: int, scrat
         "probe": object_probe(z, train, z_val, val, 2 * cfg.keypoints),
         "prediction": prediction_error(model, z_val, torch.from_numpy(val["action"]), p.horizon, p.frameskip),
         "action_box": model.action_box.tolist(),
+        "encoder_restarts": {"chosen": chosen, "scores_cube_m": [round(v, 4) for v in scores]},
         "params": {"encoder": count_params(model.encoder), "decoder": count_params(model.decoder),
                    "predictor": count_params(model.predictor)},
         "config": json.loads(cfg.to_json()), "train_seconds": train_s, "threads": torch.get_num_threads(),

@@ -24,8 +24,9 @@ from hwm.models.common import count_params
 from hwm.pusht import wm
 from hwm.pusht.pose import pose_loss
 from hwm.pusht.recipes import LowLevelTraining
-from hwm.pusht.training import (best_of_restarts, encode_episodes, pose_probe, predictability_weights,
+from hwm.pusht.training import (encode_episodes, pose_probe, predictability_weights,
                                 prediction_error)
+from hwm.restarts import best_of_restarts, loss_score
 from hwm.training import OptimConfig, action_box, predictor_batches, train_loop
 
 
@@ -84,7 +85,7 @@ def train_lowlevel(p: LowLevelTraining, train: dict, val: dict, seed: int, scrat
 
 def _train_autoencoder(p: LowLevelTraining, cfg, frames, qpos, seed: int, scratch: Path, progress, log):
     """Phase 1: the encoder and decoder on frames; the pose encoder as the best of `restarts`
-    initialisations after `restart_steps` (hwm.pusht.training.best_of_restarts). Every candidate
+    initialisations after `restart_steps`, by training loss (hwm.restarts.best_of_restarts). Every candidate
     checkpoints into `scratch` and resumes after a kill. -> (model, metrics, chosen, scores)."""
     restarts = p.restarts if p.encoder == "pose" else 1
 
@@ -110,4 +111,4 @@ def _train_autoencoder(p: LowLevelTraining, cfg, frames, qpos, seed: int, scratc
                           ckpt_path=scratch / f"autoencoder_{r}.npz", ckpt_every=p.ckpt_every, stop=stop,
                           progress=lambda f, m="": progress(f, f"encoder {r} {m}"), log=log)
 
-    return best_of_restarts(make_model, train, restarts, min(p.restart_steps, p.ae_steps))
+    return best_of_restarts(make_model, train, restarts, min(p.restart_steps, p.ae_steps), loss_score(("recon", "eq")))

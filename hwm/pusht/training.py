@@ -111,25 +111,6 @@ def rollout_vs_copy(pred: torch.Tensor, z: torch.Tensor, k2: int) -> dict:
     return out
 
 
-def best_of_restarts(make_model, train, restarts: int, trial_steps: int, score_terms=("recon", "eq")):
-    """Trains `restarts` models, each from its own initialisation, for the first `trial_steps` steps
-    of the schedule and goes on with the one whose training loss (the mean of `score_terms` over the
-    last fifth of those steps) is lowest: the pose encoder's position heatmap misses the block for
-    some initialisations (docs/experiments.md), and the training loss says which.
-    make_model(r) -> the r-th model; train(model, r, stop) -> metrics of steps [resumed, stop)
-    (None: to the end). -> (model, its metrics, the index chosen, every candidate's score)."""
-    models, scores = [], []
-    for r in range(max(1, restarts)):
-        model = make_model(r)
-        if restarts > 1:
-            m = train(model, r, trial_steps)
-            tail = max(1, len(m[score_terms[0]]) // 5)
-            scores.append(float(sum(np.mean(m[k][-tail:]) for k in score_terms)))
-        models.append(model)
-    best = int(np.argmin(scores)) if scores else 0
-    return models[best], train(models[best], best, None), best, scores
-
-
 def _pose_errors(pred: torch.Tensor, true: torch.Tensor) -> dict:
     """pred, true (B, m, D) pose latents -> per step: block position and agent position error in
     table units, block angle error in degrees (the success test's quantities), means over B."""

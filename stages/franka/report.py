@@ -51,5 +51,7 @@ def run(p: Params, ctx: JobContext) -> dict:
         if a.get("format") != ALIGNMENT_FORMAT:
             raise ValueError(f"franka_alignment: format {a.get('format')!r}, expected {ALIGNMENT_FORMAT!r}")
         aligned = a["summary"]
-    summary = build_franka_report(ctx.out, docs, p.profile, provenance, trials, aligned)
+    encoder = (json.loads(ctx.one("franka_train_wm").file("diagnostics.json").read_text())
+               if ctx.inputs.get("franka_train_wm") else None)
+    summary = build_franka_report(ctx.out, docs, p.profile, provenance, trials, aligned, encoder)
     return {"points": len(summary["points"])}

@@ -9,7 +9,9 @@ outs: `model.npz` (hwm.franka.wm.load_franka_wm), `metrics.npz` (per-step losses
 prefixed `predictor/`), `diagnostics.json`:
 - `probe`: a linear read-out of the cube's position and the drawer's opening from the keypoints
   on held-out frames (mean error in metres, beside the error of predicting the mean);
-- `prediction`: the keypoints' error after 1..horizon steps on held-out windows beside "nothing moves".
+- `prediction`: the keypoints' error after 1..horizon steps on held-out windows beside "nothing moves";
+- `encoder_restarts`: with `ae_restarts` > 1, each candidate's cube read-out after `restart_steps`
+  (fit and scored on disjoint training episodes) and the one chosen.
 """
 from __future__ import annotations
 

@@ -20,8 +20,8 @@ import numpy as np
 
 from hwm.analysis.document import Doc
 from hwm.analysis.plots import line_plot
-from hwm.analysis.selection import TEST, VALIDATION, Reading, SelectionError, choose
-from hwm.analysis.stats import clopper_pearson, paired
+from hwm.analysis.selection import TEST, VALIDATION
+from hwm.analysis.variants import Row, choice_section, paired_cells
 from hwm.maze.results import SweepResults
 
 LONG_BANDS = ((9, 12), (13, 16))  # the paper's analyses report the long bands
@@ -37,18 +37,6 @@ class AnalysisBudgets:
     hierarchical: dict = field(default_factory=lambda: {"samples": 64, "hl_samples": 512})
     flat: dict = field(default_factory=lambda: {"samples": 128, "horizon": 48})
     bands: tuple = LONG_BANDS
-
-
-@dataclass
-class Row:
-    solved: dict[int, bool]  # trial id -> strict success
-    planning_s: float
-
-    @property
-    def cell(self) -> str:
-        n, k = len(self.solved), sum(self.solved.values())
-        lo, hi = clopper_pearson(k, n)
-        return f"{100 * k / n:.0f}% [{100 * lo:.0f}, {100 * hi:.0f}] (n={n})"
 
 
 def _row(res: SweepResults) -> Row:
@@ -82,23 +70,6 @@ def collect(results: list[SweepResults], budgets: AnalysisBudgets, default_strid
     return rows
 
 
-def _cells(rows: dict, key, ref_key=None) -> list[str]:
-    """One column per band: the row's success, and against the reference row its paired difference."""
-    out = []
-    for band in sorted({k[-1] for k in rows}):
-        r = rows.get((*key, band))
-        if r is None:
-            out.append("–")
-            continue
-        ref = rows.get((*ref_key, band)) if ref_key else None
-        if ref is None or ref_key == key:
-            out.append(r.cell)
-            continue
-        q = paired(r.solved, ref.solved)
-        out.append(f"{r.cell}; +{q.only_a} / −{q.only_b} vs default, p = {q.p_value:.2g}")
-    return out
-
-
 def build_analyses(out_dir: Path, results: list[SweepResults], hl_diags: list[dict], ll_diags: list[dict],
                    budgets: AnalysisBudgets, profile: str, provenance: dict) -> dict:
     """hl_diags: each high level's {"params", "diagnostics"}; ll_diags: each low level's. -> summary."""
@@ -114,7 +85,7 @@ def build_analyses(out_dir: Path, results: list[SweepResults], hl_diags: list[di
           f"{budgets.flat}; paired: trials only this row solves / only the default row solves (exact McNemar p).")
     band_cols = [f"D ∈ [{a}, {b}]" for a, b in sorted({k[-1] for k in rows})]
     doc.h(2, "Reference rows (main sweep)")
-    doc.table(["row"] + band_cols, [[name] + _cells(rows, (m,)) for m, name in
+    doc.table(["row"] + band_cols, [[name] + paired_cells(rows, (m,)) for m, name in
                                     (("random", "chance (goal-blind cost)"), ("oracle", "simulator, flat (ceiling)"),
                                      ("bfs", "BFS subgoals → learned low level (a perfect high level)"))])
     default = ("hier", default_stride, 8, "macro")
@@ -123,7 +94,8 @@ def build_analyses(out_dir: Path, results: list[SweepResults], hl_diags: list[di
     _dimension_section(doc, rows, default, band_cols, default_stride, out_dir)
     _size_section(doc, rows, band_cols, hl_diags, ll_diags, default_hidden, default)
     _horizon_section(doc, hl_diags, out_dir)
-    chosen = _choice_section(doc, rows, val_rows, band_cols, default, ("flat", default_hidden))
+    chosen = choice_section(doc, rows, val_rows, band_cols, {"hier": default, "flat": ("flat", default_hidden)}, _name,
+                            "The issue's target for the chosen high level at `small`: ≥ 90% on D ∈ [9, 12] and ≥ 75% on [13, 16].")
     (out_dir / "report.md").write_text(doc.markdown())
     (out_dir / "report.html").write_text(doc.html(out_dir, f"HWM maze analyses ({profile})"))
     summary = {"points": len(rows), "validation_points": len(val_rows), "chosen": chosen,
@@ -136,22 +108,22 @@ def _stride_section(doc: Doc, rows: dict, default: tuple, band_cols: list[str]) 
     strides = sorted({k[1] for k in rows if k[0] == "hier" and k[2:4] == (8, "macro")})
     doc.h(2, "High-level stride (env steps per macro-step)")
     doc.table(["stride"] + band_cols + ["paper, D ∈ [13, 16]"],
-              [[s] + _cells(rows, ("hier", s, 8, "macro"), default) + [f"{PAPER_STRIDE[s]}%" if s in PAPER_STRIDE else "–"]
+              [[s] + paired_cells(rows, ("hier", s, 8, "macro"), default) + [f"{PAPER_STRIDE[s]}%" if s in PAPER_STRIDE else "–"]
                for s in strides])
 
 
 def _parameterisation_section(doc: Doc, rows: dict, default: tuple, band_cols: list[str], stride: int) -> None:
     doc.h(2, "Macro-action parameterisation (§5.3)")
     doc.table(["high level's action"] + band_cols + ["paper [9,12] / [13,16]"], [
-        ["learned macro-action (A_psi, 8-D)"] + _cells(rows, default) + ["%d / %d%%" % PAPER_PARAMETERISATION["macro"]],
-        ["the chunk's primitive actions, concatenated"] + _cells(rows, ("hier", stride, 8, "concat"), default)
+        ["learned macro-action (A_psi, 8-D)"] + paired_cells(rows, default) + ["%d / %d%%" % PAPER_PARAMETERISATION["macro"]],
+        ["the chunk's primitive actions, concatenated"] + paired_cells(rows, ("hier", stride, 8, "concat"), default)
         + ["%d / %d%%" % PAPER_PARAMETERISATION["concat"]]])
 
 
 def _dimension_section(doc: Doc, rows: dict, default: tuple, band_cols: list[str], stride: int, out_dir: Path) -> None:
     dims = sorted({k[2] for k in rows if k[0] == "hier" and k[1] == stride and k[3] == "macro"})
     doc.h(2, "Macro-action dimension")
-    doc.table(["macro_dim"] + band_cols, [[d] + _cells(rows, ("hier", stride, d, "macro"), default) for d in dims])
+    doc.table(["macro_dim"] + band_cols, [[d] + paired_cells(rows, ("hier", stride, d, "macro"), default) for d in dims])
     series = {}
     for band in sorted({k[-1] for k in rows}):
         pts = [(d, rows[("hier", stride, d, "macro", band)]) for d in dims if ("hier", stride, d, "macro", band) in rows]
@@ -173,9 +145,9 @@ def _size_section(doc: Doc, rows: dict, band_cols: list[str], hl_diags: list[dic
     hl_params = next((int(d["diagnostics"].get("params", 0)) for d in hl_diags if d.get("default")), 0)
     doc.h(2, "Model size: flat planners over larger low levels vs the hierarchy")
     table = [[f"flat, predictor width {h} ({sizes.get(h, 0) / 1e3:.0f}k params)"]
-             + _cells(rows, ("flat", h), ("flat", default_hidden)) for h in sorted({k[1] for k in rows if k[0] == "flat"})]
+             + paired_cells(rows, ("flat", h), ("flat", default_hidden)) for h in sorted({k[1] for k in rows if k[0] == "flat"})]
     table.append([f"hierarchical ({(sizes.get(default_hidden, 0) + hl_params) / 1e3:.0f}k params: low + high level)"]
-                 + _cells(rows, default))
+                 + paired_cells(rows, default))
     doc.table(["model"] + band_cols, table)
     doc.p("Paper (maze, D ∈ [9, 12] / [13, 16]): " + "; ".join(f"{n} {a} / {b}%" for n, (a, b) in PAPER_SIZE)
           + ". Paired differences of the flat rows are against the default flat row.")
@@ -211,62 +183,9 @@ def _hl_name(params: dict[str, Any]) -> str:
             + (f" {params.get('macro_dim', 8)}-D" if params.get("action_mode", "macro") == "macro" else ""))
 
 
-@dataclass(frozen=True)
-class Variant:
-    """One model over every reported band of one split: what the choice compares."""
-    split: str
-    config: tuple  # the row key without its band
-    solved: int
-    n: int
-    planning_s: float
-
-
-def _variants(rows: dict, split: str, kind: str) -> list[Variant]:
-    """The `kind` rows ("hier" / "flat") that have every band, summed over the bands."""
-    bands = sorted({k[-1] for k in rows})
-    out = []
-    for config in sorted({k[:-1] for k in rows if k[0] == kind}, key=str):
-        got = [rows.get((*config, b)) for b in bands]
-        if all(got):
-            out.append(Variant(split, config, sum(sum(r.solved.values()) for r in got), sum(len(r.solved) for r in got),
-                               float(np.mean([r.planning_s for r in got]))))
-    return out
-
-
-READ = Reading(split=lambda v: v.split, config=lambda v: v.config, rate=lambda v: v.solved / max(1, v.n),
-               time=lambda v: v.planning_s)
-
 
 def _name(config: tuple) -> str:
     if config[0] == "flat":
         return f"flat, predictor width {config[1]}"
     _, stride, dim, mode = config
     return f"hierarchical, stride {stride}, " + (f"{dim}-D macro-actions" if mode == "macro" else "concatenated actions")
-
-
-def _choice_section(doc: Doc, rows: dict, val_rows: dict, band_cols: list[str], default_hier: tuple,
-                    default_flat: tuple) -> dict:
-    """The analyses used: the high level (and the flat low level) with the most validation successes over
-    the reported bands, scored on the test trials against the default. -> {kind: chosen config's name}."""
-    doc.h(2, "The analyses used: models chosen on validation trials, scored on test trials")
-    chosen, table = {}, []
-    for kind, default in (("hier", default_hier), ("flat", default_flat)):
-        test, val = _variants(rows, TEST, kind), _variants(val_rows, VALIDATION, kind)
-        if not test:
-            continue
-        try:
-            pick = choose(test, val, READ, f"the {kind} model")
-        except SelectionError as e:
-            doc.p(str(e))
-            continue
-        chosen[kind] = _name(pick.config)
-        for v in test:
-            vv = next((x for x in val if x.config == v.config), None)
-            mark = "**chosen**" if v.config == pick.config else ""
-            table.append([_name(v.config), mark, f"{vv.solved} / {vv.n}" if vv else "–"]
-                         + _cells(rows, v.config, default))
-    if table:
-        doc.table(["model", "", "validation, all bands"] + band_cols, table)
-        doc.p("Ties go to the faster planner. The issue's target for the chosen high level at `small`: "
-              "≥ 90% on D ∈ [9, 12] and ≥ 75% on [13, 16].")
-    return chosen

@@ -16,7 +16,8 @@ families:
   pusht: {description: "Push-T (paper §4.2)", stages: [pusht_report]}
   franka: {description: "Franka arm in simulation (paper §4.1)", stages: [franka_report]}
   # `make analyses`: the maze's §5 analyses over the models `make all` trained, run only when named
-  analyses: {description: "the paper's analyses on the maze (§5, appendix)", optional: true, stages: [maze_analyses]}
+  analyses: {description: "the paper's analyses on the maze and Push-T (§5, appendix)", optional: true,
+             stages: [maze_analyses, pusht_analyses]}
 
 stages:
   layouts:
@@ -239,6 +240,55 @@ stages:
     outs: [report.md, report.html, summary.json]
     publish: reports/pusht
     partial_inputs: true  # hwm report builds it from the points stored so far and lists the missing ones
+
+  # `make analyses`, Push-T (§5): the macro-action dimension and model size, over the main tables' models
+  pusht_analysis_train_wm:
+    description: Push-T low levels of other predictor widths (model size vs hierarchy), the recipe otherwise
+    entry: stages.pusht.train_wm:run
+    deps: [pusht_datagen, pusht_valgen]
+    matrix: {hidden: [512, 1024]}
+    outs: [model.npz, metrics.npz, diagnostics.json]
+    resources: {cpu: 2}
+
+  pusht_analysis_train_hwm:
+    description: Push-T high levels of other macro-action dimensions, and A_psi's code without its LayerNorm
+    entry: stages.pusht.train_hwm:run
+    deps: [pusht_train_wm, pusht_datagen, pusht_valgen]
+    matrix: [{macro_dim: [2, 8], code_norm: [layernorm]}, {macro_dim: [4], code_norm: [none]}]
+    outs: [model.npz, metrics.npz, diagnostics.json]
+    resources: {cpu: 2}
+
+  pusht_analysis_plan_hl:
+    description: closed-loop Push-T evaluation of the analyses' high levels on validation and test trials
+    entry: stages.pusht.plan:run
+    deps: [pusht_trials, pusht_trials_val, pusht_train_wm, pusht_analysis_train_hwm]
+    matrix:
+      - {method: [hierarchical], highlevel: [pusht_analysis_train_hwm], macro_dim: [2, 8], code_norm: [layernorm],
+         d: [50, 75], trials: [pusht_trials_val, pusht_trials],
+         budget: [{hl_samples: 900, hl_iterations: 20, hl_horizon: 5, samples: 300, iterations: 30, horizon: 5}]}
+      - {method: [hierarchical], highlevel: [pusht_analysis_train_hwm], macro_dim: [4], code_norm: [none],
+         d: [50, 75], trials: [pusht_trials_val, pusht_trials],
+         budget: [{hl_samples: 900, hl_iterations: 20, hl_horizon: 5, samples: 300, iterations: 30, horizon: 5}]}
+    outs: [results.json]
+
+  pusht_analysis_plan_size:
+    description: closed-loop Push-T evaluation of flat planners over the larger low levels on validation and test trials
+    entry: stages.pusht.plan:run
+    deps: [pusht_trials, pusht_trials_val, pusht_analysis_train_wm]
+    matrix:
+      - {method: [flat], lowlevel: [pusht_analysis_train_wm], hidden: [512, 1024], d: [50, 75],
+         trials: [pusht_trials_val, pusht_trials], budget: [{samples: 300, iterations: 30, horizon: 5}]}
+    outs: [results.json]
+
+  pusht_analyses:
+    description: Push-T's analyses beside the paper's (macro-action dimension, model size, §5.2)
+    entry: stages.pusht.analyses:run
+    deps: [pusht_plan, pusht_sweep, pusht_analysis_plan_hl, pusht_analysis_plan_size, pusht_train_wm, pusht_train_hwm,
+           pusht_analysis_train_wm, pusht_analysis_train_hwm]
+    params: {profile: paper, hierarchical_budget: {hl_samples: 900, samples: 300}, flat_budget: {samples: 300, horizon: 5}}
+    outs: [report.md, report.html, summary.json]
+    publish: reports/analyses/pusht
+    partial_inputs: true
 
   # ---- Franka (§4.1) in MuJoCo: scripted play, 17 task configurations, the simulator's rows and chance
   franka_datagen:
@@ -472,6 +522,29 @@ profiles:
           d: [25, 50]
           budget: [{samples: 128, iterations: 10, horizon: 5}]
     pusht_report: {params: {profile: small}}
+    # `make analyses`: Push-T's variants at the main table's first budget per d (the high level's horizon the paper's)
+    pusht_analysis_train_wm: {params: {ae_steps: 1200, pred_steps: 3000}, matrix: {hidden: [512]}}
+    pusht_analysis_train_hwm: {params: {steps: 4000}}
+    pusht_analysis_plan_hl:
+      matrix:
+        - {method: [hierarchical], highlevel: [pusht_analysis_train_hwm], macro_dim: [2, 8], code_norm: [layernorm], d: [50],
+           trials: [pusht_trials_val, pusht_trials],
+           budget: [{hl_samples: 256, hl_iterations: 10, hl_horizon: 4, samples: 128, iterations: 10, horizon: 5}]}
+        - {method: [hierarchical], highlevel: [pusht_analysis_train_hwm], macro_dim: [2, 8], code_norm: [layernorm], d: [75],
+           trials: [pusht_trials_val, pusht_trials],
+           budget: [{hl_samples: 256, hl_iterations: 10, hl_horizon: 5, samples: 128, iterations: 10, horizon: 5}]}
+        - {method: [hierarchical], highlevel: [pusht_analysis_train_hwm], macro_dim: [4], code_norm: [none], d: [50],
+           trials: [pusht_trials_val, pusht_trials],
+           budget: [{hl_samples: 256, hl_iterations: 10, hl_horizon: 4, samples: 128, iterations: 10, horizon: 5}]}
+        - {method: [hierarchical], highlevel: [pusht_analysis_train_hwm], macro_dim: [4], code_norm: [none], d: [75],
+           trials: [pusht_trials_val, pusht_trials],
+           budget: [{hl_samples: 256, hl_iterations: 10, hl_horizon: 5, samples: 128, iterations: 10, horizon: 5}]}
+    pusht_analysis_plan_size:
+      matrix:
+        - {method: [flat], lowlevel: [pusht_analysis_train_wm], hidden: [512], d: [50, 75],
+           trials: [pusht_trials_val, pusht_trials], budget: [{samples: 128, iterations: 10, horizon: 5}]}
+    pusht_analyses: {params: {profile: small, hierarchical_budget: {hl_samples: 256, samples: 128},
+                              flat_budget: {samples: 128, horizon: 5}}}
     # Franka: two test trials per configuration (one validation); the simulator's rows plan the first of each,
     # so every row is paired on them (a simulated step with its IK costs ~6 ms: 192 of them per action)
     # Franka: two test trials per configuration (one validation); the simulator's rows plan the first of each
@@ -569,6 +642,24 @@ profiles:
         - {method: [subgoals], d: [50], budget: [{samples: 16, iterations: 2, horizon: 3}]}
         - {method: [flat], keypoint_cost: [agent_only], d: [25], budget: [{samples: 16, iterations: 2, horizon: 3}]}
     pusht_report: {params: {profile: quick}}
+    pusht_analysis_train_wm: {params: {ae_steps: 20, ae_batch: 8, pred_steps: 20, pred_batch: 16, horizon: 2, depth: 1},
+                              matrix: {hidden: [64]}}
+    pusht_analysis_train_hwm:
+      params: {max_gap: 10, steps: 20, batch_size: 16, hidden: 32, depth: 1}
+      matrix: [{macro_dim: [2], code_norm: [layernorm]}, {macro_dim: [4], code_norm: [none]}]
+    pusht_analysis_plan_hl:
+      matrix:
+        - {method: [hierarchical], highlevel: [pusht_analysis_train_hwm], macro_dim: [2], code_norm: [layernorm], d: [25],
+           trials: [pusht_trials_val, pusht_trials],
+           budget: [{hl_samples: 16, hl_iterations: 2, hl_horizon: 2, samples: 16, iterations: 2, horizon: 3}]}
+        - {method: [hierarchical], highlevel: [pusht_analysis_train_hwm], macro_dim: [4], code_norm: [none], d: [25],
+           trials: [pusht_trials_val, pusht_trials],
+           budget: [{hl_samples: 16, hl_iterations: 2, hl_horizon: 2, samples: 16, iterations: 2, horizon: 3}]}
+    pusht_analysis_plan_size:
+      matrix: [{method: [flat], lowlevel: [pusht_analysis_train_wm], hidden: [64], d: [25], trials: [pusht_trials_val, pusht_trials],
+                budget: [{samples: 16, iterations: 2, horizon: 3}]}]
+    pusht_analyses: {params: {profile: quick, hierarchical_budget: {hl_samples: 16, samples: 16},
+                              flat_budget: {samples: 16, horizon: 3}, ds: [25]}}
     franka_datagen: {params: {n_episodes: 4, n_shards: 2, steps: 20}, matrix: {shard: [0, 1]}}
     franka_valgen: {params: {n_episodes: 2, steps: 20}}
     franka_train_wm: {params: {ae_steps: 20, ae_batch: 8, pred_steps: 20, pred_batch: 16, horizon: 2, hidden: 32, depth: 1}}

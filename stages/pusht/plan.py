@@ -23,10 +23,12 @@ keypoint distance instead (the ablation row), `agent_only` with the agent's posi
 block in the cost. That baseline
 is stronger than chance: on scripted trajectories the agent's goal position lies behind the
 block's goal, so walking the agent there pushes the block along (docs/experiments.md).
-deps: `pusht_train_wm`, `pusht_train_hwm` and the trials stage named by `trials`: the test trials
-(`pusht_trials`, every table) or the validation trials (`pusht_trials_val`, where a row's budget,
-horizon or cost weights are chosen: hwm.analysis.selection). outs: `results.json`
-(hwm.pusht.results, the ceiling's schema).
+deps: the stages named by `lowlevel` and `highlevel` (`pusht_train_wm`, `pusht_train_hwm`; the
+analyses name theirs, and `hidden` / `macro_dim` / `code_norm` say which of their models a job
+plans: checked on load) and the trials stage named by `trials`: the test trials (`pusht_trials`,
+every table) or the validation trials (`pusht_trials_val`, where a row's budget, horizon or cost
+weights are chosen: hwm.analysis.selection). outs: `results.json` (hwm.pusht.results, the
+ceiling's schema).
 """
 from __future__ import annotations
 
@@ -35,6 +37,7 @@ from dataclasses import dataclass, field
 from stages.api import JobContext
 
 METHODS = ("flat", "hierarchical", "subgoals")
+HIER = {"when": {"method": ("hierarchical",)}}
 KEYPOINT_COSTS = ("predictability", "uniform", "agent_only")
 BUDGET_KEYS = ("samples", "iterations", "horizon", "hl_samples", "hl_iterations", "hl_horizon")
 
@@ -50,12 +53,12 @@ class Params:
     elites: int = 30
     var_ema: float = 0.0  # weight of the previous std in CEM's std update (paper: 0-0.9)
     init_std: float = 0.3  # low level: initial std per action dimension (actions in [-1, 1])
-    hl_samples: int = field(default=900, metadata={"when": {"method": ("hierarchical",)}})  # paper, d = 25: 900
-    hl_iterations: int = field(default=20, metadata={"when": {"method": ("hierarchical",)}})
-    hl_horizon: int = field(default=4, metadata={"when": {"method": ("hierarchical",)}})  # paper: 2 / 4 / 5 for d = 25 / 50 / 75
-    hl_elites: int = field(default=10, metadata={"when": {"method": ("hierarchical",)}})
-    hl_stride: int = field(default=11, metadata={"when": {"method": ("hierarchical",)}})  # env steps per macro-step (mean training gap)
-    hl_every: int = field(default=10, metadata={"when": {"method": ("hierarchical",)}})  # replan the high level every N env steps
+    hl_samples: int = field(default=900, metadata=HIER)  # paper, d = 25: 900
+    hl_iterations: int = field(default=20, metadata=HIER)
+    hl_horizon: int = field(default=4, metadata=HIER)  # paper: 2 / 4 / 5 for d = 25 / 50 / 75
+    hl_elites: int = field(default=10, metadata=HIER)
+    hl_stride: int = field(default=11, metadata=HIER)  # env steps per macro-step (mean training gap)
+    hl_every: int = field(default=10, metadata=HIER)  # replan the high level every N env steps
     frameskip: int = 5
     budget_mult: float = 2.0  # env-step budget of a trial = budget_mult × d
     max_trials: int = 0  # only the first N trials of this d (0 = all)
@@ -63,6 +66,11 @@ class Params:
     keypoint_cost: str = "predictability"  # keypoint weights of the cost: the model's kp_weight, "uniform" or "agent_only" (none)
     action_box: str = "data"  # the low level's actions: inside the model's data box (PushTWM.action_box) or the "env"'s [-1, 1]
     replicate: int = 0  # the training seed whose models are planned (the `seeds` profile's axis; the report's per-seed table)
+    lowlevel: str = "pusht_train_wm"  # the stage whose low level is planned (the analyses: pusht_analysis_train_wm)
+    hidden: int = 0  # that low level's predictor width (0: not checked)
+    highlevel: str = field(default="pusht_train_hwm", metadata=HIER)  # ... and high level
+    macro_dim: int = field(default=0, metadata=HIER)  # its macro-action dimension (0: not checked)
+    code_norm: str = field(default="", metadata=HIER)  # its A_psi output ("": not checked)
 
 
 def planner_spec(p: Params, b: dict):
@@ -100,12 +108,13 @@ def run(p: Params, ctx: JobContext) -> dict:
     torch.set_num_threads(max(1, ctx.threads))
     trials_art = ctx.one(p.trials)
     chosen, split = load_split_trials(trials_art.file("trials.json"), p.d, p.max_trials)
-    low, _ = load_pusht_wm(ctx.one("pusht_train_wm").file("model.npz"))
+    low, _ = load_pusht_wm(ctx.one(p.lowlevel).file("model.npz"))
     if p.keypoint_cost != "predictability":
         low.kp_weight.fill_(1.0 if p.keypoint_cost == "uniform" else 0.0)
     if p.action_box == "env":
         low.action_box.copy_(torch.tensor([[-1.0, -1.0], [1.0, 1.0]]))
-    high = load_pusht_hwm(ctx.one("pusht_train_hwm").file("model.npz"))[0] if p.method == "hierarchical" else None
+    high = load_pusht_hwm(ctx.one(p.highlevel).file("model.npz"))[0] if p.method == "hierarchical" else None
+    check_models(p, low, high)
     max_steps = int(round(p.budget_mult * p.d))
     env = PushTEnv(resolution=low.cfg.image_size)
 
@@ -123,3 +132,16 @@ def run(p: Params, ctx: JobContext) -> dict:
     else:
         planner = build_learned_planner(low, high, planner_spec(p, b), max_steps)
     return evaluate_pusht(p, ctx, chosen, planner, encode, low.cfg.image_size, b, trials_art.key, split, max_steps)
+
+
+def check_models(p: Params, low, high) -> None:
+    """The models a job loaded are the ones its params name (a pipeline that pairs a job with another
+    stage's models fails here, not in a table)."""
+    checks = [("hidden", p.hidden, low.cfg.hidden, p.lowlevel)]
+    if high is not None:
+        checks += [("macro_dim", p.macro_dim, high.cfg.macro_dim, p.highlevel),
+                   ("code_norm", p.code_norm, getattr(high.cfg, "code_norm", "layernorm"), p.highlevel)]
+    for name, want, got, stage in checks:
+        if want and want != got:
+            raise ValueError(f"pusht_plan {name} = {want!r}, but the model of {stage!r} has {name} = {got!r}: "
+                             f"name the same {name} in both stages' matrix")

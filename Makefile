@@ -21,7 +21,7 @@ help:
 	@echo "make all [PROFILE=quick|small|seeds|paper] [WORKERS=N]  run the pipeline, then the reports (seeds: small + 2 more Push-T training seeds)"
 	@echo "         [PORT=P]                                 coordinator port (default: a free one)"
 	@echo "         [FAMILY=maze|pusht|franka]               one experiment family only (pipeline.yaml families:; default: all)"
-	@echo "make analyses [PROFILE=...] [WORKERS=N]           the maze's §5 analyses over make all's models -> reports/analyses/"
+	@echo "make analyses [PROFILE=...] [WORKERS=N]           the §5 analyses (maze, Push-T) over make all's models -> reports/analyses/"
 	@echo "make test                                         run the test suite"
 	@echo "make report                                       rebuild reports/ from stored results"
 	@echo "make bench [QUICK=1]                              benchmarks -> reports/bench/*.json (QUICK: seconds)"
@@ -39,7 +39,7 @@ setup: $(STAMP)
 all: $(STAMP)
 	$(HWM) run --profile $(PROFILE) $(if $(WORKERS),--workers $(WORKERS)) $(if $(PORT),--port $(PORT)) $(FAMILY_ONLY)
 
-# The analyses (an optional family): their own trainings and sweeps, the maze's models of `make all` reused
+# The analyses (an optional family): their own trainings and sweeps, the maze's and Push-T's models of `make all` reused
 analyses: $(STAMP)
 	$(HWM) run --profile $(PROFILE) $(if $(WORKERS),--workers $(WORKERS)) $(if $(PORT),--port $(PORT)) --family analyses
 

@@ -44,6 +44,19 @@ def paired_cells(rows: dict, key: tuple, ref_key: tuple | None = None) -> list[s
     return out
 
 
+def size_section(doc: Doc, rows: dict, cols: list[str], sizes: dict[int, int], hl_params: int, default_hidden: int,
+                 default_hier: tuple, paper: str) -> None:
+    """Model size: the flat rows over low levels of each predictor width (sizes: width -> parameters),
+    paired with the default width's, beside the hierarchy (the default low level + its high level)."""
+    doc.h(2, "Model size: flat planners over larger low levels vs the hierarchy")
+    table = [[f"flat, predictor width {h} ({sizes.get(h, 0) / 1e3:.0f}k params)"]
+             + paired_cells(rows, ("flat", h), ("flat", default_hidden)) for h in sorted({k[1] for k in rows if k[0] == "flat"})]
+    table.append([f"hierarchical ({(sizes.get(default_hidden, 0) + hl_params) / 1e3:.0f}k params: low + high level)"]
+                 + paired_cells(rows, default_hier))
+    doc.table(["model"] + cols, table)
+    doc.p(f"Paper ({paper}). Paired differences of the flat rows are against the default flat row.")
+
+
 @dataclass(frozen=True)
 class Variant:
     """One model over every column of one split: what the choice compares."""

@@ -21,7 +21,7 @@ import numpy as np
 from hwm.analysis.document import Doc
 from hwm.analysis.plots import line_plot
 from hwm.analysis.selection import TEST, VALIDATION
-from hwm.analysis.variants import Row, choice_section, paired_cells
+from hwm.analysis.variants import Row, choice_section, paired_cells, size_section
 from hwm.maze.results import SweepResults
 
 LONG_BANDS = ((9, 12), (13, 16))  # the paper's analyses report the long bands
@@ -143,14 +143,8 @@ def _size_section(doc: Doc, rows: dict, band_cols: list[str], hl_diags: list[dic
         n = d["diagnostics"].get("params") or {}
         sizes[int(d["params"].get("pred_hidden") or default_hidden)] = int(n.get("encoder", 0)) + int(n.get("predictor", 0))
     hl_params = next((int(d["diagnostics"].get("params", 0)) for d in hl_diags if d.get("default")), 0)
-    doc.h(2, "Model size: flat planners over larger low levels vs the hierarchy")
-    table = [[f"flat, predictor width {h} ({sizes.get(h, 0) / 1e3:.0f}k params)"]
-             + paired_cells(rows, ("flat", h), ("flat", default_hidden)) for h in sorted({k[1] for k in rows if k[0] == "flat"})]
-    table.append([f"hierarchical ({(sizes.get(default_hidden, 0) + hl_params) / 1e3:.0f}k params: low + high level)"]
-                 + paired_cells(rows, default))
-    doc.table(["model"] + band_cols, table)
-    doc.p("Paper (maze, D ∈ [9, 12] / [13, 16]): " + "; ".join(f"{n} {a} / {b}%" for n, (a, b) in PAPER_SIZE)
-          + ". Paired differences of the flat rows are against the default flat row.")
+    size_section(doc, rows, band_cols, sizes, hl_params, default_hidden, default,
+                 "maze, D ∈ [9, 12] / [13, 16]: " + "; ".join(f"{n} {a} / {b}%" for n, (a, b) in PAPER_SIZE))
 
 
 def _horizon_section(doc: Doc, hl_diags: list[dict], out_dir: Path) -> None:

@@ -19,7 +19,7 @@ import numpy as np
 from hwm.analysis.document import Doc
 from hwm.analysis.plots import line_plot
 from hwm.analysis.selection import TEST, VALIDATION
-from hwm.analysis.variants import Row, choice_section, paired_cells
+from hwm.analysis.variants import Row, choice_section, paired_cells, size_section
 from hwm.pusht.results import PushTSweepResults
 
 # the paper's Push-T size table (d = 50 / 75): flat DINO-WM 44M and 98M, the hierarchy 94M
@@ -124,14 +124,8 @@ def _size_section(doc: Doc, rows: dict, cols: list[str], hl_diags: list[dict], l
                   default_hidden: int) -> None:
     sizes = {int(d["diagnostics"].get("config", {}).get("hidden", default_hidden)): _params(d["diagnostics"]) for d in ll_diags}
     hl = next((_params(d["diagnostics"]) for d in hl_diags if d.get("default")), 0)
-    doc.h(2, "Model size: flat planners over larger low levels vs the hierarchy")
-    table = [[f"flat, predictor width {h} ({sizes.get(h, 0) / 1e3:.0f}k params)"]
-             + paired_cells(rows, ("flat", h), ("flat", default_hidden)) for h in sorted({k[1] for k in rows if k[0] == "flat"})]
-    table.append([f"hierarchical ({(sizes.get(default_hidden, 0) + hl) / 1e3:.0f}k params: low + high level)"]
-                 + paired_cells(rows, DEFAULT_HL))
-    doc.table(["model"] + cols, table)
-    doc.p("Paper (Push-T, d = 50 / 75): " + "; ".join(f"{n} {a} / {b}%" for n, (a, b) in PAPER_SIZE)
-          + ". Paired differences of the flat rows are against the default flat row.")
+    size_section(doc, rows, cols, sizes, hl, default_hidden, DEFAULT_HL,
+                 "Push-T, d = 50 / 75: " + "; ".join(f"{n} {a} / {b}%" for n, (a, b) in PAPER_SIZE))
 
 
 def _horizon_section(doc: Doc, hl_diags: list[dict]) -> None:

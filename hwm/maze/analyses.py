@@ -19,7 +19,6 @@ from typing import Any
 import numpy as np
 
 from hwm.analysis.document import Doc
-from hwm.analysis.plots import line_plot
 from hwm.analysis.selection import TEST, VALIDATION
 from hwm.analysis.variants import Row, choice_section, paired_cells, size_section
 from hwm.maze.results import SweepResults
@@ -131,6 +130,7 @@ def _dimension_section(doc: Doc, rows: dict, default: tuple, band_cols: list[str
             series[f"D ∈ [{band[0]}, {band[1]}]"] = (np.array([d for d, _ in pts]),
                                                      np.array([100 * np.mean(list(r.solved.values())) for _, r in pts]))
     if series:
+        from hwm.analysis.plots import line_plot  # matplotlib only when drawing: the stage module stays light
         line_plot(series, out_dir / "macro_dim.png", "Success vs macro-action dimension", "macro_dim", "success (%)",
                   "hierarchical planner, test trials")
         doc.img("macro_dim.png", "success vs macro-action dimension")
@@ -166,6 +166,7 @@ def _horizon_section(doc: Doc, hl_diags: list[dict], out_dir: Path) -> None:
         return
     doc.table(["high level", "crossover (env steps)", "its error at m·stride, m = 1…", "low level's rollout there"], rows)
     series["low level's rollout"] = (np.array(sorted(low)), np.array([low[h] for h in sorted(low)]))
+    from hwm.analysis.plots import line_plot  # matplotlib only when drawing: the stage module stays light
     line_plot(series, out_dir / "horizon.png", "Error to the frame ahead", "env steps ahead", "latent error",
               "held-out windows; macro-actions from the true chunks", dashed=[k for k in series if k.startswith("high")])
     doc.img("horizon.png", "prediction error by horizon")

@@ -17,7 +17,6 @@ from pathlib import Path
 import numpy as np
 
 from hwm.analysis.document import Doc
-from hwm.analysis.plots import line_plot
 from hwm.analysis.selection import TEST, VALIDATION
 from hwm.analysis.variants import Row, choice_section, paired_cells, size_section
 from hwm.pusht.results import PushTSweepResults
@@ -102,6 +101,7 @@ def build_analyses(out_dir: Path, results: list[PushTSweepResults], hl_diags: li
         if pts:
             series[f"d = {d}"] = (np.array([x for x, _ in pts]), np.array([100 * np.mean(list(r.solved.values())) for _, r in pts]))
     if series:
+        from hwm.analysis.plots import line_plot  # matplotlib only when drawing: the stage module stays light
         line_plot(series, out_dir / "macro_dim.png", "Success vs macro-action dimension", "macro_dim", "success (%)",
                   "hierarchical planner, test trials")
         doc.img("macro_dim.png", "success vs macro-action dimension")

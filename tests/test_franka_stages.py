@@ -104,9 +104,9 @@ def _dump(tmp_path, doc: dict, name: str):
     return d
 
 
-def _doc(method, split, budget, outcomes, config="pick_place", **params):
+def _doc(method, split, budget, outcomes, config="pick_place", final_distance=0.2, **params):
     trials = [{"task": f"{config}_{i}", "config": config, "trial_seed": 2 * i + (split == "test"), "success": ok,
-               "final_cube_xyz": [0.5, 0.01 * i, 0.0225],
+               "final_cube_xyz": [0.5, 0.01 * i, 0.0225], "final_distance": final_distance,
                "success_any_step": ok, "planning_time_s": 1.0 + budget["samples"] / 10} for i, ok in enumerate(outcomes)]
     return {"format": "hwm-franka-results/1", "method": method, "split": split, "budget": budget,
             "params": {"family": "pick_place" if config == "pick_place" else "drawer", **params}, "trials": trials}
@@ -170,3 +170,17 @@ def test_action_alignment_scores_a_plan_that_heads_for_the_grasp_point_above_one
     docs = [_doc("flat", "test", {"samples": 8}, [False, False])]
     build_franka_report(tmp_path, docs, "test", {}, aligned={"hierarchical": s})
     assert "| hierarchical, learned macro-actions (HWM) | 0.75 ± 0.25 | 0.400 ± 0.100 | 2 | 0.88 ± 0.03" in (tmp_path / "report.md").read_text()
+
+
+def test_the_report_counts_cubes_left_inside_the_radius_but_not_placed(tmp_path):
+    from hwm.franka.env import EnvParams
+    from hwm.franka.report import PLACE_RADIUS_M, build_franka_report
+
+    assert PLACE_RADIUS_M == EnvParams().place_radius
+    b = {"samples": 8}
+    docs = [_doc("subgoals", "test", b, [False, False], final_distance=0.016), _doc("flat", "test", b, [False, False]),
+            _doc("random", "test", b, [False, False])]
+    build_franka_report(tmp_path, docs, "test", {})
+    md = (tmp_path / "report.md").read_text()
+    assert "2 pick-and-place trials ended with the cube within 3 cm of the goal but not placed (1.6, 1.6 cm" in md
+    assert md.count("within 3 cm of the goal but not placed") == 1  # the flat row's cubes ended 20 cm off

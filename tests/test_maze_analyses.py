@@ -90,6 +90,7 @@ def test_the_report_pairs_each_variant_with_the_default_row_at_the_analyses_budg
     assert "| the chunk's primitive actions, concatenated | 10% [0, 45] (n=10); +0 / −5 vs default" in md
     assert "| flat, predictor width 512 (323k params) | 50% [19, 81] (n=10); +1 / −0 vs default" in md
     assert "| hierarchical (297k params: low + high level) | 60%" in md
+    assert "hierarchy vs flat width 128: D ∈ [13, 16]: +2 / −0" in md  # trials 4, 5: the hierarchy's only
     assert "| chance (goal-blind cost) | 0% [0, 31] (n=10) |" in md and "| stride 10, macro 8-D | 20 |" in md
     assert (tmp_path / "horizon.png").stat().st_size > 1000
 

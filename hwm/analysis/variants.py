@@ -54,7 +54,18 @@ def size_section(doc: Doc, rows: dict, cols: list[str], sizes: dict[int, int], h
     table.append([f"hierarchical ({(sizes.get(default_hidden, 0) + hl_params) / 1e3:.0f}k params: low + high level)"]
                  + paired_cells(rows, default_hier))
     doc.table(["model"] + cols, table)
-    doc.p(f"Paper ({paper}). Paired differences of the flat rows are against the default flat row.")
+    vs = []  # the hierarchy against each flat row, column by column (the same test trials)
+    for h in sorted({k[1] for k in rows if k[0] == "flat"}):
+        cells = []
+        for c, name in zip(sorted({k[-1] for k in rows}), cols):
+            hier, flat = rows.get((*default_hier, c)), rows.get(("flat", h, c))
+            if hier and flat:
+                q = paired(hier.solved, flat.solved)
+                cells.append(f"{name}: +{q.only_a} / −{q.only_b}, p = {q.p_value:.2g}")
+        if cells:
+            vs.append(f"hierarchy vs flat width {h}: " + "; ".join(cells))
+    doc.p(f"Paper ({paper}). Paired differences of the flat rows are against the default flat row"
+          + (". " + ". ".join(vs) + "." if vs else "."))
 
 
 @dataclass(frozen=True)

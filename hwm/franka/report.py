@@ -18,6 +18,7 @@ from hwm.analysis.selection import Reading, choose
 from hwm.analysis.stats import paired, success_stats
 
 # method -> (row label, the paper's pick-and-place and drawer figures (Tables 1 and 6), or None)
+PLACE_RADIUS_M = 0.03  # hwm.franka.env.EnvParams.place_radius (a test holds them equal; the report stays mujoco-free)
 ROWS = {
     "random": ("chance (goal-blind CEM)", None),
     "oracle": ("simulator, flat", ("0 / 0%", "30%")),
@@ -109,7 +110,7 @@ def build_franka_report(out_dir: Path, docs: list[dict], profile: str, provenanc
     per = [[task] + [_count([r for d in rows[m] for r in d["trials"] if r["task"] == task]) for m in present]
            for task, _ in configs]
     doc.table(["configuration"] + [ROWS[m][0] for m in present], per)
-    doc.items(_claims(rows))
+    doc.items(_claims(rows) + _near_misses(rows))
     if any(d["split"] == "test" for d in docs):
         name = _pareto(out_dir, docs, profile)
         doc.img(name, "Pick-and-place success vs planning time per episode: every test point of every row (its frontier "
@@ -181,6 +182,20 @@ def _count(records: list[dict]) -> str:
 
 def _rate(records: list[dict]) -> float | None:
     return sum(r["success"] for r in records) / len(records) if records else None
+
+
+def _near_misses(rows: dict[str, list[dict]]) -> list[str]:
+    """Pick-and-place trials that left the cube inside the success radius unplaced (still held, or not
+    resting): where a row loses the last phase rather than the carry."""
+    out = []
+    for method, ds in rows.items():
+        recs = [r for d in ds for r in d["trials"] if r["config"] == "pick_place" and not r["success"]]
+        near = sorted(r["final_distance"] for r in recs if r["final_distance"] < PLACE_RADIUS_M)
+        if near:
+            out.append(f"{ROWS[method][0]}: {len(near)} pick-and-place trials ended with the cube within "
+                       f"{100 * PLACE_RADIUS_M:.0f} cm of the goal but not placed ("
+                       + ", ".join(f"{100 * x:.1f}" for x in near) + " cm; still held or not resting)")
+    return out
 
 
 def _claims(rows: dict[str, list[dict]]) -> list[str]:

@@ -13,7 +13,7 @@ from hwm.analysis.document import Doc
 from hwm.analysis.labels import (band_file, band_str, budget_label, ci_str, host_label, method_label, pct, short_budget,
                                  time_str)
 from hwm.maze.results import TrialRecord
-from hwm.analysis.stats import pareto_frontier
+from hwm.analysis.stats import paired, pareto_frontier
 
 # The paper's Table "Diverse Maze Across Task Horizons" (tab:maze): success rates on 20 held-out
 # layouts, each method at its chosen budget, on GPU hardware.
@@ -123,7 +123,10 @@ def _best_budget_table(doc: Doc, band: tuple[int, int], best: dict[str, Point | 
         ours = 100 * (best["hierarchical"].success_rate - best["flat"].success_rate)
         paper = [PAPER_MAZE_SUCCESS[m].get(band) for m in ("hierarchical", "flat")]
         paper_d = "n/a" if None in paper else f"{100 * (paper[0] - paper[1]):+.0f}"
-        rows.append(["hierarchical − flat", "", "", "", f"{ours:+.1f}", "", "", paper_d, ""])
+        q = paired({t.trial: bool(t.success) for t in best["hierarchical"].trials},
+                   {t.trial: bool(t.success) for t in best["flat"].trials})  # the same test trials
+        rows.append(["hierarchical − flat", "", "", f"paired +{q.only_a} / −{q.only_b}, p = {q.p_value:.2g}",
+                     f"{ours:+.1f}", "", "", paper_d, ""])
     doc.table(["method", "budget", "n", "successes", "success %", "95% CI %", "mean plan time / episode [s]",
                "paper's success %", "sweep artifact"], rows)
     doc.p("Where a method has several budgets, the one with the best success on the validation trials "
